@@ -1,0 +1,74 @@
+//! Finding the read-only `shared/` folder (datasets, model weights) that sits beside the
+//! repository, for tools and tests. The folder is never copied into the repository.
+//!
+//! Lookup order: the `NEURALOC_SHARED` environment variable, then a `shared/` folder beside any
+//! ancestor of the current directory or of this crate's source directory. Model weights: the
+//! `NEURALOC_MODELS` environment variable, then `<shared>/models`.
+
+use std::path::{Path, PathBuf};
+
+/// The shared folder, if it can be found.
+pub fn shared_dir() -> Option<PathBuf> {
+    if let Some(dir) = std::env::var_os("NEURALOC_SHARED") {
+        let dir = PathBuf::from(dir);
+        return dir.is_dir().then_some(dir);
+    }
+    let mut starts: Vec<PathBuf> = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        starts.push(cwd);
+    }
+    starts.push(PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    starts
+        .iter()
+        .find_map(|start| find_beside_ancestor(start, "shared"))
+}
+
+/// The model-weights folder, if it can be found.
+pub fn models_dir() -> Option<PathBuf> {
+    if let Some(dir) = std::env::var_os("NEURALOC_MODELS") {
+        let dir = PathBuf::from(dir);
+        return dir.is_dir().then_some(dir);
+    }
+    shared_dir()
+        .map(|s| s.join("models"))
+        .filter(|d| d.is_dir())
+}
+
+fn find_beside_ancestor(start: &Path, name: &str) -> Option<PathBuf> {
+    start.ancestors().find_map(|a| {
+        let candidate = a.join(name);
+        // `shared/README.md` tells the real folder from any other directory called `shared`.
+        (candidate.join("README.md").is_file() && candidate.is_dir()).then_some(candidate)
+    })
+}
+
+/// For tests that need a file under the shared folder: the path when it exists. When it does
+/// not, the test is skipped (with a message) on a developer's machine, and fails under CI
+/// (`CI=true`), where the shared folder is always laid out.
+pub fn require_shared(relative: &str) -> Option<PathBuf> {
+    let found = shared_dir()
+        .map(|s| s.join(relative))
+        .filter(|p| p.exists());
+    match found {
+        Some(path) => Some(path),
+        None if std::env::var("CI").is_ok_and(|v| v == "true") => {
+            panic!("CI=true but shared/{relative} was not found (set NEURALOC_SHARED)")
+        }
+        None => {
+            eprintln!(
+                "skipped: shared/{relative} not found (set NEURALOC_SHARED to run this test)"
+            );
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn finds_the_shared_folder_here() {
+        if let Some(dir) = super::shared_dir() {
+            assert!(dir.join("README.md").is_file());
+        }
+    }
+}

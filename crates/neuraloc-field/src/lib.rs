@@ -1,0 +1,4 @@
+//! The neural implicit map: multi-resolution hash-grid encodings, shallow MLPs, SDF volume
+//! rendering, the geometry and semantic losses, Adam and the trainer. Every forward pass has a
+//! hand-written backward pass (no autograd framework: see the README for the measurements that
+//! decided this). The field knows nothing of images or datasets: it sees rays, targets, weights.

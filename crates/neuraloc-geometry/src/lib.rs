@@ -1,0 +1,13 @@
+//! Geometry for neuraloc: rigid transforms and their validation, pinhole cameras, pose metrics,
+//! and (in the modules added by the geometry issue) absolute-pose solvers and assignment.
+//!
+//! Conventions (see the README): poses are camera-to-world, OpenCV axes (x right, y down,
+//! z forward); a transform is named `T_<to>_<from>`; metres and radians inside, centimetres and
+//! degrees only in reports.
+
+pub mod camera;
+pub mod metrics;
+pub mod pose;
+
+pub use camera::Intrinsics;
+pub use pose::{Pose, PoseError};
