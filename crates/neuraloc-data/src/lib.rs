@@ -1,5 +1,18 @@
 //! RGB-D data for neuraloc: the `Frame` model (colour and depth with their own intrinsics, the
 //! depth-to-colour extrinsic and the camera-to-world pose), readers for the public datasets and
 //! for the user's own data, splits, and a synthetic scene renderer with exact ground truth.
+//!
+//! Start with [`open`] (format auto-detection) or [`synth::SyntheticScene`]; both give a
+//! [`Dataset`] whose [`FrameInfo`] lists are light and whose frames load on demand.
 
+pub mod dataset;
+pub mod error;
+pub mod frame;
+pub mod io;
 pub mod shared;
+pub mod stats;
+
+pub use dataset::{Dataset, DiskDataset, Format};
+pub use error::DataError;
+pub use frame::{back_project_world, DepthEncoding, Frame, FrameInfo, FrameSource, Role};
+pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};
