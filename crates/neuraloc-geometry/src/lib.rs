@@ -6,8 +6,16 @@
 //! degrees only in reports.
 
 pub mod camera;
+pub mod epnp;
 pub mod metrics;
+pub mod p3p;
 pub mod pose;
+pub mod ransac;
+pub mod refine;
+pub mod rigid;
+pub mod synthetic;
 
 pub use camera::Intrinsics;
 pub use pose::{Pose, PoseError};
+pub use ransac::{estimate_absolute_pose, PnpError, PoseEstimate, RansacConfig, RansacOutcome};
+pub use rigid::CamFromWorld;
