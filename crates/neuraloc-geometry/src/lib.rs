@@ -5,6 +5,8 @@
 //! z forward); a transform is named `T_<to>_<from>`; metres and radians inside, centimetres and
 //! degrees only in reports.
 
+pub mod assignment;
+pub mod bench;
 pub mod camera;
 pub mod epnp;
 pub mod metrics;
