@@ -7,12 +7,15 @@
 
 pub mod dataset;
 pub mod error;
+pub mod formats;
 pub mod frame;
 pub mod io;
 pub mod shared;
+pub mod split;
 pub mod stats;
 
 pub use dataset::{Dataset, DiskDataset, Format};
 pub use error::DataError;
+pub use formats::{detect, open};
 pub use frame::{back_project_world, DepthEncoding, Frame, FrameInfo, FrameSource, Role};
 pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};

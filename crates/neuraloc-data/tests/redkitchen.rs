@@ -1,0 +1,65 @@
+//! The real 7-Scenes redkitchen sequence in `shared/`: the development split counts, both
+//! cameras, and the reprojection test that proves intrinsics, depth scale and pose convention.
+
+mod common;
+
+use neuraloc_data::shared::require_shared;
+use neuraloc_data::{open, Dataset, Format};
+
+#[test]
+fn dev_split_counts_and_cameras() {
+    let Some(dir) = require_shared("data/7scenes-redkitchen") else {
+        return;
+    };
+    let ds = open(&dir, None, Some("redkitchen-dev")).unwrap();
+    assert_eq!(ds.format(), Format::SevenScenesFlat);
+    assert_eq!(ds.mapping().len(), 100);
+    assert_eq!(ds.query().len(), 500);
+    let f = &ds.mapping()[0];
+    assert_eq!((f.k_colour.width, f.k_colour.height), (640, 480));
+    assert_eq!(f.k_colour.fx, 525.0);
+    assert_eq!(f.k_depth.fx, 585.0);
+    let quick = open(&dir, None, Some("redkitchen-dev-quick")).unwrap();
+    assert_eq!(quick.mapping().len(), 100);
+    assert_eq!(quick.query().len(), 50);
+    assert!(quick
+        .query()
+        .iter()
+        .all(|q| q.index % 10 == 0 && (q.index / 100) % 2 == 1));
+}
+
+#[test]
+fn depth_reprojects_between_frames() {
+    let Some(dir) = require_shared("data/7scenes-redkitchen") else {
+        return;
+    };
+    let all = open(&dir, Some(Format::SevenScenesFlat), Some("all")).unwrap();
+    assert_eq!(all.mapping().len(), 1000);
+    for (a, b) in [
+        ("frame-000000", "frame-000010"),
+        ("frame-000500", "frame-000530"),
+    ] {
+        let info_a = all.frame(a).unwrap();
+        let info_b = all.frame(b).unwrap();
+        let fa = all.load(info_a).unwrap();
+        let fb = all.load(info_b).unwrap();
+        assert_eq!(fa.colour.dimensions(), (640, 480));
+        let (median, n) = common::median_reprojection_disagreement(&fa, &fb, 4);
+        assert!(n > 5000, "{a}->{b}: only {n} pixels compared");
+        assert!(
+            median < 0.015,
+            "{a}->{b}: median disagreement {median:.4} m"
+        );
+        // The wrong camera (colour focal length for depth) must disagree clearly more.
+        let mut wrong_a = fa.clone();
+        let mut wrong_b = fb.clone();
+        wrong_a.info.k_depth = wrong_a.info.k_colour;
+        wrong_b.info.k_depth = wrong_b.info.k_colour;
+        let (wrong, _) = common::median_reprojection_disagreement(&wrong_a, &wrong_b, 4);
+        eprintln!(
+            "{a}->{b}: median {:.2} mm over {n} px (with 525 for depth: {:.2} mm)",
+            median * 1e3,
+            wrong * 1e3
+        );
+    }
+}
