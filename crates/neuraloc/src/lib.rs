@@ -7,3 +7,6 @@ pub use neuraloc_data as data;
 pub use neuraloc_features as features;
 pub use neuraloc_field as field;
 pub use neuraloc_geometry as geometry;
+
+pub mod evaluate;
+pub mod localize;

@@ -1,0 +1,10 @@
+//! Evaluation of a localizer on a split: the per-query records and the summary that
+//! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
+//! PNG plots, index.html: [`report`]).
+
+pub mod plot;
+pub mod report;
+pub mod results;
+
+pub use report::{write_report, ReportError};
+pub use results::{QueryRecord, Results, ResultsError};

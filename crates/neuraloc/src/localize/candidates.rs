@@ -1,0 +1,479 @@
+//! Candidate 3D points for one reference keyframe: the map's surface points inside its frustum
+//! and visible from it, with their descriptors and context features, cached in memory per
+//! keyframe so that the second query near the same place pays nothing.
+//!
+//! Neural map: points are projected into the reference camera and thinned to the nearest point
+//! per image cell (a z-buffer, which is also a cheap first occlusion test and caps the graph's
+//! width); the field then renders depth, descriptor and context along the ray from the
+//! reference camera centre through each point, and a point is kept only when the rendered depth
+//! agrees with its distance (not occluded). The descriptor and context are the rendered ones,
+//! as the paper's Eq. 7 renders them, so they are what the reference camera would see there.
+//!
+//! Explicit map: the points observed in the keyframe, with their stored descriptors (visible by
+//! construction; the baseline stores no context).
+
+use crate::geometry::{Intrinsics, Pose};
+use nalgebra::{Point2, Point3};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// Candidate points of one or more keyframes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Candidates {
+    /// Index of each point in the map's point list (to merge keyframes without duplicates).
+    pub ids: Vec<u32>,
+    /// World positions, metres.
+    pub points: Vec<Point3<f64>>,
+    /// [len, desc_dim], L2-normalised.
+    pub desc: Vec<f32>,
+    pub desc_dim: usize,
+    /// [len, ctx_dim], L2-normalised; empty with ctx_dim 0 when the map has no context.
+    pub ctx: Vec<f32>,
+    pub ctx_dim: usize,
+}
+
+impl Candidates {
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The union of several keyframes' candidates, each map point once (first occurrence).
+    pub fn merge(sets: &[Arc<Candidates>]) -> Candidates {
+        let Some(first) = sets.first() else {
+            return Candidates::default();
+        };
+        if sets.len() == 1 {
+            return (**first).clone();
+        }
+        let (dd, dc) = (first.desc_dim, first.ctx_dim);
+        let mut out = Candidates {
+            desc_dim: dd,
+            ctx_dim: dc,
+            ..Default::default()
+        };
+        let mut seen = std::collections::HashSet::new();
+        for s in sets {
+            for i in 0..s.len() {
+                if seen.insert(s.ids[i]) {
+                    out.ids.push(s.ids[i]);
+                    out.points.push(s.points[i]);
+                    out.desc.extend_from_slice(&s.desc[i * dd..(i + 1) * dd]);
+                    if dc > 0 {
+                        out.ctx.extend_from_slice(&s.ctx[i * dc..(i + 1) * dc]);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// What a field renders along a batch of rays from one camera centre.
+#[derive(Debug, Clone, Default)]
+pub struct RenderedRays {
+    /// Distance along each (unit) ray to the rendered surface; NaN where the ray sees none.
+    pub depth: Vec<f32>,
+    /// [rays, descriptor_dim], rendered descriptors (normalised here afterwards).
+    pub desc: Vec<f32>,
+    /// [rays, context_dim], rendered context features.
+    pub ctx: Vec<f32>,
+}
+
+/// The part of the neural field that localization needs: render depth, descriptor and context
+/// along rays. Implemented by the field's model; the trait keeps candidate selection testable
+/// and independent of the field's internals.
+pub trait RayRenderer: Send + Sync {
+    fn descriptor_dim(&self) -> usize;
+    fn context_dim(&self) -> usize;
+    /// Renders unit rays `dirs` from `origin`, sampling distances in `near..far` (metres).
+    fn render_rays(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        near: f32,
+        far: f32,
+    ) -> Result<RenderedRays, String>;
+}
+
+/// Settings of candidate selection.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CandidateSettings {
+    /// Upper bound on candidates per keyframe; sets the z-buffer cell size from the image
+    /// resolution (about `max_candidates` cells cover the image).
+    pub max_candidates: usize,
+    /// A point is visible when `|rendered depth - distance| <= visibility_rel_tol * distance`.
+    pub visibility_rel_tol: f64,
+}
+
+impl Default for CandidateSettings {
+    fn default() -> Self {
+        Self {
+            max_candidates: 4096,
+            visibility_rel_tol: 0.05,
+        }
+    }
+}
+
+/// The points inside the reference frustum, nearest per z-buffer cell: (point index, distance
+/// from the camera centre). Cells are square, sized so that about `max_candidates` tile the
+/// image.
+pub fn frustum_points(
+    points: &[Point3<f64>],
+    t_world_cam: &Pose,
+    k: &Intrinsics,
+    max_candidates: usize,
+) -> Vec<(u32, f64)> {
+    let area = k.width as f64 * k.height as f64;
+    let cell = (area / max_candidates.max(1) as f64).sqrt().max(1.0);
+    let cols = (k.width as f64 / cell).ceil() as usize;
+    let rows = (k.height as f64 / cell).ceil() as usize;
+    let t_cam_world = t_world_cam.inverse();
+    let mut best: Vec<(u32, f64)> = vec![(u32::MAX, f64::INFINITY); cols * rows];
+    for (i, p) in points.iter().enumerate() {
+        let pc = t_cam_world * p;
+        let Some(px) = k.project(&pc) else { continue };
+        if !k.contains(&px) {
+            continue;
+        }
+        let cx = (((px.x + 0.5) / cell) as usize).min(cols - 1);
+        let cy = (((px.y + 0.5) / cell) as usize).min(rows - 1);
+        let slot = &mut best[cy * cols + cx];
+        let d = pc.coords.norm();
+        if d < slot.1 {
+            *slot = (i as u32, d);
+        }
+    }
+    best.retain(|(i, _)| *i != u32::MAX);
+    best.sort_unstable_by_key(|(i, _)| *i);
+    best
+}
+
+fn normalise_rows(v: &mut [f32], dim: usize) {
+    if dim == 0 {
+        return;
+    }
+    for r in v.chunks_mut(dim) {
+        let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if n > 1e-12 {
+            r.iter_mut().for_each(|x| *x /= n);
+        }
+    }
+}
+
+/// Candidates of one keyframe of a neural map (see the module doc).
+pub fn neural_candidates(
+    surface: &[Point3<f64>],
+    t_world_cam: &Pose,
+    k: &Intrinsics,
+    renderer: &dyn RayRenderer,
+    settings: &CandidateSettings,
+) -> Result<Candidates, String> {
+    let sel = frustum_points(surface, t_world_cam, k, settings.max_candidates);
+    let (dd, dc) = (renderer.descriptor_dim(), renderer.context_dim());
+    let mut out = Candidates {
+        desc_dim: dd,
+        ctx_dim: dc,
+        ..Default::default()
+    };
+    if sel.is_empty() {
+        return Ok(out);
+    }
+    let c = t_world_cam.translation.vector;
+    let dirs: Vec<[f32; 3]> = sel
+        .iter()
+        .map(|&(i, d)| {
+            let v = (surface[i as usize].coords - c) / d;
+            [v.x as f32, v.y as f32, v.z as f32]
+        })
+        .collect();
+    let dmax = sel.iter().map(|s| s.1).fold(0.0, f64::max);
+    let far = (dmax * (1.0 + 2.0 * settings.visibility_rel_tol)) as f32 + 0.05;
+    let origin = [c.x as f32, c.y as f32, c.z as f32];
+    let r = renderer.render_rays(origin, &dirs, 0.0, far)?;
+    let n = sel.len();
+    if r.depth.len() != n || r.desc.len() != n * dd || r.ctx.len() != n * dc {
+        return Err(format!(
+            "the renderer returned {} depths, {} descriptor and {} context values for {n} rays",
+            r.depth.len(),
+            r.desc.len(),
+            r.ctx.len()
+        ));
+    }
+    for (ray, &(i, d)) in sel.iter().enumerate() {
+        let z = r.depth[ray] as f64;
+        let visible = z.is_finite() && (z - d).abs() <= settings.visibility_rel_tol * d;
+        let desc = &r.desc[ray * dd..(ray + 1) * dd];
+        let ctx = &r.ctx[ray * dc..(ray + 1) * dc];
+        if !visible || desc.iter().chain(ctx).any(|v| !v.is_finite()) {
+            continue;
+        }
+        out.ids.push(i);
+        out.points.push(surface[i as usize]);
+        out.desc.extend_from_slice(desc);
+        out.ctx.extend_from_slice(ctx);
+    }
+    normalise_rows(&mut out.desc, dd);
+    normalise_rows(&mut out.ctx, dc);
+    Ok(out)
+}
+
+/// Candidates of one keyframe of an explicit map: the points it observed that project into it.
+pub fn explicit_candidates(
+    points: &[Point3<f32>],
+    descriptors: &[f32],
+    desc_dim: usize,
+    point_keyframe: &[u32],
+    keyframe: usize,
+    t_world_cam: &Pose,
+    k: &Intrinsics,
+) -> Candidates {
+    let t_cam_world = t_world_cam.inverse();
+    let mut out = Candidates {
+        desc_dim,
+        ..Default::default()
+    };
+    for (i, p) in points.iter().enumerate() {
+        if point_keyframe[i] as usize != keyframe {
+            continue;
+        }
+        let pw = Point3::new(p.x as f64, p.y as f64, p.z as f64);
+        let visible = k
+            .project(&(t_cam_world * pw))
+            .is_some_and(|px: Point2<f64>| k.contains(&px));
+        if visible {
+            out.ids.push(i as u32);
+            out.points.push(pw);
+            out.desc
+                .extend_from_slice(&descriptors[i * desc_dim..(i + 1) * desc_dim]);
+        }
+    }
+    out
+}
+
+/// Per-keyframe cache of candidates, filled on first use. Concurrent queries may compute the
+/// same keyframe twice; the first result stored wins (the results are identical).
+#[derive(Default)]
+pub struct CandidateCache {
+    slots: Mutex<HashMap<usize, Arc<Candidates>>>,
+}
+
+impl CandidateCache {
+    pub fn get_or_compute(
+        &self,
+        keyframe: usize,
+        compute: impl FnOnce() -> Result<Candidates, String>,
+    ) -> Result<Arc<Candidates>, String> {
+        if let Some(c) = self.slots.lock().expect("cache lock").get(&keyframe) {
+            return Ok(c.clone());
+        }
+        // Computed outside the lock so that other keyframes are not blocked meanwhile.
+        let c = Arc::new(compute()?);
+        Ok(self
+            .slots
+            .lock()
+            .expect("cache lock")
+            .entry(keyframe)
+            .or_insert(c)
+            .clone())
+    }
+
+    pub fn len(&self) -> usize {
+        self.slots.lock().expect("cache lock").len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry3;
+
+    /// Renders an exact scene made of a plane z = `wall` (world) and a small box-shaped
+    /// occluder, with descriptors that encode the hit position: enough to test visibility and
+    /// that descriptors come from along the ray.
+    struct Scene {
+        wall: f64,
+        occluder: (f64, [f64; 2], f64), // (z, centre xy, half size)
+    }
+
+    impl RayRenderer for Scene {
+        fn descriptor_dim(&self) -> usize {
+            3
+        }
+        fn context_dim(&self) -> usize {
+            2
+        }
+        fn render_rays(
+            &self,
+            o: [f32; 3],
+            dirs: &[[f32; 3]],
+            _near: f32,
+            far: f32,
+        ) -> Result<RenderedRays, String> {
+            let mut r = RenderedRays::default();
+            for d in dirs {
+                let hit = |z: f64| (z - o[2] as f64) / d[2] as f64;
+                let t_wall = hit(self.wall);
+                let t_occ = hit(self.occluder.0);
+                let (ox, oy) = (
+                    o[0] as f64 + t_occ * d[0] as f64,
+                    o[1] as f64 + t_occ * d[1] as f64,
+                );
+                let (c, h) = (self.occluder.1, self.occluder.2);
+                let in_occ = t_occ > 0.0 && (ox - c[0]).abs() < h && (oy - c[1]).abs() < h;
+                let t = if in_occ { t_occ } else { t_wall };
+                r.depth
+                    .push(if t < far as f64 { t as f32 } else { f32::NAN });
+                let p = [o[0] as f64 + t * d[0] as f64, o[1] as f64 + t * d[1] as f64];
+                r.desc.extend_from_slice(&[p[0] as f32, p[1] as f32, 1.0]);
+                r.ctx
+                    .extend_from_slice(&[1.0, if in_occ { 1.0 } else { 0.0 }]);
+            }
+            Ok(r)
+        }
+    }
+
+    fn camera() -> (Pose, Intrinsics) {
+        (
+            Isometry3::translation(0.0, 0.0, 0.0),
+            Intrinsics::new(100.0, 100.0, 32.0, 24.0, 64, 48).unwrap(),
+        )
+    }
+
+    fn wall_points() -> Vec<Point3<f64>> {
+        let mut pts = Vec::new();
+        for i in -30..=30 {
+            for j in -30..=30 {
+                pts.push(Point3::new(i as f64 * 0.03, j as f64 * 0.03, 2.0));
+            }
+        }
+        pts.push(Point3::new(0.0, 0.0, -1.0)); // behind the camera
+        pts
+    }
+
+    #[test]
+    fn frustum_selection_keeps_the_nearest_point_per_cell_inside_the_image() {
+        let (pose, k) = camera();
+        let mut pts = wall_points();
+        // A point in front of a wall point on the same ray wins its cell.
+        pts.push(Point3::new(0.0, 0.0, 1.0));
+        let sel = frustum_points(&pts, &pose, &k, 48);
+        assert!(sel.len() <= 48 && sel.len() > 30, "{}", sel.len());
+        let near = (pts.len() - 1) as u32;
+        assert!(sel
+            .iter()
+            .any(|&(i, d)| i == near && (d - 1.0).abs() < 1e-12));
+        for &(i, _) in &sel {
+            let px = k.project(&(pose.inverse() * pts[i as usize])).unwrap();
+            assert!(k.contains(&px));
+        }
+    }
+
+    #[test]
+    fn occluded_points_are_dropped_and_features_are_rendered_along_the_ray() {
+        let (pose, k) = camera();
+        let scene = Scene {
+            wall: 2.0,
+            occluder: (1.0, [0.0, 0.0], 0.1),
+        };
+        let pts = wall_points();
+        let c = neural_candidates(&pts, &pose, &k, &scene, &CandidateSettings::default()).unwrap();
+        assert!(!c.is_empty());
+        for (n, p) in c.points.iter().enumerate() {
+            // Behind the occluder (which hides |x|, |y| < 0.2 on the wall): never a candidate.
+            assert!(
+                !(p.x.abs() < 0.19 && p.y.abs() < 0.19),
+                "occluded point {p:?} kept"
+            );
+            // The rendered descriptor encodes where the ray hit: the point itself.
+            let d = &c.desc[n * 3..n * 3 + 3];
+            let norm = (p.x * p.x + p.y * p.y + 1.0).sqrt();
+            assert!((d[0] as f64 - p.x / norm).abs() < 1e-4, "{d:?} vs {p:?}");
+            assert!((d[2] as f64 - 1.0 / norm).abs() < 1e-4);
+        }
+        let fully_visible = neural_candidates(
+            &pts,
+            &pose,
+            &k,
+            &Scene {
+                wall: 2.0,
+                occluder: (1.0, [9.0, 9.0], 0.1),
+            },
+            &CandidateSettings::default(),
+        )
+        .unwrap();
+        assert!(fully_visible.len() > c.len());
+    }
+
+    #[test]
+    fn a_renderer_returning_the_wrong_sizes_is_an_error() {
+        struct Broken;
+        impl RayRenderer for Broken {
+            fn descriptor_dim(&self) -> usize {
+                4
+            }
+            fn context_dim(&self) -> usize {
+                0
+            }
+            fn render_rays(
+                &self,
+                _: [f32; 3],
+                _: &[[f32; 3]],
+                _: f32,
+                _: f32,
+            ) -> Result<RenderedRays, String> {
+                Ok(RenderedRays::default())
+            }
+        }
+        let (pose, k) = camera();
+        let e = neural_candidates(
+            &wall_points(),
+            &pose,
+            &k,
+            &Broken,
+            &CandidateSettings::default(),
+        )
+        .unwrap_err();
+        assert!(e.contains("rays"), "{e}");
+    }
+
+    #[test]
+    fn explicit_candidates_cache_and_merge() {
+        let (pose, k) = camera();
+        let pts = vec![
+            Point3::new(0.0f32, 0.0, 2.0),
+            Point3::new(0.1, 0.0, 2.0),
+            Point3::new(5.0, 0.0, 1.0), // outside the image
+            Point3::new(0.0, 0.1, 2.0),
+        ];
+        let desc: Vec<f32> = (0..8).map(|i| i as f32).collect();
+        let kf = [0u32, 1, 0, 0];
+        let c0 = explicit_candidates(&pts, &desc, 2, &kf, 0, &pose, &k);
+        assert_eq!(c0.ids, vec![0, 3]);
+        assert_eq!(c0.desc, vec![0.0, 1.0, 6.0, 7.0]);
+        let c1 = explicit_candidates(&pts, &desc, 2, &kf, 1, &pose, &k);
+        let m = Candidates::merge(&[Arc::new(c0.clone()), Arc::new(c1), Arc::new(c0.clone())]);
+        assert_eq!(m.ids, vec![0, 3, 1]);
+        assert_eq!(m.desc.len(), 6);
+        let cache = CandidateCache::default();
+        let mut calls = 0;
+        for _ in 0..3 {
+            cache
+                .get_or_compute(7, || {
+                    calls += 1;
+                    Ok(c0.clone())
+                })
+                .unwrap();
+        }
+        assert_eq!((calls, cache.len()), (1, 1));
+        assert!(cache.get_or_compute(8, || Err("boom".into())).is_err());
+        assert_eq!(cache.len(), 1);
+    }
+}

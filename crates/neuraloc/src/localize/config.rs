@@ -1,0 +1,233 @@
+//! Every knob of localization, with the paper's defaults where it gives them, and the ablation
+//! variants (paper Fig. 6 (a)/(b) and Table IV #2/#3) as switches over the same pipeline.
+//!
+//! The paper states the form of the matching score, e_ij = cos(g2D, g3D) + alpha cos(f2D, f3D),
+//! the context filter, one retrieved reference image, Hungarian assignment and RANSAC PnP, but
+//! no numeric values for alpha, the filter threshold or the RANSAC threshold; the values below
+//! are ours and say why.
+
+use serde::{Deserialize, Serialize};
+
+/// How 2D keypoints are paired with candidate 3D points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Matcher {
+    /// Maximum-weight bipartite matching on the sparse graph (the paper's Hungarian step).
+    Assignment,
+    /// Each keypoint takes its best-scoring candidate, no one-to-one constraint.
+    NearestNeighbour,
+}
+
+/// A named set of switches: the method and its ablations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// The method: descriptor + context score, context filter, assignment.
+    Full,
+    /// Paper Fig. 6 (a): learned descriptors matched by nearest neighbour, no context.
+    DescriptorsNn,
+    /// Descriptors only, but matched by the assignment: with `Full` it isolates what the
+    /// context adds to the graph (paper Fig. 6 (b)).
+    DescriptorsGraph,
+    /// Paper Table IV #2: the context term stays in the score, the filter goes.
+    NoContextFilter,
+    /// Paper Table IV #3: score and filter as in `Full`, nearest neighbour instead of the
+    /// assignment.
+    NoGraphMatching,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 5] = [
+        Variant::Full,
+        Variant::DescriptorsNn,
+        Variant::DescriptorsGraph,
+        Variant::NoContextFilter,
+        Variant::NoGraphMatching,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Full => "full",
+            Variant::DescriptorsNn => "descriptors_nn",
+            Variant::DescriptorsGraph => "descriptors_graph",
+            Variant::NoContextFilter => "no_context_filter",
+            Variant::NoGraphMatching => "no_graph_matching",
+        }
+    }
+
+    /// (context in the score, context filter, matcher).
+    pub fn switches(self) -> (bool, bool, Matcher) {
+        match self {
+            Variant::Full => (true, true, Matcher::Assignment),
+            Variant::DescriptorsNn => (false, false, Matcher::NearestNeighbour),
+            Variant::DescriptorsGraph => (false, false, Matcher::Assignment),
+            Variant::NoContextFilter => (true, false, Matcher::Assignment),
+            Variant::NoGraphMatching => (true, true, Matcher::NearestNeighbour),
+        }
+    }
+}
+
+/// The matching graph's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GraphConfig {
+    /// Weight of the context similarity in e_ij. Below 1 because the context feature is smooth
+    /// (stride 16): it separates regions, not neighbouring keypoints, so it should reorder
+    /// candidates only where descriptors are close.
+    pub alpha: f32,
+    /// Pairs whose context cosine is below this are dropped (the paper's match candidate
+    /// filter). DeepLab context cosines between unrelated regions sit well below 0.5, within one
+    /// object above 0.8.
+    pub context_threshold: f32,
+    /// Whether the context term is in the score.
+    pub use_context: bool,
+    /// Whether the context filter is applied.
+    pub context_filter: bool,
+    /// Candidates kept per keypoint, by descriptor similarity, before the context term is
+    /// added. The dense m x n context product would dominate the query time (256-d against
+    /// 64-d descriptors); a pair outside a keypoint's descriptor top list cannot win once the
+    /// context term (at most `alpha`) is added unless descriptors are nearly tied, and ties
+    /// are inside the list.
+    pub shortlist: usize,
+    /// Edges kept per keypoint in the sparse graph given to the assignment.
+    pub edges_per_keypoint: usize,
+    /// Edges with a score at or below this are not in the graph.
+    pub min_score: f32,
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.5,
+            context_threshold: 0.5,
+            use_context: true,
+            context_filter: true,
+            shortlist: 16,
+            edges_per_keypoint: 5,
+            min_score: 0.0,
+        }
+    }
+}
+
+/// Everything `localize` needs besides the map and the image.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LocalizeConfig {
+    /// Reference keyframes retrieved by the global descriptor; the paper uses one reference
+    /// image.
+    pub top_k: usize,
+    /// Query keypoints kept (highest scores first).
+    pub max_keypoints: usize,
+    pub graph: GraphConfig,
+    pub matcher: Matcher,
+    /// RANSAC inlier threshold on the reprojection error, pixels.
+    pub ransac_threshold_px: f64,
+    pub ransac_confidence: f64,
+    pub ransac_max_iterations: usize,
+    /// Fewer inliers than this is a failure, not a pose.
+    pub min_inliers: usize,
+    /// A candidate 3D point is visible from the reference camera when its depth is within
+    /// `visibility_rel_tol * depth` of the depth rendered there (occlusion test).
+    pub visibility_rel_tol: f64,
+    /// Seed of every random choice (RANSAC sampling).
+    pub seed: u64,
+}
+
+impl Default for LocalizeConfig {
+    fn default() -> Self {
+        Self {
+            top_k: 1,
+            max_keypoints: 2048,
+            graph: GraphConfig::default(),
+            matcher: Matcher::Assignment,
+            // Rendered descriptors put matches within a few pixels; 8 px at 640x480 keeps the
+            // good ones under viewpoint change and the final robust refinement tightens the pose.
+            ransac_threshold_px: 8.0,
+            ransac_confidence: 0.9999,
+            ransac_max_iterations: 10_000,
+            min_inliers: 12,
+            visibility_rel_tol: 0.05,
+            seed: 0,
+        }
+    }
+}
+
+impl LocalizeConfig {
+    /// The configuration with a variant's switches applied.
+    pub fn with_variant(mut self, v: Variant) -> Self {
+        let (ctx, filter, matcher) = v.switches();
+        self.graph.use_context = ctx;
+        self.graph.context_filter = filter;
+        self.matcher = matcher;
+        self
+    }
+
+    /// Checks that the numbers make sense, with a message naming the knob.
+    pub fn validate(&self) -> Result<(), String> {
+        let g = &self.graph;
+        let checks: [(bool, &str); 8] = [
+            (self.top_k >= 1, "top_k must be at least 1"),
+            (self.max_keypoints >= 4, "max_keypoints must be at least 4"),
+            (
+                g.alpha.is_finite() && g.alpha >= 0.0,
+                "graph.alpha must be finite and >= 0",
+            ),
+            (
+                g.context_threshold.is_finite() && (-1.0..=1.0).contains(&g.context_threshold),
+                "graph.context_threshold must be a cosine in [-1, 1]",
+            ),
+            (
+                g.shortlist >= 1 && g.edges_per_keypoint >= 1,
+                "graph.shortlist and graph.edges_per_keypoint must be at least 1",
+            ),
+            (
+                self.ransac_threshold_px.is_finite() && self.ransac_threshold_px > 0.0,
+                "ransac_threshold_px must be positive",
+            ),
+            (
+                self.ransac_confidence > 0.0 && self.ransac_confidence < 1.0,
+                "ransac_confidence must be in (0, 1)",
+            ),
+            (
+                self.min_inliers >= 4 && self.visibility_rel_tol > 0.0,
+                "min_inliers must be at least 4 and visibility_rel_tol positive",
+            ),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err((*msg).to_string()),
+            None => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn variants_switch_what_they_say() {
+        let c = LocalizeConfig::default().with_variant(Variant::DescriptorsNn);
+        assert!(!c.graph.use_context && !c.graph.context_filter);
+        assert_eq!(c.matcher, Matcher::NearestNeighbour);
+        let c = c.with_variant(Variant::Full);
+        assert!(c.graph.use_context && c.graph.context_filter);
+        assert_eq!(c.matcher, Matcher::Assignment);
+        let names: std::collections::HashSet<_> = Variant::ALL.iter().map(|v| v.name()).collect();
+        assert_eq!(names.len(), Variant::ALL.len());
+    }
+
+    #[test]
+    fn validation_names_the_knob_and_partial_toml_takes_defaults() {
+        assert!(LocalizeConfig::default().validate().is_ok());
+        let mut c = LocalizeConfig::default();
+        c.graph.alpha = f32::NAN;
+        assert!(c.validate().unwrap_err().contains("alpha"));
+        let c: LocalizeConfig = toml::from_str("top_k = 3\n[graph]\nalpha = 0.25\n").unwrap();
+        assert_eq!(c.top_k, 3);
+        assert_eq!(c.graph.alpha, 0.25);
+        assert_eq!(
+            c.graph.context_threshold,
+            GraphConfig::default().context_threshold
+        );
+    }
+}

@@ -1,0 +1,496 @@
+//! The matching graph between query keypoints (rows) and candidate 3D points (columns):
+//! e_ij = cos(g2D_i, g3D_j) + alpha cos(f2D_i, f3D_j), pairs with a context cosine below the
+//! threshold dropped, kept as a sparse list of the best few edges per keypoint for the
+//! assignment solver.
+//!
+//! This is a hot loop (thousands of keypoints against thousands of candidates per query).
+//! Descriptor cosines come from a matrix product per block of 64 rows (the `gemm` crate,
+//! single-threaded inside, rayon over blocks, one scratch block per thread); each row keeps a
+//! shortlist of its best columns by descriptor; the 256-d context cosine is computed only on
+//! that shortlist, so the dense context product (4x the descriptor one) never happens. All
+//! inputs are L2-normalised row-major f32 slices, so dot products are cosines.
+
+use super::config::GraphConfig;
+use rayon::prelude::*;
+
+/// Rows of keypoints processed together: a 64 x n score block stays in L2 for n of a few
+/// thousand and is large enough for the matrix product to run at full speed.
+const BLOCK_ROWS: usize = 64;
+
+/// Why a graph could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GraphError {
+    #[error("{what}: {len} values is not a whole number of {dim}-d rows")]
+    Shape {
+        what: &'static str,
+        len: usize,
+        dim: usize,
+    },
+    #[error("descriptor dimensions differ: query {query}, map {map}")]
+    DescriptorDim { query: usize, map: usize },
+    #[error("context dimensions differ: query {query}, map {map}")]
+    ContextDim { query: usize, map: usize },
+    #[error("{what} holds a NaN or infinite value")]
+    NonFinite { what: &'static str },
+}
+
+/// Row-major features of one side of the graph.
+#[derive(Debug, Clone, Copy)]
+pub struct Side<'a> {
+    /// [rows, desc_dim], L2-normalised.
+    pub desc: &'a [f32],
+    pub desc_dim: usize,
+    /// [rows, ctx_dim], L2-normalised; may be empty (ctx_dim 0) when the context is not used.
+    pub ctx: &'a [f32],
+    pub ctx_dim: usize,
+}
+
+impl Side<'_> {
+    fn rows(&self, what: &'static str) -> Result<usize, GraphError> {
+        if self.desc_dim == 0 || !self.desc.len().is_multiple_of(self.desc_dim) {
+            return Err(GraphError::Shape {
+                what,
+                len: self.desc.len(),
+                dim: self.desc_dim,
+            });
+        }
+        let rows = self.desc.len() / self.desc_dim;
+        if self.ctx_dim > 0 && self.ctx.len() != rows * self.ctx_dim {
+            return Err(GraphError::Shape {
+                what,
+                len: self.ctx.len(),
+                dim: self.ctx_dim,
+            });
+        }
+        if self.desc.iter().chain(self.ctx).any(|v| !v.is_finite()) {
+            return Err(GraphError::NonFinite { what });
+        }
+        Ok(rows)
+    }
+}
+
+/// The graph in compressed sparse rows; within a row, edges are sorted by descending score.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SparseGraph {
+    pub rows: usize,
+    pub cols: usize,
+    /// Row i's edges are `row_ptr[i]..row_ptr[i + 1]`.
+    pub row_ptr: Vec<usize>,
+    pub col: Vec<u32>,
+    pub score: Vec<f32>,
+}
+
+impl SparseGraph {
+    pub fn edges(&self) -> usize {
+        self.col.len()
+    }
+
+    /// The edges of row `i` as (column, score).
+    pub fn row(&self, i: usize) -> impl Iterator<Item = (usize, f32)> + '_ {
+        let r = self.row_ptr[i]..self.row_ptr[i + 1];
+        self.col[r.clone()]
+            .iter()
+            .zip(&self.score[r])
+            .map(|(&c, &s)| (c as usize, s))
+    }
+
+    /// Nearest neighbour: every row with an edge takes its best one (columns may repeat).
+    pub fn nearest_neighbour(&self) -> Vec<(usize, usize, f32)> {
+        (0..self.rows)
+            .filter_map(|i| self.row(i).next().map(|(j, s)| (i, j, s)))
+            .collect()
+    }
+}
+
+/// Builds the graph. With `cfg.use_context` false the score is the descriptor cosine alone;
+/// with `cfg.context_filter` false no pair is dropped for its context.
+pub fn build_graph(
+    query: Side<'_>,
+    map: Side<'_>,
+    cfg: &GraphConfig,
+) -> Result<SparseGraph, GraphError> {
+    let m = query.rows("query features")?;
+    let n = map.rows("candidate features")?;
+    if query.desc_dim != map.desc_dim {
+        return Err(GraphError::DescriptorDim {
+            query: query.desc_dim,
+            map: map.desc_dim,
+        });
+    }
+    let needs_ctx = cfg.use_context || cfg.context_filter;
+    if needs_ctx && (query.ctx_dim != map.ctx_dim || query.ctx_dim == 0) {
+        return Err(GraphError::ContextDim {
+            query: query.ctx_dim,
+            map: map.ctx_dim,
+        });
+    }
+    let mut g = SparseGraph {
+        rows: m,
+        cols: n,
+        row_ptr: vec![0; m + 1],
+        ..Default::default()
+    };
+    if m == 0 || n == 0 {
+        return Ok(g);
+    }
+    g.row_ptr = Vec::with_capacity(m + 1);
+    g.row_ptr.push(0);
+    let shortlist = cfg.shortlist.max(cfg.edges_per_keypoint).min(n);
+    let keep = cfg.edges_per_keypoint.min(shortlist);
+    let d = query.desc_dim;
+
+    // Each block returns its rows' edges, `keep` slots per row (unused slots have col u32::MAX),
+    // so blocks can be stitched without knowing their counts in advance.
+    let blocks: Vec<(Vec<u32>, Vec<f32>)> = query
+        .desc
+        .par_chunks(BLOCK_ROWS * d)
+        .enumerate()
+        .map_init(
+            || {
+                (
+                    vec![0f32; BLOCK_ROWS * n],
+                    Vec::with_capacity(shortlist + 1),
+                )
+            },
+            |(scratch, top), (b, qblk)| {
+                let rows = qblk.len() / d;
+                let sims = &mut scratch[..rows * n];
+                dot_block(qblk, map.desc, rows, n, d, sims);
+                let mut cols = vec![u32::MAX; rows * keep];
+                let mut scores = vec![f32::NEG_INFINITY; rows * keep];
+                for r in 0..rows {
+                    let i = b * BLOCK_ROWS + r;
+                    shortlist_row(&sims[r * n..(r + 1) * n], shortlist, top);
+                    // Re-score the shortlist with the context, filter, keep the best `keep`.
+                    let mut k = 0;
+                    let (rc, rs) = (&mut cols[r * keep..], &mut scores[r * keep..]);
+                    for &(s_desc, j) in top.iter() {
+                        let mut s = s_desc;
+                        if needs_ctx {
+                            let dc = query.ctx_dim;
+                            let c = dot(
+                                &query.ctx[i * dc..(i + 1) * dc],
+                                &map.ctx[j as usize * dc..(j as usize + 1) * dc],
+                            );
+                            if cfg.context_filter && c < cfg.context_threshold {
+                                continue;
+                            }
+                            if cfg.use_context {
+                                s += cfg.alpha * c;
+                            }
+                        }
+                        if s > cfg.min_score {
+                            insert_sorted(&mut rc[..keep], &mut rs[..keep], &mut k, j, s);
+                        }
+                    }
+                }
+                (cols, scores)
+            },
+        )
+        .collect();
+
+    for (cols, scores) in blocks {
+        for (row_c, row_s) in cols.chunks(keep).zip(scores.chunks(keep)) {
+            for (&c, &s) in row_c.iter().zip(row_s) {
+                if c != u32::MAX {
+                    g.col.push(c);
+                    g.score.push(s);
+                }
+            }
+            g.row_ptr.push(g.col.len());
+        }
+    }
+    Ok(g)
+}
+
+/// sims[r, j] = <q_r, c_j> for a block of query rows against all candidates.
+fn dot_block(q: &[f32], c: &[f32], rows: usize, n: usize, d: usize, out: &mut [f32]) {
+    debug_assert!(q.len() == rows * d && c.len() == n * d && out.len() == rows * n);
+    // SAFETY: the pointers and strides describe the three buffers checked above: q is
+    // [rows, d] row-major (column stride 1, row stride d), c read as its transpose [d, n]
+    // (column stride d, row stride 1), out [rows, n] row-major; `read_dst` false so out's
+    // previous contents are ignored.
+    unsafe {
+        gemm::gemm(
+            rows,
+            n,
+            d,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            q.as_ptr(),
+            1,
+            d as isize,
+            c.as_ptr(),
+            d as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight independent accumulators let the compiler keep a full vector register of partial
+    // sums per lane instead of one serial chain.
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
+}
+
+/// The `k` largest values of a row with their columns, sorted descending, into `top`.
+fn shortlist_row(row: &[f32], k: usize, top: &mut Vec<(f32, u32)>) {
+    top.clear();
+    let mut floor = f32::NEG_INFINITY;
+    for (j, &s) in row.iter().enumerate() {
+        if top.len() < k {
+            top.push((s, j as u32));
+            if top.len() == k {
+                top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
+                floor = top[k - 1].0;
+            }
+        } else if s > floor {
+            // Insert into the sorted list, dropping the smallest.
+            let pos = top.partition_point(|e| e.0 >= s);
+            top.insert(pos, (s, j as u32));
+            top.pop();
+            floor = top[k - 1].0;
+        }
+    }
+    if top.len() < k {
+        top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
+    }
+}
+
+/// Inserts (j, s) into the descending lists of capacity `cols.len()` holding `*k` entries.
+fn insert_sorted(cols: &mut [u32], scores: &mut [f32], k: &mut usize, j: u32, s: f32) {
+    let cap = cols.len();
+    if *k == cap && s <= scores[cap - 1] {
+        return;
+    }
+    let mut pos = (*k).min(cap - 1);
+    if *k < cap {
+        *k += 1;
+    }
+    while pos > 0 && scores[pos - 1] < s {
+        scores[pos] = scores[pos - 1];
+        cols[pos] = cols[pos - 1];
+        pos -= 1;
+    }
+    scores[pos] = s;
+    cols[pos] = j;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_unit(rng: &mut ChaCha8Rng, rows: usize, d: usize) -> Vec<f32> {
+        let mut v: Vec<f32> = (0..rows * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        for r in v.chunks_mut(d) {
+            let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
+            r.iter_mut().for_each(|x| *x /= n);
+        }
+        v
+    }
+
+    /// Query rows that are noisy copies of planted candidate rows.
+    fn planted(
+        rng: &mut ChaCha8Rng,
+        src: &[f32],
+        d: usize,
+        pairs: &[(usize, usize)],
+        noise: f32,
+    ) -> Vec<f32> {
+        let mut q = random_unit(rng, pairs.len(), d);
+        for (qi, &(_, cj)) in pairs.iter().enumerate() {
+            let row = &mut q[qi * d..(qi + 1) * d];
+            for (x, s) in row.iter_mut().zip(&src[cj * d..(cj + 1) * d]) {
+                *x = s + noise * *x;
+            }
+            let n = row.iter().map(|x| x * x).sum::<f32>().sqrt();
+            row.iter_mut().for_each(|x| *x /= n);
+        }
+        q
+    }
+
+    #[test]
+    fn planted_pairs_are_the_best_edges_and_match_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (n, dg, dc) = (700, 64, 32);
+        let c_desc = random_unit(&mut rng, n, dg);
+        let c_ctx = random_unit(&mut rng, n, dc);
+        let pairs: Vec<(usize, usize)> = (0..150).map(|i| (i, (i * 37) % n)).collect();
+        let q_desc = planted(&mut rng, &c_desc, dg, &pairs, 0.3);
+        let q_ctx = planted(&mut rng, &c_ctx, dc, &pairs, 0.3);
+        let q = Side {
+            desc: &q_desc,
+            desc_dim: dg,
+            ctx: &q_ctx,
+            ctx_dim: dc,
+        };
+        let c = Side {
+            desc: &c_desc,
+            desc_dim: dg,
+            ctx: &c_ctx,
+            ctx_dim: dc,
+        };
+        let cfg = GraphConfig {
+            shortlist: n,
+            edges_per_keypoint: 4,
+            ..Default::default()
+        };
+        let g = build_graph(q, c, &cfg).unwrap();
+        assert_eq!(g.rows, 150);
+        assert_eq!(g.row_ptr.len(), 151);
+        for (i, j, _) in g.nearest_neighbour() {
+            assert_eq!(j, pairs[i].1, "row {i}");
+        }
+        // With the shortlist as wide as the map, every edge equals the brute-force score.
+        for i in 0..g.rows {
+            let mut expect: Vec<(f32, usize)> = (0..n)
+                .filter_map(|j| {
+                    let gd = dot(&q_desc[i * dg..][..dg], &c_desc[j * dg..][..dg]);
+                    let fc = dot(&q_ctx[i * dc..][..dc], &c_ctx[j * dc..][..dc]);
+                    let s = gd + cfg.alpha * fc;
+                    (fc >= cfg.context_threshold && s > cfg.min_score).then_some((s, j))
+                })
+                .collect();
+            expect.sort_by(|a, b| b.0.total_cmp(&a.0));
+            expect.truncate(4);
+            let got: Vec<(usize, f32)> = g.row(i).collect();
+            assert_eq!(got.len(), expect.len(), "row {i}");
+            for ((gj, gs), (es, ej)) in got.iter().zip(&expect) {
+                assert_eq!(*gj, *ej);
+                assert!((gs - es).abs() < 1e-4, "{gs} vs {es}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_context_filter_drops_pairs_and_the_switches_work() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (n, dg, dc) = (200, 16, 8);
+        let c_desc = random_unit(&mut rng, n, dg);
+        let c_ctx = random_unit(&mut rng, n, dc);
+        let q_desc = planted(&mut rng, &c_desc, dg, &[(0, 5)], 0.01);
+        // The query's context is the opposite of its true partner's: the filter must drop it.
+        let q_ctx: Vec<f32> = c_ctx[5 * dc..6 * dc].iter().map(|x| -x).collect();
+        let q = Side {
+            desc: &q_desc,
+            desc_dim: dg,
+            ctx: &q_ctx,
+            ctx_dim: dc,
+        };
+        let c = Side {
+            desc: &c_desc,
+            desc_dim: dg,
+            ctx: &c_ctx,
+            ctx_dim: dc,
+        };
+        let full = build_graph(q, c, &GraphConfig::default()).unwrap();
+        assert!(full.row(0).all(|(j, _)| j != 5));
+        let no_filter = GraphConfig {
+            context_filter: false,
+            shortlist: n,
+            edges_per_keypoint: n,
+            ..Default::default()
+        };
+        let g = build_graph(q, c, &no_filter).unwrap();
+        // Without the filter the pair is back, scored descriptor minus alpha.
+        let (_, s5) = g.row(0).find(|(j, _)| *j == 5).unwrap();
+        assert!((s5 - (1.0 - no_filter.alpha)).abs() < 0.01, "{s5}");
+        let desc_only = GraphConfig {
+            use_context: false,
+            context_filter: false,
+            ..Default::default()
+        };
+        let no_ctx = Side {
+            desc: &q_desc,
+            desc_dim: dg,
+            ctx: &[],
+            ctx_dim: 0,
+        };
+        let g = build_graph(no_ctx, c, &desc_only).unwrap();
+        let (j, s) = g.row(0).next().unwrap();
+        assert_eq!(j, 5);
+        assert!(s > 0.99 && s <= 1.0 + 1e-5);
+    }
+
+    #[test]
+    fn bad_shapes_and_values_are_errors_and_empty_sides_are_empty_graphs() {
+        let c = vec![1.0, 0.0, 0.0, 1.0];
+        let s = |d: &'static [f32], dim| Side {
+            desc: d,
+            desc_dim: dim,
+            ctx: &[],
+            ctx_dim: 0,
+        };
+        let cfg = GraphConfig {
+            use_context: false,
+            context_filter: false,
+            ..Default::default()
+        };
+        let cs = Side {
+            desc: &c,
+            desc_dim: 2,
+            ctx: &[],
+            ctx_dim: 0,
+        };
+        assert!(matches!(
+            build_graph(s(&[1.0, 0.0, 0.0], 2), cs, &cfg),
+            Err(GraphError::Shape { .. })
+        ));
+        assert!(matches!(
+            build_graph(s(&[1.0, f32::NAN], 2), cs, &cfg),
+            Err(GraphError::NonFinite { .. })
+        ));
+        assert!(matches!(
+            build_graph(s(&[1.0, 0.0, 0.0], 3), cs, &cfg),
+            Err(GraphError::DescriptorDim { .. })
+        ));
+        assert!(matches!(
+            build_graph(s(&[1.0, 0.0], 2), cs, &GraphConfig::default()),
+            Err(GraphError::ContextDim { .. })
+        ));
+        let g = build_graph(s(&[], 2), cs, &cfg).unwrap();
+        assert_eq!((g.rows, g.edges(), g.row_ptr.clone()), (0, 0, vec![0]));
+        let g = build_graph(s(&[1.0, 0.0], 2), s(&[], 2), &cfg).unwrap();
+        assert_eq!((g.rows, g.edges(), g.row_ptr.len()), (1, 0, 2));
+    }
+
+    #[test]
+    fn shortlist_keeps_the_largest() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let row: Vec<f32> = (0..1000).map(|_| rng.gen()).collect();
+        let mut top = Vec::new();
+        shortlist_row(&row, 10, &mut top);
+        let mut sorted = row.clone();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        assert_eq!(
+            top.iter().map(|t| t.0).collect::<Vec<_>>(),
+            sorted[..10].to_vec()
+        );
+        shortlist_row(&row[..3], 10, &mut top);
+        assert_eq!(top.len(), 3);
+        assert!(top[0].0 >= top[1].0 && top[1].0 >= top[2].0);
+    }
+}
