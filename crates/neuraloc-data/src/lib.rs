@@ -13,9 +13,11 @@ pub mod io;
 pub mod shared;
 pub mod split;
 pub mod stats;
+pub mod synth;
 
 pub use dataset::{Dataset, DiskDataset, Format};
 pub use error::DataError;
 pub use formats::{detect, open};
 pub use frame::{back_project_world, DepthEncoding, Frame, FrameInfo, FrameSource, Role};
 pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};
+pub use synth::{SynthConfig, SyntheticScene};

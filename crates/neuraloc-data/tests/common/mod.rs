@@ -1,11 +1,39 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use nalgebra::Point2;
-use neuraloc_data::{Frame, FrameInfo};
+use neuraloc_data::Frame;
+
+/// `b`'s depth at a sub-pixel position, interpolated bilinearly in inverse depth (exact on a
+/// plane); `None` near missing depth or a depth edge.
+fn depth_bilinear(b: &Frame, x: f64, y: f64) -> Option<f64> {
+    let (x0, y0) = (x.floor(), y.floor());
+    if x0 < 0.0 || y0 < 0.0 {
+        return None;
+    }
+    let (u, v) = (x0 as u32, y0 as u32);
+    let z = [
+        b.depth_at(u, v)?,
+        b.depth_at(u + 1, v)?,
+        b.depth_at(u, v + 1)?,
+        b.depth_at(u + 1, v + 1)?,
+    ]
+    .map(|z| z as f64);
+    let (lo, hi) = z
+        .iter()
+        .fold((f64::MAX, 0.0f64), |(l, h), &z| (l.min(z), h.max(z)));
+    if hi > lo * 1.05 {
+        return None;
+    }
+    let (tx, ty) = (x - x0, y - y0);
+    let inv = |i: usize| 1.0 / z[i];
+    let top = inv(0) + (inv(1) - inv(0)) * tx;
+    let bottom = inv(2) + (inv(3) - inv(2)) * tx;
+    Some(1.0 / (top + (bottom - top) * ty))
+}
 
 /// Median |z_measured - z_predicted| (metres) when the depth of `a` is warped into `b`'s depth
-/// camera, and the number of pixels compared. Every `stride`-th pixel of `a` is used.
+/// camera with both poses and the depth intrinsics, and the number of pixels compared. Every
+/// `stride`-th pixel of `a` is used.
 pub fn median_reprojection_disagreement(a: &Frame, b: &Frame, stride: u32) -> (f64, usize) {
     let t_b_world = b.info.pose_depth().inverse();
     let mut diffs = Vec::new();
@@ -14,19 +42,11 @@ pub fn median_reprojection_disagreement(a: &Frame, b: &Frame, stride: u32) -> (f
         let Some(px) = b.info.k_depth.project(&q) else {
             continue;
         };
-        if !b.info.k_depth.contains(&px) {
-            continue;
-        }
-        let (u, v) = (px.x.round() as u32, px.y.round() as u32);
-        if let Some(z) = b.depth_at(u, v) {
-            diffs.push((z as f64 - q.z).abs());
+        if let Some(z) = depth_bilinear(b, px.x, px.y) {
+            diffs.push((z - q.z).abs());
         }
     }
     let n = diffs.len();
     diffs.sort_by(f64::total_cmp);
     (if n == 0 { f64::INFINITY } else { diffs[n / 2] }, n)
-}
-
-pub fn pixel_ray_world(info: &FrameInfo, u: f64, v: f64) -> nalgebra::Vector3<f64> {
-    info.pose_depth().rotation * info.k_depth.ray_direction(&Point2::new(u, v))
 }

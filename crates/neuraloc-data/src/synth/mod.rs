@@ -1,0 +1,393 @@
+//! A synthetic RGB-D scene with exact ground truth: a procedural room (floor, ceiling, walls,
+//! furniture boxes) with rich textures, ray-cast analytically to colour and depth at any
+//! resolution, along a mapping trajectory and a separate query trajectory (queries sit between
+//! mapping views), all deterministic from a seed.
+//!
+//! [`SyntheticScene`] implements [`Dataset`] in memory (frames are rendered on load, nothing
+//! touches the disk); [`SyntheticScene::write`] saves it in the own-data format. The exact
+//! geometry ([`Room::raycast`], [`Room::signed_distance`]) is public for tests of the field.
+
+pub mod geometry;
+pub mod texture;
+mod trajectory;
+
+use std::path::Path;
+
+use image::{DynamicImage, ImageBuffer, Luma, RgbImage};
+use nalgebra::{Point2, Point3};
+use neuraloc_geometry::{Intrinsics, Pose};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+pub use geometry::{Aabb, Hit, Room, SurfaceId};
+
+use crate::dataset::{Dataset, Format};
+use crate::error::{DataError, Result};
+use crate::formats::{write_camera_toml, CameraConfig};
+use crate::frame::{DepthEncoding, Frame, FrameInfo, FrameSource, Role};
+use crate::io::{pose_to_text, write_atomic, write_png};
+
+/// Raw depth units per metre when a synthetic scene is written to disk (0.2 mm steps; rooms
+/// are small enough that the farthest surface stays below 65535 / 5000 = 13 m).
+pub const DEPTH_SCALE: f64 = 5000.0;
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthConfig {
+    pub seed: u64,
+    pub mapping_frames: usize,
+    pub query_frames: usize,
+    pub k_colour: Intrinsics,
+    pub k_depth: Intrinsics,
+    /// Depth camera to colour camera (identity: registered, as a rendered dataset would be).
+    pub t_colour_depth: Pose,
+    /// Colour samples per pixel along each axis (anti-aliasing; depth always uses the centre).
+    pub supersampling: u32,
+}
+
+/// A pinhole camera of the given size with a horizontal field of view of about 65 degrees.
+pub fn default_intrinsics(width: u32, height: u32) -> Intrinsics {
+    let fx = width as f64 / (2.0 * (65f64.to_radians() / 2.0).tan());
+    Intrinsics {
+        fx,
+        fy: fx,
+        cx: (width as f64 - 1.0) / 2.0,
+        cy: (height as f64 - 1.0) / 2.0,
+        width,
+        height,
+    }
+}
+
+impl SynthConfig {
+    /// Registered colour and depth cameras of `width` x `height`.
+    pub fn new(seed: u64, width: u32, height: u32) -> Self {
+        let k = default_intrinsics(width, height);
+        Self {
+            seed,
+            mapping_frames: 24,
+            query_frames: 12,
+            k_colour: k,
+            k_depth: k,
+            t_colour_depth: Pose::identity(),
+            supersampling: 2,
+        }
+    }
+
+    /// The small default for tests: 160x120, 24 mapping and 12 query frames.
+    pub fn small(seed: u64) -> Self {
+        Self::new(seed, 160, 120)
+    }
+
+    pub fn with_frames(mut self, mapping: usize, query: usize) -> Self {
+        self.mapping_frames = mapping;
+        self.query_frames = query;
+        self
+    }
+
+    /// A colour camera different from the depth camera (e.g. another resolution or focal).
+    pub fn with_colour_camera(mut self, k_colour: Intrinsics) -> Self {
+        self.k_colour = k_colour;
+        self
+    }
+
+    fn validate(&self) -> Result<()> {
+        for k in [&self.k_colour, &self.k_depth] {
+            k.validate()
+                .map_err(|e| DataError::Setting(format!("synthetic camera: {e}")))?;
+        }
+        if self.mapping_frames == 0 {
+            return Err(DataError::Setting(
+                "a synthetic scene needs mapping frames".into(),
+            ));
+        }
+        if self.supersampling == 0 || self.supersampling > 8 {
+            return Err(DataError::Setting("supersampling must be 1..=8".into()));
+        }
+        Ok(())
+    }
+}
+
+/// A procedural room with its two trajectories.
+#[derive(Debug, Clone)]
+pub struct SyntheticScene {
+    config: SynthConfig,
+    room: Room,
+    mapping: Vec<FrameInfo>,
+    query: Vec<FrameInfo>,
+}
+
+/// Draws the room: its size and furniture from the seed. Boxes stand against the walls or
+/// near the centre, leaving a ring of free space for the cameras.
+fn generate_room(rng: &mut ChaCha8Rng) -> Room {
+    let hx = rng.gen_range(2.0..3.0);
+    let hy = rng.gen_range(1.7..2.5);
+    let h = rng.gen_range(2.4..3.0);
+    let mut boxes = Vec::new();
+    // Against the walls: cabinets, shelves, a sofa.
+    let wall_boxes = rng.gen_range(4..=6);
+    for i in 0..wall_boxes {
+        let wall = i % 4;
+        let depth = rng.gen_range(0.3..0.55);
+        let width = rng.gen_range(0.6..1.4);
+        let height = rng.gen_range(0.45..2.0);
+        let (along_half, across_half) = if wall < 2 { (hy, hx) } else { (hx, hy) };
+        let centre =
+            rng.gen_range(-(along_half - width / 2.0 - 0.05)..(along_half - width / 2.0 - 0.05));
+        let (lo, hi) = if wall % 2 == 0 {
+            (-across_half, -across_half + depth)
+        } else {
+            (across_half - depth, across_half)
+        };
+        let (a_min, a_max) = (centre - width / 2.0, centre + width / 2.0);
+        let b = if wall < 2 {
+            Aabb {
+                min: [lo, a_min, 0.0],
+                max: [hi, a_max, height],
+            }
+        } else {
+            Aabb {
+                min: [a_min, lo, 0.0],
+                max: [a_max, hi, height],
+            }
+        };
+        boxes.push(b);
+    }
+    // Near the centre: a table with an object on it, and a low block.
+    let tx = rng.gen_range(-0.1..0.1) * hx;
+    let ty = rng.gen_range(-0.1..0.1) * hy;
+    let (thx, thy) = (rng.gen_range(0.12..0.2) * hx, rng.gen_range(0.12..0.2) * hy);
+    let th = rng.gen_range(0.7..0.8);
+    boxes.push(Aabb {
+        min: [tx - thx, ty - thy, 0.0],
+        max: [tx + thx, ty + thy, th],
+    });
+    let (ox, oy) = (
+        rng.gen_range(-0.5..0.5) * thx,
+        rng.gen_range(-0.5..0.5) * thy,
+    );
+    let os = rng.gen_range(0.1..0.2);
+    boxes.push(Aabb {
+        min: [tx + ox - os, ty + oy - os * 0.7, th],
+        max: [
+            tx + ox + os,
+            ty + oy + os * 0.7,
+            th + rng.gen_range(0.15..0.4),
+        ],
+    });
+    Room {
+        bounds: Aabb {
+            min: [-hx, -hy, 0.0],
+            max: [hx, hy, h],
+        },
+        boxes,
+    }
+}
+
+impl SyntheticScene {
+    pub fn new(config: SynthConfig) -> Result<Self> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let room = generate_room(&mut rng);
+        let (map_poses, query_poses) =
+            trajectory::generate(&room, config.mapping_frames, config.query_frames, &mut rng);
+        let encoding = DepthEncoding::new(DEPTH_SCALE, vec![0]);
+        let make = |role: Role, offset: usize, i: usize, pose: Pose| FrameInfo {
+            name: format!("{}/frame-{i:06}", role.as_str()),
+            role,
+            sequence: role.as_str().to_string(),
+            index: i,
+            source: FrameSource::Synthetic { index: offset + i },
+            pose,
+            k_colour: config.k_colour,
+            k_depth: config.k_depth,
+            t_colour_depth: config.t_colour_depth,
+            depth_encoding: encoding.clone(),
+        };
+        let mapping = map_poses
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| make(Role::Mapping, 0, i, p))
+            .collect::<Vec<_>>();
+        let query = query_poses
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| make(Role::Query, mapping.len(), i, p))
+            .collect();
+        Ok(Self {
+            config,
+            room,
+            mapping,
+            query,
+        })
+    }
+
+    pub fn config(&self) -> &SynthConfig {
+        &self.config
+    }
+
+    /// The exact geometry.
+    pub fn room(&self) -> &Room {
+        &self.room
+    }
+
+    /// The colour of a surface point (before anti-aliasing): the texture ground truth.
+    pub fn surface_colour(&self, hit: &Hit) -> [f32; 3] {
+        texture::surface_colour(self.config.seed, hit.surface, &hit.point, &hit.normal)
+    }
+
+    /// Renders z-depth (metres along the optical axis, row-major) seen by a camera.
+    pub fn render_depth(&self, t_world_cam: &Pose, k: &Intrinsics) -> Vec<f32> {
+        let (w, h) = (k.width as usize, k.height as usize);
+        let origin = Point3::from(t_world_cam.translation.vector);
+        let r = t_world_cam.rotation;
+        let mut depth = vec![0f32; w * h];
+        depth.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+            for (u, out) in row.iter_mut().enumerate() {
+                // The camera-frame direction has z = 1, so the ray parameter is the z-depth.
+                let d = r * k.ray_direction(&Point2::new(u as f64, v as f64));
+                *out = self
+                    .room
+                    .raycast(&origin, &d, 0.0)
+                    .map_or(0.0, |hit| hit.t as f32);
+            }
+        });
+        depth
+    }
+
+    /// Renders the colour image seen by a camera (supersampled box filter).
+    pub fn render_colour(&self, t_world_cam: &Pose, k: &Intrinsics) -> RgbImage {
+        let (w, h) = (k.width as usize, k.height as usize);
+        let origin = Point3::from(t_world_cam.translation.vector);
+        let r = t_world_cam.rotation;
+        let s = self.config.supersampling as usize;
+        let mut buf = vec![0u8; w * h * 3];
+        buf.par_chunks_mut(w * 3).enumerate().for_each(|(v, row)| {
+            for u in 0..w {
+                let mut acc = [0f32; 3];
+                for sy in 0..s {
+                    for sx in 0..s {
+                        let px = u as f64 - 0.5 + (sx as f64 + 0.5) / s as f64;
+                        let py = v as f64 - 0.5 + (sy as f64 + 0.5) / s as f64;
+                        let d = r * k.ray_direction(&Point2::new(px, py));
+                        if let Some(hit) = self.room.raycast(&origin, &d, 0.0) {
+                            let c = self.surface_colour(&hit);
+                            for i in 0..3 {
+                                acc[i] += c[i];
+                            }
+                        }
+                    }
+                }
+                let n = (s * s) as f32;
+                for i in 0..3 {
+                    row[u * 3 + i] = (acc[i] / n * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
+                }
+            }
+        });
+        ImageBuffer::from_raw(k.width, k.height, buf).expect("buffer has the image's size")
+    }
+
+    fn check(&self, info: &FrameInfo) -> Result<()> {
+        let FrameSource::Synthetic { index } = info.source else {
+            return Err(DataError::ForeignFrame {
+                name: info.name.clone(),
+                detail: "a file-based frame given to a synthetic scene".into(),
+            });
+        };
+        let own = self.mapping.iter().chain(&self.query).nth(index);
+        if own.map(|f| f.name == info.name) != Some(true) {
+            return Err(DataError::ForeignFrame {
+                name: info.name.clone(),
+                detail: format!(
+                    "not a frame of the synthetic scene with seed {}",
+                    self.config.seed
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Writes the scene in the own-data format (`camera.toml`, frames, `mapping.txt`,
+    /// `query.txt`) into `dir`, which is created; each file is written atomically.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        for sub in ["mapping", "query"] {
+            let d = dir.join(sub);
+            std::fs::create_dir_all(&d).map_err(|e| DataError::io(&d, e))?;
+        }
+        let encoding = DepthEncoding::new(DEPTH_SCALE, vec![0]);
+        let frames: Vec<&FrameInfo> = self.mapping.iter().chain(&self.query).collect();
+        frames.iter().try_for_each(|info| -> Result<()> {
+            let frame = self.load(info)?;
+            write_png(
+                &dir.join(format!("{}.color.png", info.name)),
+                &DynamicImage::ImageRgb8(frame.colour),
+            )?;
+            let raw: Vec<u16> = frame
+                .depth
+                .iter()
+                .map(|&z| (z as f64 * DEPTH_SCALE).round().clamp(0.0, 65534.0) as u16)
+                .collect();
+            let depth: ImageBuffer<Luma<u16>, Vec<u16>> =
+                ImageBuffer::from_raw(info.k_depth.width, info.k_depth.height, raw)
+                    .expect("depth has the image's size");
+            write_png(
+                &dir.join(format!("{}.depth.png", info.name)),
+                &DynamicImage::ImageLuma16(depth),
+            )?;
+            write_atomic(
+                &dir.join(format!("{}.pose.txt", info.name)),
+                pose_to_text(&info.pose).as_bytes(),
+            )
+        })?;
+        let list = |frames: &[FrameInfo]| {
+            frames
+                .iter()
+                .map(|f| format!("{}\n", f.name))
+                .collect::<String>()
+        };
+        write_atomic(&dir.join("mapping.txt"), list(&self.mapping).as_bytes())?;
+        write_atomic(&dir.join("query.txt"), list(&self.query).as_bytes())?;
+        // camera.toml last: a folder without it is not mistaken for a complete dataset.
+        write_camera_toml(
+            dir,
+            &CameraConfig::from_cameras(
+                self.config.k_colour,
+                self.config.k_depth,
+                &self.config.t_colour_depth,
+                &encoding,
+            ),
+        )
+    }
+}
+
+impl Dataset for SyntheticScene {
+    fn format(&self) -> Format {
+        Format::Synthetic
+    }
+    fn root(&self) -> Option<&Path> {
+        None
+    }
+    fn mapping(&self) -> &[FrameInfo] {
+        &self.mapping
+    }
+    fn query(&self) -> &[FrameInfo] {
+        &self.query
+    }
+    fn load(&self, info: &FrameInfo) -> Result<Frame> {
+        self.check(info)?;
+        Ok(Frame {
+            info: info.clone(),
+            colour: self.render_colour(&info.pose, &info.k_colour),
+            depth: self.render_depth(&info.pose_depth(), &info.k_depth),
+        })
+    }
+    fn load_depth(&self, info: &FrameInfo) -> Result<Vec<f32>> {
+        self.check(info)?;
+        Ok(self.render_depth(&info.pose_depth(), &info.k_depth))
+    }
+    fn load_colour(&self, info: &FrameInfo) -> Result<RgbImage> {
+        self.check(info)?;
+        Ok(self.render_colour(&info.pose, &info.k_colour))
+    }
+}
