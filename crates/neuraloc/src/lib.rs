@@ -10,3 +10,6 @@ pub use neuraloc_geometry as geometry;
 
 pub mod evaluate;
 pub mod localize;
+
+pub mod explicit_map;
+pub mod map_file;
