@@ -295,7 +295,7 @@ impl SyntheticScene {
             });
         };
         let own = self.mapping.iter().chain(&self.query).nth(index);
-        if own.map(|f| f.name == info.name) != Some(true) {
+        if own.map(|f| f.name == info.name && f.pose == info.pose) != Some(true) {
             return Err(DataError::ForeignFrame {
                 name: info.name.clone(),
                 detail: format!(

@@ -50,3 +50,67 @@ pub fn median_reprojection_disagreement(a: &Frame, b: &Frame, stride: u32) -> (f
     diffs.sort_by(f64::total_cmp);
     (if n == 0 { f64::INFINITY } else { diffs[n / 2] }, n)
 }
+
+use std::path::Path;
+
+use image::{DynamicImage, ImageBuffer, Luma, Rgb, RgbImage};
+use nalgebra::{Isometry3, Vector3};
+use neuraloc_geometry::Pose;
+
+/// A test colour image with a gradient (PNG or JPEG from the extension).
+pub fn write_colour(path: &Path, w: u32, h: u32) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let img: RgbImage = ImageBuffer::from_fn(w, h, |x, y| Rgb([(x * 7) as u8, (y * 5) as u8, 128]));
+    img.save(path).unwrap();
+}
+
+/// A 16-bit depth PNG whose every pixel is `raw`, except pixel (0, 0) which is `corner`.
+pub fn write_depth(path: &Path, w: u32, h: u32, raw: u16, corner: u16) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let mut img: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_pixel(w, h, Luma([raw]));
+    img.put_pixel(0, 0, Luma([corner]));
+    DynamicImage::ImageLuma16(img).save(path).unwrap();
+}
+
+/// A distinct rigid pose per index.
+pub fn pose(i: usize) -> Pose {
+    let f = i as f64;
+    Isometry3::new(
+        Vector3::new(0.1 * f, -0.05 * f, 1.0 + 0.01 * f),
+        Vector3::new(0.02 * f, 0.3 + 0.01 * f, -0.1),
+    )
+}
+
+/// The pose as a 4x4 text file (rows on lines).
+pub fn pose_text(p: &Pose) -> String {
+    let m = p.to_homogeneous();
+    (0..4)
+        .map(|r| {
+            (0..4)
+                .map(|c| format!("{:.12}", m[(r, c)]))
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect()
+}
+
+/// The pose as one row-major line (trajectory files).
+pub fn pose_line(p: &Pose) -> String {
+    let m = p.to_homogeneous();
+    let v: Vec<String> = (0..4)
+        .flat_map(|r| (0..4).map(move |c| (r, c)))
+        .map(|(r, c)| format!("{:.12}", m[(r, c)]))
+        .collect();
+    v.join(" ") + "\n"
+}
+
+pub fn write(path: &Path, text: &str) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, text).unwrap();
+}
+
+pub fn assert_pose_eq(a: &Pose, b: &Pose) {
+    let d = (a.to_homogeneous() - b.to_homogeneous()).abs().max();
+    assert!(d < 1e-9, "poses differ by {d}");
+}
