@@ -1,0 +1,1023 @@
+//! The NeuralField: the geometry branch (hash grid -> geometry MLP -> SDF + feature -> colour
+//! MLP) and the semantic branch (its own hash grid -> descriptor and context MLPs), with the
+//! forward and backward passes the trainer needs and the batched renderer used at inference.
+//!
+//! Each semantic MLP is held as a trunk (encoding -> hidden, ReLU) run on every sample and a
+//! linear head (hidden -> output) run once per ray on the rendered hidden activation: the
+//! normalised weights sum to one, so this equals rendering the head's output per sample at a
+//! fraction of the cost (DESIGN.md, "where the time goes"). The semantic branch is evaluated
+//! only on samples in a band around the surface, and its losses do not move the geometry
+//! (the weights are taken as constants there), so descriptors cannot bend the SDF.
+//!
+//! `sigma` is the SDF in truncation units; [`NeuralField::sdf`] returns metres.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::hash_grid::{Aabb, HashGrid, HashGridConfig, HashGridError};
+use crate::losses::{cosine_distance, sdf_losses, similarity_kl, squared_error, LossWeights};
+use crate::mlp::{Activation, Mlp, MlpConfig, MlpError, MlpWorkspace};
+use crate::render::{
+    first_crossing, render, render_backward, render_depth, weights_backward, weights_forward,
+    RenderConfig,
+};
+use crate::sampling::uniform;
+
+/// Errors of the field.
+#[derive(Debug, thiserror::Error)]
+pub enum FieldError {
+    #[error(transparent)]
+    Grid(#[from] HashGridError),
+    #[error(transparent)]
+    Mlp(#[from] MlpError),
+    #[error("bad field configuration: {0}")]
+    BadConfig(String),
+    #[error("{what}: expected {expected} values, got {got}")]
+    WrongLength {
+        what: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("field tensor `{0}` is missing")]
+    MissingTensor(String),
+    #[error("unknown field tensor `{0}`")]
+    UnknownTensor(String),
+    #[error("{0} is not finite")]
+    NonFinite(String),
+}
+
+/// The shape of a field. Serialisable: a map file stores it in its header.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FieldConfig {
+    pub geo_grid: HashGridConfig,
+    pub sem_grid: HashGridConfig,
+    /// Hidden width of the geometry MLP (the paper: 32).
+    pub geo_hidden: usize,
+    /// Geometric feature passed from the geometry MLP to the colour MLP.
+    pub geo_feature_dim: usize,
+    /// Hidden width of the colour MLP (the paper: 32).
+    pub colour_hidden: usize,
+    /// Descriptor dimension (0: no descriptor branch).
+    pub desc_dim: usize,
+    pub desc_hidden: usize,
+    /// Context feature dimension (0: no context branch).
+    pub ctx_dim: usize,
+    pub ctx_hidden: usize,
+    /// SDF truncation distance `tr`, metres.
+    pub truncation: f32,
+    pub render: RenderConfig,
+}
+
+impl FieldConfig {
+    /// The paper's architecture for descriptors of `desc_dim` and context of `ctx_dim`
+    /// dimensions and truncation `tr`.
+    pub fn paper(desc_dim: usize, ctx_dim: usize, truncation: f32) -> Self {
+        FieldConfig {
+            geo_grid: HashGridConfig::default(),
+            sem_grid: HashGridConfig::default(),
+            geo_hidden: 32,
+            geo_feature_dim: 15,
+            colour_hidden: 32,
+            desc_dim,
+            desc_hidden: 128,
+            ctx_dim,
+            ctx_hidden: 128,
+            truncation,
+            render: RenderConfig::for_truncation(truncation),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), FieldError> {
+        if !(self.truncation.is_finite() && self.truncation > 0.0 && self.truncation < 10.0) {
+            return Err(FieldError::BadConfig(format!(
+                "truncation {} m must be in (0, 10)",
+                self.truncation
+            )));
+        }
+        let r = &self.render;
+        if !(r.sharpness.is_finite() && r.sharpness > 0.0)
+            || !(r.surface_cutoff.is_finite() && r.surface_cutoff >= 0.0)
+        {
+            return Err(FieldError::BadConfig(format!("render settings {r:?}")));
+        }
+        for (name, v) in [
+            ("geo_hidden", self.geo_hidden),
+            ("geo_feature_dim", self.geo_feature_dim),
+            ("colour_hidden", self.colour_hidden),
+        ] {
+            if v == 0 {
+                return Err(FieldError::BadConfig(format!("{name} = 0")));
+            }
+        }
+        if (self.desc_dim > 0 && self.desc_hidden == 0)
+            || (self.ctx_dim > 0 && self.ctx_hidden == 0)
+        {
+            return Err(FieldError::BadConfig(
+                "a semantic head with 0 hidden units".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One semantic MLP split at its last layer (see the module doc).
+#[derive(Clone, Debug)]
+struct SemanticHead {
+    trunk: Mlp,
+    head: Mlp,
+}
+
+impl SemanticHead {
+    fn new(input: usize, hidden: usize, output: usize, seed: u64) -> Result<Self, MlpError> {
+        Ok(SemanticHead {
+            trunk: Mlp::new(trunk_config(input, hidden), seed)?,
+            head: Mlp::new(MlpConfig::relu(&[hidden, output]), seed ^ 0x5eed)?,
+        })
+    }
+}
+
+fn trunk_config(input: usize, hidden: usize) -> MlpConfig {
+    MlpConfig {
+        dims: vec![input, hidden],
+        hidden_activation: Activation::Relu,
+        output_activation: Activation::Relu,
+    }
+}
+
+fn geo_config(c: &FieldConfig, input: usize) -> MlpConfig {
+    MlpConfig::relu(&[input, c.geo_hidden, 1 + c.geo_feature_dim])
+}
+
+fn colour_config(c: &FieldConfig) -> MlpConfig {
+    MlpConfig {
+        dims: vec![c.geo_feature_dim, c.colour_hidden, 3],
+        hidden_activation: Activation::Relu,
+        output_activation: Activation::Sigmoid,
+    }
+}
+
+/// The names of the parameter blocks, in the order of [`NeuralField::blocks`].
+pub const TENSOR_NAMES: [&str; 8] = [
+    "geo_grid",
+    "geo_mlp",
+    "colour_mlp",
+    "sem_grid",
+    "desc_trunk",
+    "desc_head",
+    "ctx_trunk",
+    "ctx_head",
+];
+
+/// The neural implicit map.
+#[derive(Clone, Debug)]
+pub struct NeuralField {
+    config: FieldConfig,
+    geo_grid: HashGrid,
+    geo_mlp: Mlp,
+    colour_mlp: Mlp,
+    sem_grid: HashGrid,
+    desc: Option<SemanticHead>,
+    ctx: Option<SemanticHead>,
+}
+
+/// Gradients of every parameter block, in the order of [`TENSOR_NAMES`] (absent heads empty).
+#[derive(Clone, Debug, Default)]
+pub struct FieldGrads {
+    pub blocks: Vec<Vec<f32>>,
+}
+
+impl FieldGrads {
+    pub fn zero(&mut self) {
+        for b in &mut self.blocks {
+            b.fill(0.0);
+        }
+    }
+
+    /// `true` when every gradient is finite.
+    pub fn all_finite(&self) -> bool {
+        self.blocks.iter().all(|b| b.iter().all(|v| v.is_finite()))
+    }
+}
+
+/// The unweighted geometry losses of a batch (means over the rays that carry each target).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GeometryTerms {
+    pub colour: f32,
+    pub depth: f32,
+    pub sdf: f32,
+    pub free_space: f32,
+    /// The weighted sum that was differentiated.
+    pub total: f32,
+}
+
+/// The unweighted semantic losses of a batch.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SemanticTerms {
+    pub descriptor: f32,
+    pub context: f32,
+    pub kl: f32,
+    /// The weighted sum that was differentiated.
+    pub total: f32,
+}
+
+/// Rays for a geometry step: `z` holds `samples` sorted distances per ray.
+pub struct GeometryBatch<'a> {
+    pub origins: &'a [[f32; 3]],
+    pub directions: &'a [[f32; 3]],
+    /// Measured distance along the ray (0: none).
+    pub depths: &'a [f32],
+    /// Target colours, or empty for no colour supervision.
+    pub colours: &'a [[f32; 3]],
+    pub z: &'a [f32],
+    pub samples: usize,
+}
+
+/// Rays for a semantic step: samples in the band around each ray's surface.
+pub struct SemanticBatch<'a> {
+    pub origins: &'a [[f32; 3]],
+    pub directions: &'a [[f32; 3]],
+    pub z: &'a [f32],
+    pub samples: usize,
+    /// Target descriptors (`rays x desc_dim`), or empty.
+    pub descriptors: &'a [f32],
+    /// Target context features (`rays x ctx_dim`), or empty.
+    pub contexts: &'a [f32],
+    /// Temperature of the similarity alignment over the batch's rays (they must then be the
+    /// keypoints of one frame); `None` disables it.
+    pub kl_temperature: Option<f32>,
+}
+
+/// Reusable buffers of the forward and backward passes (a steady loop allocates nothing).
+#[derive(Default)]
+pub struct FieldWorkspace {
+    points: Vec<f32>,
+    enc: Vec<f32>,
+    d_enc: Vec<f32>,
+    sigma: Vec<f32>,
+    feat: Vec<f32>,
+    d_feat: Vec<f32>,
+    d_sigma: Vec<f32>,
+    d_geo: Vec<f32>,
+    d_rgb: Vec<f32>,
+    w: Vec<f32>,
+    d_w: Vec<f32>,
+    sem_enc: Vec<f32>,
+    d_sem_enc: Vec<f32>,
+    d_tmp: Vec<f32>,
+    rendered: Vec<f32>,
+    d_rendered: Vec<f32>,
+    d_hidden: Vec<f32>,
+    d_out: Vec<f32>,
+    geo_ws: MlpWorkspace,
+    col_ws: MlpWorkspace,
+    trunk_ws: MlpWorkspace,
+    head_ws: MlpWorkspace,
+}
+
+impl FieldWorkspace {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+fn resize(v: &mut Vec<f32>, n: usize) {
+    v.clear();
+    v.resize(n, 0.0);
+}
+
+fn check_len(what: &str, got: usize, expected: usize) -> Result<(), FieldError> {
+    if got != expected {
+        return Err(FieldError::WrongLength {
+            what: what.to_string(),
+            expected,
+            got,
+        });
+    }
+    Ok(())
+}
+
+/// Writes `o + z d` for every sample of every ray into `points` (`rays x samples x 3`).
+fn ray_points(origins: &[[f32; 3]], dirs: &[[f32; 3]], z: &[f32], s: usize, points: &mut Vec<f32>) {
+    resize(points, z.len() * 3);
+    points
+        .par_chunks_mut(s * 3)
+        .zip(z.par_chunks(s))
+        .enumerate()
+        .for_each(|(r, (p, zr))| {
+            let (o, d) = (origins[r], dirs[r]);
+            for (pi, &zi) in p.chunks_exact_mut(3).zip(zr) {
+                for a in 0..3 {
+                    pi[a] = o[a] + zi * d[a];
+                }
+            }
+        });
+}
+
+/// Inference settings of [`NeuralField::render_rays`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RenderOptions {
+    /// Distances searched for the first surface.
+    pub near: f32,
+    pub far: f32,
+    /// Spacing of the surface search, metres (below `tr` so no crossing is stepped over).
+    pub coarse_step: f32,
+    /// Samples in `[crossing - fine_half_width, crossing + fine_half_width]` that are rendered.
+    pub fine_samples: usize,
+    pub fine_half_width: f32,
+    pub colour: bool,
+    pub descriptor: bool,
+    pub context: bool,
+}
+
+impl RenderOptions {
+    /// Settings for a field: search step `tr / 2`, 16 fine samples over `+-tr / 2`.
+    pub fn for_field(field: &NeuralField, near: f32, far: f32) -> Self {
+        let tr = field.config.truncation;
+        RenderOptions {
+            near,
+            far,
+            coarse_step: 0.5 * tr,
+            fine_samples: 16,
+            fine_half_width: 0.5 * tr,
+            colour: true,
+            descriptor: field.config.desc_dim > 0,
+            context: field.config.ctx_dim > 0,
+        }
+    }
+}
+
+/// What [`NeuralField::render_rays`] returns, one entry (or row) per ray. A ray that meets no
+/// surface in `[near, far]` has `hit = false`, depth 0 and zero features.
+#[derive(Clone, Debug, Default)]
+pub struct RenderedRays {
+    pub hit: Vec<bool>,
+    pub depth: Vec<f32>,
+    pub colour: Vec<[f32; 3]>,
+    /// `rays x desc_dim` (empty unless asked).
+    pub descriptor: Vec<f32>,
+    /// `rays x ctx_dim` (empty unless asked).
+    pub context: Vec<f32>,
+}
+
+/// Rays rendered per chunk: bounds the memory of the search samples.
+const RENDER_CHUNK: usize = 1024;
+
+impl NeuralField {
+    /// A freshly initialised field over `bounds`, seeded.
+    pub fn new(config: FieldConfig, bounds: Aabb, seed: u64) -> Result<Self, FieldError> {
+        config.validate()?;
+        let geo_grid = HashGrid::new(config.geo_grid.clone(), bounds, seed)?;
+        let sem_grid = HashGrid::new(config.sem_grid.clone(), bounds, seed.wrapping_add(1))?;
+        let geo_mlp = Mlp::new(
+            geo_config(&config, geo_grid.output_dim()),
+            seed.wrapping_add(2),
+        )?;
+        let colour_mlp = Mlp::new(colour_config(&config), seed.wrapping_add(3))?;
+        let e = sem_grid.output_dim();
+        let desc = (config.desc_dim > 0)
+            .then(|| SemanticHead::new(e, config.desc_hidden, config.desc_dim, seed + 4))
+            .transpose()?;
+        let ctx = (config.ctx_dim > 0)
+            .then(|| SemanticHead::new(e, config.ctx_hidden, config.ctx_dim, seed + 5))
+            .transpose()?;
+        Ok(NeuralField {
+            config,
+            geo_grid,
+            geo_mlp,
+            colour_mlp,
+            sem_grid,
+            desc,
+            ctx,
+        })
+    }
+
+    /// A field from named tensors (as [`NeuralField::tensors`] gives them); every block the
+    /// configuration needs must be present with the right length and finite values.
+    pub fn from_tensors(
+        config: FieldConfig,
+        bounds: Aabb,
+        tensors: Vec<(String, Vec<f32>)>,
+    ) -> Result<Self, FieldError> {
+        config.validate()?;
+        let mut slots: Vec<Option<Vec<f32>>> = vec![None; TENSOR_NAMES.len()];
+        for (name, data) in tensors {
+            let i = TENSOR_NAMES
+                .iter()
+                .position(|n| *n == name)
+                .ok_or_else(|| FieldError::UnknownTensor(name.clone()))?;
+            slots[i] = Some(data);
+        }
+        let mut take = |i: usize| {
+            slots[i]
+                .take()
+                .ok_or_else(|| FieldError::MissingTensor(TENSOR_NAMES[i].to_string()))
+        };
+        let geo_grid = HashGrid::from_params(config.geo_grid.clone(), bounds, take(0)?)?;
+        let geo_mlp = Mlp::from_params(geo_config(&config, geo_grid.output_dim()), take(1)?)?;
+        let colour_mlp = Mlp::from_params(colour_config(&config), take(2)?)?;
+        let sem_grid = HashGrid::from_params(config.sem_grid.clone(), bounds, take(3)?)?;
+        let e = sem_grid.output_dim();
+        let desc = if config.desc_dim > 0 {
+            Some(SemanticHead {
+                trunk: Mlp::from_params(trunk_config(e, config.desc_hidden), take(4)?)?,
+                head: Mlp::from_params(
+                    MlpConfig::relu(&[config.desc_hidden, config.desc_dim]),
+                    take(5)?,
+                )?,
+            })
+        } else {
+            None
+        };
+        let ctx = if config.ctx_dim > 0 {
+            Some(SemanticHead {
+                trunk: Mlp::from_params(trunk_config(e, config.ctx_hidden), take(6)?)?,
+                head: Mlp::from_params(
+                    MlpConfig::relu(&[config.ctx_hidden, config.ctx_dim]),
+                    take(7)?,
+                )?,
+            })
+        } else {
+            None
+        };
+        Ok(NeuralField {
+            config,
+            geo_grid,
+            geo_mlp,
+            colour_mlp,
+            sem_grid,
+            desc,
+            ctx,
+        })
+    }
+
+    pub fn config(&self) -> &FieldConfig {
+        &self.config
+    }
+
+    pub fn bounds(&self) -> &Aabb {
+        self.geo_grid.bounds()
+    }
+
+    pub fn truncation(&self) -> f32 {
+        self.config.truncation
+    }
+
+    /// The parameter blocks by name, in the order of [`TENSOR_NAMES`] (absent heads skipped).
+    pub fn tensors(&self) -> Vec<(&'static str, &[f32])> {
+        self.blocks()
+            .into_iter()
+            .zip(TENSOR_NAMES)
+            .filter(|(b, _)| !b.is_empty())
+            .map(|(b, n)| (n, b))
+            .collect()
+    }
+
+    /// Every parameter block in the order of [`TENSOR_NAMES`] (absent heads empty).
+    pub fn blocks(&self) -> Vec<&[f32]> {
+        let e: &[f32] = &[];
+        vec![
+            self.geo_grid.params(),
+            self.geo_mlp.params(),
+            self.colour_mlp.params(),
+            self.sem_grid.params(),
+            self.desc.as_ref().map_or(e, |h| h.trunk.params()),
+            self.desc.as_ref().map_or(e, |h| h.head.params()),
+            self.ctx.as_ref().map_or(e, |h| h.trunk.params()),
+            self.ctx.as_ref().map_or(e, |h| h.head.params()),
+        ]
+    }
+
+    /// Mutable parameter blocks in the order of [`TENSOR_NAMES`] (absent heads empty).
+    pub fn blocks_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut v: Vec<&mut [f32]> = vec![
+            self.geo_grid.params_mut(),
+            self.geo_mlp.params_mut(),
+            self.colour_mlp.params_mut(),
+            self.sem_grid.params_mut(),
+        ];
+        for h in [&mut self.desc, &mut self.ctx] {
+            match h {
+                Some(h) => {
+                    v.push(h.trunk.params_mut());
+                    v.push(h.head.params_mut());
+                }
+                None => {
+                    v.push(&mut []);
+                    v.push(&mut []);
+                }
+            }
+        }
+        v
+    }
+
+    /// Zero gradients shaped like the parameters.
+    pub fn zero_grads(&self) -> FieldGrads {
+        FieldGrads {
+            blocks: self.blocks().iter().map(|b| vec![0.0; b.len()]).collect(),
+        }
+    }
+
+    /// Total number of parameters.
+    pub fn num_params(&self) -> usize {
+        self.blocks().iter().map(|b| b.len()).sum()
+    }
+
+    /// Geometry forward on `points`: fills `ws.enc`, `ws.sigma` and `ws.feat`.
+    fn geometry_forward(&self, points: &[f32], ws: &mut FieldWorkspace) -> Result<(), FieldError> {
+        let n = points.len() / 3;
+        let f = self.config.geo_feature_dim;
+        resize(&mut ws.enc, n * self.geo_grid.output_dim());
+        self.geo_grid.encode(points, &mut ws.enc)?;
+        let out = self.geo_mlp.forward(&ws.enc, &mut ws.geo_ws)?;
+        resize(&mut ws.sigma, n);
+        resize(&mut ws.feat, n * f);
+        ws.sigma
+            .par_chunks_mut(4096)
+            .zip(ws.feat.par_chunks_mut(4096 * f))
+            .zip(out.par_chunks(4096 * (1 + f)))
+            .for_each(|((s, ft), o)| {
+                for ((si, fi), oi) in s
+                    .iter_mut()
+                    .zip(ft.chunks_exact_mut(f))
+                    .zip(o.chunks_exact(1 + f))
+                {
+                    *si = oi[0];
+                    fi.copy_from_slice(&oi[1..]);
+                }
+            });
+        Ok(())
+    }
+
+    /// SDF in metres at `points` (`n x 3`), for meshing and checks.
+    pub fn sdf(&self, points: &[f32]) -> Result<Vec<f32>, FieldError> {
+        let mut ws = FieldWorkspace::new();
+        let mut out = Vec::with_capacity(points.len() / 3);
+        for chunk in points.chunks(3 * 65536) {
+            self.geometry_forward(chunk, &mut ws)?;
+            out.extend(ws.sigma.iter().map(|s| s * self.config.truncation));
+        }
+        Ok(out)
+    }
+
+    /// Colour at `points` (`n x 3`), for coloured meshes.
+    pub fn colour(&self, points: &[f32]) -> Result<Vec<[f32; 3]>, FieldError> {
+        let mut ws = FieldWorkspace::new();
+        let mut out = Vec::with_capacity(points.len() / 3);
+        for chunk in points.chunks(3 * 65536) {
+            self.geometry_forward(chunk, &mut ws)?;
+            let rgb = self.colour_mlp.forward(&ws.feat, &mut ws.col_ws)?;
+            out.extend(rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
+        }
+        Ok(out)
+    }
+
+    /// One geometry forward + backward: renders depth and colour, evaluates L_c, L_d, L_sdf,
+    /// L_fs and ADDS the gradient of their weighted sum into `grads`.
+    pub fn geometry_step(
+        &self,
+        batch: &GeometryBatch,
+        lw: &LossWeights,
+        ws: &mut FieldWorkspace,
+        grads: &mut FieldGrads,
+    ) -> Result<GeometryTerms, FieldError> {
+        let r = batch.origins.len();
+        let s = batch.samples;
+        check_len("geometry batch directions", batch.directions.len(), r)?;
+        check_len("geometry batch depths", batch.depths.len(), r)?;
+        check_len("geometry batch samples", batch.z.len(), r * s)?;
+        let with_colour = !batch.colours.is_empty();
+        if with_colour {
+            check_len("geometry batch colours", batch.colours.len(), r)?;
+        }
+        if r == 0 || s == 0 {
+            return Ok(GeometryTerms::default());
+        }
+        let tr = self.config.truncation;
+        let rc = self.config.render;
+        let n_valid = batch
+            .depths
+            .iter()
+            .filter(|d| crate::sampling::is_valid_depth(**d))
+            .count();
+        let inv_valid = 1.0 / n_valid.max(1) as f32;
+        let scale_c = if with_colour {
+            lw.colour / (3 * r) as f32
+        } else {
+            0.0
+        };
+        let (scale_d, scale_sdf, scale_fs) = (
+            lw.depth * inv_valid,
+            lw.sdf * inv_valid,
+            lw.free_space * inv_valid,
+        );
+
+        let mut points = std::mem::take(&mut ws.points);
+        ray_points(batch.origins, batch.directions, batch.z, s, &mut points);
+        let n = r * s;
+        self.geometry_forward(&points, ws)?;
+        let rgb = self.colour_mlp.forward(&ws.feat, &mut ws.col_ws)?;
+        resize(&mut ws.d_sigma, n);
+        resize(&mut ws.d_rgb, n * 3);
+        resize(&mut ws.w, n);
+        resize(&mut ws.d_w, n);
+        let terms: Vec<[f32; 4]> = ws
+            .d_sigma
+            .par_chunks_mut(s)
+            .zip(ws.d_rgb.par_chunks_mut(3 * s))
+            .zip(ws.w.par_chunks_mut(s))
+            .zip(ws.d_w.par_chunks_mut(s))
+            .enumerate()
+            .map(|(i, (((d_sigma, d_rgb), w), d_w))| {
+                let z = &batch.z[i * s..(i + 1) * s];
+                let sigma = &ws.sigma[i * s..(i + 1) * s];
+                let rgb = &rgb[i * 3 * s..(i + 1) * 3 * s];
+                let sum = weights_forward(&rc, sigma, z, w);
+                let mut t = [0.0f32; 4];
+                let depth = batch.depths[i];
+                if crate::sampling::is_valid_depth(depth) {
+                    let rendered = render_depth(w, z);
+                    let e = rendered - depth;
+                    t[1] = e * e;
+                    for (dw, zi) in d_w.iter_mut().zip(z) {
+                        *dw += scale_d * 2.0 * e * zi;
+                    }
+                    let st = sdf_losses(z, sigma, depth, tr, scale_sdf, scale_fs, d_sigma);
+                    t[2] = st.sdf;
+                    t[3] = st.free_space;
+                }
+                if with_colour {
+                    let mut c = [0.0f32; 3];
+                    render(w, rgb, 3, &mut c);
+                    let mut g = [0.0f32; 3];
+                    t[0] = squared_error(&c, &batch.colours[i], scale_c, &mut g) / 3.0;
+                    render_backward(w, rgb, 3, &g, d_w, Some(d_rgb));
+                }
+                weights_backward(&rc, sigma, w, sum, d_w, d_sigma);
+                t
+            })
+            .collect();
+        let mut out = GeometryTerms::default();
+        for t in &terms {
+            out.colour += t[0];
+            out.depth += t[1];
+            out.sdf += t[2];
+            out.free_space += t[3];
+        }
+        out.colour /= r as f32;
+        out.depth *= inv_valid;
+        out.sdf *= inv_valid;
+        out.free_space *= inv_valid;
+        out.total = lw.colour * out.colour
+            + lw.depth * out.depth
+            + lw.sdf * out.sdf
+            + lw.free_space * out.free_space;
+
+        // Back through colour MLP, geometry MLP and grid.
+        let f = self.config.geo_feature_dim;
+        resize(&mut ws.d_feat, n * f);
+        self.colour_mlp.backward(
+            &ws.feat,
+            &ws.d_rgb,
+            &mut ws.col_ws,
+            &mut grads.blocks[2],
+            Some(&mut ws.d_feat),
+        )?;
+        resize(&mut ws.d_geo, n * (1 + f));
+        ws.d_geo
+            .par_chunks_mut(4096 * (1 + f))
+            .zip(ws.d_sigma.par_chunks(4096))
+            .zip(ws.d_feat.par_chunks(4096 * f))
+            .for_each(|((g, ds), df)| {
+                for ((gi, dsi), dfi) in g.chunks_exact_mut(1 + f).zip(ds).zip(df.chunks_exact(f)) {
+                    gi[0] = *dsi;
+                    gi[1..].copy_from_slice(dfi);
+                }
+            });
+        resize(&mut ws.d_enc, ws.enc.len());
+        self.geo_mlp.backward(
+            &ws.enc,
+            &ws.d_geo,
+            &mut ws.geo_ws,
+            &mut grads.blocks[1],
+            Some(&mut ws.d_enc),
+        )?;
+        self.geo_grid
+            .backward(&points, &ws.d_enc, Some(&mut grads.blocks[0]), None)?;
+        ws.points = points;
+        Ok(out)
+    }
+
+    /// Normalised weights (`ws.w`) and per-ray sums of the samples at `points` along rays with
+    /// distances `z` (no gradient: the semantic losses leave the geometry alone).
+    fn band_weights(
+        &self,
+        points: &[f32],
+        z: &[f32],
+        s: usize,
+        ws: &mut FieldWorkspace,
+    ) -> Result<(), FieldError> {
+        self.geometry_forward(points, ws)?;
+        resize(&mut ws.w, z.len());
+        let rc = self.config.render;
+        let sigma = &ws.sigma;
+        ws.w.par_chunks_mut(s)
+            .zip(z.par_chunks(s))
+            .zip(sigma.par_chunks(s))
+            .for_each(|((w, z), sg)| {
+                weights_forward(&rc, sg, z, w);
+            });
+        Ok(())
+    }
+
+    /// Runs one semantic head on the rendered rays: trunk on the samples (`ws.sem_enc`),
+    /// rendering with `ws.w`, the head once per ray. Leaves the output in `ws.head_ws` and the
+    /// rendered hidden activations in `ws.rendered`.
+    fn semantic_forward<'w>(
+        head: &SemanticHead,
+        s: usize,
+        ws: &'w mut FieldWorkspace,
+    ) -> Result<&'w [f32], FieldError> {
+        let hdim = head.trunk.output_dim();
+        let hidden = head.trunk.forward(&ws.sem_enc, &mut ws.trunk_ws)?;
+        let r = ws.w.len() / s;
+        resize(&mut ws.rendered, r * hdim);
+        ws.rendered
+            .par_chunks_mut(hdim)
+            .zip(ws.w.par_chunks(s))
+            .zip(hidden.par_chunks(s * hdim))
+            .for_each(|((out, w), h)| render(w, h, hdim, out));
+        Ok(head.head.forward(&ws.rendered, &mut ws.head_ws)?)
+    }
+
+    /// Backward of [`NeuralField::semantic_forward`] given `ws.d_out` (`rays x dim`): adds the
+    /// head and trunk gradients and ADDS the encoding gradient into `ws.d_sem_enc`.
+    fn semantic_backward(
+        head: &SemanticHead,
+        s: usize,
+        ws: &mut FieldWorkspace,
+        g_trunk: &mut [f32],
+        g_head: &mut [f32],
+    ) -> Result<(), FieldError> {
+        let hdim = head.trunk.output_dim();
+        resize(&mut ws.d_rendered, ws.rendered.len());
+        head.head.backward(
+            &ws.rendered,
+            &ws.d_out,
+            &mut ws.head_ws,
+            g_head,
+            Some(&mut ws.d_rendered),
+        )?;
+        let n = ws.w.len();
+        resize(&mut ws.d_hidden, n * hdim);
+        let d_rendered = &ws.d_rendered;
+        ws.d_hidden
+            .par_chunks_mut(s * hdim)
+            .zip(ws.w.par_chunks(s))
+            .enumerate()
+            .for_each(|(r, (dh, w))| {
+                let g = &d_rendered[r * hdim..(r + 1) * hdim];
+                for (dhi, wi) in dh.chunks_exact_mut(hdim).zip(w) {
+                    for (a, b) in dhi.iter_mut().zip(g) {
+                        *a = wi * b;
+                    }
+                }
+            });
+        resize(&mut ws.d_tmp, ws.sem_enc.len());
+        head.trunk.backward(
+            &ws.sem_enc,
+            &ws.d_hidden,
+            &mut ws.trunk_ws,
+            g_trunk,
+            Some(&mut ws.d_tmp),
+        )?;
+        for (a, b) in ws.d_sem_enc.iter_mut().zip(&ws.d_tmp) {
+            *a += b;
+        }
+        Ok(())
+    }
+
+    /// One semantic forward + backward on rays sampled around their surface: L_dis for
+    /// descriptors and context, L_kl over the batch's keypoints; ADDS the gradient of the
+    /// weighted sum into the semantic blocks of `grads`.
+    pub fn semantic_step(
+        &self,
+        batch: &SemanticBatch,
+        lw: &LossWeights,
+        ws: &mut FieldWorkspace,
+        grads: &mut FieldGrads,
+    ) -> Result<SemanticTerms, FieldError> {
+        let r = batch.origins.len();
+        let s = batch.samples;
+        check_len("semantic batch directions", batch.directions.len(), r)?;
+        check_len("semantic batch samples", batch.z.len(), r * s)?;
+        let use_desc = !batch.descriptors.is_empty() && self.desc.is_some();
+        let use_ctx = !batch.contexts.is_empty() && self.ctx.is_some();
+        if use_desc {
+            check_len(
+                "target descriptors",
+                batch.descriptors.len(),
+                r * self.config.desc_dim,
+            )?;
+        }
+        if use_ctx {
+            check_len(
+                "target contexts",
+                batch.contexts.len(),
+                r * self.config.ctx_dim,
+            )?;
+        }
+        let mut out = SemanticTerms::default();
+        if r == 0 || s == 0 || !(use_desc || use_ctx) {
+            return Ok(out);
+        }
+        let mut points = std::mem::take(&mut ws.points);
+        ray_points(batch.origins, batch.directions, batch.z, s, &mut points);
+        self.band_weights(&points, batch.z, s, ws)?;
+        resize(&mut ws.sem_enc, r * s * self.sem_grid.output_dim());
+        self.sem_grid.encode(&points, &mut ws.sem_enc)?;
+        resize(&mut ws.d_sem_enc, ws.sem_enc.len());
+        let inv_r = 1.0 / r as f32;
+        let (_, rest) = grads.blocks.split_at_mut(4);
+        let (g_desc, g_ctx) = rest.split_at_mut(2);
+        if use_desc {
+            let head = self.desc.as_ref().expect("checked");
+            let dim = self.config.desc_dim;
+            let pred = Self::semantic_forward(head, s, ws)?.to_vec();
+            resize(&mut ws.d_out, r * dim);
+            let targets = batch.descriptors;
+            let mut total = 0.0;
+            for ((p, t), d) in pred
+                .chunks_exact(dim)
+                .zip(targets.chunks_exact(dim))
+                .zip(ws.d_out.chunks_exact_mut(dim))
+            {
+                total += cosine_distance(p, t, lw.distill * inv_r, d);
+            }
+            out.descriptor = total * inv_r;
+            if let Some(t) = batch.kl_temperature {
+                out.kl = similarity_kl(&pred, targets, dim, t, lw.kl, &mut ws.d_out);
+            }
+            let (a, b) = g_desc.split_at_mut(1);
+            Self::semantic_backward(head, s, ws, &mut a[0], &mut b[0])?;
+        }
+        if use_ctx {
+            let head = self.ctx.as_ref().expect("checked");
+            let dim = self.config.ctx_dim;
+            let pred = Self::semantic_forward(head, s, ws)?.to_vec();
+            resize(&mut ws.d_out, r * dim);
+            let mut total = 0.0;
+            for ((p, t), d) in pred
+                .chunks_exact(dim)
+                .zip(batch.contexts.chunks_exact(dim))
+                .zip(ws.d_out.chunks_exact_mut(dim))
+            {
+                total += cosine_distance(p, t, lw.distill * inv_r, d);
+            }
+            out.context = total * inv_r;
+            let (a, b) = g_ctx.split_at_mut(1);
+            Self::semantic_backward(head, s, ws, &mut a[0], &mut b[0])?;
+        }
+        out.total = lw.distill * (out.descriptor + out.context) + lw.kl * out.kl;
+        self.sem_grid
+            .backward(&points, &ws.d_sem_enc, Some(&mut grads.blocks[3]), None)?;
+        ws.points = points;
+        Ok(out)
+    }
+
+    /// Renders rays for inference: searches the first surface with geometry-only samples every
+    /// `coarse_step`, then renders depth, colour, descriptor and context from `fine_samples`
+    /// around it. Batched and parallel. Directions must be unit vectors.
+    pub fn render_rays(
+        &self,
+        origins: &[[f32; 3]],
+        directions: &[[f32; 3]],
+        opts: &RenderOptions,
+    ) -> Result<RenderedRays, FieldError> {
+        check_len("ray directions", directions.len(), origins.len())?;
+        if !(opts.near.is_finite()
+            && opts.far.is_finite()
+            && opts.near >= 0.0
+            && opts.far > opts.near)
+        {
+            return Err(FieldError::BadConfig(format!(
+                "render range [{}, {}]",
+                opts.near, opts.far
+            )));
+        }
+        if !(opts.coarse_step.is_finite() && opts.coarse_step > 0.0) || opts.fine_samples < 2 {
+            return Err(FieldError::BadConfig(format!("render options {opts:?}")));
+        }
+        for (i, (o, d)) in origins.iter().zip(directions).enumerate() {
+            if o.iter().chain(d).any(|v| !v.is_finite()) {
+                return Err(FieldError::NonFinite(format!("ray {i}")));
+            }
+        }
+        let n_rays = origins.len();
+        let coarse = (((opts.far - opts.near) / opts.coarse_step).ceil() as usize).max(2);
+        let k = opts.fine_samples;
+        let want_desc = opts.descriptor && self.desc.is_some();
+        let want_ctx = opts.context && self.ctx.is_some();
+        let mut res = RenderedRays {
+            hit: vec![false; n_rays],
+            depth: vec![0.0; n_rays],
+            colour: vec![[0.0; 3]; n_rays],
+            descriptor: vec![
+                0.0;
+                if want_desc {
+                    n_rays * self.config.desc_dim
+                } else {
+                    0
+                }
+            ],
+            context: vec![
+                0.0;
+                if want_ctx {
+                    n_rays * self.config.ctx_dim
+                } else {
+                    0
+                }
+            ],
+        };
+        let mut ws = FieldWorkspace::new();
+        let mut z = Vec::new();
+        let mut points = Vec::new();
+        for c0 in (0..n_rays).step_by(RENDER_CHUNK) {
+            let c1 = (c0 + RENDER_CHUNK).min(n_rays);
+            let (o, d) = (&origins[c0..c1], &directions[c0..c1]);
+            let m = c1 - c0;
+            // Surface search.
+            resize(&mut z, m * coarse);
+            z.par_chunks_mut(coarse)
+                .for_each(|zr| uniform(opts.near, opts.far, zr));
+            ray_points(o, d, &z, coarse, &mut points);
+            self.geometry_forward(&points, &mut ws)?;
+            let crossings: Vec<Option<f32>> = ws
+                .sigma
+                .par_chunks(coarse)
+                .zip(z.par_chunks(coarse))
+                .map(|(sg, zr)| first_crossing(sg, zr))
+                .collect();
+            // Fine samples around the crossing (rays without one render nothing).
+            let hits: Vec<usize> = (0..m).filter(|&i| crossings[i].is_some()).collect();
+            if hits.is_empty() {
+                continue;
+            }
+            let ho: Vec<[f32; 3]> = hits.iter().map(|&i| o[i]).collect();
+            let hd: Vec<[f32; 3]> = hits.iter().map(|&i| d[i]).collect();
+            resize(&mut z, hits.len() * k);
+            z.par_chunks_mut(k).zip(&hits).for_each(|(zr, &i)| {
+                let c = crossings[i].expect("hit");
+                uniform(c - opts.fine_half_width, c + opts.fine_half_width, zr);
+            });
+            ray_points(&ho, &hd, &z, k, &mut points);
+            self.band_weights(&points, &z, k, &mut ws)?;
+            let rgb = if opts.colour {
+                Some(self.colour_mlp.forward(&ws.feat, &mut ws.col_ws)?.to_vec())
+            } else {
+                None
+            };
+            for (j, &i) in hits.iter().enumerate() {
+                let w = &ws.w[j * k..(j + 1) * k];
+                res.hit[c0 + i] = true;
+                res.depth[c0 + i] = render_depth(w, &z[j * k..(j + 1) * k]);
+                if let Some(rgb) = &rgb {
+                    render(
+                        w,
+                        &rgb[j * 3 * k..(j + 1) * 3 * k],
+                        3,
+                        &mut res.colour[c0 + i],
+                    );
+                }
+            }
+            if want_desc || want_ctx {
+                resize(
+                    &mut ws.sem_enc,
+                    points.len() / 3 * self.sem_grid.output_dim(),
+                );
+                self.sem_grid.encode(&points, &mut ws.sem_enc)?;
+            }
+            for (want, head, dim, dst) in [
+                (
+                    want_desc,
+                    &self.desc,
+                    self.config.desc_dim,
+                    &mut res.descriptor,
+                ),
+                (want_ctx, &self.ctx, self.config.ctx_dim, &mut res.context),
+            ] {
+                if let (true, Some(head)) = (want, head) {
+                    let out = Self::semantic_forward(head, k, &mut ws)?;
+                    for (j, &i) in hits.iter().enumerate() {
+                        dst[(c0 + i) * dim..(c0 + i + 1) * dim]
+                            .copy_from_slice(&out[j * dim..(j + 1) * dim]);
+                    }
+                }
+            }
+        }
+        Ok(res)
+    }
+}
+
+#[cfg(test)]
+#[path = "field_tests.rs"]
+mod tests;

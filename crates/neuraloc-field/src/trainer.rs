@@ -1,0 +1,915 @@
+//! The trainer: rays with targets in ([`TrainingData`]), a trained [`NeuralField`] out.
+//!
+//! Each iteration draws a batch of pixel rays from all frames (geometry losses, and context
+//! on those that carry a target), and the keypoints of one frame (descriptor distillation,
+//! context, and the similarity alignment, which compares keypoints of the same image). Every
+//! random draw comes from a generator seeded by `(seed, iteration, ray)`, so a run is
+//! reproducible for a given thread count and a resumed run continues exactly where it stopped.
+//! Gradients are written per sample and reduced by the deterministic kernels of the grid and
+//! MLPs, never summed across threads in arbitrary order.
+//!
+//! Defaults derive from the data (bounds give the truncation distance, the depth range the
+//! sampling range), not from any one scene.
+
+use std::path::{Path, PathBuf};
+
+use rand::seq::index::sample as sample_indices;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::{Adam, AdamConfig, AdamError, LrSchedule};
+use crate::field::{
+    FieldConfig, FieldError, FieldGrads, FieldWorkspace, GeometryBatch, GeometryTerms, NeuralField,
+    SemanticBatch, SemanticTerms, TENSOR_NAMES,
+};
+use crate::hash_grid::Aabb;
+use crate::losses::LossWeights;
+use crate::sampling::{is_valid_depth, sample_training_ray, stratified, SamplingConfig};
+
+/// Errors of training and checkpoints.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("bad training data: {0}")]
+    BadData(String),
+    #[error("bad training configuration: {0}")]
+    BadConfig(String),
+    #[error(transparent)]
+    Field(#[from] FieldError),
+    #[error(transparent)]
+    Adam(#[from] AdamError),
+    #[error("training diverged at iteration {iteration}: {what} is not finite")]
+    Diverged { iteration: u64, what: String },
+    #[error("checkpoint {path}: {problem}")]
+    Checkpoint { path: PathBuf, problem: String },
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// Rays of one kind of one frame, structure of arrays. Directions are unit vectors in world
+/// coordinates; `depths` are distances along them (0: no measurement), not z-depths.
+#[derive(Clone, Debug, Default)]
+pub struct RaySet {
+    pub origins: Vec<[f32; 3]>,
+    pub directions: Vec<[f32; 3]>,
+    pub depths: Vec<f32>,
+    /// Target colours in [0, 1], one per ray, or empty.
+    pub colours: Vec<[f32; 3]>,
+    /// Target context features (`len x ctx_dim`), or empty.
+    pub contexts: Vec<f32>,
+    /// Target descriptors (`len x desc_dim`), or empty.
+    pub descriptors: Vec<f32>,
+}
+
+impl RaySet {
+    pub fn len(&self) -> usize {
+        self.origins.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.origins.is_empty()
+    }
+
+    fn validate(&self, what: &str, desc_dim: usize, ctx_dim: usize) -> Result<(), TrainError> {
+        let n = self.len();
+        let bad = |m: String| Err(TrainError::BadData(format!("{what}: {m}")));
+        if self.directions.len() != n || self.depths.len() != n {
+            return bad(format!(
+                "{} origins, {} directions, {} depths",
+                n,
+                self.directions.len(),
+                self.depths.len()
+            ));
+        }
+        if !self.colours.is_empty() && self.colours.len() != n {
+            return bad(format!("{} colours for {n} rays", self.colours.len()));
+        }
+        if !self.contexts.is_empty() && self.contexts.len() != n * ctx_dim {
+            return bad(format!(
+                "{} context values for {n} rays x {ctx_dim}",
+                self.contexts.len()
+            ));
+        }
+        if !self.descriptors.is_empty() && self.descriptors.len() != n * desc_dim {
+            return bad(format!(
+                "{} descriptor values for {n} rays x {desc_dim}",
+                self.descriptors.len()
+            ));
+        }
+        for i in 0..n {
+            let (o, d) = (self.origins[i], self.directions[i]);
+            if o.iter().chain(&d).any(|v| !v.is_finite()) {
+                return bad(format!("ray {i} has a non-finite origin or direction"));
+            }
+            let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            if (norm - 1.0).abs() > 1e-3 {
+                return bad(format!("ray {i} direction has norm {norm}, expected 1"));
+            }
+            if self.depths[i].is_nan() || self.depths[i] < 0.0 || self.depths[i].is_infinite() {
+                return bad(format!(
+                    "ray {i} depth {} (0 marks no depth)",
+                    self.depths[i]
+                ));
+            }
+        }
+        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+        if !finite(&self.contexts) || !finite(&self.descriptors) {
+            return bad("non-finite feature target".into());
+        }
+        if !self.colours.iter().all(|c| c.iter().all(|v| v.is_finite())) {
+            return bad("non-finite colour".into());
+        }
+        Ok(())
+    }
+}
+
+/// The rays of one mapping frame: pixel rays (depth camera; colour and context registered to
+/// them) and keypoint rays (colour camera; descriptors, optional context, depth at the
+/// keypoint, 0 where unknown).
+#[derive(Clone, Debug, Default)]
+pub struct FrameRays {
+    pub pixels: RaySet,
+    pub keypoints: RaySet,
+}
+
+/// Everything the trainer sees of a scene.
+#[derive(Clone, Debug)]
+pub struct TrainingData {
+    frames: Vec<FrameRays>,
+    bounds: Aabb,
+    desc_dim: usize,
+    ctx_dim: usize,
+    /// Range of the valid depths (metres along the ray).
+    depth_min: f32,
+    depth_max: f32,
+    /// Prefix sums of pixel rays per frame, for uniform draws over all rays.
+    pixel_offsets: Vec<usize>,
+    /// Frames with at least two keypoints of valid depth and descriptors.
+    keypoint_frames: Vec<usize>,
+}
+
+impl TrainingData {
+    /// Validates and indexes the rays. Errors on inconsistent lengths, non-finite values,
+    /// non-unit directions, bad bounds, or data without a single valid depth.
+    pub fn new(
+        frames: Vec<FrameRays>,
+        bounds: Aabb,
+        desc_dim: usize,
+        ctx_dim: usize,
+    ) -> Result<Self, TrainError> {
+        bounds
+            .validate()
+            .map_err(|e| TrainError::BadData(format!("scene bounds: {e}")))?;
+        let mut depth_min = f32::INFINITY;
+        let mut depth_max = 0.0f32;
+        let mut pixel_offsets = Vec::with_capacity(frames.len() + 1);
+        let mut keypoint_frames = Vec::new();
+        let mut total = 0usize;
+        for (f, fr) in frames.iter().enumerate() {
+            fr.pixels
+                .validate(&format!("frame {f} pixels"), desc_dim, ctx_dim)?;
+            fr.keypoints
+                .validate(&format!("frame {f} keypoints"), desc_dim, ctx_dim)?;
+            for &d in fr.pixels.depths.iter().chain(&fr.keypoints.depths) {
+                if is_valid_depth(d) {
+                    depth_min = depth_min.min(d);
+                    depth_max = depth_max.max(d);
+                }
+            }
+            pixel_offsets.push(total);
+            total += fr.pixels.len();
+            let kp_valid = fr
+                .keypoints
+                .depths
+                .iter()
+                .filter(|d| is_valid_depth(**d))
+                .count();
+            if kp_valid >= 2 && !fr.keypoints.descriptors.is_empty() && desc_dim > 0 {
+                keypoint_frames.push(f);
+            }
+        }
+        pixel_offsets.push(total);
+        if !(depth_max > 0.0) {
+            return Err(TrainError::BadData(
+                "no ray has a valid depth: the geometry cannot be learned".into(),
+            ));
+        }
+        Ok(TrainingData {
+            frames,
+            bounds,
+            desc_dim,
+            ctx_dim,
+            depth_min,
+            depth_max,
+            pixel_offsets,
+            keypoint_frames,
+        })
+    }
+
+    pub fn frames(&self) -> &[FrameRays] {
+        &self.frames
+    }
+
+    pub fn bounds(&self) -> &Aabb {
+        &self.bounds
+    }
+
+    pub fn desc_dim(&self) -> usize {
+        self.desc_dim
+    }
+
+    pub fn ctx_dim(&self) -> usize {
+        self.ctx_dim
+    }
+
+    /// `(min, max)` of the valid depths.
+    pub fn depth_range(&self) -> (f32, f32) {
+        (self.depth_min, self.depth_max)
+    }
+
+    pub fn num_pixel_rays(&self) -> usize {
+        *self.pixel_offsets.last().unwrap_or(&0)
+    }
+
+    /// Frame and index of global pixel ray `g`.
+    fn locate(&self, g: usize) -> (usize, usize) {
+        let f = self.pixel_offsets.partition_point(|&o| o <= g) - 1;
+        (f, g - self.pixel_offsets[f])
+    }
+}
+
+/// The truncation distance for a scene: 2% of the longest side of the bounds, kept within
+/// the paper's 5-10 cm (a room of 2.5-5 m gets 5-10 cm).
+pub fn default_truncation(bounds: &Aabb) -> f32 {
+    (0.02 * bounds.max_extent()).clamp(0.05, 0.10)
+}
+
+/// Training hyper-parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub iterations: u64,
+    /// Pixel rays per iteration (geometry losses).
+    pub rays_per_batch: usize,
+    pub sampling: SamplingConfig,
+    /// Stratified samples of the free space of rays without depth end here (metres).
+    pub near: f32,
+    pub far: f32,
+    /// Keypoints of one frame per iteration (the `M` of the similarity alignment).
+    pub keypoints_per_batch: usize,
+    /// Pixel rays per iteration that also train the context head.
+    pub context_rays_per_batch: usize,
+    /// Samples of the semantic branch per ray, in `depth +- semantic_half_width`.
+    pub semantic_samples: usize,
+    pub semantic_half_width: f32,
+    pub kl_temperature: f32,
+    pub loss: LossWeights,
+    pub adam: AdamConfig,
+    /// Learning rates of the hash grids and of the MLPs.
+    pub grid_lr: LrSchedule,
+    pub mlp_lr: LrSchedule,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// Defaults for `data` with truncation `tr`: 10,000 iterations, 1024 pixel rays of 24 + 8
+    /// samples, 128 keypoints and 256 context rays of 8 band samples, a cosine decay.
+    pub fn for_data(data: &TrainingData, tr: f32) -> Self {
+        let iterations = 10_000;
+        let (dmin, dmax) = data.depth_range();
+        TrainConfig {
+            iterations,
+            rays_per_batch: 1024,
+            sampling: SamplingConfig {
+                n_stratified: 24,
+                n_surface: 8,
+                surface_half_width: tr,
+            },
+            near: (0.5 * dmin).max(0.01),
+            far: dmax + tr,
+            keypoints_per_batch: 128,
+            context_rays_per_batch: 256,
+            semantic_samples: 8,
+            semantic_half_width: 0.5 * tr,
+            kl_temperature: 0.1,
+            loss: LossWeights::default(),
+            adam: AdamConfig::default(),
+            grid_lr: LrSchedule::Cosine {
+                lr: 1e-2,
+                warmup_steps: 20,
+                total_steps: iterations,
+                min_lr: 1e-3,
+            },
+            mlp_lr: LrSchedule::Cosine {
+                lr: 5e-3,
+                warmup_steps: 20,
+                total_steps: iterations,
+                min_lr: 5e-4,
+            },
+            seed: 0,
+        }
+    }
+
+    /// The same configuration with `iterations` iterations (the schedules follow).
+    pub fn with_iterations(mut self, iterations: u64) -> Self {
+        self.iterations = iterations;
+        for s in [&mut self.grid_lr, &mut self.mlp_lr] {
+            if let LrSchedule::Cosine {
+                total_steps,
+                warmup_steps,
+                ..
+            } = s
+            {
+                *total_steps = iterations.max(*warmup_steps + 1);
+            }
+        }
+        self
+    }
+
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |m: String| Err(TrainError::BadConfig(m));
+        if self.rays_per_batch == 0 || self.sampling.samples_per_ray() < 2 {
+            return bad(format!(
+                "{} rays of {} samples",
+                self.rays_per_batch,
+                self.sampling.samples_per_ray()
+            ));
+        }
+        if !(self.near.is_finite()
+            && self.far.is_finite()
+            && self.near >= 0.0
+            && self.far > self.near)
+        {
+            return bad(format!("sampling range [{}, {}]", self.near, self.far));
+        }
+        if !(self.kl_temperature.is_finite() && self.kl_temperature > 0.0) {
+            return bad(format!("kl temperature {}", self.kl_temperature));
+        }
+        if !(self.semantic_half_width > 0.0) || self.semantic_samples == 0 {
+            return bad("semantic band".into());
+        }
+        self.adam.validate()?;
+        self.grid_lr.validate()?;
+        self.mlp_lr.validate()?;
+        Ok(())
+    }
+}
+
+/// The field configuration for `data`: the paper's architecture, the truncation of
+/// [`default_truncation`].
+pub fn default_field_config(data: &TrainingData) -> FieldConfig {
+    FieldConfig::paper(
+        data.desc_dim(),
+        data.ctx_dim(),
+        default_truncation(data.bounds()),
+    )
+}
+
+/// The loss terms of one iteration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepTerms {
+    pub geometry: GeometryTerms,
+    /// Keypoint batch (descriptor, context at keypoints, KL).
+    pub keypoints: SemanticTerms,
+    /// Context on pixel rays.
+    pub context: SemanticTerms,
+    pub total: f32,
+}
+
+/// What the progress callback sees.
+#[derive(Clone, Copy, Debug)]
+pub struct Progress {
+    /// Iterations done.
+    pub iteration: u64,
+    pub total: u64,
+    pub terms: StepTerms,
+}
+
+/// Seeds a generator for one `(seed, iteration, stream)` triple (SplitMix64 mixing).
+fn stream_rng(seed: u64, iteration: u64, stream: u64) -> ChaCha8Rng {
+    let mut z = seed
+        ^ iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ChaCha8Rng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// Gathered rays of a batch, reused across iterations.
+#[derive(Default)]
+struct BatchBuffers {
+    origins: Vec<[f32; 3]>,
+    directions: Vec<[f32; 3]>,
+    depths: Vec<f32>,
+    colours: Vec<[f32; 3]>,
+    z: Vec<f32>,
+    descriptors: Vec<f32>,
+    contexts: Vec<f32>,
+}
+
+impl BatchBuffers {
+    fn clear(&mut self) {
+        self.origins.clear();
+        self.directions.clear();
+        self.depths.clear();
+        self.colours.clear();
+        self.z.clear();
+        self.descriptors.clear();
+        self.contexts.clear();
+    }
+}
+
+/// Stratified band samples around each ray's measured depth into `z` (`rays x s`).
+fn band_samples(
+    depths: &[f32],
+    s: usize,
+    hw: f32,
+    seed: u64,
+    it: u64,
+    stream: u64,
+    z: &mut Vec<f32>,
+) {
+    z.clear();
+    z.resize(depths.len() * s, 0.0);
+    z.par_chunks_mut(s).enumerate().for_each(|(i, zr)| {
+        let mut rng = stream_rng(seed, it, stream + i as u64);
+        stratified(depths[i] - hw, depths[i] + hw, &mut rng, zr);
+    });
+}
+
+/// Which blocks are hash grids (their learning rate is the grid schedule).
+const GRID_BLOCKS: [usize; 2] = [0, 3];
+
+/// A field being trained, with its optimiser state.
+pub struct Trainer {
+    field: NeuralField,
+    config: TrainConfig,
+    optimisers: Vec<Adam>,
+    iteration: u64,
+    grads: FieldGrads,
+    ws: FieldWorkspace,
+    geo: BatchBuffers,
+    sem: BatchBuffers,
+}
+
+impl Trainer {
+    /// Starts training `field` from iteration 0.
+    pub fn new(field: NeuralField, config: TrainConfig) -> Result<Self, TrainError> {
+        config.validate()?;
+        let optimisers = field
+            .blocks()
+            .iter()
+            .map(|b| Adam::new(b.len(), config.adam))
+            .collect::<Result<Vec<_>, _>>()?;
+        let grads = field.zero_grads();
+        Ok(Trainer {
+            field,
+            config,
+            optimisers,
+            iteration: 0,
+            grads,
+            ws: FieldWorkspace::new(),
+            geo: BatchBuffers::default(),
+            sem: BatchBuffers::default(),
+        })
+    }
+
+    pub fn field(&self) -> &NeuralField {
+        &self.field
+    }
+
+    pub fn into_field(self) -> NeuralField {
+        self.field
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// Iterations done so far.
+    pub fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    /// Checks that `data` fits the field (feature dimensions, bounds).
+    fn check_data(&self, data: &TrainingData) -> Result<(), TrainError> {
+        let c = self.field.config();
+        if (data.desc_dim() != c.desc_dim && c.desc_dim > 0)
+            || (data.ctx_dim() != c.ctx_dim && c.ctx_dim > 0)
+        {
+            return Err(TrainError::BadData(format!(
+                "feature dimensions {}/{} do not match the field's {}/{}",
+                data.desc_dim(),
+                data.ctx_dim(),
+                c.desc_dim,
+                c.ctx_dim
+            )));
+        }
+        if data.num_pixel_rays() == 0 {
+            return Err(TrainError::BadData("no pixel rays".into()));
+        }
+        Ok(())
+    }
+
+    /// One iteration: draws the batches, runs forward and backward, takes an Adam step.
+    pub fn step(&mut self, data: &TrainingData) -> Result<StepTerms, TrainError> {
+        self.check_data(data)?;
+        let it = self.iteration;
+        let cfg = &self.config;
+        let seed = cfg.seed;
+        let mut rng = stream_rng(seed, it, 0);
+        self.grads.zero();
+
+        // Pixel rays for the geometry.
+        let nr = cfg.rays_per_batch;
+        let s = cfg.sampling.samples_per_ray();
+        let g = &mut self.geo;
+        g.clear();
+        let total = data.num_pixel_rays();
+        let mut ctx_candidates = Vec::new();
+        let mut picks = Vec::with_capacity(nr);
+        for _ in 0..nr {
+            picks.push(data.locate(rng.gen_range(0..total)));
+        }
+        let all_colour = picks
+            .iter()
+            .all(|&(f, _)| !data.frames[f].pixels.colours.is_empty());
+        for (k, &(f, i)) in picks.iter().enumerate() {
+            let p = &data.frames[f].pixels;
+            g.origins.push(p.origins[i]);
+            g.directions.push(p.directions[i]);
+            g.depths.push(p.depths[i]);
+            if all_colour {
+                g.colours.push(p.colours[i]);
+            }
+            if !p.contexts.is_empty() && is_valid_depth(p.depths[i]) {
+                ctx_candidates.push(k);
+            }
+        }
+        g.z.resize(nr * s, 0.0);
+        let (near, far, sampling) = (cfg.near, cfg.far, cfg.sampling);
+        let depths = &g.depths;
+        g.z.par_chunks_mut(s).enumerate().for_each(|(i, zr)| {
+            let mut r = stream_rng(seed, it, 1_000_000 + i as u64);
+            sample_training_ray(&sampling, near, far, depths[i], &mut r, zr);
+        });
+        let geometry = self.field.geometry_step(
+            &GeometryBatch {
+                origins: &g.origins,
+                directions: &g.directions,
+                depths: &g.depths,
+                colours: &g.colours,
+                z: &g.z,
+                samples: s,
+            },
+            &cfg.loss,
+            &mut self.ws,
+            &mut self.grads,
+        )?;
+
+        // Keypoints of one frame.
+        let mut keypoints = SemanticTerms::default();
+        if !data.keypoint_frames.is_empty() && cfg.keypoints_per_batch >= 2 {
+            let f = data.keypoint_frames[rng.gen_range(0..data.keypoint_frames.len())];
+            let kp = &data.frames[f].keypoints;
+            let valid: Vec<usize> = (0..kp.len())
+                .filter(|&i| is_valid_depth(kp.depths[i]))
+                .collect();
+            let m = cfg.keypoints_per_batch.min(valid.len());
+            let mut chosen: Vec<usize> = sample_indices(&mut rng, valid.len(), m)
+                .into_iter()
+                .map(|j| valid[j])
+                .collect();
+            chosen.sort_unstable();
+            let b = &mut self.sem;
+            b.clear();
+            let (dd, cd) = (data.desc_dim, data.ctx_dim);
+            for &i in &chosen {
+                b.origins.push(kp.origins[i]);
+                b.directions.push(kp.directions[i]);
+                b.depths.push(kp.depths[i]);
+                b.descriptors
+                    .extend_from_slice(&kp.descriptors[i * dd..(i + 1) * dd]);
+                if !kp.contexts.is_empty() {
+                    b.contexts
+                        .extend_from_slice(&kp.contexts[i * cd..(i + 1) * cd]);
+                }
+            }
+            let ss = cfg.semantic_samples;
+            band_samples(
+                &b.depths,
+                ss,
+                cfg.semantic_half_width,
+                seed,
+                it,
+                2_000_000,
+                &mut b.z,
+            );
+            keypoints = self.field.semantic_step(
+                &SemanticBatch {
+                    origins: &b.origins,
+                    directions: &b.directions,
+                    z: &b.z,
+                    samples: ss,
+                    descriptors: &b.descriptors,
+                    contexts: &b.contexts,
+                    kl_temperature: Some(cfg.kl_temperature),
+                },
+                &cfg.loss,
+                &mut self.ws,
+                &mut self.grads,
+            )?;
+        }
+
+        // Context on pixel rays of the geometry batch.
+        let mut context = SemanticTerms::default();
+        let nc = cfg.context_rays_per_batch.min(ctx_candidates.len());
+        if nc > 0 && data.ctx_dim > 0 {
+            let b = &mut self.sem;
+            b.clear();
+            let cd = data.ctx_dim;
+            for &k in &ctx_candidates[..nc] {
+                let (f, i) = picks[k];
+                let p = &data.frames[f].pixels;
+                b.origins.push(p.origins[i]);
+                b.directions.push(p.directions[i]);
+                b.depths.push(p.depths[i]);
+                b.contexts
+                    .extend_from_slice(&p.contexts[i * cd..(i + 1) * cd]);
+            }
+            let ss = cfg.semantic_samples;
+            band_samples(
+                &b.depths,
+                ss,
+                cfg.semantic_half_width,
+                seed,
+                it,
+                3_000_000,
+                &mut b.z,
+            );
+            context = self.field.semantic_step(
+                &SemanticBatch {
+                    origins: &b.origins,
+                    directions: &b.directions,
+                    z: &b.z,
+                    samples: ss,
+                    descriptors: &[],
+                    contexts: &b.contexts,
+                    kl_temperature: None,
+                },
+                &cfg.loss,
+                &mut self.ws,
+                &mut self.grads,
+            )?;
+        }
+
+        let total = geometry.total + keypoints.total + context.total;
+        if !total.is_finite() {
+            return Err(TrainError::Diverged {
+                iteration: it,
+                what: "the loss".into(),
+            });
+        }
+        if !self.grads.all_finite() {
+            return Err(TrainError::Diverged {
+                iteration: it,
+                what: "a gradient".into(),
+            });
+        }
+        let (lr_grid, lr_mlp) = (cfg.grid_lr.lr(it), cfg.mlp_lr.lr(it));
+        for (b, (params, opt)) in self
+            .field
+            .blocks_mut()
+            .into_iter()
+            .zip(&mut self.optimisers)
+            .enumerate()
+        {
+            if params.is_empty() {
+                continue;
+            }
+            let lr = if GRID_BLOCKS.contains(&b) {
+                lr_grid
+            } else {
+                lr_mlp
+            };
+            opt.step(params, &self.grads.blocks[b], lr)?;
+        }
+        self.iteration += 1;
+        Ok(StepTerms {
+            geometry,
+            keypoints,
+            context,
+            total,
+        })
+    }
+
+    /// Runs the remaining iterations, calling `progress` after every `report_every` of them
+    /// (and after the last) and writing a checkpoint every `checkpoint.every` iterations.
+    pub fn train(
+        &mut self,
+        data: &TrainingData,
+        report_every: u64,
+        checkpoint: Option<(&Path, u64)>,
+        mut progress: impl FnMut(&Progress),
+    ) -> Result<StepTerms, TrainError> {
+        let mut last = StepTerms::default();
+        while self.iteration < self.config.iterations {
+            last = self.step(data)?;
+            let done = self.iteration;
+            if done % report_every.max(1) == 0 || done == self.config.iterations {
+                progress(&Progress {
+                    iteration: done,
+                    total: self.config.iterations,
+                    terms: last,
+                });
+            }
+            if let Some((path, every)) = checkpoint {
+                if every > 0 && done % every == 0 && done < self.config.iterations {
+                    self.save_checkpoint(path)?;
+                }
+            }
+        }
+        Ok(last)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Checkpoints.
+
+/// First bytes of a checkpoint file.
+pub const CHECKPOINT_MAGIC: &[u8; 8] = b"NLFCKPT\n";
+/// Version of the checkpoint layout this build writes and reads.
+pub const CHECKPOINT_VERSION: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct CheckpointHeader {
+    field: FieldConfig,
+    bounds: Aabb,
+    train: TrainConfig,
+    iteration: u64,
+    /// `(name, parameters, adam steps)` per block, in file order.
+    blocks: Vec<(String, usize, u64)>,
+}
+
+/// FNV-1a over 8-byte words: fast enough for tens of megabytes, catches truncation and
+/// corruption (not an adversary).
+fn checksum(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut chunks = bytes.chunks_exact(8);
+    for c in &mut chunks {
+        h ^= u64::from_le_bytes(c.try_into().expect("8 bytes"));
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    for &b in chunks.remainder() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so
+/// `path` is either the old file or the complete new one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+fn push_f32s(out: &mut Vec<u8>, v: &[f32]) {
+    out.reserve(v.len() * 4);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
+impl Trainer {
+    /// Writes the field, the optimiser state and the configuration (atomically).
+    pub fn save_checkpoint(&self, path: &Path) -> Result<(), TrainError> {
+        let blocks = self.field.blocks();
+        let header = CheckpointHeader {
+            field: self.field.config().clone(),
+            bounds: *self.field.bounds(),
+            train: self.config.clone(),
+            iteration: self.iteration,
+            blocks: TENSOR_NAMES
+                .iter()
+                .zip(&blocks)
+                .zip(&self.optimisers)
+                .map(|((n, b), o)| (n.to_string(), b.len(), o.step_count()))
+                .collect(),
+        };
+        let json = serde_json::to_vec(&header).map_err(|e| TrainError::Checkpoint {
+            path: path.into(),
+            problem: format!("cannot encode the header: {e}"),
+        })?;
+        let mut out = Vec::new();
+        out.extend_from_slice(CHECKPOINT_MAGIC);
+        out.extend_from_slice(&CHECKPOINT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+        out.extend_from_slice(&json);
+        for (b, o) in blocks.iter().zip(&self.optimisers) {
+            push_f32s(&mut out, b);
+            push_f32s(&mut out, o.first_moments());
+            push_f32s(&mut out, o.second_moments());
+        }
+        let sum = checksum(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
+        write_atomic(path, &out).map_err(|source| TrainError::Io {
+            path: path.into(),
+            source,
+        })
+    }
+
+    /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`]. Refuses foreign
+    /// files, other versions, corrupt or truncated files with an error naming the problem.
+    pub fn resume(path: &Path) -> Result<Self, TrainError> {
+        let err = |problem: String| TrainError::Checkpoint {
+            path: path.into(),
+            problem,
+        };
+        let bytes = std::fs::read(path).map_err(|source| TrainError::Io {
+            path: path.into(),
+            source,
+        })?;
+        if bytes.len() < 28 || &bytes[..8] != CHECKPOINT_MAGIC {
+            return Err(err("not a neuraloc field checkpoint (bad magic)".into()));
+        }
+        let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+        if version != CHECKPOINT_VERSION {
+            return Err(err(format!(
+                "checkpoint format version {version}, this build reads version {CHECKPOINT_VERSION}"
+            )));
+        }
+        let (body, tail) = bytes.split_at(bytes.len() - 8);
+        if checksum(body) != u64::from_le_bytes(tail.try_into().expect("8 bytes")) {
+            return Err(err(
+                "checksum mismatch: the file is corrupt or truncated".into()
+            ));
+        }
+        let hlen = u64::from_le_bytes(body[12..20].try_into().expect("8 bytes")) as usize;
+        let json = body
+            .get(20..20usize.saturating_add(hlen))
+            .ok_or_else(|| err("header longer than the file".into()))?;
+        let header: CheckpointHeader =
+            serde_json::from_slice(json).map_err(|e| err(format!("bad header: {e}")))?;
+        let mut pos = 20 + hlen;
+        let mut read = |n: usize| -> Result<Vec<f32>, TrainError> {
+            let end = pos + n * 4;
+            let raw = body
+                .get(pos..end)
+                .ok_or_else(|| err("data shorter than the header says".into()))?;
+            pos = end;
+            Ok(raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect())
+        };
+        let mut tensors = Vec::new();
+        let mut optimisers = Vec::new();
+        for (name, n, steps) in &header.blocks {
+            let p = read(*n)?;
+            let m = read(*n)?;
+            let v = read(*n)?;
+            optimisers.push(Adam::from_state(header.train.adam, *steps, m, v)?);
+            if *n > 0 {
+                tensors.push((name.clone(), p));
+            }
+        }
+        if pos != body.len() {
+            return Err(err("trailing bytes after the tensors".into()));
+        }
+        let field = NeuralField::from_tensors(header.field, header.bounds, tensors)?;
+        if optimisers.len() != TENSOR_NAMES.len()
+            || optimisers
+                .iter()
+                .zip(field.blocks())
+                .any(|(o, b)| o.len() != b.len())
+        {
+            return Err(err("optimiser state does not match the field".into()));
+        }
+        let mut t = Trainer::new(field, header.train)?;
+        t.optimisers = optimisers;
+        t.iteration = header.iteration;
+        Ok(t)
+    }
+}
