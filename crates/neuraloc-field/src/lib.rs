@@ -2,3 +2,11 @@
 //! rendering, the geometry and semantic losses, Adam and the trainer. Every forward pass has a
 //! hand-written backward pass (no autograd framework: see the README for the measurements that
 //! decided this). The field knows nothing of images or datasets: it sees rays, targets, weights.
+
+pub mod adam;
+pub mod bench;
+pub mod gemm_util;
+#[doc(hidden)]
+pub mod gradcheck;
+pub mod hash_grid;
+pub mod mlp;

@@ -1,0 +1,222 @@
+//! The hash encoding's hot loops: forward gather, backward scatter into the tables, and the
+//! gradient w.r.t. the points. Points are processed in blocks, and within a block level by level,
+//! so that one level's table stays in cache while a few thousand points visit it.
+
+use rayon::prelude::*;
+
+use super::{HashGrid, LevelLayout, FEATURES_PER_LEVEL};
+
+/// Points per block: the block's coordinates (12 B each) and its output rows stay in L1/L2
+/// while the levels are swept.
+const BLOCK: usize = 1024;
+
+const PRIME_Y: u32 = 2_654_435_761;
+const PRIME_Z: u32 = 805_459_861;
+
+/// Where a point falls in one level: the 8 table entries of its cell and the trilinear weights'
+/// factors.
+struct Cell {
+    /// Table entries of corner `k` (bit 0: +x, bit 1: +y, bit 2: +z).
+    idx: [u32; 8],
+    /// Fractional position in the cell per axis, in [0, 1].
+    frac: [f32; 3],
+    /// d(grid position)/d(world position) per axis: the level scale, or 0 where clamped.
+    dpos: [f32; 3],
+}
+
+/// A level's view of the box: its origin and its far corner in grid units.
+#[derive(Clone, Copy)]
+struct Frame {
+    min: [f32; 3],
+    hi: [f32; 3],
+}
+
+impl Frame {
+    fn new(grid: &HashGrid, lv: &LevelLayout) -> Self {
+        let e = grid.bounds.extent();
+        // The far side of the box, not the last vertex (which lies up to a cell beyond it):
+        // clamping is onto the box.
+        let hi = std::array::from_fn(|a| (e[a] * lv.scale).min((lv.dims[a] - 1) as f32));
+        Frame {
+            min: grid.bounds.min,
+            hi,
+        }
+    }
+}
+
+#[inline(always)]
+fn locate(lv: &LevelLayout, fr: &Frame, p: &[f32]) -> Cell {
+    let mut c = [0u32; 3];
+    let mut frac = [0f32; 3];
+    let mut dpos = [0f32; 3];
+    for a in 0..3 {
+        let hi = fr.hi[a];
+        let raw = (p[a] - fr.min[a]) * lv.scale;
+        let pos = raw.clamp(0.0, hi);
+        // The last vertex belongs to the last cell (frac = 1), so the +1 corner stays in range.
+        let ci = (pos as u32).min(lv.dims[a] - 2);
+        c[a] = ci;
+        frac[a] = pos - ci as f32;
+        dpos[a] = if raw >= 0.0 && raw <= hi {
+            lv.scale
+        } else {
+            0.0
+        };
+    }
+    let mut idx = [0u32; 8];
+    if lv.dense {
+        let sy = lv.dims[0];
+        let sz = lv.dims[0] * lv.dims[1];
+        let base = c[0] + c[1] * sy + c[2] * sz;
+        for (k, v) in idx.iter_mut().enumerate() {
+            let k = k as u32;
+            *v = base + (k & 1) + ((k >> 1) & 1) * sy + (k >> 2) * sz;
+        }
+    } else {
+        let mask = lv.size as u32 - 1;
+        let hx = [c[0], c[0] + 1];
+        let hy = [c[1].wrapping_mul(PRIME_Y), (c[1] + 1).wrapping_mul(PRIME_Y)];
+        let hz = [c[2].wrapping_mul(PRIME_Z), (c[2] + 1).wrapping_mul(PRIME_Z)];
+        for (k, v) in idx.iter_mut().enumerate() {
+            *v = (hx[k & 1] ^ hy[(k >> 1) & 1] ^ hz[k >> 2]) & mask;
+        }
+    }
+    Cell { idx, frac, dpos }
+}
+
+/// Trilinear weight of each corner.
+#[inline(always)]
+fn weights(f: &[f32; 3]) -> [f32; 8] {
+    let wx = [1.0 - f[0], f[0]];
+    let wy = [1.0 - f[1], f[1]];
+    let wz = [1.0 - f[2], f[2]];
+    let mut w = [0f32; 8];
+    for (k, v) in w.iter_mut().enumerate() {
+        *v = wx[k & 1] * wy[(k >> 1) & 1] * wz[k >> 2];
+    }
+    w
+}
+
+/// The table of level `l` as `[entry][feature]` pairs.
+#[inline(always)]
+fn level_table<'a>(grid: &'a HashGrid, lv: &LevelLayout) -> &'a [[f32; 2]] {
+    let t =
+        &grid.params[lv.offset * FEATURES_PER_LEVEL..(lv.offset + lv.size) * FEATURES_PER_LEVEL];
+    bytemuck::cast_slice(t)
+}
+
+pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32]) {
+    let dim = grid.output_dim();
+    points
+        .par_chunks(BLOCK * 3)
+        .zip(out.par_chunks_mut(BLOCK * dim))
+        .for_each(|(pts, out)| {
+            for (l, lv) in grid.levels.iter().enumerate() {
+                let fr = Frame::new(grid, lv);
+                let table = level_table(grid, lv);
+                for (p, o) in pts.chunks_exact(3).zip(out.chunks_exact_mut(dim)) {
+                    let cell = locate(lv, &fr, p);
+                    let w = weights(&cell.frac);
+                    let mut acc = [0f32; 2];
+                    for k in 0..8 {
+                        let e = table[cell.idx[k] as usize];
+                        acc[0] += w[k] * e[0];
+                        acc[1] += w[k] * e[1];
+                    }
+                    o[2 * l] = acc[0];
+                    o[2 * l + 1] = acc[1];
+                }
+            }
+        });
+}
+
+pub(super) fn backward_params(grid: &HashGrid, points: &[f32], d_out: &[f32], grad: &mut [f32]) {
+    let dim = grid.output_dim();
+    // Split the gradient into one disjoint slice per level, then deal the levels out to tasks
+    // round-robin: coarse (dense, cache-resident) and fine (hashed, cache-missing) levels
+    // alternate, so the tasks get similar work. Each level is accumulated in point order by a
+    // single task, so the sums do not depend on the number of threads.
+    let mut slices: Vec<(usize, &mut [f32])> = Vec::with_capacity(grid.levels.len());
+    let mut rest = grad;
+    for (l, lv) in grid.levels.iter().enumerate() {
+        let (head, tail) = rest.split_at_mut(lv.size * FEATURES_PER_LEVEL);
+        slices.push((l, head));
+        rest = tail;
+    }
+    let tasks = rayon::current_num_threads().clamp(1, grid.levels.len());
+    let mut groups: Vec<Vec<(usize, &mut [f32])>> = (0..tasks).map(|_| Vec::new()).collect();
+    for (i, s) in slices.into_iter().enumerate() {
+        groups[i % tasks].push(s);
+    }
+    groups.into_par_iter().for_each(|mut group| {
+        for (pts, dout) in points.chunks(BLOCK * 3).zip(d_out.chunks(BLOCK * dim)) {
+            for (l, g) in group.iter_mut() {
+                let lv = &grid.levels[*l];
+                let fr = Frame::new(grid, lv);
+                let g: &mut [[f32; 2]] = bytemuck::cast_slice_mut(g);
+                for (p, d) in pts.chunks_exact(3).zip(dout.chunks_exact(dim)) {
+                    let (d0, d1) = (d[2 * *l], d[2 * *l + 1]);
+                    if d0 == 0.0 && d1 == 0.0 {
+                        continue;
+                    }
+                    let cell = locate(lv, &fr, p);
+                    let w = weights(&cell.frac);
+                    for k in 0..8 {
+                        let e = &mut g[cell.idx[k] as usize];
+                        e[0] += w[k] * d0;
+                        e[1] += w[k] * d1;
+                    }
+                }
+            }
+        }
+    });
+}
+
+pub(super) fn backward_points(
+    grid: &HashGrid,
+    points: &[f32],
+    d_out: &[f32],
+    d_points: &mut [f32],
+) {
+    let dim = grid.output_dim();
+    points
+        .par_chunks(BLOCK * 3)
+        .zip(d_out.par_chunks(BLOCK * dim))
+        .zip(d_points.par_chunks_mut(BLOCK * 3))
+        .for_each(|((pts, dout), dp)| {
+            dp.fill(0.0);
+            for (l, lv) in grid.levels.iter().enumerate() {
+                let fr = Frame::new(grid, lv);
+                let table = level_table(grid, lv);
+                for ((p, d), dp) in pts
+                    .chunks_exact(3)
+                    .zip(dout.chunks_exact(dim))
+                    .zip(dp.chunks_exact_mut(3))
+                {
+                    let (d0, d1) = (d[2 * l], d[2 * l + 1]);
+                    let cell = locate(lv, &fr, p);
+                    let f = cell.frac;
+                    // g_k: the upstream gradient projected on corner k's features.
+                    let mut g = [0f32; 8];
+                    for k in 0..8 {
+                        let e = table[cell.idx[k] as usize];
+                        g[k] = e[0] * d0 + e[1] * d1;
+                    }
+                    let wx = [1.0 - f[0], f[0]];
+                    let wy = [1.0 - f[1], f[1]];
+                    let wz = [1.0 - f[2], f[2]];
+                    let mut df = [0f32; 3];
+                    for (k, &gk) in g.iter().enumerate() {
+                        let (bx, by, bz) = (k & 1, (k >> 1) & 1, k >> 2);
+                        let s = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+                        df[0] += s(bx) * wy[by] * wz[bz] * gk;
+                        df[1] += wx[bx] * s(by) * wz[bz] * gk;
+                        df[2] += wx[bx] * wy[by] * s(bz) * gk;
+                    }
+                    for a in 0..3 {
+                        dp[a] += df[a] * cell.dpos[a];
+                    }
+                }
+            }
+        });
+}
