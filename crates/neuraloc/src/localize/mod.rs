@@ -1,10 +1,19 @@
 //! Localization of a query image in a map: configuration ([`config`]), candidate 3D points of
-//! the retrieved keyframes ([`candidates`]), the matching graph ([`graph`]) and the pipeline
-//! that runs every stage ([`pipeline`]).
+//! the retrieved keyframes ([`candidates`]), the matching graph ([`graph`]), the two maps behind
+//! one trait ([`maps`]) and the pipeline that runs every stage ([`pipeline`]).
 
 pub mod candidates;
 pub mod config;
 pub mod graph;
+pub mod maps;
+pub mod pipeline;
+#[cfg(test)]
+mod tests;
 
 pub use config::{GraphConfig, LocalizeConfig, Matcher, Variant};
 pub use graph::{build_graph, GraphError, Side, SparseGraph};
+pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
+pub use pipeline::{
+    localize_features, localize_image, retrieve, Localization, LocalizationMap, LocalizeError,
+    QueryFeatures, QueryFeaturizer,
+};

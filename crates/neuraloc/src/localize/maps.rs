@@ -1,0 +1,137 @@
+//! The two maps behind [`LocalizationMap`]: the neural map (surface points + a field that
+//! renders descriptors and context) and the explicit baseline (stored descriptors), each with
+//! its per-keyframe candidate cache.
+
+use super::candidates::{
+    explicit_candidates, neural_candidates, CandidateCache, CandidateSettings, Candidates,
+    RayRenderer,
+};
+use super::pipeline::{KeyframeView, LocalizationMap};
+use crate::explicit_map::ExplicitMap;
+use crate::map_file::Keyframe;
+use nalgebra::Point3;
+use std::sync::Arc;
+
+fn view(k: &Keyframe) -> KeyframeView<'_> {
+    KeyframeView {
+        name: &k.name,
+        t_world_cam: &k.pose,
+        intrinsics: &k.intrinsics,
+        global: &k.global,
+    }
+}
+
+/// The explicit baseline map, ready for queries.
+pub struct ExplicitLocalizationMap {
+    pub map: ExplicitMap,
+    cache: CandidateCache,
+}
+
+impl ExplicitLocalizationMap {
+    pub fn new(map: ExplicitMap) -> Self {
+        Self {
+            map,
+            cache: CandidateCache::default(),
+        }
+    }
+}
+
+impl LocalizationMap for ExplicitLocalizationMap {
+    fn kind(&self) -> &'static str {
+        "explicit"
+    }
+    fn num_keyframes(&self) -> usize {
+        self.map.keyframes.len()
+    }
+    fn keyframe(&self, i: usize) -> KeyframeView<'_> {
+        view(&self.map.keyframes[i])
+    }
+    fn descriptor_dim(&self) -> usize {
+        self.map.descriptor_dim()
+    }
+    fn context_dim(&self) -> usize {
+        0
+    }
+    fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String> {
+        let kf = self
+            .map
+            .keyframes
+            .get(i)
+            .ok_or_else(|| format!("keyframe {i} does not exist"))?;
+        self.cache.get_or_compute(i, || {
+            Ok(explicit_candidates(
+                &self.map.points,
+                &self.map.descriptors,
+                self.map.descriptor_dim(),
+                &self.map.point_keyframe,
+                i,
+                &kf.pose,
+                &kf.intrinsics,
+            ))
+        })
+    }
+}
+
+/// A neural map ready for queries: keyframes, surface points and the field that renders them.
+pub struct NeuralLocalizationMap {
+    pub keyframes: Vec<Keyframe>,
+    pub surface: Vec<Point3<f64>>,
+    pub renderer: Box<dyn RayRenderer>,
+    pub settings: CandidateSettings,
+    cache: CandidateCache,
+}
+
+impl NeuralLocalizationMap {
+    pub fn new(
+        keyframes: Vec<Keyframe>,
+        surface: Vec<Point3<f64>>,
+        renderer: Box<dyn RayRenderer>,
+        settings: CandidateSettings,
+    ) -> Self {
+        Self {
+            keyframes,
+            surface,
+            renderer,
+            settings,
+            cache: CandidateCache::default(),
+        }
+    }
+
+    /// Keyframes whose candidates are in memory.
+    pub fn cached_keyframes(&self) -> usize {
+        self.cache.len()
+    }
+}
+
+impl LocalizationMap for NeuralLocalizationMap {
+    fn kind(&self) -> &'static str {
+        "neural"
+    }
+    fn num_keyframes(&self) -> usize {
+        self.keyframes.len()
+    }
+    fn keyframe(&self, i: usize) -> KeyframeView<'_> {
+        view(&self.keyframes[i])
+    }
+    fn descriptor_dim(&self) -> usize {
+        self.renderer.descriptor_dim()
+    }
+    fn context_dim(&self) -> usize {
+        self.renderer.context_dim()
+    }
+    fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String> {
+        let kf = self
+            .keyframes
+            .get(i)
+            .ok_or_else(|| format!("keyframe {i} does not exist"))?;
+        self.cache.get_or_compute(i, || {
+            neural_candidates(
+                &self.surface,
+                &kf.pose,
+                &kf.intrinsics,
+                self.renderer.as_ref(),
+                &self.settings,
+            )
+        })
+    }
+}

@@ -1,0 +1,367 @@
+//! One query through every stage: features -> retrieval of the top-k keyframes by global
+//! descriptor -> their candidate 3D points (cached) -> matching graph -> assignment (or nearest
+//! neighbour, for the ablations) -> LO-RANSAC PnP with refinement -> pose, inliers and the
+//! milliseconds of each stage.
+//!
+//! The map is seen through [`LocalizationMap`], which the neural map and the explicit baseline
+//! both implement (`maps.rs`), and the query image through [`QueryFeaturizer`], so the same
+//! code measures both maps with the same extractor and the same PnP.
+//!
+//! Bad input (image and intrinsics that disagree, non-finite features, a misconfigured run) is
+//! an error; a query that simply cannot be localized (no keypoints, no candidates, too few
+//! matches or inliers) is a [`Localization`] without a pose and with the reason, which the
+//! evaluation counts as a failure.
+
+use super::candidates::Candidates;
+use super::config::{LocalizeConfig, Matcher};
+use super::graph::{build_graph, GraphError, Side};
+use crate::geometry::assignment::{max_weight_matching_sparse, AssignmentError};
+use crate::geometry::{
+    estimate_absolute_pose, Intrinsics, PnpError, Pose, RansacConfig, RansacOutcome,
+};
+use nalgebra::Point2;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Why a query could not be processed at all (as opposed to a localization failure).
+#[derive(Debug, thiserror::Error)]
+pub enum LocalizeError {
+    #[error("the image is {image_w}x{image_h} but the intrinsics are for {k_w}x{k_h}")]
+    ImageSize {
+        image_w: u32,
+        image_h: u32,
+        k_w: u32,
+        k_h: u32,
+    },
+    #[error("bad intrinsics: {0}")]
+    Intrinsics(String),
+    #[error("bad localization settings: {0}")]
+    Config(String),
+    #[error("query features: {0}")]
+    Features(String),
+    #[error("map: {0}")]
+    Map(String),
+    #[error("matching graph: {0}")]
+    Graph(#[from] GraphError),
+    #[error("assignment: {0}")]
+    Assignment(#[from] AssignmentError),
+    #[error("pose estimation: {0}")]
+    Pnp(#[from] PnpError),
+}
+
+/// A mapping frame as localization sees it.
+#[derive(Debug, Clone)]
+pub struct KeyframeView<'a> {
+    pub name: &'a str,
+    pub t_world_cam: &'a Pose,
+    pub intrinsics: &'a Intrinsics,
+    pub global: &'a [f32],
+}
+
+/// What localization needs from a map.
+pub trait LocalizationMap: Send + Sync {
+    /// "neural" or "explicit", for reports.
+    fn kind(&self) -> &'static str;
+    fn num_keyframes(&self) -> usize;
+    fn keyframe(&self, i: usize) -> KeyframeView<'_>;
+    /// Local descriptor dimension the map expects from queries.
+    fn descriptor_dim(&self) -> usize;
+    /// Context feature dimension; 0 when the map has no context (the explicit baseline).
+    fn context_dim(&self) -> usize;
+    /// Candidate points of keyframe `i`, computed on first use and cached.
+    fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String>;
+}
+
+/// Features of one query image.
+#[derive(Debug, Clone, Default)]
+pub struct QueryFeatures {
+    /// Keypoints in the query image's pixels, best first.
+    pub keypoints: Vec<[f32; 2]>,
+    /// [keypoints, desc_dim], L2-normalised.
+    pub desc: Vec<f32>,
+    pub desc_dim: usize,
+    /// [keypoints, ctx_dim] context sampled at the keypoints, L2-normalised; empty when not
+    /// asked for.
+    pub ctx: Vec<f32>,
+    pub ctx_dim: usize,
+    /// Global descriptor for retrieval.
+    pub global: Vec<f32>,
+    /// Milliseconds of the extraction's parts (e.g. "features.local", "features.context").
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+/// Turns a query image into [`QueryFeatures`].
+pub trait QueryFeaturizer: Send + Sync {
+    /// `need_context`: whether context features are wanted (skipped for maps without context).
+    fn featurize(
+        &self,
+        image: &image::RgbImage,
+        k: &Intrinsics,
+        need_context: bool,
+    ) -> Result<QueryFeatures, LocalizeError>;
+}
+
+/// The outcome of one query.
+#[derive(Debug, Clone, Default)]
+pub struct Localization {
+    /// Camera-to-world pose of the query camera, when found.
+    pub pose: Option<Pose>,
+    /// Why there is no pose.
+    pub failure: Option<String>,
+    pub keypoints: usize,
+    pub candidates: usize,
+    /// Edges in the matching graph.
+    pub edges: usize,
+    /// 2D-3D matches given to PnP.
+    pub matches: usize,
+    pub inliers: usize,
+    pub ransac_iterations: usize,
+    /// Retrieved keyframes (index, cosine), best first.
+    pub retrieved: Vec<(usize, f32)>,
+    /// Milliseconds per stage.
+    pub stage_ms: BTreeMap<String, f64>,
+    pub total_ms: f64,
+}
+
+impl Localization {
+    fn fail(mut self, why: impl Into<String>) -> Self {
+        self.failure = Some(why.into());
+        self
+    }
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Localizes an image: checks it against the intrinsics, extracts its features, then runs
+/// [`localize_features`]. The feature stages are included in the timings.
+pub fn localize_image(
+    map: &dyn LocalizationMap,
+    featurizer: &dyn QueryFeaturizer,
+    image: &image::RgbImage,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+) -> Result<Localization, LocalizeError> {
+    let start = Instant::now();
+    if image.width() != k.width || image.height() != k.height {
+        return Err(LocalizeError::ImageSize {
+            image_w: image.width(),
+            image_h: image.height(),
+            k_w: k.width,
+            k_h: k.height,
+        });
+    }
+    k.validate()
+        .map_err(|e| LocalizeError::Intrinsics(e.to_string()))?;
+    let need_context = map.context_dim() > 0 && (cfg.graph.use_context || cfg.graph.context_filter);
+    let q = featurizer.featurize(image, k, need_context)?;
+    let features_ms = ms_since(start);
+    let mut out = localize_features(map, &q, k, cfg)?;
+    out.stage_ms.insert("features".into(), features_ms);
+    for (name, ms) in &q.stage_ms {
+        out.stage_ms.insert(name.clone(), *ms);
+    }
+    out.total_ms = ms_since(start);
+    Ok(out)
+}
+
+/// The top `k` keyframes by cosine of the global descriptors (the descriptors are compared
+/// after normalisation, so unnormalised inputs are fine).
+pub fn retrieve(map: &dyn LocalizationMap, global: &[f32], k: usize) -> Vec<(usize, f32)> {
+    let qn = global.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+    let mut scored: Vec<(usize, f32)> = (0..map.num_keyframes())
+        .filter_map(|i| {
+            let g = map.keyframe(i).global;
+            if g.len() != global.len() {
+                return None;
+            }
+            let gn = g.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            let dot: f32 = g.iter().zip(global).map(|(a, b)| a * b).sum();
+            let c = dot / (qn * gn);
+            c.is_finite().then_some((i, c))
+        })
+        .collect();
+    scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    scored.truncate(k);
+    scored
+}
+
+/// Localizes from already extracted features (everything after the feature stage).
+pub fn localize_features(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+) -> Result<Localization, LocalizeError> {
+    let start = Instant::now();
+    cfg.validate().map_err(LocalizeError::Config)?;
+    k.validate()
+        .map_err(|e| LocalizeError::Intrinsics(e.to_string()))?;
+    let mut out = Localization::default();
+    if q.desc_dim != map.descriptor_dim() {
+        return Err(LocalizeError::Features(format!(
+            "{}-d descriptors, but the map was built with {}-d ones",
+            q.desc_dim,
+            map.descriptor_dim()
+        )));
+    }
+    if q.keypoints.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(LocalizeError::Features(
+            "a keypoint is NaN or infinite".into(),
+        ));
+    }
+    if q.desc.len() != q.keypoints.len() * q.desc_dim {
+        return Err(LocalizeError::Features(format!(
+            "{} keypoints but {} descriptor values",
+            q.keypoints.len(),
+            q.desc.len()
+        )));
+    }
+    // A map without context (the baseline) is matched on descriptors alone, whatever the
+    // variant asks for.
+    let mut gcfg = cfg.graph.clone();
+    if map.context_dim() == 0 {
+        gcfg.use_context = false;
+        gcfg.context_filter = false;
+    }
+    let m = q.keypoints.len().min(cfg.max_keypoints);
+    out.keypoints = m;
+    if m < 4 {
+        return Ok(finish(
+            out.fail(format!("{m} keypoints (no texture?)")),
+            start,
+        ));
+    }
+
+    let t = Instant::now();
+    out.retrieved = retrieve(map, &q.global, cfg.top_k);
+    out.stage_ms.insert("retrieval".into(), ms_since(t));
+    if out.retrieved.is_empty() {
+        return Ok(finish(out.fail("no keyframe to retrieve"), start));
+    }
+
+    let t = Instant::now();
+    let sets = out
+        .retrieved
+        .iter()
+        .map(|&(i, _)| map.candidates(i))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(LocalizeError::Map)?;
+    let cand = if sets.len() == 1 {
+        sets[0].clone()
+    } else {
+        Arc::new(Candidates::merge(&sets))
+    };
+    out.candidates = cand.len();
+    out.stage_ms.insert("candidates".into(), ms_since(t));
+    if cand.len() < 4 {
+        return Ok(finish(
+            out.fail(format!(
+                "{} candidate points in the retrieved keyframes",
+                cand.len()
+            )),
+            start,
+        ));
+    }
+
+    let t = Instant::now();
+    let needs_ctx = gcfg.use_context || gcfg.context_filter;
+    if needs_ctx && (q.ctx_dim != map.context_dim() || q.ctx.len() != q.keypoints.len() * q.ctx_dim)
+    {
+        return Err(LocalizeError::Features(format!(
+            "{} context values of dimension {} for {} keypoints; the map's context is {}-d",
+            q.ctx.len(),
+            q.ctx_dim,
+            q.keypoints.len(),
+            map.context_dim()
+        )));
+    }
+    let (qctx, qdc) = if needs_ctx {
+        (&q.ctx[..m * q.ctx_dim], q.ctx_dim)
+    } else {
+        (&[][..], 0)
+    };
+    let graph = build_graph(
+        Side {
+            desc: &q.desc[..m * q.desc_dim],
+            desc_dim: q.desc_dim,
+            ctx: qctx,
+            ctx_dim: qdc,
+        },
+        Side {
+            desc: &cand.desc,
+            desc_dim: cand.desc_dim,
+            ctx: if needs_ctx { &cand.ctx } else { &[] },
+            ctx_dim: if needs_ctx { cand.ctx_dim } else { 0 },
+        },
+        &gcfg,
+    )?;
+    out.edges = graph.edges();
+    out.stage_ms.insert("graph".into(), ms_since(t));
+
+    let t = Instant::now();
+    let pairs: Vec<(usize, usize)> = match cfg.matcher {
+        Matcher::NearestNeighbour => graph
+            .nearest_neighbour()
+            .into_iter()
+            .map(|(i, j, _)| (i, j))
+            .collect(),
+        Matcher::Assignment => {
+            let edges: Vec<(usize, usize, f64)> = (0..graph.rows)
+                .flat_map(|i| graph.row(i).map(move |(j, s)| (i, j, s as f64)))
+                .collect();
+            max_weight_matching_sparse(graph.rows, graph.cols, &edges, gcfg.min_score as f64)?
+                .pairs
+                .into_iter()
+                .map(|(i, j, _)| (i, j))
+                .collect()
+        }
+    };
+    out.matches = pairs.len();
+    out.stage_ms.insert("assignment".into(), ms_since(t));
+    if pairs.len() < cfg.min_inliers.max(4) {
+        return Ok(finish(out.fail(format!("{} matches", pairs.len())), start));
+    }
+
+    let t = Instant::now();
+    let pixels: Vec<Point2<f64>> = pairs
+        .iter()
+        .map(|&(i, _)| Point2::new(q.keypoints[i][0] as f64, q.keypoints[i][1] as f64))
+        .collect();
+    let world: Vec<_> = pairs.iter().map(|&(_, j)| cand.points[j]).collect();
+    let rcfg = RansacConfig {
+        threshold_px: cfg.ransac_threshold_px,
+        confidence: cfg.ransac_confidence,
+        max_iterations: cfg.ransac_max_iterations,
+        min_iterations: RansacConfig::default()
+            .min_iterations
+            .min(cfg.ransac_max_iterations),
+        min_inliers: cfg.min_inliers,
+        seed: cfg.seed,
+        ..RansacConfig::default()
+    };
+    let outcome = estimate_absolute_pose(&pixels, &world, k, &rcfg)?;
+    out.stage_ms.insert("pnp".into(), ms_since(t));
+    out.ransac_iterations = outcome.iterations();
+    match outcome {
+        RansacOutcome::Pose(p) => {
+            out.inliers = p.num_inliers;
+            out.pose = Some(p.t_world_cam);
+        }
+        RansacOutcome::NoPose { best_inliers, .. } => {
+            out.inliers = best_inliers;
+            out = out.fail(format!(
+                "RANSAC found {best_inliers} inliers (at least {} needed)",
+                cfg.min_inliers
+            ));
+        }
+    }
+    Ok(finish(out, start))
+}
+
+fn finish(mut out: Localization, start: Instant) -> Localization {
+    out.total_ms = ms_since(start);
+    out
+}

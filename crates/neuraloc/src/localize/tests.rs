@@ -1,0 +1,459 @@
+//! Pipeline tests on an exact synthetic room: a box whose walls carry a descriptor field
+//! (high-frequency random Fourier features of the position) and a context field (low
+//! frequency), keyframes around the centre, and queries whose keypoints are projections of wall
+//! points with pixel and descriptor noise plus outliers. The neural map's renderer ray-casts the
+//! box exactly, so these tests check the localization logic, not a trained field.
+
+use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
+use super::config::{LocalizeConfig, Variant};
+use super::maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
+use super::pipeline::{
+    localize_features, localize_image, LocalizationMap, LocalizeError, QueryFeatures,
+    QueryFeaturizer,
+};
+use crate::explicit_map::ExplicitMap;
+use crate::geometry::metrics::pose_error;
+use crate::geometry::{Intrinsics, Pose};
+use crate::map_file::{ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, SceneBounds};
+use nalgebra::{Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const HALF: [f64; 3] = [2.0, 1.2, 2.0];
+const DG: usize = 32;
+const DC: usize = 16;
+
+/// Random Fourier features: a smooth vector field of the position with a chosen frequency.
+struct Fourier {
+    w: Vec<[f64; 3]>,
+    b: Vec<f64>,
+}
+
+impl Fourier {
+    fn new(rng: &mut ChaCha8Rng, dim: usize, freq: f64) -> Self {
+        let w = (0..dim)
+            .map(|_| std::array::from_fn(|_| rng.gen_range(-freq..freq)))
+            .collect();
+        let b = (0..dim)
+            .map(|_| rng.gen_range(0.0..std::f64::consts::TAU))
+            .collect();
+        Self { w, b }
+    }
+
+    fn eval(&self, p: &Point3<f64>, out: &mut Vec<f32>) {
+        let start = out.len();
+        for (w, b) in self.w.iter().zip(&self.b) {
+            out.push((w[0] * p.x + w[1] * p.y + w[2] * p.z + b).sin() as f32);
+        }
+        normalise(&mut out[start..]);
+    }
+}
+
+fn normalise(v: &mut [f32]) {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    v.iter_mut().for_each(|x| *x /= n);
+}
+
+struct Room {
+    desc: Fourier,
+    ctx: Fourier,
+}
+
+impl Room {
+    fn new(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        Self {
+            desc: Fourier::new(&mut rng, DG, 40.0),
+            ctx: Fourier::new(&mut rng, DC, 1.5),
+        }
+    }
+
+    /// Distance from an inside point along a unit ray to the wall.
+    fn hit(o: &Vector3<f64>, d: &Vector3<f64>) -> f64 {
+        (0..3)
+            .map(|a| {
+                if d[a].abs() < 1e-12 {
+                    f64::INFINITY
+                } else {
+                    ((HALF[a] * d[a].signum()) - o[a]) / d[a]
+                }
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+impl RayRenderer for Room {
+    fn descriptor_dim(&self) -> usize {
+        DG
+    }
+    fn context_dim(&self) -> usize {
+        DC
+    }
+    fn render_rays(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        _near: f32,
+        far: f32,
+    ) -> Result<RenderedRays, String> {
+        let o = Vector3::new(origin[0] as f64, origin[1] as f64, origin[2] as f64);
+        let mut r = RenderedRays::default();
+        for d in dirs {
+            let d = Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64).normalize();
+            let t = Room::hit(&o, &d);
+            let p = Point3::from(o + t * d);
+            r.depth
+                .push(if t <= far as f64 { t as f32 } else { f32::NAN });
+            self.desc.eval(&p, &mut r.desc);
+            self.ctx.eval(&p, &mut r.ctx);
+        }
+        Ok(r)
+    }
+}
+
+fn intrinsics() -> Intrinsics {
+    Intrinsics::new(120.0, 120.0, 79.5, 59.5, 160, 120).unwrap()
+}
+
+/// A camera at `centre` looking horizontally at angle `a` (world y points down).
+fn camera(centre: Vector3<f64>, a: f64, tilt: f64) -> Pose {
+    let z = Vector3::new(a.cos(), 0.0, a.sin());
+    let y = Vector3::new(0.0, 1.0, 0.0);
+    let x = y.cross(&z);
+    let r =
+        Rotation3::from_basis_unchecked(&[x, y, z]) * Rotation3::from_euler_angles(tilt, 0.0, 0.0);
+    Pose::from_parts(
+        Translation3::from(centre),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
+}
+
+/// A global descriptor of the viewing direction: keyframes that look the same way match.
+fn global_of(pose: &Pose) -> Vec<f32> {
+    let z = pose.rotation * Vector3::z();
+    let a = z.z.atan2(z.x);
+    let mut g: Vec<f32> = (1..=4)
+        .flat_map(|k| [(k as f64 * a).cos() as f32, (k as f64 * a).sin() as f32])
+        .collect();
+    normalise(&mut g);
+    g
+}
+
+fn keyframes(n: usize) -> Vec<Keyframe> {
+    (0..n)
+        .map(|i| {
+            let a = i as f64 / n as f64 * std::f64::consts::TAU;
+            let pose = camera(Vector3::new(0.3 * a.cos(), 0.0, 0.3 * a.sin()), a, 0.0);
+            Keyframe {
+                name: format!("kf{i}"),
+                pose,
+                intrinsics: intrinsics(),
+                global: global_of(&pose),
+            }
+        })
+        .collect()
+}
+
+fn wall_points(rng: &mut ChaCha8Rng, n: usize) -> Vec<Point3<f64>> {
+    (0..n)
+        .map(|_| {
+            let axis = rng.gen_range(0..3);
+            let mut p: [f64; 3] = std::array::from_fn(|a| rng.gen_range(-HALF[a]..HALF[a]));
+            p[axis] = if rng.gen::<bool>() {
+                HALF[axis]
+            } else {
+                -HALF[axis]
+            };
+            Point3::from(p)
+        })
+        .collect()
+}
+
+fn features_info() -> FeatureInfo {
+    FeatureInfo {
+        local: ExtractorInfo {
+            name: "synthetic".into(),
+            dim: DG,
+        },
+        context: ExtractorInfo {
+            name: "synthetic".into(),
+            dim: DC,
+        },
+        global: ExtractorInfo {
+            name: "synthetic".into(),
+            dim: 8,
+        },
+    }
+}
+
+fn bounds() -> SceneBounds {
+    SceneBounds::new([-HALF[0], -HALF[1], -HALF[2]], HALF).unwrap()
+}
+
+/// The scene's detectable points: mapping keeps them as surface points, queries detect them.
+fn landmarks() -> Vec<Point3<f64>> {
+    wall_points(&mut ChaCha8Rng::seed_from_u64(11), 40_000)
+}
+
+/// Landmarks visible in a camera (in front, inside the image; the room is convex, so nothing
+/// occludes), in random order.
+fn visible(pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<(Point2<f64>, Point3<f64>)> {
+    let k = intrinsics();
+    let inv = pose.inverse();
+    let mut v: Vec<_> = landmarks()
+        .into_iter()
+        .filter_map(|p| {
+            let px = k.project(&(inv * p))?;
+            k.contains(&px).then_some((px, p))
+        })
+        .collect();
+    for i in (1..v.len()).rev() {
+        v.swap(i, rng.gen_range(0..=i));
+    }
+    v
+}
+
+fn neural_map(room_seed: u64) -> NeuralLocalizationMap {
+    NeuralLocalizationMap::new(
+        keyframes(8),
+        landmarks(),
+        Box::new(Room::new(room_seed)),
+        CandidateSettings {
+            max_candidates: 2500,
+            ..Default::default()
+        },
+    )
+}
+
+/// The baseline: for each keyframe, the wall points behind a grid of its pixels, each with
+/// a noisy descriptor (what an extractor would have stored).
+fn explicit_map(room: &Room) -> ExplicitLocalizationMap {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let kfs = keyframes(8);
+    let (mut points, mut descriptors, mut point_keyframe) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, kf) in kfs.iter().enumerate() {
+        for (_, p) in visible(&kf.pose, &mut rng).into_iter().take(1500) {
+            points.push(Point3::new(p.x as f32, p.y as f32, p.z as f32));
+            let start = descriptors.len();
+            room.desc.eval(&p, &mut descriptors);
+            descriptors[start..]
+                .iter_mut()
+                .for_each(|v| *v += rng.gen_range(-0.02..0.02));
+            normalise(&mut descriptors[start..]);
+            point_keyframe.push(i as u32);
+        }
+    }
+    ExplicitLocalizationMap::new(ExplicitMap {
+        header: MapHeader::new(
+            MapKind::Explicit,
+            features_info(),
+            bounds(),
+            serde_json::json!({}),
+        ),
+        keyframes: kfs,
+        points,
+        descriptors,
+        point_keyframe,
+    })
+}
+
+/// A query: projections of wall points seen by `pose`, with pixel noise and noisy features,
+/// plus `outliers` keypoints with random features.
+fn query(room: &Room, pose: &Pose, n: usize, outliers: usize, seed: u64) -> QueryFeatures {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut q = QueryFeatures {
+        desc_dim: DG,
+        ctx_dim: DC,
+        global: global_of(pose),
+        ..Default::default()
+    };
+    let seen = visible(pose, &mut rng);
+    for i in 0..n + outliers {
+        let (px, p) = if i < n {
+            seen[i % seen.len()]
+        } else {
+            let px = Point2::new(rng.gen_range(0.0..159.0), rng.gen_range(0.0..119.0));
+            (px, Point3::origin())
+        };
+        let (s, c) = (q.desc.len(), q.ctx.len());
+        if i < n {
+            room.desc.eval(&p, &mut q.desc);
+            room.ctx.eval(&p, &mut q.ctx);
+            q.desc[s..]
+                .iter_mut()
+                .for_each(|v| *v += rng.gen_range(-0.03..0.03));
+            q.ctx[c..]
+                .iter_mut()
+                .for_each(|v| *v += rng.gen_range(-0.03..0.03));
+        } else {
+            q.desc.extend((0..DG).map(|_| rng.gen_range(-1.0f32..1.0)));
+            q.ctx.extend((0..DC).map(|_| rng.gen_range(-1.0f32..1.0)));
+        }
+        normalise(&mut q.desc[s..]);
+        normalise(&mut q.ctx[c..]);
+        q.keypoints.push([
+            (px.x + rng.gen_range(-0.5..0.5)) as f32,
+            (px.y + rng.gen_range(-0.5..0.5)) as f32,
+        ]);
+    }
+    q
+}
+
+fn query_poses() -> Vec<Pose> {
+    (0..10)
+        .map(|i| {
+            let a = 0.37 + i as f64 * 0.61;
+            camera(Vector3::new(0.5 * a.sin(), 0.1, -0.4 * a.cos()), a, 0.1)
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn run_all(
+    map: &dyn LocalizationMap,
+    room: &Room,
+    cfg: &LocalizeConfig,
+) -> (Vec<f64>, Vec<f64>, usize) {
+    let (mut t, mut r, mut failures) = (Vec::new(), Vec::new(), 0);
+    for (i, pose) in query_poses().iter().enumerate() {
+        let q = query(room, pose, 300, 150, 100 + i as u64);
+        let out = localize_features(map, &q, &intrinsics(), cfg).unwrap();
+        match out.pose {
+            Some(est) => {
+                let e = pose_error(&est, pose);
+                t.push(e.trans_cm);
+                r.push(e.rot_deg);
+            }
+            None => {
+                failures += 1;
+                t.push(f64::INFINITY);
+                r.push(f64::INFINITY);
+            }
+        }
+    }
+    (t, r, failures)
+}
+
+#[test]
+fn neural_map_localizes_every_query_in_the_synthetic_room() {
+    let map = neural_map(5);
+    let room = Room::new(5);
+    let cfg = LocalizeConfig::default();
+    let (t, r, failures) = run_all(&map, &room, &cfg);
+    assert_eq!(failures, 0, "t {t:?}");
+    assert!(
+        median(t.clone()) < 1.5,
+        "median t {} cm: {t:?}",
+        median(t.clone())
+    );
+    assert!(
+        median(r.clone()) < 0.5,
+        "median r {} deg: {r:?}",
+        median(r.clone())
+    );
+    assert!(map.cached_keyframes() >= 1);
+}
+
+#[test]
+fn explicit_map_localizes_with_the_same_pipeline_and_ablations_run() {
+    let room = Room::new(5);
+    let map = explicit_map(&room);
+    let (t, _, failures) = run_all(&map, &room, &LocalizeConfig::default());
+    assert_eq!(failures, 0, "t {t:?}");
+    assert!(median(t) < 1.5);
+    // Every variant runs on the neural map and gives a result per query.
+    let neural = neural_map(5);
+    for v in Variant::ALL {
+        let cfg = LocalizeConfig::default().with_variant(v);
+        let (t, _, _) = run_all(&neural, &room, &cfg);
+        assert_eq!(t.len(), 10, "{v:?}");
+    }
+}
+
+#[test]
+fn a_query_of_another_scene_fails_cleanly() {
+    // The map's field and the query's features disagree everywhere: no pose, no panic.
+    let map = neural_map(5);
+    let other = Room::new(99);
+    let pose = query_poses()[0];
+    let out = localize_features(
+        &map,
+        &query(&other, &pose, 300, 0, 1),
+        &intrinsics(),
+        &LocalizeConfig::default(),
+    )
+    .unwrap();
+    if let Some(est) = out.pose {
+        // RANSAC may fit garbage with few inliers; then it must at least be far off.
+        assert!(pose_error(&est, &pose).trans_cm > 5.0 || out.inliers < 30);
+    } else {
+        assert!(out.failure.is_some());
+    }
+}
+
+#[test]
+fn no_keypoints_is_a_counted_failure_and_bad_features_are_errors() {
+    let map = neural_map(5);
+    let cfg = LocalizeConfig::default();
+    let k = intrinsics();
+    let empty = QueryFeatures {
+        desc_dim: DG,
+        ctx_dim: DC,
+        global: vec![1.0; 8],
+        ..Default::default()
+    };
+    let out = localize_features(&map, &empty, &k, &cfg).unwrap();
+    assert!(out.pose.is_none() && out.failure.unwrap().contains("keypoints"));
+    let room = Room::new(5);
+    let mut q = query(&room, &query_poses()[0], 50, 0, 3);
+    q.desc_dim = 16;
+    assert!(matches!(
+        localize_features(&map, &q, &k, &cfg),
+        Err(LocalizeError::Features(_))
+    ));
+    let mut q = query(&room, &query_poses()[0], 50, 0, 3);
+    q.keypoints[3][0] = f32::NAN;
+    assert!(matches!(
+        localize_features(&map, &q, &k, &cfg),
+        Err(LocalizeError::Features(_))
+    ));
+    let mut q = query(&room, &query_poses()[0], 50, 0, 3);
+    q.ctx.truncate(10);
+    assert!(matches!(
+        localize_features(&map, &q, &k, &cfg),
+        Err(LocalizeError::Features(_))
+    ));
+}
+
+#[test]
+fn an_image_that_does_not_fit_the_intrinsics_is_an_error() {
+    struct Never;
+    impl QueryFeaturizer for Never {
+        fn featurize(
+            &self,
+            _: &image::RgbImage,
+            _: &Intrinsics,
+            _: bool,
+        ) -> Result<QueryFeatures, LocalizeError> {
+            panic!("must not be reached")
+        }
+    }
+    let map = neural_map(5);
+    let img = image::RgbImage::new(64, 48);
+    let e = localize_image(
+        &map,
+        &Never,
+        &img,
+        &intrinsics(),
+        &LocalizeConfig::default(),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string().contains("64x48") && e.to_string().contains("160x120"),
+        "{e}"
+    );
+}
