@@ -178,23 +178,30 @@ impl Problem {
         let (r20, r21, r22) = (r[(2, 0)], r[(2, 1)], r[(2, 2)]);
         let (t0, t1, t2) = (pose.t.x, pose.t.y, pose.t.z);
         let n = self.u.len();
+        let (fx2, fy2) = (self.fx2, self.fy2);
         let mut cost = 0.0;
         const CHUNK: usize = 64;
         let mut start = 0;
         while start < n {
             let end = (start + CHUNK).min(n);
+            // Equal-length slices let the compiler drop bounds checks and vectorise.
+            let wx = &self.wx[start..end];
+            let wy = &self.wy[start..end];
+            let wz = &self.wz[start..end];
+            let us = &self.u[start..end];
+            let vs = &self.v[start..end];
             let mut part = 0.0;
-            for i in start..end {
-                let (x, y, z) = (self.wx[i], self.wy[i], self.wz[i]);
+            for i in 0..wx.len() {
+                let (x, y, z) = (wx[i], wy[i], wz[i]);
                 let px = r00 * x + r01 * y + r02 * z + t0;
                 let py = r10 * x + r11 * y + r12 * z + t1;
                 let pz = r20 * x + r21 * y + r22 * z + t2;
                 let iz = 1.0 / pz;
-                let du = px * iz - self.u[i];
-                let dv = py * iz - self.v[i];
-                let s = self.fx2 * du * du + self.fy2 * dv * dv;
-                // f64::min maps NaN to the threshold, so degenerate depths count as outliers.
-                part += if pz > 0.0 { s.min(thr2) } else { thr2 };
+                let du = px * iz - us[i];
+                let dv = py * iz - vs[i];
+                let s = fx2 * du * du + fy2 * dv * dv;
+                // NaN fails both comparisons, so degenerate depths count as outliers.
+                part += if pz > 0.0 && s < thr2 { s } else { thr2 };
             }
             cost += part;
             if cost > bail {

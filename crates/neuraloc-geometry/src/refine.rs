@@ -73,7 +73,7 @@ impl Default for RefineConfig {
             max_iterations: 25,
             loss: RobustLoss::Cauchy(2.0),
             gradient_tolerance: 1e-10,
-            step_tolerance: 1e-10,
+            step_tolerance: 1e-12,
         }
     }
 }
@@ -146,6 +146,48 @@ pub fn robust_cost(
     cost
 }
 
+/// Gauss-Newton normal equations `J^T W J` and `J^T W r` (IRLS weights from the loss),
+/// accumulated as an upper triangle in plain arrays: this loop is the refinement's cost.
+fn normal_equations(
+    pose: &CamFromWorld,
+    normalised: &[[f64; 2]],
+    world: &[Vector3<f64>],
+    subset: &[usize],
+    fx: f64,
+    fy: f64,
+    loss: RobustLoss,
+) -> (Matrix6<f64>, Vector6<f64>) {
+    let mut h = [0.0f64; 21];
+    let mut g = [0.0f64; 6];
+    for &i in subset {
+        let Some((r, j)) = residual_jacobian(pose, &world[i], normalised[i], fx, fy) else {
+            continue;
+        };
+        let w = loss.weight(r[0] * r[0] + r[1] * r[1]);
+        for (row, res) in j.iter().zip(r) {
+            let mut k = 0;
+            for a in 0..6 {
+                let wa = w * row[a];
+                g[a] += wa * res;
+                for b in a..6 {
+                    h[k] += wa * row[b];
+                    k += 1;
+                }
+            }
+        }
+    }
+    let mut hm = Matrix6::zeros();
+    let mut k = 0;
+    for a in 0..6 {
+        for b in a..6 {
+            hm[(a, b)] = h[k];
+            hm[(b, a)] = h[k];
+            k += 1;
+        }
+    }
+    (hm, Vector6::from_column_slice(&g))
+}
+
 /// Levenberg-Marquardt refinement of `T_cam_world` on the correspondences in `subset`.
 pub fn refine_pose(
     initial: &CamFromWorld,
@@ -159,29 +201,18 @@ pub fn refine_pose(
     let loss = config.loss;
     let mut pose = *initial;
     let mut cost = robust_cost(&pose, normalised, world, subset, fx, fy, loss);
-    let mut lambda = 1e-3;
+    let mut lambda = 1e-4;
     let mut iterations = 0;
     while iterations < config.max_iterations {
         iterations += 1;
-        let mut h = Matrix6::<f64>::zeros();
-        let mut g = Vector6::<f64>::zeros();
-        for &i in subset {
-            let Some((r, j)) = residual_jacobian(&pose, &world[i], normalised[i], fx, fy) else {
-                continue;
-            };
-            let w = loss.weight(r[0] * r[0] + r[1] * r[1]);
-            for (row, res) in j.iter().zip(r) {
-                let jr = Vector6::from_column_slice(row);
-                h += jr * jr.transpose() * w;
-                g += jr * (w * res);
-            }
-        }
+        let (h, g) = normal_equations(&pose, normalised, world, subset, fx, fy, loss);
         if g.amax() < config.gradient_tolerance {
             break;
         }
-        // Retry with more damping until the cost goes down (or damping is absurd).
-        let mut improved = false;
-        while lambda < 1e10 {
+        // Retry with more damping until the cost goes down; a few failures mean we are at the
+        // minimum to working precision.
+        let mut accepted = None;
+        for _ in 0..6 {
             let mut damped = h;
             for k in 0..6 {
                 damped[(k, k)] += lambda * h[(k, k)].max(1e-12);
@@ -195,16 +226,20 @@ pub fn refine_pose(
             let candidate = pose.left_update(&omega, &v);
             let new_cost = robust_cost(&candidate, normalised, world, subset, fx, fy, loss);
             if new_cost.is_finite() && new_cost <= cost {
-                pose = candidate;
-                let small = step.amax() < config.step_tolerance;
-                cost = new_cost;
+                accepted = Some((candidate, new_cost, step.amax()));
                 lambda = (lambda * 0.1).max(1e-12);
-                improved = !small;
                 break;
             }
             lambda *= 10.0;
         }
-        if !improved {
+        let Some((candidate, new_cost, step_size)) = accepted else {
+            break;
+        };
+        let decrease = cost - new_cost;
+        pose = candidate;
+        cost = new_cost;
+        let scale = 1.0 + pose.t.amax();
+        if step_size < config.step_tolerance * scale || decrease <= 1e-12 * cost {
             break;
         }
     }
