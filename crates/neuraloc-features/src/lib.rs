@@ -1,3 +1,7 @@
 //! The 2D side of every match: XFeat (and ALIKE-N) keypoints and local descriptors, the
 //! DeepLabV3-MobileNetV2 semantic context map, global descriptors for retrieval, and the
 //! on-disk feature cache.
+pub mod conv;
+pub mod deeplab;
+pub mod global;
+pub mod retrieval;

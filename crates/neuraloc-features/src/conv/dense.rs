@@ -1,0 +1,173 @@
+//! Dense convolution (groups = 1, any kernel, stride, dilation, padding) as im2col + `gemm`.
+//! Each thread unfolds only its own block of output rows into a `[pixels, kh*kw*Cin]` patch
+//! matrix (columns ordered ky, kx, c so that a patch row is a few contiguous copies from the HWC
+//! input), multiplies it by the re-laid-out weights and applies bias and activation in place.
+
+use rayon::prelude::*;
+
+use super::pointwise::{epilogue, matmul_rows, Epilogue};
+use super::simd::dispatch;
+use super::{rows_per_task, Activation, ConvError, Geometry, Hwc, Padding, Window};
+
+/// A dense 2D convolution layer.
+#[derive(Debug, Clone)]
+pub struct DenseConv {
+    cin: usize,
+    cout: usize,
+    window: Window,
+    /// `[(ky * kw + kx) * Cin + c][Cout]`, the right-hand matrix of the product.
+    weight_t: Vec<f32>,
+    bias: Vec<f32>,
+    activation: Activation,
+}
+
+impl DenseConv {
+    /// From PyTorch-layout weights `[Cout, Cin, kh, kw]` and a bias `[Cout]` (or `None`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        kernel: (usize, usize),
+        weight_oihw: &[f32],
+        bias: Option<&[f32]>,
+        stride: (usize, usize),
+        dilation: (usize, usize),
+        padding: Padding,
+        activation: Activation,
+    ) -> Result<Self, ConvError> {
+        let (kh, kw) = kernel;
+        let window = Window {
+            kh,
+            kw,
+            stride,
+            dilation,
+            padding,
+        };
+        window.validate()?;
+        if cin == 0 || cout == 0 {
+            return Err(ConvError::Parameters("zero channels".into()));
+        }
+        let k = kh * kw * cin;
+        if weight_oihw.len() != cout * k {
+            return Err(ConvError::WeightLength {
+                what: "conv weight [Cout, Cin, kh, kw]",
+                expected: cout * k,
+                found: weight_oihw.len(),
+            });
+        }
+        let bias = match bias {
+            Some(b) if b.len() != cout => {
+                return Err(ConvError::WeightLength {
+                    what: "conv bias [Cout]",
+                    expected: cout,
+                    found: b.len(),
+                })
+            }
+            Some(b) => b.to_vec(),
+            None => vec![0.0; cout],
+        };
+        let mut weight_t = vec![0.0; k * cout];
+        for o in 0..cout {
+            for c in 0..cin {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let src = ((o * cin + c) * kh + ky) * kw + kx;
+                        let row = (ky * kw + kx) * cin + c;
+                        weight_t[row * cout + o] = weight_oihw[src];
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            cin,
+            cout,
+            window,
+            weight_t,
+            bias,
+            activation,
+        })
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.cin
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.cout
+    }
+
+    /// Output (height, width) for an input of the given size.
+    pub fn output_size(&self, in_h: usize, in_w: usize) -> Result<(usize, usize), ConvError> {
+        let g = self.window.geometry(in_h, in_w)?;
+        Ok((g.y.output, g.x.output))
+    }
+
+    pub fn forward(&self, input: &Hwc) -> Result<Hwc, ConvError> {
+        if input.channels != self.cin {
+            return Err(ConvError::InputChannels {
+                expected: self.cin,
+                found: input.channels,
+            });
+        }
+        let geom = self.window.geometry(input.height, input.width)?;
+        let (oh, ow) = (geom.y.output, geom.x.output);
+        let mut out = Hwc::zeros(oh, ow, self.cout);
+        let k = self.window.kh * self.window.kw * self.cin;
+        // Keep a block's patch matrix around 1 MiB so that it stays in L2.
+        let max_rows = (256 * 1024 / (ow * k).max(1)).max(1);
+        let rows = rows_per_task(oh, 1).min(max_rows);
+        let (lo, hi) = self.activation.bounds();
+        out.data
+            .par_chunks_mut(rows * ow * self.cout)
+            .enumerate()
+            .for_each(|(task, chunk)| {
+                let oy0 = task * rows;
+                let n_rows = chunk.len() / (ow * self.cout);
+                let mut patches = vec![0.0f32; n_rows * ow * k];
+                self.im2col(input, geom, oy0, n_rows, &mut patches);
+                matmul_rows(chunk, &patches, &self.weight_t, n_rows * ow, k, self.cout);
+                let args = Epilogue {
+                    out: chunk,
+                    bias: &self.bias,
+                    residual: None,
+                    lo,
+                    hi,
+                };
+                dispatch!(epilogue, Epilogue<'_>, args);
+            });
+        Ok(out)
+    }
+
+    /// Fills `patches` (`[n_rows * ow, kh*kw*Cin]`, zero-initialised) for output rows
+    /// `oy0..oy0 + n_rows`; taps in the padding stay zero.
+    fn im2col(&self, input: &Hwc, geom: Geometry, oy0: usize, n_rows: usize, patches: &mut [f32]) {
+        let w = &self.window;
+        let c = self.cin;
+        let ow = geom.x.output;
+        let k = w.kh * w.kw * c;
+        let (in_h, in_w) = (input.height as isize, input.width as isize);
+        for r in 0..n_rows {
+            let oy = oy0 + r;
+            let iy0 = (oy * w.stride.0) as isize - geom.y.pad_before as isize;
+            for ox in 0..ow {
+                let ix0 = (ox * w.stride.1) as isize - geom.x.pad_before as isize;
+                let patch = &mut patches[(r * ow + ox) * k..][..k];
+                for ky in 0..w.kh {
+                    let iy = iy0 + (ky * w.dilation.0) as isize;
+                    if iy < 0 || iy >= in_h {
+                        continue;
+                    }
+                    for kx in 0..w.kw {
+                        let ix = ix0 + (kx * w.dilation.1) as isize;
+                        if ix < 0 || ix >= in_w {
+                            continue;
+                        }
+                        let src = (iy as usize * input.width + ix as usize) * c;
+                        let dst = (ky * w.kw + kx) * c;
+                        patch[dst..dst + c].copy_from_slice(&input.data[src..src + c]);
+                    }
+                }
+            }
+        }
+    }
+}

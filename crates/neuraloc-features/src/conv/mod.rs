@@ -1,0 +1,274 @@
+//! Fast CPU convolution kernels for small vision networks (MobileNetV2 / DeepLab, XFeat), batch 1.
+//!
+//! Layout: **HWC** (NHWC with N = 1), `data[(y * width + x) * channels + c]`. Channels last puts
+//! the channels of one pixel in consecutive SIMD lanes, which is what the depthwise kernel wants,
+//! and makes a 1x1 convolution a plain row-major matrix product `[H*W, Cin] x [Cin, Cout]`.
+//!
+//! Kernels:
+//! - [`DepthwiseConv`]: direct convolution, any kernel size, stride, dilation and padding; lanes
+//!   over channels, rayon over output rows, AVX-512 / AVX2+FMA chosen at run time. Written by hand
+//!   because candle's grouped convolution is two orders of magnitude slower here.
+//! - [`PointwiseConv`]: 1x1 convolution as a `gemm` product over row blocks, with bias,
+//!   activation and an optional residual add fused in the epilogue while the block is in cache.
+//! - [`DenseConv`]: any dense (groups = 1) convolution via im2col of a block of output rows, then
+//!   `gemm`; used for the first 3x3 layer, reusable for XFeat's.
+//!
+//! Padding is [`Padding::Same`] (TensorFlow: output = ceil(input / stride), the odd padding pixel
+//! at the bottom/right) or [`Padding::Explicit`] (PyTorch's `padding=` and any asymmetric case).
+//! Weights are given in PyTorch layout (`[out, in/groups, kh, kw]`) and re-laid out once at
+//! construction.
+
+mod dense;
+mod depthwise;
+mod pointwise;
+mod simd;
+
+pub use dense::DenseConv;
+pub use depthwise::DepthwiseConv;
+pub use pointwise::PointwiseConv;
+
+/// Why a kernel cannot be built or run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConvError {
+    #[error("{what}: expected {expected} values, got {found}")]
+    WeightLength {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    #[error("input has {found} channels, the layer expects {expected}")]
+    InputChannels { expected: usize, found: usize },
+    #[error("bad layer parameters: {0}")]
+    Parameters(String),
+    #[error("output would be empty: input {in_h}x{in_w}, kernel {kh}x{kw}")]
+    EmptyOutput {
+        in_h: usize,
+        in_w: usize,
+        kh: usize,
+        kw: usize,
+    },
+    #[error("residual is {found:?} (HxWxC), the output is {expected:?}")]
+    Residual {
+        expected: (usize, usize, usize),
+        found: (usize, usize, usize),
+    },
+}
+
+/// A batch-1 feature map in HWC layout (see the module doc).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hwc {
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+    pub data: Vec<f32>,
+}
+
+impl Hwc {
+    /// A zero-filled map.
+    pub fn zeros(height: usize, width: usize, channels: usize) -> Self {
+        Self {
+            height,
+            width,
+            channels,
+            data: vec![0.0; height * width * channels],
+        }
+    }
+
+    /// Wraps `data`; `None` when its length is not `height * width * channels`.
+    pub fn from_vec(height: usize, width: usize, channels: usize, data: Vec<f32>) -> Option<Self> {
+        (data.len() == height * width * channels).then_some(Self {
+            height,
+            width,
+            channels,
+            data,
+        })
+    }
+
+    /// From CHW (PyTorch) order.
+    pub fn from_chw(channels: usize, height: usize, width: usize, chw: &[f32]) -> Option<Self> {
+        if chw.len() != channels * height * width {
+            return None;
+        }
+        let mut out = Self::zeros(height, width, channels);
+        let hw = height * width;
+        for c in 0..channels {
+            for p in 0..hw {
+                out.data[p * channels + c] = chw[c * hw + p];
+            }
+        }
+        Some(out)
+    }
+
+    /// To CHW (PyTorch) order.
+    pub fn to_chw(&self) -> Vec<f32> {
+        let hw = self.height * self.width;
+        let mut out = vec![0.0; self.data.len()];
+        for p in 0..hw {
+            for c in 0..self.channels {
+                out[c * hw + p] = self.data[p * self.channels + c];
+            }
+        }
+        out
+    }
+
+    /// The channels of pixel (x, y).
+    pub fn pixel(&self, x: usize, y: usize) -> &[f32] {
+        let o = (y * self.width + x) * self.channels;
+        &self.data[o..o + self.channels]
+    }
+
+    pub fn shape(&self) -> (usize, usize, usize) {
+        (self.height, self.width, self.channels)
+    }
+}
+
+/// The activation fused into a kernel's epilogue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    None,
+    Relu,
+    Relu6,
+}
+
+impl Activation {
+    #[inline(always)]
+    pub fn apply(self, v: f32) -> f32 {
+        match self {
+            Activation::None => v,
+            Activation::Relu => v.max(0.0),
+            Activation::Relu6 => v.clamp(0.0, 6.0),
+        }
+    }
+
+    /// The clamp bounds of the activation (`-inf..inf` for none).
+    #[inline(always)]
+    pub(crate) fn bounds(self) -> (f32, f32) {
+        match self {
+            Activation::None => (f32::NEG_INFINITY, f32::INFINITY),
+            Activation::Relu => (0.0, f32::INFINITY),
+            Activation::Relu6 => (0.0, 6.0),
+        }
+    }
+}
+
+/// How the input is padded (with zeros).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Padding {
+    /// TensorFlow "SAME": output size ceil(input / stride); of an odd total padding the extra
+    /// pixel goes to the bottom / right.
+    Same,
+    /// Explicit zero padding on each side (PyTorch `padding=p` is `p` on all four).
+    Explicit {
+        top: usize,
+        bottom: usize,
+        left: usize,
+        right: usize,
+    },
+}
+
+/// Output size and leading padding along one axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AxisGeometry {
+    pub output: usize,
+    /// Zero pixels before the first input pixel: output `o` reads inputs from
+    /// `o * stride - pad_before` on.
+    pub pad_before: usize,
+}
+
+/// Output geometry of a convolution along one axis; `None` when the output would be empty.
+pub fn axis_geometry(
+    input: usize,
+    kernel: usize,
+    stride: usize,
+    dilation: usize,
+    pad: Option<(usize, usize)>,
+) -> Option<AxisGeometry> {
+    let span = (kernel - 1) * dilation + 1;
+    match pad {
+        None => {
+            if input == 0 {
+                return None;
+            }
+            let output = input.div_ceil(stride);
+            let total = ((output - 1) * stride + span).saturating_sub(input);
+            Some(AxisGeometry {
+                output,
+                pad_before: total / 2,
+            })
+        }
+        Some((before, after)) => {
+            let padded = input + before + after;
+            (padded >= span).then(|| AxisGeometry {
+                output: (padded - span) / stride + 1,
+                pad_before: before,
+            })
+        }
+    }
+}
+
+/// Both axes of a convolution's geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Geometry {
+    pub y: AxisGeometry,
+    pub x: AxisGeometry,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Window {
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: (usize, usize),
+    pub dilation: (usize, usize),
+    pub padding: Padding,
+}
+
+impl Window {
+    pub fn validate(&self) -> Result<(), ConvError> {
+        if self.kh == 0 || self.kw == 0 {
+            return Err(ConvError::Parameters("kernel size must be non-zero".into()));
+        }
+        if self.stride.0 == 0 || self.stride.1 == 0 || self.dilation.0 == 0 || self.dilation.1 == 0
+        {
+            return Err(ConvError::Parameters(
+                "stride and dilation must be non-zero".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn geometry(&self, in_h: usize, in_w: usize) -> Result<Geometry, ConvError> {
+        let (py, px) = match self.padding {
+            Padding::Same => (None, None),
+            Padding::Explicit {
+                top,
+                bottom,
+                left,
+                right,
+            } => (Some((top, bottom)), Some((left, right))),
+        };
+        let empty = ConvError::EmptyOutput {
+            in_h,
+            in_w,
+            kh: self.kh,
+            kw: self.kw,
+        };
+        let y = axis_geometry(in_h, self.kh, self.stride.0, self.dilation.0, py)
+            .ok_or(empty.clone())?;
+        let x = axis_geometry(in_w, self.kw, self.stride.1, self.dilation.1, px).ok_or(empty)?;
+        Ok(Geometry { y, x })
+    }
+}
+
+/// How many output rows each parallel task gets: enough tasks to balance the threads, few
+/// enough that each one amortises its start.
+pub(crate) fn rows_per_task(rows: usize, min_rows: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    let target_tasks = threads * 4;
+    rows.div_ceil(target_tasks).max(min_rows).max(1)
+}
+
+#[cfg(test)]
+pub(crate) mod reference;
+
+#[cfg(test)]
+mod tests;

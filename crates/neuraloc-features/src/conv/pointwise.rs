@@ -1,0 +1,189 @@
+//! 1x1 convolution: a row-major matrix product `[H*W, Cin] x [Cin, Cout]` with `gemm`. The
+//! pixels are cut into blocks that run on separate threads (each block a single-threaded
+//! `gemm`), and the bias, the optional residual add and the activation are applied to a block
+//! right after its product, while it is still in cache.
+
+use rayon::prelude::*;
+
+use super::simd::{bias_act_rows, dispatch};
+use super::{rows_per_task, Activation, ConvError, Hwc};
+
+/// A 1x1 convolution layer (groups = 1).
+#[derive(Debug, Clone)]
+pub struct PointwiseConv {
+    cin: usize,
+    cout: usize,
+    /// `[Cin][Cout]`, the right-hand matrix of the product.
+    weight_t: Vec<f32>,
+    bias: Vec<f32>,
+    activation: Activation,
+}
+
+impl PointwiseConv {
+    /// From PyTorch-layout weights `[Cout, Cin, 1, 1]` and a bias `[Cout]` (or `None`).
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        weight_oi11: &[f32],
+        bias: Option<&[f32]>,
+        activation: Activation,
+    ) -> Result<Self, ConvError> {
+        if cin == 0 || cout == 0 {
+            return Err(ConvError::Parameters("zero channels".into()));
+        }
+        if weight_oi11.len() != cin * cout {
+            return Err(ConvError::WeightLength {
+                what: "1x1 weight [Cout, Cin, 1, 1]",
+                expected: cin * cout,
+                found: weight_oi11.len(),
+            });
+        }
+        let bias = match bias {
+            Some(b) if b.len() != cout => {
+                return Err(ConvError::WeightLength {
+                    what: "1x1 bias [Cout]",
+                    expected: cout,
+                    found: b.len(),
+                })
+            }
+            Some(b) => b.to_vec(),
+            None => vec![0.0; cout],
+        };
+        let mut weight_t = vec![0.0; cin * cout];
+        for o in 0..cout {
+            for i in 0..cin {
+                weight_t[i * cout + o] = weight_oi11[o * cin + i];
+            }
+        }
+        Ok(Self {
+            cin,
+            cout,
+            weight_t,
+            bias,
+            activation,
+        })
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.cin
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.cout
+    }
+
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    pub fn forward(&self, input: &Hwc) -> Result<Hwc, ConvError> {
+        self.forward_residual(input, None)
+    }
+
+    /// `act(conv(input) + residual)`: the residual (same shape as the output) is added before
+    /// the activation, as in MobileNetV2's linear bottlenecks (where the activation is none).
+    pub fn forward_residual(&self, input: &Hwc, residual: Option<&Hwc>) -> Result<Hwc, ConvError> {
+        if input.channels != self.cin {
+            return Err(ConvError::InputChannels {
+                expected: self.cin,
+                found: input.channels,
+            });
+        }
+        let (h, w) = (input.height, input.width);
+        if let Some(r) = residual {
+            if r.shape() != (h, w, self.cout) {
+                return Err(ConvError::Residual {
+                    expected: (h, w, self.cout),
+                    found: r.shape(),
+                });
+            }
+        }
+        let mut out = Hwc::zeros(h, w, self.cout);
+        let rows = rows_per_task(h * w, 64);
+        let (lo, hi) = self.activation.bounds();
+        let res_chunks = residual.map(|r| r.data.chunks(rows * self.cout));
+        let tasks: Vec<Task<'_>> = match res_chunks {
+            Some(rc) => out
+                .data
+                .chunks_mut(rows * self.cout)
+                .zip(input.data.chunks(rows * self.cin))
+                .zip(rc)
+                .map(|((o, i), r)| (o, i, Some(r)))
+                .collect(),
+            None => out
+                .data
+                .chunks_mut(rows * self.cout)
+                .zip(input.data.chunks(rows * self.cin))
+                .map(|(o, i)| (o, i, None))
+                .collect(),
+        };
+        tasks.into_par_iter().for_each(|(o, i, r)| {
+            matmul_rows(
+                o,
+                i,
+                &self.weight_t,
+                i.len() / self.cin,
+                self.cin,
+                self.cout,
+            );
+            let args = Epilogue {
+                out: o,
+                bias: &self.bias,
+                residual: r,
+                lo,
+                hi,
+            };
+            dispatch!(epilogue, Epilogue<'_>, args);
+        });
+        Ok(out)
+    }
+}
+
+/// One block of pixels: output rows, input rows, residual rows.
+type Task<'a> = (&'a mut [f32], &'a [f32], Option<&'a [f32]>);
+
+pub(crate) struct Epilogue<'a> {
+    pub out: &'a mut [f32],
+    pub bias: &'a [f32],
+    pub residual: Option<&'a [f32]>,
+    pub lo: f32,
+    pub hi: f32,
+}
+
+#[inline(always)]
+pub(crate) fn epilogue<const FMA: bool>(a: Epilogue<'_>) {
+    bias_act_rows::<FMA>(a.out, a.bias, a.residual, a.lo, a.hi);
+}
+
+/// `out[m x n] = lhs[m x k] * rhs[k x n]`, all row-major and contiguous, on this thread.
+pub(crate) fn matmul_rows(out: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
+    assert!(out.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    if m == 0 {
+        return;
+    }
+    // SAFETY: the three buffers were checked to hold the m x n, m x k and k x n matrices at the
+    // strides given (row-major, contiguous); `out` does not alias the inputs (&mut).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            1,
+            n as isize,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
