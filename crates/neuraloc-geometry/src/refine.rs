@@ -169,8 +169,8 @@ fn normal_equations(
             for a in 0..6 {
                 let wa = w * row[a];
                 g[a] += wa * res;
-                for b in a..6 {
-                    h[k] += wa * row[b];
+                for rb in &row[a..] {
+                    h[k] += wa * rb;
                     k += 1;
                 }
             }
