@@ -95,9 +95,11 @@ impl FieldConfig {
             )));
         }
         let r = &self.render;
-        if !(r.sharpness.is_finite() && r.sharpness > 0.0)
-            || !(r.surface_cutoff.is_finite() && r.surface_cutoff >= 0.0)
-        {
+        let ok = r.sharpness.is_finite()
+            && r.sharpness > 0.0
+            && r.surface_cutoff.is_finite()
+            && r.surface_cutoff >= 0.0;
+        if !ok {
             return Err(FieldError::BadConfig(format!("render settings {r:?}")));
         }
         for (name, v) in [

@@ -10,3 +10,10 @@ pub mod gemm_util;
 pub mod gradcheck;
 pub mod hash_grid;
 pub mod mlp;
+
+pub mod field;
+pub mod losses;
+pub mod mesh;
+pub mod render;
+pub mod sampling;
+pub mod trainer;

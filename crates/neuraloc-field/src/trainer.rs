@@ -193,7 +193,7 @@ impl TrainingData {
             }
         }
         pixel_offsets.push(total);
-        if !(depth_max > 0.0) {
+        if depth_max <= 0.0 {
             return Err(TrainError::BadData(
                 "no ray has a valid depth: the geometry cannot be learned".into(),
             ));
@@ -348,7 +348,10 @@ impl TrainConfig {
         if !(self.kl_temperature.is_finite() && self.kl_temperature > 0.0) {
             return bad(format!("kl temperature {}", self.kl_temperature));
         }
-        if !(self.semantic_half_width > 0.0) || self.semantic_samples == 0 {
+        if self.semantic_half_width.is_nan()
+            || self.semantic_half_width <= 0.0
+            || self.semantic_samples == 0
+        {
             return bad("semantic band".into());
         }
         self.adam.validate()?;
@@ -719,7 +722,7 @@ impl Trainer {
         while self.iteration < self.config.iterations {
             last = self.step(data)?;
             let done = self.iteration;
-            if done % report_every.max(1) == 0 || done == self.config.iterations {
+            if done.is_multiple_of(report_every.max(1)) || done == self.config.iterations {
                 progress(&Progress {
                     iteration: done,
                     total: self.config.iterations,
@@ -727,7 +730,7 @@ impl Trainer {
                 });
             }
             if let Some((path, every)) = checkpoint {
-                if every > 0 && done % every == 0 && done < self.config.iterations {
+                if every > 0 && done.is_multiple_of(every) && done < self.config.iterations {
                     self.save_checkpoint(path)?;
                 }
             }
@@ -913,3 +916,7 @@ impl Trainer {
         Ok(t)
     }
 }
+
+#[cfg(test)]
+#[path = "trainer_tests.rs"]
+mod tests;
