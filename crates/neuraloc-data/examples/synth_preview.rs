@@ -15,7 +15,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .step_by(2)
         .chain(scene.query().iter().take(1))
     {
+        let start = std::time::Instant::now();
         let img = scene.load_colour(info)?;
+        let colour_s = start.elapsed().as_secs_f64();
+        let start = std::time::Instant::now();
+        let _depth = scene.load_depth(info)?;
+        eprintln!(
+            "{}: colour {colour_s:.3} s, depth {:.3} s",
+            info.name,
+            start.elapsed().as_secs_f64()
+        );
         let name = info.name.replace('/', "-");
         img.save(out.join(format!("{name}.png")))?;
     }

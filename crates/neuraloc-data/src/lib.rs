@@ -13,6 +13,7 @@ pub mod io;
 pub mod shared;
 pub mod split;
 pub mod stats;
+pub mod summary;
 pub mod synth;
 
 pub use dataset::{Dataset, DiskDataset, Format};
@@ -20,4 +21,5 @@ pub use error::DataError;
 pub use formats::{detect, open};
 pub use frame::{back_project_world, DepthEncoding, Frame, FrameInfo, FrameSource, Role};
 pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};
+pub use summary::{summarize, DatasetSummary};
 pub use synth::{SynthConfig, SyntheticScene};

@@ -63,3 +63,45 @@ fn depth_reprojects_between_frames() {
         );
     }
 }
+
+/// What `neuraloc dataset info DIR --split redkitchen-dev --json` prints (the CLI only
+/// serialises this summary).
+#[test]
+fn dataset_info_summary() {
+    let Some(dir) = require_shared("data/7scenes-redkitchen") else {
+        return;
+    };
+    let ds = open(&dir, None, Some("redkitchen-dev")).unwrap();
+    let options = neuraloc_data::StatsOptions {
+        max_frames: 10,
+        ..Default::default()
+    };
+    let s = neuraloc_data::summarize(&ds, options).unwrap();
+    let json = serde_json::to_value(&s).unwrap();
+    assert_eq!(json["format"], "7scenes-flat");
+    assert_eq!(json["mapping_frames"], 100);
+    assert_eq!(json["query_frames"], 500);
+    assert_eq!(
+        (json["width"].as_u64(), json["height"].as_u64()),
+        (Some(640), Some(480))
+    );
+    assert_eq!(json["colour_fx"].as_f64(), Some(525.0));
+    assert_eq!(json["depth_fx"].as_f64(), Some(585.0));
+    // Kinect v1 range and the README's ~7.4 m path (the split skips frames, so a bit less).
+    assert!(s.depth_min > 0.4 && s.depth_max < 5.0, "{s:?}");
+    assert!(
+        (6.5..7.6).contains(&s.trajectory_length),
+        "{}",
+        s.trajectory_length
+    );
+    let extent = [0, 1, 2].map(|i| s.bounds_max[i] - s.bounds_min[i]);
+    assert!(extent.iter().all(|e| (1.5..8.0).contains(e)), "{extent:?}");
+    for f in ds.mapping().iter().chain(ds.query()) {
+        let c = f.centre();
+        assert!(
+            (0..3).all(|i| c[i] > s.bounds_min[i] && c[i] < s.bounds_max[i]),
+            "{}",
+            f.name
+        );
+    }
+}

@@ -197,3 +197,23 @@ fn written_scene_reads_back_as_own_data() {
         assert!(worst <= 0.5 / 5000.0 + 1e-6, "depth quantisation {worst}");
     }
 }
+
+#[test]
+fn derived_bounds_and_depth_range_fit_the_room() {
+    let scene = SyntheticScene::new(SynthConfig::small(2).with_frames(12, 4)).unwrap();
+    let stats = neuraloc_data::stats::dataset_stats(&scene, Default::default()).unwrap();
+    let room = scene.room().bounds;
+    for a in 0..3 {
+        let size = room.max[a] - room.min[a];
+        assert!(
+            (stats.bounds.min[a] - room.min[a]).abs() < 0.1 * size,
+            "axis {a}: {stats:?}"
+        );
+        assert!(
+            (stats.bounds.max[a] - room.max[a]).abs() < 0.1 * size,
+            "axis {a}: {stats:?}"
+        );
+    }
+    assert!(stats.depth.min > 0.2 && stats.depth.max < 8.0 && stats.depth.valid_fraction == 1.0);
+    assert!(stats.trajectory_length > 3.0, "{}", stats.trajectory_length);
+}

@@ -113,6 +113,7 @@ impl SynthConfig {
 pub struct SyntheticScene {
     config: SynthConfig,
     room: Room,
+    textures: texture::Textures,
     mapping: Vec<FrameInfo>,
     query: Vec<FrameInfo>,
 }
@@ -214,9 +215,11 @@ impl SyntheticScene {
             .enumerate()
             .map(|(i, p)| make(Role::Query, mapping.len(), i, p))
             .collect();
+        let textures = texture::Textures::new(config.seed, 6 * (room.boxes.len() + 1));
         Ok(Self {
             config,
             room,
+            textures,
             mapping,
             query,
         })
@@ -233,7 +236,7 @@ impl SyntheticScene {
 
     /// The colour of a surface point (before anti-aliasing): the texture ground truth.
     pub fn surface_colour(&self, hit: &Hit) -> [f32; 3] {
-        texture::surface_colour(self.config.seed, hit.surface, &hit.point, &hit.normal)
+        self.textures.colour(hit.surface, &hit.point, &hit.normal)
     }
 
     /// Renders z-depth (metres along the optical axis, row-major) seen by a camera.
@@ -317,7 +320,7 @@ impl SyntheticScene {
         }
         let encoding = DepthEncoding::new(DEPTH_SCALE, vec![0]);
         let frames: Vec<&FrameInfo> = self.mapping.iter().chain(&self.query).collect();
-        frames.iter().try_for_each(|info| -> Result<()> {
+        frames.par_iter().try_for_each(|info| -> Result<()> {
             let frame = self.load(info)?;
             write_png(
                 &dir.join(format!("{}.color.png", info.name)),

@@ -18,12 +18,16 @@ fn mix64(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A well-mixed hash of a lattice cell: one multiply-xorshift round per call, because the
+/// noise evaluates it dozens of times per colour sample.
 #[inline]
 fn hash3(seed: u64, a: i64, b: i64, c: u64) -> u64 {
-    let mut h = mix64(seed ^ 0x9e37_79b9_7f4a_7c15);
-    h = mix64(h ^ a as u64);
-    h = mix64(h ^ (b as u64).rotate_left(21));
-    mix64(h ^ c.rotate_left(42))
+    mix64(
+        seed.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            ^ (a as u64).wrapping_mul(0xd6e8_feb8_6659_fd93)
+            ^ (b as u64).wrapping_mul(0xa076_1d64_78bd_642f)
+            ^ c.wrapping_mul(0xe703_7ed1_a0b4_28db),
+    )
 }
 
 #[inline]
@@ -85,16 +89,19 @@ fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
 }
 
 /// The per-surface look, drawn from the seed.
-struct Look {
+#[derive(Debug, Clone)]
+pub struct Look {
     base: [f64; 3],
     second: [f64; 3],
     noise_freq: f64,
     cell: f64,
-    stripes: Option<(f64, f64, f64)>,
+    /// (frequency, cos angle, sin angle, strength).
+    stripes: Option<(f64, f64, f64, f64)>,
     gradient: (f64, f64),
 }
 
 fn look(seed: u64, surface: SurfaceId) -> Look {
+    let seed = mix64(seed);
     let r = |k: u64| unit(hash3(seed, surface as i64, 0x51ab, k));
     let hue = r(0);
     Look {
@@ -103,9 +110,11 @@ fn look(seed: u64, surface: SurfaceId) -> Look {
         noise_freq: 1.5 + 2.5 * r(6),
         cell: 0.18 + 0.22 * r(7),
         stripes: (r(8) < 0.5).then(|| {
+            let angle = std::f64::consts::PI * r(10);
             (
                 5.0 + 10.0 * r(9),
-                std::f64::consts::PI * r(10),
+                angle.cos(),
+                angle.sin(),
                 0.15 + 0.2 * r(11),
             )
         }),
@@ -116,10 +125,46 @@ fn look(seed: u64, surface: SurfaceId) -> Look {
 /// Light direction (unit) for the Lambertian shading.
 const LIGHT: [f64; 3] = [0.36, 0.48, 0.8];
 
-/// The colour (linear, 0..1 per channel) of a point on `surface` with outward normal `normal`.
+/// The colour (0..1 per channel) of a point on `surface` with outward normal `normal`.
 pub fn surface_colour(
     seed: u64,
     surface: SurfaceId,
+    p: &Point3<f64>,
+    normal: &Vector3<f64>,
+) -> [f32; 3] {
+    shade(seed, surface, &look(seed, surface), p, normal)
+}
+
+/// The looks of a scene's surfaces, drawn once: [`Textures::colour`] is what the renderer
+/// calls per sample.
+#[derive(Debug, Clone)]
+pub struct Textures {
+    seed: u64,
+    looks: Vec<Look>,
+}
+
+impl Textures {
+    pub fn new(seed: u64, surfaces: usize) -> Self {
+        Self {
+            seed,
+            looks: (0..surfaces as SurfaceId).map(|s| look(seed, s)).collect(),
+        }
+    }
+
+    /// Same value as [`surface_colour`].
+    #[inline]
+    pub fn colour(&self, surface: SurfaceId, p: &Point3<f64>, normal: &Vector3<f64>) -> [f32; 3] {
+        match self.looks.get(surface as usize) {
+            Some(lk) => shade(self.seed, surface, lk, p, normal),
+            None => surface_colour(self.seed, surface, p, normal),
+        }
+    }
+}
+
+fn shade(
+    seed: u64,
+    surface: SurfaceId,
+    lk: &Look,
     p: &Point3<f64>,
     normal: &Vector3<f64>,
 ) -> [f32; 3] {
@@ -129,18 +174,17 @@ pub fn surface_colour(
         1 => (p.x, p.z),
         _ => (p.x, p.y),
     };
-    let lk = look(seed, surface);
     let salt = surface as u64 * 131;
-    let n1 = fbm(seed, salt, u, v, lk.noise_freq, 5);
-    let n2 = fbm(seed, salt + 17, u + 3.1, v - 1.7, lk.noise_freq * 2.3, 4);
+    let n1 = fbm(seed, salt, u, v, lk.noise_freq, 4);
+    let n2 = fbm(seed, salt + 17, u + 3.1, v - 1.7, lk.noise_freq * 2.3, 3);
     let mut c = lerp3(lk.base, lk.second, smoothstep(0.3, 0.7, n1));
     let detail = 0.7 + 0.6 * n2;
     c = c.map(|x| x * detail);
     // Gradient across the surface.
     let g = 1.0 + 0.25 * (lk.gradient.0 * u + lk.gradient.1 * v).tanh();
     c = c.map(|x| x * g);
-    if let Some((freq, angle, depth)) = lk.stripes {
-        let s = u * angle.cos() + v * angle.sin() + 0.08 * n1;
+    if let Some((freq, cos, sin, depth)) = lk.stripes {
+        let s = u * cos + v * sin + 0.08 * n1;
         let band = smoothstep(-0.2, 0.2, (s * freq * std::f64::consts::TAU).sin());
         c = c.map(|x| x * (1.0 - depth * band));
     }
@@ -153,7 +197,12 @@ pub fn surface_colour(
             if unit(h) > 0.65 {
                 continue;
             }
-            let r = |k: u64| unit(mix64(h ^ k));
+            // Eight 16-bit random fractions from two hashes.
+            let h2 = mix64(h);
+            let r = |k: u64| {
+                let word = if k < 4 { h } else { h2 };
+                ((word >> (16 * (k % 4))) & 0xffff) as f64 / 65536.0
+            };
             let centre = ((gx as f64 + r(1)) * lk.cell, (gy as f64 + r(2)) * lk.cell);
             let radius = lk.cell * (0.15 + 0.3 * r(3));
             let (du, dv) = (u - centre.0, v - centre.1);
