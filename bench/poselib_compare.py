@@ -95,9 +95,10 @@ def run_poselib(threshold, problems, ransac_extra):
         camera = {"model": "PINHOLE", "width": h["width"], "height": h["height"],
                   "params": [h["fx"], h["fy"], h["cx"], h["cy"]]}
         ransac = {"max_reproj_error": threshold, **ransac_extra}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pose, info = poselib.estimate_absolute_pose(p2, p3, camera, ransac, {})
         ms = (time.perf_counter() - t0) * 1e3
+        cpu_ms = (time.thread_time() - c0) * 1e3
         r_wc = quat_to_matrix(h["q_world_cam"])
         c_true = h["t_world_cam"]
         r_est = np.asarray(pose.R)  # world -> camera
@@ -112,12 +113,13 @@ def run_poselib(threshold, problems, ransac_extra):
         else:
             rot = trans = None
         if label not in cases:
-            cases[label] = dict(n=len(p2), h=h, rot=[], trans=[], ms=[], its=[], ok=0)
+            cases[label] = dict(n=len(p2), h=h, rot=[], trans=[], ms=[], cpu=[], its=[], ok=0)
             order.append(label)
         c = cases[label]
         c["rot"].append(rot)
         c["trans"].append(trans)
         c["ms"].append(ms)
+        c["cpu"].append(cpu_ms)
         c["its"].append(info.get("iterations", float("nan")))
         if rot is not None and rot < SUCCESS_ROT_DEG and trans < SUCCESS_TRANS_REL:
             c["ok"] += 1
@@ -138,6 +140,7 @@ def run_poselib(threshold, problems, ransac_extra):
             "median_trans_rel": median_with_failures(c["trans"]),
             "ms_per_call": sum(c["ms"]) / count,
             "median_ms": float(np.median(c["ms"])),
+            "cpu_ms_per_call": sum(c["cpu"]) / count,
             "median_iterations": float(np.median(c["its"])),
             "note": json.dumps(ransac_extra) if ransac_extra else "PoseLib defaults",
         })

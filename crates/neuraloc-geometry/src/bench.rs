@@ -16,6 +16,8 @@ use crate::pose::pose_to_wxyz_t;
 use crate::ransac::{estimate_absolute_pose, RansacConfig};
 use crate::synthetic::{sparse_assignment_problem, PnpProblem, PnpProblemSpec};
 use nalgebra::{Point2, Point3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -44,8 +46,11 @@ pub struct BenchRecord {
     pub success_rate: Option<f64>,
     pub median_rot_deg: Option<f64>,
     pub median_trans_rel: Option<f64>,
+    /// Mean wall-clock milliseconds per call.
     pub ms_per_call: f64,
     pub median_ms: f64,
+    /// Mean CPU milliseconds per call of the calling thread (robust to other processes).
+    pub cpu_ms_per_call: f64,
     pub median_iterations: Option<f64>,
     /// Free-form details (assignment sizes, checks).
     pub note: String,
@@ -88,6 +93,20 @@ pub fn standard_cases(per_case: usize, seed: u64) -> Vec<PnpCase> {
     cases
 }
 
+/// CPU time of the calling thread, in milliseconds.
+pub fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own; the clock id is a constant.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return f64::NAN;
@@ -109,14 +128,16 @@ pub fn run_pnp_case(case: &PnpCase, threshold_px: f64) -> BenchRecord {
     let mut times = Vec::with_capacity(case.problems.len());
     let mut iters = Vec::with_capacity(case.problems.len());
     let mut successes = 0usize;
+    let mut cpu = 0.0;
     for (k, p) in case.problems.iter().enumerate() {
         let cfg = RansacConfig {
             seed: k as u64,
             ..RansacConfig::with_threshold(threshold_px)
         };
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), thread_cpu_ms());
         let out = estimate_absolute_pose(&p.pixels, &p.world, &p.intrinsics, &cfg);
         times.push(t0.elapsed().as_secs_f64() * 1e3);
+        cpu += thread_cpu_ms() - c0;
         match out.ok().as_ref().and_then(|o| {
             iters.push(o.iterations() as f64);
             o.pose().cloned()
@@ -150,6 +171,7 @@ pub fn run_pnp_case(case: &PnpCase, threshold_px: f64) -> BenchRecord {
         median_trans_rel: median_with_failures(&trans),
         ms_per_call: times.iter().sum::<f64>() / count.max(1) as f64,
         median_ms: median(times),
+        cpu_ms_per_call: cpu / count.max(1) as f64,
         median_iterations: (!iters.is_empty()).then(|| median(iters)),
         note: String::new(),
     }
@@ -167,10 +189,12 @@ pub fn run_assignment_cases(repeats: usize, seed: u64) -> Vec<BenchRecord> {
         .collect();
     let mut times = Vec::new();
     let mut matched = Vec::new();
+    let mut cpu = 0.0;
     for cands in &problems {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), thread_cpu_ms());
         let m = max_weight_matching_sparse(rows, cols, cands, 0.0).expect("well-formed problem");
         times.push(t0.elapsed().as_secs_f64() * 1e3);
+        cpu += thread_cpu_ms() - c0;
         matched.push(m.pairs.len() as f64);
     }
     // Sparse == dense on a size the dense solver handles quickly.
@@ -201,6 +225,7 @@ pub fn run_assignment_cases(repeats: usize, seed: u64) -> Vec<BenchRecord> {
         median_trans_rel: None,
         ms_per_call: times.iter().sum::<f64>() / repeats as f64,
         median_ms: median(times),
+        cpu_ms_per_call: cpu / repeats as f64,
         median_iterations: None,
         note: format!(
             "success_rate = fraction of {vr}x{vc} sparse problems where sparse total == dense total; median pairs matched {}",
@@ -210,15 +235,14 @@ pub fn run_assignment_cases(repeats: usize, seed: u64) -> Vec<BenchRecord> {
     // Dense full matrix, timed.
     let dn = 500;
     let mut times = Vec::new();
+    let mut cpu = 0.0;
     for k in 0..repeats.min(5) {
-        let cands = sparse_assignment_problem(dn, dn, dn, seed + 5000 + k as u64);
-        let mut dense = vec![0.0; dn * dn];
-        for &(r, c, s) in &cands {
-            dense[r * dn + c] = s;
-        }
-        let t0 = Instant::now();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed + 5000 + k as u64);
+        let dense: Vec<f64> = (0..dn * dn).map(|_| rng.gen_range(0.0..1.0)).collect();
+        let (t0, c0) = (Instant::now(), thread_cpu_ms());
         let m = max_weight_matching_dense(&dense, dn, dn, 0.0).expect("well-formed");
         times.push(t0.elapsed().as_secs_f64() * 1e3);
+        cpu += thread_cpu_ms() - c0;
         assert!(m.pairs.len() <= dn);
     }
     let count = times.len();
@@ -235,6 +259,7 @@ pub fn run_assignment_cases(repeats: usize, seed: u64) -> Vec<BenchRecord> {
         median_trans_rel: None,
         ms_per_call: times.iter().sum::<f64>() / count as f64,
         median_ms: median(times),
+        cpu_ms_per_call: cpu / count as f64,
         median_iterations: None,
         note: "uniform random scores in [0, 1)".into(),
     });

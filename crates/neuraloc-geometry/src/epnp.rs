@@ -1,6 +1,9 @@
 //! EPnP (Lepetit, Moreno-Noguer and Fua, IJCV 2009): the non-minimal linear absolute-pose
-//! solver for n >= 4 points, in f64, written for this crate (kornia-3d's EPnP is f32; see
-//! `p3p.rs`). Used by LO-RANSAC as a non-minimal fit of a consensus set.
+//! solver for n >= 4 points, in f64, written for this crate (kornia-3d's EPnP and `sqpnp` are
+//! f32 at their interfaces; see `p3p.rs`). Used by LO-RANSAC as a non-minimal fit of a
+//! consensus set. Exact (1e-8) on noise-free sets of 6 or more points; with 4 or 5 points the
+//! linearised initialisations can land in a wrong basin (seen in testing), which is one reason
+//! RANSAC hypothesises with P3P.
 //!
 //! The world points are expressed as barycentric combinations of four control points (the
 //! centroid and the principal axes), the camera-frame control points are the null space of a

@@ -1,9 +1,11 @@
 //! The minimal absolute-pose solver: P3P after the idea of Lambda Twist (Persson and Nordberg,
 //! ECCV 2018), written for this crate. Up to four poses from three bearing / world point pairs.
 //!
-//! Why our own: `kornia-3d` (the crates.io option) works in f32 and pulls `faer`,
-//! `kornia-imgproc` and a second nalgebra version; the issue asks for f64 and this crate must
-//! stay dependency-light. The derivation:
+//! Why our own (crates.io options read before writing it, not benchmarked, since neither meets
+//! the f64 requirement): `kornia-3d` 0.2 (AP3P, EPnP, LM, RANSAC with SPRT) computes in f32
+//! and pulls `faer`, `kiddo`, `kornia-imgproc` and nalgebra 0.35 next to our 0.33; `sqpnp` 0.4
+//! is non-minimal only, takes and returns glam f32 vectors and pulls nalgebra 0.34. This crate
+//! must stay f64 and dependency-light. The derivation:
 //!
 //! With unit bearings `y_i` and unknown depths `lambda_i`, the three distance constraints are
 //! quadratic forms `L^T M_ij L = a_ij` (`a_ij = |X_i - X_j|^2`). Eliminating the right-hand sides

@@ -545,6 +545,26 @@ mod tests {
     }
 
     #[test]
+    fn threshold_is_in_pixels_with_non_square_pixels() {
+        // fx = 300, fy = 900: a threshold in normalised units would treat the axes differently.
+        let spec = PnpProblemSpec {
+            intrinsics: Intrinsics::new(300.0, 900.0, 250.0, 190.0, 640, 480).unwrap(),
+            ..spec(60, 0.0, 0.0)
+        };
+        let mut p = PnpProblem::generate(&spec, 21);
+        p.pixels[0].x += 3.5;
+        p.pixels[1].y += 3.5;
+        p.pixels[2].x += 4.5;
+        p.pixels[3].y += 4.5;
+        let out =
+            estimate_absolute_pose(&p.pixels, &p.world, &p.intrinsics, &RansacConfig::default())
+                .unwrap();
+        let est = out.pose().unwrap();
+        assert_eq!(&est.inliers[..4], &[true, true, false, false]);
+        assert_eq!(est.num_inliers, 58);
+    }
+
+    #[test]
     fn degenerate_inputs_never_panic() {
         let k = Intrinsics::new(500.0, 510.0, 320.0, 240.0, 640, 480).unwrap();
         let cfg = RansacConfig::default();

@@ -92,12 +92,13 @@ fn print_row(r: &BenchRecord) {
         None => "-".into(),
     };
     println!(
-        "{:<34} n={:<5} success={:<6} rot={:<8} trans_rel={:<9} {:.3} ms/call",
+        "{:<34} n={:<5} success={:<6} rot={:<8} trans_rel={:<9} {:.3} ms/call ({:.3} ms CPU)",
         r.case,
         r.n,
         opt(r.success_rate, 3),
         opt(r.median_rot_deg, 4),
         opt(r.median_trans_rel, 5),
-        r.ms_per_call
+        r.ms_per_call,
+        r.cpu_ms_per_call
     );
 }
