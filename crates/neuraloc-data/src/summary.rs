@@ -130,9 +130,7 @@ impl DatasetSummary {
             v3(&self.bounds_min),
             v3(&self.bounds_max)
         );
-        for w in &self.warnings {
-            s += &format!("warning:         {w}\n");
-        }
+        // Warnings are not repeated here: the reader already printed each one to stderr.
         s
     }
 }
