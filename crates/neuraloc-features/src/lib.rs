@@ -5,3 +5,12 @@ pub mod conv;
 pub mod deeplab;
 pub mod global;
 pub mod retrieval;
+
+pub mod alike;
+pub mod cache;
+pub mod extractor;
+pub mod gemm_conv;
+pub mod image_input;
+pub mod keypoints;
+pub mod weights;
+pub mod xfeat;
