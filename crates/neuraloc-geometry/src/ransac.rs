@@ -565,6 +565,29 @@ mod tests {
     }
 
     #[test]
+    fn planar_scenes_work_without_epnp() {
+        // A wall: EPnP refuses planar sets, so LO falls back to Levenberg-Marquardt alone.
+        let mut p = PnpProblem::generate(&spec(300, 0.3, 1.0), 8);
+        let t_cam_world = p.t_world_cam.inverse();
+        let k = p.intrinsics;
+        for (i, x) in p.world.iter_mut().enumerate() {
+            let c = t_cam_world * *x;
+            // Re-place every point on the plane z = 3 in the camera, keeping its ray.
+            let on_plane = Point3::new(c.x / c.z * 3.0, c.y / c.z * 3.0, 3.0);
+            *x = p.t_world_cam * on_plane;
+            if p.is_inlier[i] {
+                let px = k.project(&on_plane).unwrap();
+                assert!((px - p.pixels[i]).norm() < 10.0);
+            }
+        }
+        p.scene_depth = 3.0;
+        let out =
+            estimate_absolute_pose(&p.pixels, &p.world, &k, &RansacConfig::default()).unwrap();
+        let (rot, trans) = p.errors(&out.pose().unwrap().t_world_cam);
+        assert!(rot < 0.5 && trans < 0.01, "{rot} deg, {trans} rel");
+    }
+
+    #[test]
     fn degenerate_inputs_never_panic() {
         let k = Intrinsics::new(500.0, 510.0, 320.0, 240.0, 640, 480).unwrap();
         let cfg = RansacConfig::default();
