@@ -17,6 +17,7 @@ pub mod refine;
 pub mod rigid;
 pub mod synthetic;
 
+pub use assignment::{max_weight_matching_dense, max_weight_matching_sparse, Matching};
 pub use camera::Intrinsics;
 pub use pose::{Pose, PoseError};
 pub use ransac::{estimate_absolute_pose, PnpError, PoseEstimate, RansacConfig, RansacOutcome};
