@@ -11,6 +11,8 @@
 //!
 //! `sigma` is the SDF in truncation units; [`NeuralField::sdf`] returns metres.
 
+use std::time::Instant;
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -18,8 +20,7 @@ use crate::hash_grid::{Aabb, HashGrid, HashGridConfig, HashGridError};
 use crate::losses::{cosine_distance, sdf_losses, similarity_kl, squared_error, LossWeights};
 use crate::mlp::{Activation, Mlp, MlpConfig, MlpError, MlpWorkspace};
 use crate::render::{
-    first_crossing, render, render_backward, render_depth, weights_backward, weights_forward,
-    RenderConfig,
+    first_crossing, render, render_depth, weights_backward, weights_forward, RenderConfig,
 };
 use crate::sampling::uniform;
 
@@ -249,9 +250,45 @@ pub struct SemanticBatch<'a> {
     pub kl_temperature: Option<f32>,
 }
 
+/// Seconds spent per stage of the training passes, accumulated over calls (for profiles).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimes {
+    /// Geometry grid encoding and geometry + colour MLPs, forward.
+    pub geo_forward: f64,
+    /// Weights, rendering, losses and their backward, per ray.
+    pub render_losses: f64,
+    /// Colour and geometry MLPs, backward.
+    pub geo_mlp_backward: f64,
+    /// Geometry grid, backward (scatter into the tables).
+    pub geo_grid_backward: f64,
+    /// Semantic steps: geometry weights of the band samples.
+    pub sem_weights: f64,
+    /// Semantic grid encoding, forward.
+    pub sem_encode: f64,
+    /// Semantic trunks and heads, forward and backward, with their losses.
+    pub sem_mlps: f64,
+    /// Semantic grid, backward.
+    pub sem_grid_backward: f64,
+}
+
+impl StageTimes {
+    pub fn total(&self) -> f64 {
+        self.geo_forward
+            + self.render_losses
+            + self.geo_mlp_backward
+            + self.geo_grid_backward
+            + self.sem_weights
+            + self.sem_encode
+            + self.sem_mlps
+            + self.sem_grid_backward
+    }
+}
+
 /// Reusable buffers of the forward and backward passes (a steady loop allocates nothing).
 #[derive(Default)]
 pub struct FieldWorkspace {
+    /// Time per stage, accumulated by the training passes (reset it at will).
+    pub times: StageTimes,
     points: Vec<f32>,
     enc: Vec<f32>,
     d_enc: Vec<f32>,
@@ -261,6 +298,11 @@ pub struct FieldWorkspace {
     d_sigma: Vec<f32>,
     d_geo: Vec<f32>,
     d_rgb: Vec<f32>,
+    sums: Vec<f32>,
+    active: Vec<usize>,
+    active_off: Vec<usize>,
+    feat_active: Vec<f32>,
+    d_feat_active: Vec<f32>,
     w: Vec<f32>,
     d_w: Vec<f32>,
     sem_enc: Vec<f32>,
@@ -280,6 +322,14 @@ impl FieldWorkspace {
     pub fn new() -> Self {
         Self::default()
     }
+}
+
+/// Seconds since `*clock`, which moves to now.
+fn lap(clock: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let dt = (now - *clock).as_secs_f64();
+    *clock = now;
+    dt
 }
 
 fn resize(v: &mut Vec<f32>, n: usize) {
@@ -360,6 +410,10 @@ pub struct RenderedRays {
     /// `rays x ctx_dim` (empty unless asked).
     pub context: Vec<f32>,
 }
+
+/// Samples whose normalised weight is below this get no colour evaluation (their colour
+/// would move the rendered colour by less than 1e-4 of its range).
+const COLOUR_MIN_WEIGHT: f32 = 1e-4;
 
 /// Rays rendered per chunk: bounds the memory of the search samples.
 const RENDER_CHUNK: usize = 1024;
@@ -616,24 +670,76 @@ impl NeuralField {
         let mut points = std::mem::take(&mut ws.points);
         ray_points(batch.origins, batch.directions, batch.z, s, &mut points);
         let n = r * s;
+        let mut clock = Instant::now();
         self.geometry_forward(&points, ws)?;
-        let rgb = self.colour_mlp.forward(&ws.feat, &mut ws.col_ws)?;
-        resize(&mut ws.d_sigma, n);
-        resize(&mut ws.d_rgb, n * 3);
         resize(&mut ws.w, n);
+        resize(&mut ws.sums, r);
+        let sigma = &ws.sigma;
+        ws.w.par_chunks_mut(s)
+            .zip(ws.sums.par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (w, sum))| {
+                *sum = weights_forward(
+                    &rc,
+                    &sigma[i * s..(i + 1) * s],
+                    &batch.z[i * s..(i + 1) * s],
+                    w,
+                );
+            });
+        // The colour MLP runs only where the weight is not negligible (a few samples per ray
+        // near the surface), as the semantic branch does.
+        let f = self.config.geo_feature_dim;
+        ws.active.clear();
+        ws.active_off.clear();
+        if with_colour {
+            for i in 0..r {
+                ws.active_off.push(ws.active.len());
+                for j in i * s..(i + 1) * s {
+                    if ws.w[j] > COLOUR_MIN_WEIGHT {
+                        ws.active.push(j);
+                    }
+                }
+            }
+        }
+        ws.active_off.push(ws.active.len());
+        let m = ws.active.len();
+        resize(&mut ws.feat_active, m * f);
+        for (dst, &j) in ws.feat_active.chunks_exact_mut(f).zip(&ws.active) {
+            dst.copy_from_slice(&ws.feat[j * f..(j + 1) * f]);
+        }
+        let rgb: &[f32] = if m > 0 {
+            self.colour_mlp.forward(&ws.feat_active, &mut ws.col_ws)?
+        } else {
+            &[]
+        };
+        ws.times.geo_forward += lap(&mut clock);
+        resize(&mut ws.d_sigma, n);
+        resize(&mut ws.d_rgb, m * 3);
         resize(&mut ws.d_w, n);
+        let off = &ws.active_off;
+        let mut d_rgb_rays: Vec<&mut [f32]> = Vec::with_capacity(r);
+        let mut rest: &mut [f32] = &mut ws.d_rgb;
+        for i in 0..r {
+            let len = if with_colour {
+                3 * (off[i + 1] - off[i])
+            } else {
+                0
+            };
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(len);
+            d_rgb_rays.push(a);
+            rest = b;
+        }
+        let (active, sums) = (&ws.active, &ws.sums);
         let terms: Vec<[f32; 4]> = ws
             .d_sigma
             .par_chunks_mut(s)
-            .zip(ws.d_rgb.par_chunks_mut(3 * s))
-            .zip(ws.w.par_chunks_mut(s))
+            .zip(ws.w.par_chunks(s))
             .zip(ws.d_w.par_chunks_mut(s))
+            .zip(d_rgb_rays.into_par_iter())
             .enumerate()
-            .map(|(i, (((d_sigma, d_rgb), w), d_w))| {
+            .map(|(i, (((d_sigma, w), d_w), d_rgb))| {
                 let z = &batch.z[i * s..(i + 1) * s];
                 let sigma = &ws.sigma[i * s..(i + 1) * s];
-                let rgb = &rgb[i * 3 * s..(i + 1) * 3 * s];
-                let sum = weights_forward(&rc, sigma, z, w);
                 let mut t = [0.0f32; 4];
                 let depth = batch.depths[i];
                 if crate::sampling::is_valid_depth(depth) {
@@ -648,13 +754,27 @@ impl NeuralField {
                     t[3] = st.free_space;
                 }
                 if with_colour {
+                    let (a0, a1) = (off[i], off[i + 1]);
+                    let idx = &active[a0..a1];
+                    let rgb = &rgb[3 * a0..3 * a1];
                     let mut c = [0.0f32; 3];
-                    render(w, rgb, 3, &mut c);
+                    for (k, &j) in idx.iter().enumerate() {
+                        for x in 0..3 {
+                            c[x] += w[j - i * s] * rgb[3 * k + x];
+                        }
+                    }
                     let mut g = [0.0f32; 3];
                     t[0] = squared_error(&c, &batch.colours[i], scale_c, &mut g) / 3.0;
-                    render_backward(w, rgb, 3, &g, d_w, Some(d_rgb));
+                    for (k, &j) in idx.iter().enumerate() {
+                        let l = j - i * s;
+                        let v = &rgb[3 * k..3 * k + 3];
+                        d_w[l] += v[0] * g[0] + v[1] * g[1] + v[2] * g[2];
+                        for x in 0..3 {
+                            d_rgb[3 * k + x] = w[l] * g[x];
+                        }
+                    }
                 }
-                weights_backward(&rc, sigma, w, sum, d_w, d_sigma);
+                weights_backward(&rc, sigma, w, sums[i], d_w, d_sigma);
                 t
             })
             .collect();
@@ -674,16 +794,22 @@ impl NeuralField {
             + lw.sdf * out.sdf
             + lw.free_space * out.free_space;
 
-        // Back through colour MLP, geometry MLP and grid.
-        let f = self.config.geo_feature_dim;
+        ws.times.render_losses += lap(&mut clock);
+        // Back through colour MLP (on the active samples), geometry MLP and grid.
         resize(&mut ws.d_feat, n * f);
-        self.colour_mlp.backward(
-            &ws.feat,
-            &ws.d_rgb,
-            &mut ws.col_ws,
-            &mut grads.blocks[2],
-            Some(&mut ws.d_feat),
-        )?;
+        if m > 0 {
+            resize(&mut ws.d_feat_active, m * f);
+            self.colour_mlp.backward(
+                &ws.feat_active,
+                &ws.d_rgb,
+                &mut ws.col_ws,
+                &mut grads.blocks[2],
+                Some(&mut ws.d_feat_active),
+            )?;
+            for (src, &j) in ws.d_feat_active.chunks_exact(f).zip(&ws.active) {
+                ws.d_feat[j * f..(j + 1) * f].copy_from_slice(src);
+            }
+        }
         resize(&mut ws.d_geo, n * (1 + f));
         ws.d_geo
             .par_chunks_mut(4096 * (1 + f))
@@ -703,8 +829,10 @@ impl NeuralField {
             &mut grads.blocks[1],
             Some(&mut ws.d_enc),
         )?;
+        ws.times.geo_mlp_backward += lap(&mut clock);
         self.geo_grid
             .backward(&points, &ws.d_enc, Some(&mut grads.blocks[0]), None)?;
+        ws.times.geo_grid_backward += lap(&mut clock);
         ws.points = points;
         Ok(out)
     }
@@ -834,10 +962,13 @@ impl NeuralField {
         }
         let mut points = std::mem::take(&mut ws.points);
         ray_points(batch.origins, batch.directions, batch.z, s, &mut points);
+        let mut clock = Instant::now();
         self.band_weights(&points, batch.z, s, ws)?;
+        ws.times.sem_weights += lap(&mut clock);
         resize(&mut ws.sem_enc, r * s * self.sem_grid.output_dim());
         self.sem_grid.encode(&points, &mut ws.sem_enc)?;
         resize(&mut ws.d_sem_enc, ws.sem_enc.len());
+        ws.times.sem_encode += lap(&mut clock);
         let inv_r = 1.0 / r as f32;
         let (_, rest) = grads.blocks.split_at_mut(4);
         let (g_desc, g_ctx) = rest.split_at_mut(2);
@@ -880,8 +1011,10 @@ impl NeuralField {
             Self::semantic_backward(head, s, ws, &mut a[0], &mut b[0])?;
         }
         out.total = lw.distill * (out.descriptor + out.context) + lw.kl * out.kl;
+        ws.times.sem_mlps += lap(&mut clock);
         self.sem_grid
             .backward(&points, &ws.d_sem_enc, Some(&mut grads.blocks[3]), None)?;
+        ws.times.sem_grid_backward += lap(&mut clock);
         ws.points = points;
         Ok(out)
     }

@@ -14,6 +14,7 @@ pub mod mlp;
 pub mod field;
 pub mod losses;
 pub mod mesh;
+pub mod profile;
 pub mod render;
 pub mod sampling;
 pub mod trainer;

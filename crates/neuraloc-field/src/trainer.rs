@@ -12,6 +12,7 @@
 //! sampling range), not from any one scene.
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use rand::seq::index::sample as sample_indices;
 use rand::{Rng, SeedableRng};
@@ -22,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{Adam, AdamConfig, AdamError, LrSchedule};
 use crate::field::{
     FieldConfig, FieldError, FieldGrads, FieldWorkspace, GeometryBatch, GeometryTerms, NeuralField,
-    SemanticBatch, SemanticTerms, TENSOR_NAMES,
+    SemanticBatch, SemanticTerms, StageTimes, TENSOR_NAMES,
 };
 use crate::hash_grid::Aabb;
 use crate::losses::LossWeights;
@@ -275,14 +276,16 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// Defaults for `data` with truncation `tr`: 10,000 iterations, 1024 pixel rays of 24 + 8
-    /// samples, 128 keypoints and 256 context rays of 8 band samples, a cosine decay.
+    /// Defaults for `data` with truncation `tr`: 10,000 iterations, 512 pixel rays of 24 + 8
+    /// samples, 128 keypoints and 256 context rays of 8 band samples, a cosine decay. The
+    /// batch is sized for the time budget of mapping on two cores (about 40 ms an iteration):
+    /// 10,000 x 512 rays still visit every mapping pixel of a 7-Scenes split many times.
     pub fn for_data(data: &TrainingData, tr: f32) -> Self {
         let iterations = 10_000;
         let (dmin, dmax) = data.depth_range();
         TrainConfig {
             iterations,
-            rays_per_batch: 1024,
+            rays_per_batch: 512,
             sampling: SamplingConfig {
                 n_stratified: 24,
                 n_surface: 8,
@@ -443,6 +446,24 @@ fn band_samples(
     });
 }
 
+/// Where the time of the iterations so far went, seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainTimes {
+    pub iterations: u64,
+    /// Drawing rays, gathering targets, placing samples.
+    pub batches: f64,
+    /// The field's forward and backward passes, by stage.
+    pub field: StageTimes,
+    /// Adam updates.
+    pub adam: f64,
+}
+
+impl TrainTimes {
+    pub fn total(&self) -> f64 {
+        self.batches + self.field.total() + self.adam
+    }
+}
+
 /// Which blocks are hash grids (their learning rate is the grid schedule).
 const GRID_BLOCKS: [usize; 2] = [0, 3];
 
@@ -454,6 +475,7 @@ pub struct Trainer {
     iteration: u64,
     grads: FieldGrads,
     ws: FieldWorkspace,
+    times: TrainTimes,
     geo: BatchBuffers,
     sem: BatchBuffers,
 }
@@ -475,6 +497,7 @@ impl Trainer {
             iteration: 0,
             grads,
             ws: FieldWorkspace::new(),
+            times: TrainTimes::default(),
             geo: BatchBuffers::default(),
             sem: BatchBuffers::default(),
         })
@@ -495,6 +518,19 @@ impl Trainer {
     /// Iterations done so far.
     pub fn iteration(&self) -> u64 {
         self.iteration
+    }
+
+    /// Time per stage since the start (or [`Trainer::reset_times`]).
+    pub fn times(&self) -> TrainTimes {
+        TrainTimes {
+            field: self.ws.times,
+            ..self.times
+        }
+    }
+
+    pub fn reset_times(&mut self) {
+        self.times = TrainTimes::default();
+        self.ws.times = StageTimes::default();
     }
 
     /// Checks that `data` fits the field (feature dimensions, bounds).
@@ -521,6 +557,8 @@ impl Trainer {
     pub fn step(&mut self, data: &TrainingData) -> Result<StepTerms, TrainError> {
         self.check_data(data)?;
         let it = self.iteration;
+        let t0 = Instant::now();
+        let field_before = self.ws.times.total();
         let cfg = &self.config;
         let seed = cfg.seed;
         let mut rng = stream_rng(seed, it, 0);
@@ -682,6 +720,7 @@ impl Trainer {
                 what: "a gradient".into(),
             });
         }
+        let t_adam = Instant::now();
         let (lr_grid, lr_mlp) = (cfg.grid_lr.lr(it), cfg.mlp_lr.lr(it));
         for (b, (params, opt)) in self
             .field
@@ -700,6 +739,11 @@ impl Trainer {
             };
             opt.step(params, &self.grads.blocks[b], lr)?;
         }
+        let adam = t_adam.elapsed().as_secs_f64();
+        self.times.adam += adam;
+        self.times.batches +=
+            (t0.elapsed().as_secs_f64() - adam) - (self.ws.times.total() - field_before);
+        self.times.iterations += 1;
         self.iteration += 1;
         Ok(StepTerms {
             geometry,
