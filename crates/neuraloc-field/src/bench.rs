@@ -25,10 +25,13 @@ pub struct BenchOptions {
     pub mlp_dims: Vec<usize>,
     /// Square size of the reference sgemm.
     pub sgemm_size: usize,
+    /// Also time training iterations of the full field.
+    pub train: bool,
 }
 
 impl Default for BenchOptions {
-    /// 2^18 points, 7 runs, T in {15, 19, default}, the 32-128-128-16 MLP, 1024^3 sgemm.
+    /// 2^18 points, 7 runs, T in {15, 19, default}, the 32-128-128-16 MLP, 1024^3
+    /// sgemm, training iterations.
     fn default() -> Self {
         BenchOptions {
             points: 1 << 18,
@@ -36,6 +39,7 @@ impl Default for BenchOptions {
             log2_table_sizes: vec![15, 19],
             mlp_dims: vec![32, 128, 128, 16],
             sgemm_size: 1024,
+            train: true,
         }
     }
 }
@@ -65,6 +69,10 @@ pub struct FieldBench {
     pub sgemm_gflops: f64,
     /// Plain single-threaded sgemm on one block of the MLP's widest layer, times the threads.
     pub sgemm_block_gflops: f64,
+    /// One training iteration at the default settings on a synthetic room, milliseconds
+    /// (absent when not measured).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_iter_ms: Option<f64>,
     pub points: usize,
     pub runs: usize,
     pub threads: usize,
@@ -196,8 +204,87 @@ pub fn bench_sgemm_block(k: usize, m: usize, runs: usize) -> f64 {
     (2 * rows * k * m * reps * threads) as f64 / t / 1e9
 }
 
-/// Runs every benchmark. `train_iter_ms` is not measured here: the trainer lives above the
-/// kernels and the CLI adds it.
+/// A synthetic scene for the trainer: cameras inside a `6 x 4 x 3` m box room looking in
+/// random directions, depths to the walls (exact ray-box exits), colours, context features and
+/// keypoint descriptors that are smooth functions of the hit point.
+pub fn synthetic_training_data(
+    frames: usize,
+    rays_per_frame: usize,
+    keypoints_per_frame: usize,
+    desc_dim: usize,
+    ctx_dim: usize,
+    seed: u64,
+) -> Result<crate::trainer::TrainingData, crate::trainer::TrainError> {
+    use crate::trainer::{FrameRays, RaySet, TrainingData};
+    let bounds = Aabb::new([-3.0, -2.0, -1.5], [3.0, 2.0, 1.5]).expect("valid box");
+    let feature = |h: [f32; 3], k: usize| -> f32 {
+        let f = 1.0 + (k % 7) as f32;
+        (f * h[0] + 0.7 * (k as f32) + 1.3 * f * h[1]).sin() * (0.5 * f * h[2] + k as f32).cos()
+    };
+    let rays = |n: usize, f: usize, stream: u64, with_desc: bool| -> RaySet {
+        let r = crate::gradcheck::test_weights(n * 3 + 3, seed ^ (stream << 20) ^ f as u64);
+        let cam = [r[0] * 2.0, r[1] * 1.2, r[2] * 0.8];
+        let mut set = RaySet::default();
+        for i in 0..n {
+            let v = [r[3 + 3 * i], r[4 + 3 * i], r[5 + 3 * i] + 1e-3];
+            let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-3);
+            let d = [v[0] / norm, v[1] / norm, v[2] / norm];
+            let t = (0..3)
+                .map(|a| {
+                    if d[a] > 1e-6 {
+                        (bounds.max[a] - cam[a]) / d[a]
+                    } else if d[a] < -1e-6 {
+                        (bounds.min[a] - cam[a]) / d[a]
+                    } else {
+                        f32::INFINITY
+                    }
+                })
+                .fold(f32::INFINITY, f32::min);
+            let h = [cam[0] + t * d[0], cam[1] + t * d[1], cam[2] + t * d[2]];
+            set.origins.push(cam);
+            set.directions.push(d);
+            set.depths.push(t);
+            let c = ((h[0] * 2.0).floor() + (h[1] * 2.0).floor() + (h[2] * 2.0).floor()) as i32;
+            let g = if c.rem_euclid(2) == 0 { 0.8 } else { 0.2 };
+            set.colours.push([g, 0.5 + 0.4 * h[2] / 1.5, 1.0 - g]);
+            set.contexts.extend((0..ctx_dim).map(|k| feature(h, k)));
+            if with_desc {
+                let desc: Vec<f32> = (0..desc_dim).map(|k| feature(h, k + 1000)).collect();
+                let n = desc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+                set.descriptors.extend(desc.iter().map(|x| x / n));
+            }
+        }
+        set
+    };
+    let frames = (0..frames)
+        .map(|f| FrameRays {
+            pixels: rays(rays_per_frame, f, 1, false),
+            keypoints: rays(keypoints_per_frame, f, 2, true),
+        })
+        .collect();
+    TrainingData::new(frames, bounds, desc_dim, ctx_dim)
+}
+
+/// Median wall-clock milliseconds of one training iteration at the default settings
+/// (`TrainConfig::for_data`, the paper's field) on [`synthetic_training_data`].
+pub fn bench_train_iter(runs: usize) -> Result<f64, crate::trainer::TrainError> {
+    use crate::trainer::{default_field_config, default_truncation, TrainConfig, Trainer};
+    let data = synthetic_training_data(8, 8192, 512, 64, 256, 11)?;
+    let field = crate::field::NeuralField::new(default_field_config(&data), *data.bounds(), 1)?;
+    let config = TrainConfig::for_data(&data, default_truncation(data.bounds()));
+    let mut trainer = Trainer::new(field, config)?;
+    trainer.step(&data)?;
+    let mut t = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let s = Instant::now();
+        trainer.step(&data)?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(|a, b| a.total_cmp(b));
+    Ok(t[t.len() / 2])
+}
+
+/// Runs every benchmark.
 pub fn run(opts: &BenchOptions) -> FieldBench {
     let default = HashGridConfig::default();
     let mut sizes = opts.log2_table_sizes.clone();
@@ -234,8 +321,183 @@ pub fn run(opts: &BenchOptions) -> FieldBench {
         mlp_dims: opts.mlp_dims.clone(),
         sgemm_gflops: bench_sgemm(opts.sgemm_size, opts.runs),
         sgemm_block_gflops: bench_sgemm_block(widest.0, widest.1, opts.runs),
+        train_iter_ms: if opts.train {
+            Some(bench_train_iter(opts.runs).expect("the synthetic training data is valid"))
+        } else {
+            None
+        },
         points: opts.points,
         runs: opts.runs,
         threads: rayon::current_num_threads(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The benchmark runs end to end on tiny sizes and reports positive, finite figures.
+    #[test]
+    fn tiny_run_reports_finite_figures() {
+        let r = run(&BenchOptions {
+            points: 2000,
+            runs: 1,
+            log2_table_sizes: vec![12],
+            mlp_dims: vec![8, 16, 4],
+            sgemm_size: 64,
+            train: false,
+        });
+        for v in [
+            r.encode_fwd_bwd_mpts_s,
+            r.mlp_fwd_bwd_mpts_s,
+            r.mlp_gflops,
+            r.sgemm_gflops,
+            r.sgemm_block_gflops,
+        ] {
+            assert!(v.is_finite() && v > 0.0, "{r:?}");
+        }
+        assert_eq!(r.encode.len(), 2);
+        let json = serde_json::to_value(&r).unwrap();
+        assert!(json.get("mlp_gflops").is_some());
+    }
+
+    /// The synthetic scene is valid training data with exact depths inside the room.
+    #[test]
+    fn synthetic_scene_trains() {
+        let data = synthetic_training_data(2, 256, 32, 8, 4, 1).unwrap();
+        assert_eq!(data.frames().len(), 2);
+        let (dmin, dmax) = data.depth_range();
+        assert!(dmin > 0.0 && dmax < 8.0, "{dmin} {dmax}");
+        for r in &data.frames()[0].pixels.depths {
+            assert!(*r > 0.0);
+        }
+    }
+
+    /// `cargo test -p neuraloc-field --lib bench::tests::figures -- --ignored --nocapture`
+    #[test]
+    #[ignore = "a benchmark, not a test"]
+    fn figures() {
+        let r = run(&BenchOptions::default());
+        println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    }
+}
+
+/// Per-thread CPU seconds (Linux `CLOCK_THREAD_CPUTIME_ID`): on a machine shared with other
+/// jobs, single-threaded CPU time is a steadier measure than wall time for comparing kernel
+/// variants. Not used for the reported figures.
+#[cfg(all(test, target_os = "linux"))]
+fn thread_cpu_secs() -> f64 {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clk: i32, tp: *mut Timespec) -> i32;
+    }
+    let mut t = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: a valid out-pointer; clock 3 is CLOCK_THREAD_CPUTIME_ID on Linux.
+    unsafe { clock_gettime(3, &mut t) };
+    t.sec as f64 + t.nsec as f64 * 1e-9
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod cpu_tests {
+    use super::*;
+
+    fn median_cpu(runs: usize, mut f: impl FnMut()) -> f64 {
+        f();
+        let mut t: Vec<f64> = (0..runs)
+            .map(|_| {
+                let s = thread_cpu_secs();
+                f();
+                thread_cpu_secs() - s
+            })
+            .collect();
+        t.sort_by(|a, b| a.total_cmp(b));
+        t[t.len() / 2]
+    }
+
+    /// `cargo test -p neuraloc-field --lib bench::cpu_tests -- --ignored --nocapture`:
+    /// single-thread CPU-time throughput of each kernel.
+    #[test]
+    #[ignore = "a benchmark, not a test"]
+    fn single_thread_cpu_figures() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let n = 1 << 16;
+            let bounds = Aabb::new([-3.0, -2.0, -1.5], [3.0, 2.0, 1.5]).unwrap();
+            let pts = room_points(n, &bounds);
+            for t in [15u32, 16, 19] {
+                let cfg = HashGridConfig {
+                    log2_table_size: t,
+                    ..Default::default()
+                };
+                let grid = HashGrid::new(cfg, bounds, 1).unwrap();
+                let mut out = vec![0f32; n * 32];
+                let d_out = crate::gradcheck::test_weights(n * 32, 3);
+                let mut grad = vec![0f32; grid.num_params()];
+                let mut dp = vec![0f32; n * 3];
+                let f = median_cpu(5, || grid.encode(&pts, &mut out).unwrap());
+                let b = median_cpu(5, || {
+                    grid.backward(&pts, &d_out, Some(&mut grad), None).unwrap()
+                });
+                let bp = median_cpu(5, || {
+                    grid.backward(&pts, &d_out, None, Some(&mut dp)).unwrap()
+                });
+                println!(
+                    "T={t}: fwd {:.2} Mpts/s, bwd(tables) {:.2}, bwd(points) {:.2}, fwd+bwd {:.2} (1 thread, CPU time)",
+                    n as f64 / f / 1e6,
+                    n as f64 / b / 1e6,
+                    n as f64 / bp / 1e6,
+                    n as f64 / (f + b) / 1e6
+                );
+            }
+            for dims in [vec![32, 128, 128, 16], vec![32, 32, 16], vec![32, 128, 256]] {
+                let cfg = MlpConfig::relu(&dims);
+                let mlp = Mlp::new(cfg.clone(), 1).unwrap();
+                let input = crate::gradcheck::test_weights(n * dims[0], 5);
+                let d_out = crate::gradcheck::test_weights(n * mlp.output_dim(), 6);
+                let mut ws = MlpWorkspace::new();
+                let mut grad = vec![0f32; mlp.num_params()];
+                let mut d_in = vec![0f32; input.len()];
+                let f = median_cpu(5, || {
+                    mlp.forward(&input, &mut ws).unwrap();
+                });
+                let fb = median_cpu(5, || {
+                    mlp.forward(&input, &mut ws).unwrap();
+                    mlp.backward(&input, &d_out, &mut ws, &mut grad, Some(&mut d_in))
+                        .unwrap();
+                });
+                let fl = cfg.train_flops_per_point() as f64 * n as f64;
+                println!(
+                    "MLP {dims:?}: fwd {:.2} Mpts/s, fwd+bwd {:.2} Mpts/s = {:.1} GFLOP/s (1 thread, CPU time)",
+                    n as f64 / f / 1e6,
+                    n as f64 / fb / 1e6,
+                    fl / fb / 1e9
+                );
+            }
+            let k = 1024;
+            let a = crate::gradcheck::test_weights(k * k, 1);
+            let bm = crate::gradcheck::test_weights(k * k, 2);
+            let mut c = vec![0f32; k * k];
+            let t = median_cpu(3, || {
+                sgemm(k, k, k, &mut c, Strides::row_major(k), false, &a, Strides::row_major(k), &bm, Strides::row_major(k))
+            });
+            println!("sgemm 1024^3: {:.1} GFLOP/s (1 thread, CPU time)", 2.0 * (k as f64).powi(3) / t / 1e9);
+            let (rows, kk, m) = (crate::mlp::BLOCK_ROWS, 128, 128);
+            let a = crate::gradcheck::test_weights(rows * kk, 1);
+            let bm = crate::gradcheck::test_weights(kk * m, 2);
+            let mut c = vec![0f32; rows * m];
+            let t = median_cpu(5, || {
+                for _ in 0..100 {
+                    sgemm(rows, m, kk, &mut c, Strides::row_major(m), false, &a, Strides::row_major(kk), &bm, Strides::row_major(m))
+                }
+            });
+            println!("sgemm {rows}x{kk}x{m}: {:.1} GFLOP/s (1 thread, CPU time)", 200.0 * (rows * kk * m) as f64 / t / 1e9);
+        });
     }
 }

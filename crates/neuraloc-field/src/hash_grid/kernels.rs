@@ -2,6 +2,9 @@
 //! gradient w.r.t. the points. Points are processed in blocks, and within a block level by level,
 //! so that one level's table stays in cache while a few thousand points visit it.
 
+// The 8-corner loops index several parallel arrays by corner number, as the maths reads.
+#![allow(clippy::needless_range_loop)]
+
 use rayon::prelude::*;
 
 use super::{HashGrid, LevelLayout, FEATURES_PER_LEVEL};
@@ -14,7 +17,8 @@ const PRIME_Y: u32 = 2_654_435_761;
 const PRIME_Z: u32 = 805_459_861;
 
 /// Where a point falls in one level: the 8 table entries of its cell and the trilinear weights'
-/// factors.
+/// factors. Every index is below the level's `size`: dense levels clamp the cell to
+/// `dims - 2` per axis so the far corner is at most `size - 1`, hashed ones are masked.
 struct Cell {
     /// Table entries of corner `k` (bit 0: +x, bit 1: +y, bit 2: +z).
     idx: [u32; 8],
@@ -45,7 +49,7 @@ impl Frame {
 }
 
 #[inline(always)]
-fn locate(lv: &LevelLayout, fr: &Frame, p: &[f32]) -> Cell {
+fn locate<const DENSE: bool>(lv: &LevelLayout, fr: &Frame, p: &[f32]) -> Cell {
     let mut c = [0u32; 3];
     let mut frac = [0f32; 3];
     let mut dpos = [0f32; 3];
@@ -64,7 +68,7 @@ fn locate(lv: &LevelLayout, fr: &Frame, p: &[f32]) -> Cell {
         };
     }
     let mut idx = [0u32; 8];
-    if lv.dense {
+    if DENSE {
         let sy = lv.dims[0];
         let sz = lv.dims[0] * lv.dims[1];
         let base = c[0] + c[1] * sy + c[2] * sz;
@@ -105,29 +109,155 @@ fn level_table<'a>(grid: &'a HashGrid, lv: &LevelLayout) -> &'a [[f32; 2]] {
     bytemuck::cast_slice(t)
 }
 
+/// Runs `$body` (a call of an `#[inline(always)]` level kernel) compiled for AVX2 + FMA when
+/// the CPU has them (found at run time, so the binary stays portable), else for the baseline
+/// target. The kernels are scalar per point; the wider target lets LLVM vectorise the 8-corner
+/// index and weight arithmetic and fuse the multiply-adds.
+macro_rules! dispatch {
+    ($name:ident ( $($arg:ident : $ty:ty),* ) => $body:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $name($($arg: $ty),*) {
+                $body
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the features were detected on this CPU.
+                unsafe { $name($($arg),*) };
+            } else {
+                $body
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body
+        }
+    }};
+}
+
+/// Column `2l, 2l+1` of every output row of a block.
+#[inline(always)]
+fn encode_level<const DENSE: bool>(
+    lv: &LevelLayout,
+    fr: &Frame,
+    table: &[[f32; 2]],
+    pts: &[f32],
+    out: &mut [f32],
+    dim: usize,
+    l: usize,
+) {
+    for (p, o) in pts.chunks_exact(3).zip(out.chunks_exact_mut(dim)) {
+        let cell = locate::<DENSE>(lv, fr, p);
+        let w = weights(&cell.frac);
+        let mut acc = [0f32; 2];
+        for k in 0..8 {
+            // SAFETY: `locate` returns indices below the level's size (see there).
+            let e = unsafe { table.get_unchecked(cell.idx[k] as usize) };
+            acc[0] += w[k] * e[0];
+            acc[1] += w[k] * e[1];
+        }
+        o[2 * l] = acc[0];
+        o[2 * l + 1] = acc[1];
+    }
+}
+
+/// Scatter-adds one block's gradient of level `l` into the level's gradient table `g`.
+#[inline(always)]
+fn scatter_level<const DENSE: bool>(
+    lv: &LevelLayout,
+    fr: &Frame,
+    g: &mut [[f32; 2]],
+    pts: &[f32],
+    dout: &[f32],
+    dim: usize,
+    l: usize,
+) {
+    for (p, d) in pts.chunks_exact(3).zip(dout.chunks_exact(dim)) {
+        let (d0, d1) = (d[2 * l], d[2 * l + 1]);
+        if d0 == 0.0 && d1 == 0.0 {
+            continue;
+        }
+        let cell = locate::<DENSE>(lv, fr, p);
+        let w = weights(&cell.frac);
+        for k in 0..8 {
+            // SAFETY: `locate` returns indices below the level's size, and `g` is this
+            // level's gradient, `size` entries long.
+            let e = unsafe { g.get_unchecked_mut(cell.idx[k] as usize) };
+            e[0] += w[k] * d0;
+            e[1] += w[k] * d1;
+        }
+    }
+}
+
+/// Adds level `l`'s contribution to the gradient w.r.t. the points of a block.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn point_grad_level<const DENSE: bool>(
+    lv: &LevelLayout,
+    fr: &Frame,
+    table: &[[f32; 2]],
+    pts: &[f32],
+    dout: &[f32],
+    dp: &mut [f32],
+    dim: usize,
+    l: usize,
+) {
+    for ((p, d), dp) in pts
+        .chunks_exact(3)
+        .zip(dout.chunks_exact(dim))
+        .zip(dp.chunks_exact_mut(3))
+    {
+        let (d0, d1) = (d[2 * l], d[2 * l + 1]);
+        let cell = locate::<DENSE>(lv, fr, p);
+        let f = cell.frac;
+        // g_k: the upstream gradient projected on corner k's features.
+        let mut g = [0f32; 8];
+        for k in 0..8 {
+            // SAFETY: as in `encode_level`.
+            let e = unsafe { table.get_unchecked(cell.idx[k] as usize) };
+            g[k] = e[0] * d0 + e[1] * d1;
+        }
+        let wx = [1.0 - f[0], f[0]];
+        let wy = [1.0 - f[1], f[1]];
+        let wz = [1.0 - f[2], f[2]];
+        let mut df = [0f32; 3];
+        for (k, &gk) in g.iter().enumerate() {
+            let (bx, by, bz) = (k & 1, (k >> 1) & 1, k >> 2);
+            let s = |b: usize| if b == 1 { 1.0 } else { -1.0 };
+            df[0] += s(bx) * wy[by] * wz[bz] * gk;
+            df[1] += wx[bx] * s(by) * wz[bz] * gk;
+            df[2] += wx[bx] * wy[by] * s(bz) * gk;
+        }
+        for a in 0..3 {
+            dp[a] += df[a] * cell.dpos[a];
+        }
+    }
+}
+
+fn encode_block(grid: &HashGrid, pts: &[f32], out: &mut [f32]) {
+    let dim = grid.output_dim();
+    for (l, lv) in grid.levels.iter().enumerate() {
+        let fr = &Frame::new(grid, lv);
+        let table = level_table(grid, lv);
+        if lv.dense {
+            dispatch!(dense(lv: &LevelLayout, fr: &Frame, table: &[[f32; 2]], pts: &[f32], out: &mut [f32], dim: usize, l: usize)
+                => encode_level::<true>(lv, fr, table, pts, out, dim, l));
+        } else {
+            dispatch!(hashed(lv: &LevelLayout, fr: &Frame, table: &[[f32; 2]], pts: &[f32], out: &mut [f32], dim: usize, l: usize)
+                => encode_level::<false>(lv, fr, table, pts, out, dim, l));
+        }
+    }
+}
+
 pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32]) {
     let dim = grid.output_dim();
     points
         .par_chunks(BLOCK * 3)
         .zip(out.par_chunks_mut(BLOCK * dim))
-        .for_each(|(pts, out)| {
-            for (l, lv) in grid.levels.iter().enumerate() {
-                let fr = Frame::new(grid, lv);
-                let table = level_table(grid, lv);
-                for (p, o) in pts.chunks_exact(3).zip(out.chunks_exact_mut(dim)) {
-                    let cell = locate(lv, &fr, p);
-                    let w = weights(&cell.frac);
-                    let mut acc = [0f32; 2];
-                    for k in 0..8 {
-                        let e = table[cell.idx[k] as usize];
-                        acc[0] += w[k] * e[0];
-                        acc[1] += w[k] * e[1];
-                    }
-                    o[2 * l] = acc[0];
-                    o[2 * l + 1] = acc[1];
-                }
-            }
-        });
+        .for_each(|(pts, out)| encode_block(grid, pts, out));
 }
 
 pub(super) fn backward_params(grid: &HashGrid, points: &[f32], d_out: &[f32], grad: &mut [f32]) {
@@ -151,21 +281,16 @@ pub(super) fn backward_params(grid: &HashGrid, points: &[f32], d_out: &[f32], gr
     groups.into_par_iter().for_each(|mut group| {
         for (pts, dout) in points.chunks(BLOCK * 3).zip(d_out.chunks(BLOCK * dim)) {
             for (l, g) in group.iter_mut() {
-                let lv = &grid.levels[*l];
-                let fr = Frame::new(grid, lv);
+                let l = *l;
+                let lv = &grid.levels[l];
+                let fr = &Frame::new(grid, lv);
                 let g: &mut [[f32; 2]] = bytemuck::cast_slice_mut(g);
-                for (p, d) in pts.chunks_exact(3).zip(dout.chunks_exact(dim)) {
-                    let (d0, d1) = (d[2 * *l], d[2 * *l + 1]);
-                    if d0 == 0.0 && d1 == 0.0 {
-                        continue;
-                    }
-                    let cell = locate(lv, &fr, p);
-                    let w = weights(&cell.frac);
-                    for k in 0..8 {
-                        let e = &mut g[cell.idx[k] as usize];
-                        e[0] += w[k] * d0;
-                        e[1] += w[k] * d1;
-                    }
+                if lv.dense {
+                    dispatch!(dense(lv: &LevelLayout, fr: &Frame, g: &mut [[f32; 2]], pts: &[f32], dout: &[f32], dim: usize, l: usize)
+                        => scatter_level::<true>(lv, fr, g, pts, dout, dim, l));
+                } else {
+                    dispatch!(hashed(lv: &LevelLayout, fr: &Frame, g: &mut [[f32; 2]], pts: &[f32], dout: &[f32], dim: usize, l: usize)
+                        => scatter_level::<false>(lv, fr, g, pts, dout, dim, l));
                 }
             }
         }
@@ -186,36 +311,14 @@ pub(super) fn backward_points(
         .for_each(|((pts, dout), dp)| {
             dp.fill(0.0);
             for (l, lv) in grid.levels.iter().enumerate() {
-                let fr = Frame::new(grid, lv);
+                let fr = &Frame::new(grid, lv);
                 let table = level_table(grid, lv);
-                for ((p, d), dp) in pts
-                    .chunks_exact(3)
-                    .zip(dout.chunks_exact(dim))
-                    .zip(dp.chunks_exact_mut(3))
-                {
-                    let (d0, d1) = (d[2 * l], d[2 * l + 1]);
-                    let cell = locate(lv, &fr, p);
-                    let f = cell.frac;
-                    // g_k: the upstream gradient projected on corner k's features.
-                    let mut g = [0f32; 8];
-                    for k in 0..8 {
-                        let e = table[cell.idx[k] as usize];
-                        g[k] = e[0] * d0 + e[1] * d1;
-                    }
-                    let wx = [1.0 - f[0], f[0]];
-                    let wy = [1.0 - f[1], f[1]];
-                    let wz = [1.0 - f[2], f[2]];
-                    let mut df = [0f32; 3];
-                    for (k, &gk) in g.iter().enumerate() {
-                        let (bx, by, bz) = (k & 1, (k >> 1) & 1, k >> 2);
-                        let s = |b: usize| if b == 1 { 1.0 } else { -1.0 };
-                        df[0] += s(bx) * wy[by] * wz[bz] * gk;
-                        df[1] += wx[bx] * s(by) * wz[bz] * gk;
-                        df[2] += wx[bx] * wy[by] * s(bz) * gk;
-                    }
-                    for a in 0..3 {
-                        dp[a] += df[a] * cell.dpos[a];
-                    }
+                if lv.dense {
+                    dispatch!(dense(lv: &LevelLayout, fr: &Frame, table: &[[f32; 2]], pts: &[f32], dout: &[f32], dp: &mut [f32], dim: usize, l: usize)
+                        => point_grad_level::<true>(lv, fr, table, pts, dout, dp, dim, l));
+                } else {
+                    dispatch!(hashed(lv: &LevelLayout, fr: &Frame, table: &[[f32; 2]], pts: &[f32], dout: &[f32], dp: &mut [f32], dim: usize, l: usize)
+                        => point_grad_level::<false>(lv, fr, table, pts, dout, dp, dim, l));
                 }
             }
         });
