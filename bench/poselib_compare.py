@@ -7,7 +7,9 @@
 3. `neuraloc bench geometry --json --problems FILE` runs neuraloc on the same file;
 4. both are printed as one JSON array of records with an `impl` key (`neuraloc` / `poselib`).
 
-Requires `pip install poselib numpy`. Timings are per call on one thread; run it on a quiet
+Requires `pip install poselib numpy`. Usage:
+    NEURALOC_BIN=target/release/neuraloc python3 bench/poselib_compare.py --repeats 3
+Timings are per call on one thread; run it on a quiet
 machine and repeat (--repeats) to see the spread.
 """
 
@@ -21,7 +23,11 @@ import sys
 import tempfile
 import time
 
-import numpy as np
+try:
+    import numpy as np
+    import poselib  # noqa: F401  (imported here only to fail early with a clear message)
+except ImportError as e:  # pragma: no cover
+    raise SystemExit(f"{e}: this script needs `pip install poselib numpy`")
 
 SUCCESS_ROT_DEG = 1.0
 SUCCESS_TRANS_REL = 0.01

@@ -158,7 +158,7 @@ pub fn epnp_subset(
             continue;
         };
         let err = reprojection_sq(&pose, normalised, world, subset);
-        if err.is_finite() && best.as_ref().is_none_or(|(e, _)| err < *e) {
+        if err.is_finite() && !matches!(&best, Some((e, _)) if *e <= err) {
             best = Some((err, pose));
         }
     }

@@ -194,7 +194,7 @@ fn degenerate_member(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> Option<Split> {
     let mut best: Option<(f64, Split)> = None;
     for d0 in candidates.iter().take(m) {
         if let Some((quality, split)) = split_planes(d0) {
-            if best.as_ref().is_none_or(|(q, _)| quality > *q) {
+            if !matches!(&best, Some((q, _)) if *q >= quality) {
                 best = Some((quality, split));
             }
         }
