@@ -193,7 +193,14 @@ mod tests {
     #[test]
     #[ignore]
     fn print_default_profile() {
-        let p = profile_training(&ProfileOptions::default()).unwrap();
+        let mut opts = ProfileOptions::default();
+        if let Some(n) = std::env::var("NEURALOC_PROFILE_ITERS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+        {
+            opts.iterations = n;
+        }
+        let p = profile_training(&opts).unwrap();
         println!("{}", serde_json::to_string_pretty(&p).unwrap());
     }
 }
