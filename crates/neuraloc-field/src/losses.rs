@@ -11,6 +11,7 @@
 //! accumulates `scale * d term` into the gradient buffer, so the trainer sets
 //! `scale = lambda / batch size` and can work on rays in parallel.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The weights of the loss terms (paper: 0.5, 1.0, 5000, 10; 1.0 and 0.01).
@@ -132,6 +133,20 @@ fn normalise_rows(x: &[f32], dim: usize, out: &mut [f32]) -> Vec<f32> {
         .collect()
 }
 
+/// Dot product in four independent lanes, so the compiler can vectorise it.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
 /// Log-softmax of `logits` into `out`.
 fn log_softmax(logits: &[f32], out: &mut [f32]) {
     let m = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -162,39 +177,53 @@ pub fn similarity_kl(
     normalise_rows(g2d, dim, &mut h2);
     let n3 = normalise_rows(g3d, dim, &mut h3);
     let inv_t = 1.0 / temperature;
-    let (mut l2, mut l3) = (vec![0.0; m], vec![0.0; m]);
-    let (mut lp, mut lq) = (vec![0.0; m], vec![0.0; m]);
-    let mut d_h = vec![0.0; dim];
-    let mut total = 0.0;
-    for i in 0..m {
-        let a2 = &h2[i * dim..(i + 1) * dim];
-        let a3 = &h3[i * dim..(i + 1) * dim];
-        for j in 0..m {
-            let b = &h2[j * dim..(j + 1) * dim];
-            l2[j] = inv_t * a2.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-            l3[j] = inv_t * a3.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-        }
-        log_softmax(&l2, &mut lp);
-        log_softmax(&l3, &mut lq);
-        let mut kl = 0.0;
-        d_h.fill(0.0);
-        for j in 0..m {
-            let p = lp[j].exp();
-            kl += p * (lp[j] - lq[j]);
-            // d KL / d logit3_j = q_j - p_j; d logit3_j / d h3_i = h2_j / t.
-            let g = (lq[j].exp() - p) * inv_t;
-            for (d, b) in d_h.iter_mut().zip(&h2[j * dim..(j + 1) * dim]) {
-                *d += g * b;
-            }
-        }
-        total += kl;
-        // Through the normalisation h = g / |g|: dg = (dh - h (h . dh)) / |g|.
-        let dot: f32 = a3.iter().zip(&d_h).map(|(h, d)| h * d).sum();
-        let s = scale / (m as f32 * n3[i]);
-        for ((d, h), dh) in d_g3d[i * dim..(i + 1) * dim].iter_mut().zip(a3).zip(&d_h) {
-            *d += s * (dh - h * dot);
-        }
-    }
+    // Rows are independent (row i of the gradient depends on keypoint i only): parallel over
+    // rows, per-row results summed in order so the value does not depend on the threads.
+    let per_row: Vec<f32> = d_g3d
+        .par_chunks_mut(dim)
+        .enumerate()
+        .map_init(
+            || {
+                (
+                    vec![0.0; m],
+                    vec![0.0; m],
+                    vec![0.0; m],
+                    vec![0.0; m],
+                    vec![0.0; dim],
+                )
+            },
+            |(l2, l3, lp, lq, d_h), (i, d_row)| {
+                let a2 = &h2[i * dim..(i + 1) * dim];
+                let a3 = &h3[i * dim..(i + 1) * dim];
+                for j in 0..m {
+                    let b = &h2[j * dim..(j + 1) * dim];
+                    l2[j] = inv_t * dot(a2, b);
+                    l3[j] = inv_t * dot(a3, b);
+                }
+                log_softmax(l2, lp);
+                log_softmax(l3, lq);
+                let mut kl = 0.0;
+                d_h.fill(0.0);
+                for j in 0..m {
+                    let p = lp[j].exp();
+                    kl += p * (lp[j] - lq[j]);
+                    // d KL / d logit3_j = q_j - p_j; d logit3_j / d h3_i = h2_j / t.
+                    let g = (lq[j].exp() - p) * inv_t;
+                    for (d, b) in d_h.iter_mut().zip(&h2[j * dim..(j + 1) * dim]) {
+                        *d += g * b;
+                    }
+                }
+                // Through the normalisation h = g / |g|: dg = (dh - h (h . dh)) / |g|.
+                let hd = dot(a3, d_h);
+                let s = scale / (m as f32 * n3[i]);
+                for ((d, h), dh) in d_row.iter_mut().zip(a3).zip(d_h.iter()) {
+                    *d += s * (dh - h * hd);
+                }
+                kl
+            },
+        )
+        .collect();
+    let total: f32 = per_row.iter().sum();
     total / m as f32
 }
 
