@@ -314,8 +314,10 @@ pub struct FieldWorkspace {
     d_out: Vec<f32>,
     geo_ws: MlpWorkspace,
     col_ws: MlpWorkspace,
-    trunk_ws: MlpWorkspace,
-    head_ws: MlpWorkspace,
+    /// Per semantic head (0: descriptor, 1: context), so that alternating heads of different
+    /// widths never regrow a workspace.
+    trunk_ws: [MlpWorkspace; 2],
+    head_ws: [MlpWorkspace; 2],
 }
 
 impl FieldWorkspace {
@@ -860,15 +862,16 @@ impl NeuralField {
     }
 
     /// Runs one semantic head on the rendered rays: trunk on the samples (`ws.sem_enc`),
-    /// rendering with `ws.w`, the head once per ray. Leaves the output in `ws.head_ws` and the
+    /// rendering with `ws.w`, the head once per ray. Leaves the output in `ws.head_ws[hi]` and the
     /// rendered hidden activations in `ws.rendered`.
     fn semantic_forward<'w>(
         head: &SemanticHead,
+        hi: usize,
         s: usize,
         ws: &'w mut FieldWorkspace,
     ) -> Result<&'w [f32], FieldError> {
         let hdim = head.trunk.output_dim();
-        let hidden = head.trunk.forward(&ws.sem_enc, &mut ws.trunk_ws)?;
+        let hidden = head.trunk.forward(&ws.sem_enc, &mut ws.trunk_ws[hi])?;
         let r = ws.w.len() / s;
         resize(&mut ws.rendered, r * hdim);
         ws.rendered
@@ -876,13 +879,14 @@ impl NeuralField {
             .zip(ws.w.par_chunks(s))
             .zip(hidden.par_chunks(s * hdim))
             .for_each(|((out, w), h)| render(w, h, hdim, out));
-        Ok(head.head.forward(&ws.rendered, &mut ws.head_ws)?)
+        Ok(head.head.forward(&ws.rendered, &mut ws.head_ws[hi])?)
     }
 
     /// Backward of [`NeuralField::semantic_forward`] given `ws.d_out` (`rays x dim`): adds the
     /// head and trunk gradients and ADDS the encoding gradient into `ws.d_sem_enc`.
     fn semantic_backward(
         head: &SemanticHead,
+        hi: usize,
         s: usize,
         ws: &mut FieldWorkspace,
         g_trunk: &mut [f32],
@@ -893,7 +897,7 @@ impl NeuralField {
         head.head.backward(
             &ws.rendered,
             &ws.d_out,
-            &mut ws.head_ws,
+            &mut ws.head_ws[hi],
             g_head,
             Some(&mut ws.d_rendered),
         )?;
@@ -916,7 +920,7 @@ impl NeuralField {
         head.trunk.backward(
             &ws.sem_enc,
             &ws.d_hidden,
-            &mut ws.trunk_ws,
+            &mut ws.trunk_ws[hi],
             g_trunk,
             Some(&mut ws.d_tmp),
         )?;
@@ -975,7 +979,7 @@ impl NeuralField {
         if use_desc {
             let head = self.desc.as_ref().expect("checked");
             let dim = self.config.desc_dim;
-            let pred = Self::semantic_forward(head, s, ws)?.to_vec();
+            let pred = Self::semantic_forward(head, 0, s, ws)?.to_vec();
             resize(&mut ws.d_out, r * dim);
             let targets = batch.descriptors;
             let mut total = 0.0;
@@ -991,12 +995,12 @@ impl NeuralField {
                 out.kl = similarity_kl(&pred, targets, dim, t, lw.kl, &mut ws.d_out);
             }
             let (a, b) = g_desc.split_at_mut(1);
-            Self::semantic_backward(head, s, ws, &mut a[0], &mut b[0])?;
+            Self::semantic_backward(head, 0, s, ws, &mut a[0], &mut b[0])?;
         }
         if use_ctx {
             let head = self.ctx.as_ref().expect("checked");
             let dim = self.config.ctx_dim;
-            let pred = Self::semantic_forward(head, s, ws)?.to_vec();
+            let pred = Self::semantic_forward(head, 1, s, ws)?.to_vec();
             resize(&mut ws.d_out, r * dim);
             let mut total = 0.0;
             for ((p, t), d) in pred
@@ -1008,7 +1012,7 @@ impl NeuralField {
             }
             out.context = total * inv_r;
             let (a, b) = g_ctx.split_at_mut(1);
-            Self::semantic_backward(head, s, ws, &mut a[0], &mut b[0])?;
+            Self::semantic_backward(head, 1, s, ws, &mut a[0], &mut b[0])?;
         }
         out.total = lw.distill * (out.descriptor + out.context) + lw.kl * out.kl;
         ws.times.sem_mlps += lap(&mut clock);
@@ -1131,17 +1135,24 @@ impl NeuralField {
                 );
                 self.sem_grid.encode(&points, &mut ws.sem_enc)?;
             }
-            for (want, head, dim, dst) in [
+            for (hi, want, head, dim, dst) in [
                 (
+                    0,
                     want_desc,
                     &self.desc,
                     self.config.desc_dim,
                     &mut res.descriptor,
                 ),
-                (want_ctx, &self.ctx, self.config.ctx_dim, &mut res.context),
+                (
+                    1,
+                    want_ctx,
+                    &self.ctx,
+                    self.config.ctx_dim,
+                    &mut res.context,
+                ),
             ] {
                 if let (true, Some(head)) = (want, head) {
-                    let out = Self::semantic_forward(head, k, &mut ws)?;
+                    let out = Self::semantic_forward(head, hi, k, &mut ws)?;
                     for (j, &i) in hits.iter().enumerate() {
                         dst[(c0 + i) * dim..(c0 + i + 1) * dim]
                             .copy_from_slice(&out[j * dim..(j + 1) * dim]);
