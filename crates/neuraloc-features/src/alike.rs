@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::gemm_conv::{max_pool, resize_bilinear, source_taps, Activation, Conv2d, FeatureMap};
-use crate::image_input::{alike_input, check_image, ImageInputError, RgbImage};
+use crate::image_input::{alike_input, RgbImage};
 use crate::keypoints::{l2_normalize_rows, simple_nms, top_k, DenseMap, Interp};
 use crate::weights::{WeightTensor, Weights, WeightsError};
 
@@ -502,24 +502,23 @@ impl LocalFeatureExtractor for Alike {
         DIM
     }
 
-    fn extract(&self, image: &RgbImage) -> Result<LocalFeatures, ImageInputError> {
-        check_image(image, "input image")?;
+    fn extract(&self, image: &RgbImage) -> LocalFeatures {
         let x = alike_input(image);
         let out = self
             .net
-            .forward(&x, image.height() as usize, image.width() as usize);
+            .forward(&x, image.height as usize, image.width as usize);
         let kps = self.detect(&out);
         let keypoints: Vec<[f32; 2]> = kps.iter().map(|k| k.0).collect();
         let descriptors = self.net.descriptors_at(&out, &keypoints);
-        Ok(LocalFeatures {
+        LocalFeatures {
             model: self.key(),
-            image_width: image.width(),
-            image_height: image.height(),
+            image_width: image.width,
+            image_height: image.height,
             scores: kps.iter().map(|k| k.1).collect(),
             keypoints,
             dim: DIM,
             descriptors,
             dense: self.dense_map(&out),
-        })
+        }
     }
 }

@@ -54,9 +54,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CacheError + '_ {
 /// SHA-256 of an image's size and pixels: the cache key of its content.
 pub fn content_hash(img: &RgbImage) -> [u8; 32] {
     let mut h = Sha256::new();
-    h.update(img.width().to_le_bytes());
-    h.update(img.height().to_le_bytes());
-    h.update(img.as_raw());
+    h.update(img.width.to_le_bytes());
+    h.update(img.height.to_le_bytes());
+    h.update(&img.data);
     h.finalize().into()
 }
 
@@ -476,7 +476,7 @@ mod tests {
     fn round_trip_and_reuse() {
         let dir = tempfile::tempdir().unwrap();
         let cache = FeatureCache::new(dir.path());
-        let img = RgbImage::from_pixel(64, 48, image::Rgb([7, 7, 7]));
+        let img = RgbImage::new(64, 48, vec![7; 64 * 48 * 3], "t").unwrap();
         let (f, ctx) = sample_features("xfeat-test");
         let mut calls = 0;
         let a = cache
@@ -512,7 +512,7 @@ mod tests {
     fn corrupt_and_foreign_files_are_detected_and_rebuilt() {
         let dir = tempfile::tempdir().unwrap();
         let cache = FeatureCache::new(dir.path());
-        let img = RgbImage::from_pixel(64, 48, image::Rgb([9, 9, 9]));
+        let img = RgbImage::new(64, 48, vec![9; 64 * 48 * 3], "t").unwrap();
         let hash = content_hash(&img);
         let (f, _) = sample_features("m1");
         let stored = cache.store(&hash, &f, None).unwrap();

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use crate::image_input::{ImageInputError, RgbImage};
+use crate::image_input::RgbImage;
 use crate::keypoints::{DenseMap, Interp};
 use crate::weights::WeightsError;
 
@@ -68,8 +68,8 @@ pub trait LocalFeatureExtractor: Send + Sync {
     /// Identifies model and settings (part of the feature cache key), e.g. `xfeat-k4096`.
     fn key(&self) -> String;
     fn descriptor_dim(&self) -> usize;
-    /// Features of `image`; images under `image_input::MIN_SIDE` pixels are refused.
-    fn extract(&self, image: &RgbImage) -> Result<LocalFeatures, ImageInputError>;
+    /// Features of `image` (whose size `RgbImage` has already checked).
+    fn extract(&self, image: &RgbImage) -> LocalFeatures;
 }
 
 /// Which local feature network to use.

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::gemm_conv::{avg_pool, resize_bilinear, Activation, Conv2d, FeatureMap};
-use crate::image_input::{check_image, xfeat_input, ImageInputError, RgbImage};
+use crate::image_input::{xfeat_input, RgbImage};
 use crate::weights::{WeightTensor, Weights, WeightsError};
 
 const BN_EPS: f32 = 1e-5;
@@ -334,13 +334,12 @@ impl LocalFeatureExtractor for XFeat {
         64
     }
 
-    fn extract(&self, image: &RgbImage) -> Result<LocalFeatures, ImageInputError> {
-        check_image(image, "input image")?;
+    fn extract(&self, image: &RgbImage) -> LocalFeatures {
         let (x, sx, sy) = xfeat_input(image);
         let out = self.net.forward(&x);
         let mut f = self.detect(&out, x.w, x.h, sx, sy);
-        f.image_width = image.width();
-        f.image_height = image.height();
-        Ok(f)
+        f.image_width = image.width;
+        f.image_height = image.height;
+        f
     }
 }

@@ -9,7 +9,7 @@ use nalgebra::{Matrix4, Point3};
 use neuraloc_data::shared::require_shared;
 use neuraloc_features::alike::{Alike, AlikeNet};
 use neuraloc_features::extractor::{mutual_nearest_neighbours, LocalFeatureExtractor};
-use neuraloc_features::image_input::{load_rgb, RgbImage};
+use neuraloc_features::image_input::RgbImage;
 use neuraloc_features::xfeat::{XFeat, XFeatNet};
 
 const DEPTH_F: f64 = 585.0;
@@ -26,7 +26,7 @@ struct Frame {
 
 fn load_frame(dir: &Path, i: usize) -> Frame {
     let stem = dir.join(format!("frame-{i:06}"));
-    let image = load_rgb(&stem.with_extension("color.jpg")).unwrap();
+    let image = RgbImage::load(&stem.with_extension("color.jpg")).unwrap();
     let depth = image::open(stem.with_extension("depth.png"))
         .unwrap()
         .into_luma16();
@@ -69,8 +69,8 @@ fn load_frame(dir: &Path, i: usize) -> Frame {
 /// Fraction of mutual-NN matches within `tol` px of the reprojection (among matches whose
 /// first keypoint has depth), and the number of such matches.
 fn match_accuracy(ex: &dyn LocalFeatureExtractor, a: &Frame, b: &Frame, tol: f64) -> (f64, usize) {
-    let fa = ex.extract(&a.image).unwrap();
-    let fb = ex.extract(&b.image).unwrap();
+    let fa = ex.extract(&a.image);
+    let fb = ex.extract(&b.image);
     let matches = mutual_nearest_neighbours(&fa.descriptors, &fb.descriptors, fa.dim);
     let t_b_a = b.t_world_cam.try_inverse().unwrap() * a.t_world_cam;
     let (mut good, mut total) = (0usize, 0usize);
