@@ -7,6 +7,21 @@ use std::collections::BTreeMap;
 
 use neuraloc_features::deeplab::ContextEncoder;
 
+/// CPU time (user + system) of this process in ms, from /proc (Linux; 0 elsewhere). On a
+/// machine shared with other jobs the wall time says little; CPU time / threads estimates the
+/// wall time on idle cores.
+fn cpu_ms() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11).and_then(|s| s.parse().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|s| s.parse().ok()).unwrap_or(0.0);
+    ticks * 10.0
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -24,12 +39,15 @@ fn main() -> anyhow::Result<()> {
     let enc = ContextEncoder::load_default()?;
     enc.encode(&img)?; // warm-up
     let mut totals = Vec::new();
+    let mut cpu = Vec::new();
     let mut per_step: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
     for _ in 0..runs {
         let t = std::time::Instant::now();
+        let c0 = cpu_ms();
         enc.encode(&img)?;
         totals.push(t.elapsed().as_secs_f64() * 1e3);
+        cpu.push(cpu_ms() - c0);
         let prof = enc.profile(&img)?;
         if per_step.is_empty() {
             per_step = vec![Vec::new(); prof.len()];
@@ -40,8 +58,9 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!(
-        "deeplab encode 640x480 (net 641x481): median {:.1} ms over {runs} runs, {} threads",
+        "deeplab encode 640x480 (net 641x481): median {:.1} ms wall, {:.1} ms CPU over {runs} runs, {} threads",
         median(&mut totals),
+        median(&mut cpu),
         rayon::current_num_threads()
     );
     let mut by_kind: BTreeMap<String, f64> = BTreeMap::new();

@@ -21,8 +21,12 @@ pub enum GlobalKind {
     Concat,
 }
 
-/// The default, chosen by the redkitchen measurement reported in the module's tests.
-pub const DEFAULT_KIND: GlobalKind = GlobalKind::ContextGem;
+/// The default, chosen by measurement (`examples/retrieval_eval.rs`, redkitchen dev split,
+/// 50 queries x 100 mapping frames): every descriptor's top-1 shares >= 10 % of the query's
+/// surface for all queries, but VLAD over XFeat finds the frame with the most overlap for 52 %
+/// of queries (GeM context: 22 %) and reaches 0.95 of the best overlap on average (GeM: 0.86);
+/// the concatenation is no better than VLAD alone.
+pub const DEFAULT_KIND: GlobalKind = GlobalKind::LocalVlad;
 
 /// A set of L2-normalised global descriptors (one per mapping frame) to search.
 #[derive(Debug, Clone)]

@@ -2,11 +2,16 @@
 //! Each thread unfolds only its own block of output rows into a `[pixels, kh*kw*Cin]` patch
 //! matrix (columns ordered ky, kx, c so that a patch row is a few contiguous copies from the HWC
 //! input), multiplies it by the re-laid-out weights and applies bias and activation in place.
+//!
+//! With few input channels (an RGB or grey first layer) the patch matrix is too thin for a
+//! matrix product to pay off, so a direct kernel is used instead: per output pixel the output
+//! channels sit in registers and every (tap, input channel) adds a broadcast input value times a
+//! weight row.
 
 use rayon::prelude::*;
 
 use super::pointwise::{epilogue, matmul_rows, Epilogue};
-use super::simd::dispatch;
+use super::simd::{dispatch, madd};
 use super::{rows_per_task, Activation, ConvError, Geometry, Hwc, Padding, Window};
 
 /// A dense 2D convolution layer.
@@ -112,11 +117,33 @@ impl DenseConv {
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
         let mut out = Hwc::zeros(oh, ow, self.cout);
+        let (lo, hi) = self.activation.bounds();
+        if self.cin <= DIRECT_MAX_CIN
+            && self.window.kh <= DIRECT_MAX_K
+            && self.window.kw <= DIRECT_MAX_K
+        {
+            let row_len = ow * self.cout;
+            out.data
+                .par_chunks_mut(row_len)
+                .enumerate()
+                .for_each(|(oy, out_row)| {
+                    let args = DirectRow {
+                        layer: self,
+                        input,
+                        geom,
+                        oy,
+                        out_row,
+                        lo,
+                        hi,
+                    };
+                    dispatch!(direct_row, DirectRow<'_>, args);
+                });
+            return Ok(out);
+        }
         let k = self.window.kh * self.window.kw * self.cin;
         // Keep a block's patch matrix around 1 MiB so that it stays in L2.
         let max_rows = (256 * 1024 / (ow * k).max(1)).max(1);
         let rows = rows_per_task(oh, 1).min(max_rows);
-        let (lo, hi) = self.activation.bounds();
         out.data
             .par_chunks_mut(rows * ow * self.cout)
             .enumerate()
@@ -168,6 +195,85 @@ impl DenseConv {
                     }
                 }
             }
+        }
+    }
+}
+
+/// Input channel count up to which the direct kernel beats im2col + gemm.
+const DIRECT_MAX_CIN: usize = 4;
+
+struct DirectRow<'a> {
+    layer: &'a DenseConv,
+    input: &'a Hwc,
+    geom: Geometry,
+    oy: usize,
+    out_row: &'a mut [f32],
+    lo: f32,
+    hi: f32,
+}
+
+/// Largest kernel side of the direct kernel (its tap list lives on the stack).
+const DIRECT_MAX_K: usize = 7;
+
+/// One output row of the direct kernel; output channels in blocks of 16 lanes.
+#[inline(always)]
+fn direct_row<const FMA: bool>(a: DirectRow<'_>) {
+    let l = a.layer;
+    let w = &l.window;
+    let (cin, cout) = (l.cin, l.cout);
+    let (in_h, in_w) = (a.input.height as isize, a.input.width as isize);
+    let iy0 = (a.oy * w.stride.0) as isize - a.geom.y.pad_before as isize;
+    let mut taps = [(0usize, 0usize); DIRECT_MAX_K * DIRECT_MAX_K];
+    for (ox, out_px) in a.out_row.chunks_exact_mut(cout).enumerate() {
+        let ix0 = (ox * w.stride.1) as isize - a.geom.x.pad_before as isize;
+        // (input offset, weight row offset) of every valid tap.
+        let mut n = 0;
+        for ky in 0..w.kh {
+            let iy = iy0 + (ky * w.dilation.0) as isize;
+            if iy < 0 || iy >= in_h {
+                continue;
+            }
+            for kx in 0..w.kw {
+                let ix = ix0 + (kx * w.dilation.1) as isize;
+                if ix < 0 || ix >= in_w {
+                    continue;
+                }
+                taps[n] = (
+                    (iy as usize * a.input.width + ix as usize) * cin,
+                    (ky * w.kw + kx) * cin * cout,
+                );
+                n += 1;
+            }
+        }
+        let taps = &taps[..n];
+        let inp = &a.input.data[..];
+        let wt = &l.weight_t[..];
+        let mut cb = 0;
+        while cb + 16 <= cout {
+            let mut acc: [f32; 16] = l.bias[cb..cb + 16].try_into().unwrap();
+            for &(io, wo) in taps {
+                for ci in 0..cin {
+                    let x = inp[io + ci];
+                    let r = wo + ci * cout + cb;
+                    let wr: &[f32; 16] = wt[r..r + 16].try_into().unwrap();
+                    for j in 0..16 {
+                        acc[j] = madd::<FMA>(x, wr[j], acc[j]);
+                    }
+                }
+            }
+            for j in 0..16 {
+                out_px[cb + j] = acc[j].max(a.lo).min(a.hi);
+            }
+            cb += 16;
+        }
+        for o in cb..cout {
+            let mut acc = l.bias[o];
+            for &(io, wo) in taps {
+                for ci in 0..cin {
+                    acc = madd::<FMA>(inp[io + ci], wt[wo + ci * cout + o], acc);
+                }
+            }
+            out_px[o] = acc.max(a.lo).min(a.hi);
         }
     }
 }

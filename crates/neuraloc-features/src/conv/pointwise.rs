@@ -99,7 +99,15 @@ impl PointwiseConv {
             }
         }
         let mut out = Hwc::zeros(h, w, self.cout);
-        let rows = rows_per_task(h * w, 64);
+        // gemm packs the weights once per call: with large weights give each thread one
+        // block (fewer repacks), with small ones several (better balance).
+        let rows = if self.cin * self.cout >= 1 << 16 {
+            (h * w)
+                .div_ceil(rayon::current_num_threads().max(1))
+                .max(64)
+        } else {
+            rows_per_task(h * w, 64)
+        };
         let (lo, hi) = self.activation.bounds();
         let res_chunks = residual.map(|r| r.data.chunks(rows * self.cout));
         let tasks: Vec<Task<'_>> = match res_chunks {

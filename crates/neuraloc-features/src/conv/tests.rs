@@ -162,7 +162,14 @@ fn dense_matches_naive() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     for &stride in &[1usize, 2] {
         for &dil in &[1usize, 2] {
-            for &(k, cin, cout) in &[(3usize, 3usize, 32usize), (3, 8, 5), (1, 4, 6), (5, 2, 3)] {
+            for &(k, cin, cout) in &[
+                (3usize, 3usize, 32usize),
+                (3, 3, 21),
+                (3, 8, 5),
+                (3, 16, 24),
+                (1, 4, 6),
+                (5, 2, 3),
+            ] {
                 let h = rng.gen_range(6..20);
                 let w = rng.gen_range(6..20);
                 let x = random_map(&mut rng, h, w, cin);
