@@ -2,10 +2,14 @@
 //! pixels are cut into blocks that run on separate threads (each block a single-threaded
 //! `gemm`), and the bias, the optional residual add and the activation are applied to a block
 //! right after its product, while it is still in cache.
+//!
+//! With few input channels (MobileNetV2's expansions from 16-32 channels at high resolution) a
+//! matrix product is dominated by packing and memory traffic, so a direct kernel is used: per
+//! pixel, blocks of output channels accumulate in registers over the input channels.
 
 use rayon::prelude::*;
 
-use super::simd::{bias_act_rows, dispatch};
+use super::simd::{bias_act_rows, dispatch, madd};
 use super::{rows_per_task, Activation, ConvError, Hwc};
 
 /// A 1x1 convolution layer (groups = 1).
@@ -126,6 +130,18 @@ impl PointwiseConv {
                 .collect(),
         };
         tasks.into_par_iter().for_each(|(o, i, r)| {
+            if self.cin <= DIRECT_MAX_CIN {
+                let args = Direct {
+                    layer: self,
+                    out: o,
+                    input: i,
+                    residual: r,
+                    lo,
+                    hi,
+                };
+                dispatch!(direct_rows, Direct<'_>, args);
+                return;
+            }
             matmul_rows(
                 o,
                 i,
@@ -144,6 +160,81 @@ impl PointwiseConv {
             dispatch!(epilogue, Epilogue<'_>, args);
         });
         Ok(out)
+    }
+}
+
+/// Input channel count up to which the direct kernel is used.
+const DIRECT_MAX_CIN: usize = 32;
+
+struct Direct<'a> {
+    layer: &'a PointwiseConv,
+    out: &'a mut [f32],
+    input: &'a [f32],
+    residual: Option<&'a [f32]>,
+    lo: f32,
+    hi: f32,
+}
+
+#[inline(always)]
+fn direct_rows<const FMA: bool>(a: Direct<'_>) {
+    let l = a.layer;
+    let (cin, cout) = (l.cin, l.cout);
+    for (p, (out_px, x)) in a
+        .out
+        .chunks_exact_mut(cout)
+        .zip(a.input.chunks_exact(cin))
+        .enumerate()
+    {
+        let res = a.residual.map(|r| &r[p * cout..(p + 1) * cout]);
+        let mut cb = 0;
+        while cb + 64 <= cout {
+            direct_block::<FMA, 64>(l, x, cb, &mut out_px[cb..cb + 64], res, a.lo, a.hi);
+            cb += 64;
+        }
+        while cb + 16 <= cout {
+            direct_block::<FMA, 16>(l, x, cb, &mut out_px[cb..cb + 16], res, a.lo, a.hi);
+            cb += 16;
+        }
+        for o in cb..cout {
+            let mut acc = l.bias[o];
+            for (ci, &xv) in x.iter().enumerate() {
+                acc = madd::<FMA>(xv, l.weight_t[ci * cout + o], acc);
+            }
+            if let Some(r) = res {
+                acc += r[o];
+            }
+            out_px[o] = acc.max(a.lo).min(a.hi);
+        }
+    }
+}
+
+#[inline(always)]
+fn direct_block<const FMA: bool, const L: usize>(
+    l: &PointwiseConv,
+    x: &[f32],
+    cb: usize,
+    out: &mut [f32],
+    res: Option<&[f32]>,
+    lo: f32,
+    hi: f32,
+) {
+    let cout = l.cout;
+    let mut acc: [f32; L] = l.bias[cb..cb + L].try_into().unwrap();
+    for (ci, &xv) in x.iter().enumerate() {
+        let r = ci * cout + cb;
+        let w: &[f32; L] = l.weight_t[r..r + L].try_into().unwrap();
+        for j in 0..L {
+            acc[j] = madd::<FMA>(xv, w[j], acc[j]);
+        }
+    }
+    if let Some(r) = res {
+        let r: &[f32; L] = r[cb..cb + L].try_into().unwrap();
+        for j in 0..L {
+            acc[j] += r[j];
+        }
+    }
+    for j in 0..L {
+        out[j] = acc[j].max(lo).min(hi);
     }
 }
 

@@ -109,6 +109,7 @@ fn pointwise_matches_naive_with_residual() {
     for (i, &(h, w, cin, cout)) in [
         (1, 1, 3, 5),
         (7, 9, 16, 24),
+        (5, 7, 24, 147),
         (13, 6, 96, 33),
         (31, 41, 40, 17),
     ]
