@@ -19,7 +19,7 @@ use half::f16;
 use sha2::{Digest, Sha256};
 
 use crate::extractor::{DenseDescriptors, LocalFeatures};
-use crate::image_input::RgbImage;
+use crate::image_input::{RgbImage, RgbPixels};
 use crate::keypoints::DenseMap;
 
 const MAGIC: &[u8; 8] = b"NLFEAT\0\x01";
@@ -52,11 +52,12 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CacheError + '_ {
 }
 
 /// SHA-256 of an image's size and pixels: the cache key of its content.
-pub fn content_hash(img: &RgbImage) -> [u8; 32] {
+pub fn content_hash<I: RgbPixels + ?Sized>(img: &I) -> [u8; 32] {
+    let (w, ht) = img.size();
     let mut h = Sha256::new();
-    h.update(img.width.to_le_bytes());
-    h.update(img.height.to_le_bytes());
-    h.update(&img.data);
+    h.update(w.to_le_bytes());
+    h.update(ht.to_le_bytes());
+    h.update(img.bytes());
     h.finalize().into()
 }
 
@@ -500,6 +501,7 @@ mod tests {
             .unwrap();
         assert_eq!(b.len(), 3);
         assert_eq!(calls, 1);
+        assert_eq!(content_hash(&img), content_hash(&img.to_image()));
         // No temporary files are left behind.
         let names: Vec<_> = fs::read_dir(dir.path().join("xfeat-test"))
             .unwrap()

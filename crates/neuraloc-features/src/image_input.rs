@@ -110,6 +110,44 @@ impl RgbImage {
     }
 }
 
+/// Checks that an `image` crate buffer is big enough for the networks (`name` is used in the
+/// error); `RgbImage::from_image` does the same and converts.
+pub fn check_image(img: &image::RgbImage, name: &str) -> Result<(), ImageInputError> {
+    let (width, height) = img.dimensions();
+    if width < MIN_SIDE || height < MIN_SIDE {
+        return Err(ImageInputError::TooSmall {
+            path: PathBuf::from(name),
+            width,
+            height,
+        });
+    }
+    Ok(())
+}
+
+/// Read access to 8-bit RGB pixels, for code that hashes either image type.
+pub trait RgbPixels {
+    fn size(&self) -> (u32, u32);
+    fn bytes(&self) -> &[u8];
+}
+
+impl RgbPixels for RgbImage {
+    fn size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+    fn bytes(&self) -> &[u8] {
+        &self.data
+    }
+}
+
+impl RgbPixels for image::RgbImage {
+    fn size(&self) -> (u32, u32) {
+        self.dimensions()
+    }
+    fn bytes(&self) -> &[u8] {
+        self.as_raw()
+    }
+}
+
 /// XFeat's input: the grey image (mean of RGB, 0-255) resized (bilinear, half-pixel) to the
 /// largest multiples of 32, and the factors `(sx, sy)` mapping network pixels back to image
 /// pixels (`x_image = x_net * sx`).
