@@ -22,6 +22,10 @@ pub const BLOCK_ROWS: usize = 256;
 /// Weight-gradient accumulators: at most this many groups of blocks, whatever the thread count.
 const MAX_GROUPS: usize = 16;
 
+/// Most layers a network may have (the field's are shallow; the bound keeps per-call
+/// bookkeeping on the stack).
+pub const MAX_LAYERS: usize = 16;
+
 /// Errors of the MLPs.
 #[derive(Debug, thiserror::Error)]
 pub enum MlpError {
@@ -113,6 +117,12 @@ impl MlpConfig {
             return Err(MlpError::BadConfig(format!(
                 "dims {:?}: need at least input and output",
                 self.dims
+            )));
+        }
+        if self.dims.len() > MAX_LAYERS + 1 {
+            return Err(MlpError::BadConfig(format!(
+                "{} layers (at most {MAX_LAYERS})",
+                self.dims.len() - 1
             )));
         }
         if self.dims.iter().any(|&d| d == 0 || d > 1 << 16) {
@@ -610,8 +620,16 @@ impl RowsMut {
         }
     }
 
-    fn all(bufs: &mut [Vec<f32>]) -> Vec<RowsMut> {
-        bufs.iter_mut().map(|b| RowsMut::new(b)).collect()
+    /// Views of up to [`MAX_LAYERS`] buffers, on the stack (no allocation per call).
+    fn all(bufs: &mut [Vec<f32>]) -> [RowsMut; MAX_LAYERS] {
+        let mut out = [RowsMut {
+            ptr: std::ptr::NonNull::dangling().as_ptr(),
+            len: 0,
+        }; MAX_LAYERS];
+        for (o, b) in out.iter_mut().zip(bufs.iter_mut()) {
+            *o = RowsMut::new(b);
+        }
+        out
     }
 
     /// Rows `r0..r0+rows` of width `w`.

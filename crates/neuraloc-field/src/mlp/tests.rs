@@ -246,6 +246,8 @@ fn workspace_is_reused_without_reallocation() {
 fn bad_input_gets_clear_errors() {
     assert!(Mlp::new(MlpConfig::relu(&[3]), 0).is_err());
     assert!(Mlp::new(MlpConfig::relu(&[3, 0, 2]), 0).is_err());
+    assert!(Mlp::new(MlpConfig::relu(&[4; MAX_LAYERS + 2]), 0).is_err());
+    assert!(Mlp::new(MlpConfig::relu(&[4; MAX_LAYERS + 1]), 0).is_ok());
     let sp = MlpConfig {
         dims: vec![3, 2],
         hidden_activation: Activation::Softplus { beta: -1.0 },
