@@ -181,14 +181,21 @@ impl Conv2d {
         let n_px = ho * wo;
         let kk = self.c_in * self.k * self.k;
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
-        let n_tiles = n_px.div_ceil(TILE_PIXELS);
-        let dst = SendPtr(out.data.as_mut_ptr());
         let threads = rayon::current_num_threads();
+        // Whole rounds of tiles per thread: 3 tiles on 2 threads would idle one a third of
+        // the time, and mid-size maps (60 x 80 for XFeat) carry most of the work.
+        let n_tiles = match n_px.div_ceil(TILE_PIXELS) {
+            n if n < threads => n,
+            n => n.div_ceil(threads) * threads,
+        };
+        let tile = n_px.div_ceil(n_tiles);
+        let n_tiles = n_px.div_ceil(tile);
+        let dst = SendPtr(out.data.as_mut_ptr());
         (0..n_tiles).into_par_iter().for_each_init(
-            || vec![0.0f32; if direct { 0 } else { kk * TILE_PIXELS }],
+            || vec![0.0f32; if direct { 0 } else { kk * tile }],
             |col, t| {
-                let p0 = t * TILE_PIXELS;
-                let np = TILE_PIXELS.min(n_px - p0);
+                let p0 = t * tile;
+                let np = tile.min(n_px - p0);
                 let (rhs, rhs_rs) = if direct {
                     // 1x1 stride 1: the input planes already are the im2col matrix.
                     (x.data[p0..].as_ptr(), n_px as isize)
