@@ -4,8 +4,13 @@
 use clap::Subcommand;
 
 #[derive(Subcommand)]
-pub enum BenchCommand {}
+pub enum BenchCommand {
+    /// Field kernels: hash encoding and MLP forward + backward, GFLOP/s against sgemm.
+    Field(super::bench_field::FieldBenchArgs),
+}
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
-    match command {}
+    match command {
+        BenchCommand::Field(args) => super::bench_field::run(args),
+    }
 }

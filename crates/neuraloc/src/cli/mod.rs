@@ -1,3 +1,4 @@
 //! The command-line tool's subcommands, one module each.
 
 pub mod bench;
+pub mod bench_field;
