@@ -1,0 +1,442 @@
+//! The mapping pipeline: dataset + split -> mapping frames -> 2D features (through the feature
+//! cache) -> training rays -> trained field -> surface points -> keyframes -> `.nlmap` file and
+//! its JSON sidecar (`<map>.json`: timings per phase, iterations, final losses, map bytes).
+//!
+//! The same feature pass also builds the explicit baseline map (`MappingOptions::explicit`),
+//! which skips training. Training writes a checkpoint beside the map every
+//! `checkpoint_every` iterations; a run that finds one refuses to start over it unless told to
+//! resume (or the checkpoint is deleted), and the map itself is only ever written whole.
+
+pub mod features;
+pub mod rays;
+pub mod registered;
+pub mod report;
+pub mod surface;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::Point3;
+use neuraloc_data::stats::{dataset_stats, StatsOptions};
+use neuraloc_data::{DataError, Dataset};
+use neuraloc_features::extractor::LocalModel;
+use neuraloc_field::field::{FieldConfig, NeuralField};
+use neuraloc_field::hash_grid::Aabb;
+use neuraloc_field::trainer::{
+    default_field_config, StepTerms, TrainConfig, TrainError, Trainer, TrainingData,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::explicit_map::ExplicitMap;
+use crate::map_file::{
+    FeatureInfo, Keyframe, MapFileError, MapHeader, MapKind, NeuralMap, SceneBounds, Tensor,
+};
+use features::{FeatureError, FeaturePipeline};
+use rays::{frame_rays, KeypointTargets, RayOptions};
+use registered::RegisteredDepth;
+use report::{MappingReport, PhaseTimes};
+use surface::{lift_keypoints, VoxelMerger};
+
+/// Why mapping failed.
+#[derive(Debug, thiserror::Error)]
+pub enum MappingError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error(transparent)]
+    Map(#[from] MapFileError),
+    #[error("the split has no mapping frames")]
+    NoFrames,
+    #[error("mapping frame {frame} has no valid depth: every mapping frame needs depth")]
+    NoDepth { frame: String },
+    #[error(
+        "found the checkpoint {checkpoint} of an interrupted run: rerun with --resume to \
+         continue it, or delete it to start over"
+    )]
+    Interrupted { checkpoint: PathBuf },
+    #[error("checkpoint {checkpoint} does not fit this dataset or these settings: {detail}")]
+    CheckpointMismatch { checkpoint: PathBuf, detail: String },
+    #[error("scene bounds: {0}")]
+    Bounds(String),
+}
+
+/// Settings of a mapping run. Everything scene-dependent is derived from the data.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MappingOptions {
+    pub local_model: LocalModel,
+    /// Keypoints kept per frame (0: the extractor's default).
+    pub top_k: usize,
+    pub models_dir: PathBuf,
+    /// Where per-frame features are cached.
+    pub cache_dir: PathBuf,
+    /// Training iterations (`None`: the trainer's default, 10,000).
+    pub iterations: Option<u64>,
+    pub seed: u64,
+    /// Surface points closer than this share one voxel (metres).
+    pub voxel_size: f64,
+    /// A keypoint whose 3x3 depth neighbourhood varies by more than this fraction of its
+    /// depth sits on a depth edge and is not lifted.
+    pub max_relative_depth_step: f32,
+    /// Ray density (`None`: from the depth image width).
+    pub rays: Option<RayOptions>,
+    /// Byte budget of the whole map file; the hash tables are sized to fit it.
+    pub map_budget_bytes: usize,
+    /// Build the explicit baseline instead of the neural map.
+    pub explicit: bool,
+    pub checkpoint_every: u64,
+    /// Continue from the checkpoint of an interrupted run.
+    pub resume: bool,
+}
+
+impl MappingOptions {
+    pub fn new(models_dir: PathBuf, cache_dir: PathBuf) -> Self {
+        Self {
+            local_model: LocalModel::Xfeat,
+            top_k: 0,
+            models_dir,
+            cache_dir,
+            iterations: None,
+            seed: 0,
+            voxel_size: 0.01,
+            max_relative_depth_step: 0.05,
+            rays: None,
+            map_budget_bytes: 8_000_000,
+            explicit: false,
+            checkpoint_every: 1000,
+            resume: false,
+        }
+    }
+}
+
+/// What the pipeline tells its caller as it goes (the CLI draws progress bars from it).
+#[derive(Debug, Clone)]
+pub enum MappingEvent<'a> {
+    /// A phase starts; `total` units of work (frames, iterations).
+    Phase { name: &'static str, total: u64 },
+    /// `done` units of the current phase are finished.
+    Progress { done: u64, message: String },
+    /// Training resumes at this iteration.
+    Resumed {
+        iteration: u64,
+        checkpoint: &'a Path,
+    },
+}
+
+/// The checkpoint written beside a map while it trains.
+pub fn checkpoint_path(map: &Path) -> PathBuf {
+    let mut s = map.as_os_str().to_os_string();
+    s.push(".ckpt");
+    PathBuf::from(s)
+}
+
+/// The sidecar report beside a map.
+pub fn sidecar_path(map: &Path) -> PathBuf {
+    let mut s = map.as_os_str().to_os_string();
+    s.push(".json");
+    PathBuf::from(s)
+}
+
+/// Everything the feature pass gathers from the mapping frames.
+struct Gathered {
+    rays: Vec<neuraloc_field::trainer::FrameRays>,
+    keyframes: Vec<Keyframe>,
+    surface: VoxelMerger,
+    explicit_points: Vec<Point3<f32>>,
+    explicit_desc: Vec<f32>,
+    explicit_kf: Vec<u32>,
+    keypoints: usize,
+    lifted: usize,
+    features: FeatureInfo,
+}
+
+/// Builds the map of `dataset`'s mapping frames into `out` (and `<out>.json`).
+pub fn build_map(
+    dataset: &dyn Dataset,
+    dataset_label: &str,
+    split_label: &str,
+    opts: &MappingOptions,
+    out: &Path,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<MappingReport, MappingError> {
+    let t_start = Instant::now();
+    let mut times = PhaseTimes::default();
+    let frames = dataset.mapping();
+    if frames.is_empty() {
+        return Err(MappingError::NoFrames);
+    }
+    let ckpt = checkpoint_path(out);
+    if !opts.explicit && ckpt.exists() && !opts.resume {
+        return Err(MappingError::Interrupted { checkpoint: ckpt });
+    }
+
+    // Scene bounds from the data (robust percentiles of the back-projected depth).
+    let t = Instant::now();
+    let stats = dataset_stats(dataset, StatsOptions::default())?;
+    let bounds =
+        SceneBounds::new(stats.bounds.min, stats.bounds.max).map_err(MappingError::Bounds)?;
+    let aabb = Aabb::new(
+        stats.bounds.min.map(|v| v as f32),
+        stats.bounds.max.map(|v| v as f32),
+    )
+    .map_err(|e| MappingError::Bounds(e.to_string()))?;
+    times.bounds_s = t.elapsed().as_secs_f64();
+
+    // Features and rays, frame by frame.
+    let t = Instant::now();
+    let gathered = gather(dataset, opts, on_event)?;
+    times.features_s = t.elapsed().as_secs_f64();
+
+    let mut report = MappingReport::new(dataset_label, split_label, out, opts);
+    report.mapping_frames = frames.len();
+    report.keypoints = gathered.keypoints;
+    report.keypoints_with_depth = gathered.lifted;
+    report.bounds = bounds;
+
+    if opts.explicit {
+        let t = Instant::now();
+        let header = MapHeader::new(
+            MapKind::Explicit,
+            gathered.features.clone(),
+            bounds,
+            serde_json::json!({ "mapping": opts }),
+        );
+        let map = ExplicitMap {
+            header,
+            keyframes: gathered.keyframes,
+            points: gathered.explicit_points,
+            descriptors: gathered.explicit_desc,
+            point_keyframe: gathered.explicit_kf,
+        };
+        report.keyframes = map.keyframes.len();
+        report.surface_points = map.points.len();
+        report.map_bytes = map.save(out)?;
+        times.write_s = t.elapsed().as_secs_f64();
+        times.total_s = t_start.elapsed().as_secs_f64();
+        report.timings_s = times;
+        report.write(&sidecar_path(out))?;
+        return Ok(report);
+    }
+
+    // Training.
+    let t = Instant::now();
+    let desc_dim = gathered.features.local.dim;
+    let ctx_dim = gathered.features.context.dim;
+    let data = TrainingData::new(gathered.rays, aabb, desc_dim, ctx_dim)?;
+    report.training_rays = data.num_pixel_rays();
+    let field_config = field_config_for(&data, opts)?;
+    let mut trainer = if opts.resume && ckpt.exists() {
+        let trainer = Trainer::resume(&ckpt)?;
+        if trainer.field().config() != &field_config || trainer.field().bounds() != &aabb {
+            return Err(MappingError::CheckpointMismatch {
+                checkpoint: ckpt,
+                detail: "its field configuration or scene bounds differ".into(),
+            });
+        }
+        on_event(MappingEvent::Resumed {
+            iteration: trainer.iteration(),
+            checkpoint: &ckpt,
+        });
+        report.resumed_from = Some(trainer.iteration());
+        trainer
+    } else {
+        let mut train = TrainConfig::for_data(&data, field_config.truncation);
+        if let Some(n) = opts.iterations {
+            train = train.with_iterations(n);
+        }
+        train.seed = opts.seed;
+        let field =
+            NeuralField::new(field_config.clone(), aabb, opts.seed).map_err(TrainError::from)?;
+        Trainer::new(field, train)?
+    };
+    times.training_data_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let total = trainer.config().iterations;
+    on_event(MappingEvent::Phase {
+        name: "training",
+        total,
+    });
+    let report_every = (total / 200).max(1);
+    let last: StepTerms = trainer.train(
+        &data,
+        report_every,
+        Some((&ckpt, opts.checkpoint_every)),
+        |p| {
+            let g = &p.terms.geometry;
+            on_event(MappingEvent::Progress {
+                done: p.iteration,
+                message: format!(
+                    "loss {:.4} (depth {:.4} sdf {:.5} desc {:.3} ctx {:.3} kl {:.4})",
+                    p.terms.total,
+                    g.depth,
+                    g.sdf,
+                    p.terms.keypoints.descriptor,
+                    p.terms.keypoints.context + p.terms.context.context,
+                    p.terms.keypoints.kl
+                ),
+            });
+        },
+    )?;
+    times.training_s = t.elapsed().as_secs_f64();
+    report.iterations = trainer.iteration();
+    report.final_losses = serde_json::to_value(last).unwrap_or_default();
+    let train_config = trainer.config().clone();
+    let field = trainer.into_field();
+
+    // The map file.
+    let t = Instant::now();
+    let hyper = serde_json::json!({
+        "field": field.config(),
+        "field_bounds": field.bounds(),
+        "train": train_config,
+        "mapping": opts,
+    });
+    let map = NeuralMap {
+        header: MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper),
+        field_tensors: field
+            .tensors()
+            .into_iter()
+            .map(|(name, data)| Tensor::new(name, vec![data.len()], data.to_vec()))
+            .collect(),
+        keyframes: gathered.keyframes,
+        surface_points: gathered.surface.points(),
+    };
+    report.keyframes = map.keyframes.len();
+    report.surface_points = map.surface_points.len();
+    report.map_bytes = map.save(out)?;
+    times.write_s = t.elapsed().as_secs_f64();
+    times.total_s = t_start.elapsed().as_secs_f64();
+    report.timings_s = times;
+    report.write(&sidecar_path(out))?;
+    // The run is complete: its checkpoint is no longer needed.
+    let _ = std::fs::remove_file(&ckpt);
+    Ok(report)
+}
+
+/// The paper's field for `data`, with hash tables sized so that the map fits the budget
+/// (a quarter of it is left for the MLPs, keyframes and surface points).
+fn field_config_for(
+    data: &TrainingData,
+    opts: &MappingOptions,
+) -> Result<FieldConfig, MappingError> {
+    let mut cfg = default_field_config(data);
+    let per_grid = opts.map_budget_bytes * 3 / 8;
+    for grid in [&mut cfg.geo_grid, &mut cfg.sem_grid] {
+        *grid = grid
+            .fit_to_budget(data.bounds(), per_grid, 2)
+            .map_err(|e| MappingError::Train(TrainError::BadConfig(e.to_string())))?;
+    }
+    Ok(cfg)
+}
+
+/// The feature pass: for every mapping frame, features (cached), registered depth, rays,
+/// lifted keypoints and its keyframe.
+fn gather(
+    dataset: &dyn Dataset,
+    opts: &MappingOptions,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<Gathered, MappingError> {
+    let frames = dataset.mapping();
+    let pipeline = FeaturePipeline::load(opts)?;
+    let features = pipeline.info();
+    on_event(MappingEvent::Phase {
+        name: "features",
+        total: frames.len() as u64,
+    });
+    let mut g = Gathered {
+        rays: Vec::new(),
+        keyframes: Vec::with_capacity(frames.len()),
+        surface: VoxelMerger::new(opts.voxel_size),
+        explicit_points: Vec::new(),
+        explicit_desc: Vec::new(),
+        explicit_kf: Vec::new(),
+        keypoints: 0,
+        lifted: 0,
+        features,
+    };
+    for (fi, info) in frames.iter().enumerate() {
+        let frame = dataset.load(info)?;
+        if !frame.depth.iter().any(|z| z.is_finite() && *z > 0.0) {
+            return Err(MappingError::NoDepth {
+                frame: info.name.clone(),
+            });
+        }
+        let f = pipeline.extract(&frame)?;
+        let registered = RegisteredDepth::from_frame(&frame);
+        let depths: Vec<f32> = f
+            .local
+            .keypoints
+            .iter()
+            .map(|k| {
+                registered
+                    .at_keypoint(k[0], k[1], opts.max_relative_depth_step)
+                    .unwrap_or(0.0)
+            })
+            .collect();
+        let lifted = lift_keypoints(
+            &frame.info,
+            &registered,
+            &f.local.keypoints,
+            opts.max_relative_depth_step,
+        );
+        g.keypoints += f.local.len();
+        g.lifted += lifted.len();
+        for l in &lifted {
+            g.surface.add(&l.world);
+            if opts.explicit {
+                g.explicit_points.push(l.world.cast::<f32>());
+                g.explicit_desc
+                    .extend_from_slice(f.local.descriptor(l.index));
+                g.explicit_kf.push(fi as u32);
+            }
+        }
+        if !opts.explicit {
+            let ray_opts = opts
+                .rays
+                .unwrap_or_else(|| RayOptions::for_width(frame.info.k_depth.width));
+            let targets = KeypointTargets {
+                keypoints: &f.local.keypoints,
+                descriptors: &f.local.descriptors,
+                depths: &depths,
+            };
+            g.rays
+                .extend(frame_rays(&frame, &targets, Some(&f.context), &ray_opts));
+        }
+        g.keyframes.push(Keyframe {
+            name: info.name.clone(),
+            pose: info.pose,
+            intrinsics: info.k_colour,
+            global: f.global,
+        });
+        on_event(MappingEvent::Progress {
+            done: fi as u64 + 1,
+            message: format!(
+                "{}: {} keypoints, {} with depth",
+                info.name,
+                f.local.len(),
+                lifted.len()
+            ),
+        });
+    }
+    Ok(g)
+}
+
+/// The field of a loaded neural map, ready to render.
+pub fn field_of(map: &NeuralMap, path: &Path) -> Result<NeuralField, MapFileError> {
+    let bad = |detail: String| MapFileError::Corrupt {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let config: FieldConfig = serde_json::from_value(map.header.hyper["field"].clone())
+        .map_err(|e| bad(format!("field configuration: {e}")))?;
+    let bounds: Aabb = serde_json::from_value(map.header.hyper["field_bounds"].clone())
+        .map_err(|e| bad(format!("field bounds: {e}")))?;
+    let tensors = map
+        .field_tensors
+        .iter()
+        .map(|t| (t.name.clone(), t.data.clone()))
+        .collect();
+    NeuralField::from_tensors(config, bounds, tensors).map_err(|e| bad(format!("field: {e}")))
+}

@@ -1,0 +1,98 @@
+//! The sidecar `<map>.json` that mapping writes beside the map: what was mapped, how long each
+//! phase took, the iterations and final losses, and the map's size. `neuraloc evaluate` reads
+//! `timings_s.total_s` as the mapping time.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::MappingOptions;
+use crate::map_file::{write_atomically, MapFileError, SceneBounds};
+
+/// Seconds per phase.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PhaseTimes {
+    /// Scene bounds from the depth images.
+    pub bounds_s: f64,
+    /// Frames loaded, 2D features (cached or computed), rays and surface points gathered.
+    pub features_s: f64,
+    /// Training data indexed and the field initialised (or resumed).
+    pub training_data_s: f64,
+    pub training_s: f64,
+    pub write_s: f64,
+    pub total_s: f64,
+}
+
+/// The sidecar's content.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MappingReport {
+    pub map: String,
+    pub kind: String,
+    pub dataset: String,
+    pub split: String,
+    pub mapping_frames: usize,
+    pub keyframes: usize,
+    pub keypoints: usize,
+    pub keypoints_with_depth: usize,
+    /// Neural map: voxel-merged surface points; explicit map: stored points.
+    pub surface_points: usize,
+    pub training_rays: usize,
+    pub iterations: u64,
+    pub resumed_from: Option<u64>,
+    pub final_losses: serde_json::Value,
+    pub map_bytes: u64,
+    pub threads: usize,
+    pub bounds: SceneBounds,
+    pub timings_s: PhaseTimes,
+    pub options: MappingOptions,
+}
+
+impl MappingReport {
+    pub fn new(dataset: &str, split: &str, map: &Path, opts: &MappingOptions) -> Self {
+        Self {
+            map: map.display().to_string(),
+            kind: if opts.explicit { "explicit" } else { "neural" }.into(),
+            dataset: dataset.into(),
+            split: split.into(),
+            mapping_frames: 0,
+            keyframes: 0,
+            keypoints: 0,
+            keypoints_with_depth: 0,
+            surface_points: 0,
+            training_rays: 0,
+            iterations: 0,
+            resumed_from: None,
+            final_losses: serde_json::Value::Null,
+            map_bytes: 0,
+            threads: rayon::current_num_threads(),
+            bounds: SceneBounds {
+                min: [0.0; 3],
+                max: [1.0; 3],
+            },
+            timings_s: PhaseTimes::default(),
+            options: opts.clone(),
+        }
+    }
+
+    /// Writes the report atomically.
+    pub fn write(&self, path: &Path) -> Result<(), MapFileError> {
+        let mut text = serde_json::to_vec_pretty(self).map_err(|e| MapFileError::Invalid {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })?;
+        text.push(b'\n');
+        write_atomically(path, &text)
+    }
+
+    /// Reads a sidecar.
+    pub fn read(path: &Path) -> Result<Self, MapFileError> {
+        let bytes = std::fs::read(path).map_err(|source| MapFileError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_slice(&bytes).map_err(|e| MapFileError::Corrupt {
+            path: path.to_path_buf(),
+            detail: format!("mapping report: {e}"),
+        })
+    }
+}

@@ -1,0 +1,136 @@
+//! End to end on a small synthetic room: real XFeat and DeepLab features, a short training
+//! run, the map file and its sidecar, then the loaded map renders the depth of mapping views
+//! close to the exact rendered depth.
+
+use nalgebra::Point2;
+use neuraloc::data::synth::{SynthConfig, SyntheticScene};
+use neuraloc::data::Dataset;
+use neuraloc::explicit_map::ExplicitMap;
+use neuraloc::field::field::RenderOptions;
+use neuraloc::map_file::NeuralMap;
+use neuraloc::mapping::report::MappingReport;
+use neuraloc::mapping::{
+    build_map, checkpoint_path, field_of, sidecar_path, MappingError, MappingOptions,
+};
+
+fn median(mut v: Vec<f32>) -> f32 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+#[test]
+fn maps_a_synthetic_room_and_renders_its_depth() {
+    let Some(models) = neuraloc::data::shared::require_shared("models") else {
+        return;
+    };
+    let scene = SyntheticScene::new(SynthConfig::small(7).with_frames(8, 2)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("room.nlmap");
+    let mut opts = MappingOptions::new(models, dir.path().join("cache"));
+    opts.iterations = Some(120);
+    opts.top_k = 256;
+    opts.checkpoint_every = 60;
+    let mut phases = Vec::new();
+    let report = build_map(&scene, "synthetic", "official", &opts, &out, &mut |e| {
+        if let neuraloc::mapping::MappingEvent::Phase { name, .. } = e {
+            phases.push(name);
+        }
+    })
+    .unwrap();
+    assert_eq!(phases, ["features", "training"]);
+    assert!(
+        !checkpoint_path(&out).exists(),
+        "a finished run removes its checkpoint"
+    );
+
+    // The sidecar says what was done.
+    let side = MappingReport::read(&sidecar_path(&out)).unwrap();
+    assert_eq!(side.iterations, 120);
+    assert_eq!(side.mapping_frames, 8);
+    assert_eq!(side.keyframes, 8);
+    assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
+    assert!(side.timings_s.training_s > 0.0 && side.timings_s.total_s >= side.timings_s.training_s);
+    assert!(side.final_losses["total"].as_f64().unwrap().is_finite());
+    assert!(side.surface_points > 100 && side.surface_points <= side.keypoints_with_depth);
+    assert_eq!(side.surface_points, report.surface_points);
+
+    // The loaded map renders the depth of a mapping view close to the truth.
+    let map = NeuralMap::load(&out).unwrap();
+    assert_eq!(map.keyframes.len(), 8);
+    assert_eq!(map.header.features.local.dim, 64);
+    let field = field_of(&map, &out).unwrap();
+    let info = &scene.mapping()[3];
+    eprintln!("phase timings: {:?}", side.timings_s);
+    let truth = scene.load(info).unwrap();
+    let k = info.k_depth;
+    let t = info.pose_depth();
+    let (mut origins, mut dirs, mut want) = (Vec::new(), Vec::new(), Vec::new());
+    for v in (2..k.height).step_by(6) {
+        for u in (2..k.width).step_by(6) {
+            let z = truth.depth[(v * k.width + u) as usize];
+            if z <= 0.0 {
+                continue;
+            }
+            let d = k.ray_direction(&Point2::new(u as f64, v as f64));
+            let n = d.norm();
+            let w = t.rotation * (d / n);
+            origins.push(t.translation.vector.map(|x| x as f32).into());
+            dirs.push([w.x as f32, w.y as f32, w.z as f32]);
+            want.push(z * n as f32);
+        }
+    }
+    let mut ro = RenderOptions::for_field(&field, 0.05, 8.0);
+    ro.descriptor = false;
+    ro.context = false;
+    let r = field.render_rays(&origins, &dirs, &ro).unwrap();
+    let errors: Vec<f32> = (0..want.len())
+        .map(|i| {
+            if r.hit[i] {
+                (r.depth[i] - want[i]).abs()
+            } else {
+                f32::INFINITY
+            }
+        })
+        .collect();
+    let med = median(errors);
+    eprintln!(
+        "median rendered-depth error after 120 iterations: {:.2} cm",
+        med * 100.0
+    );
+    assert!(med < 0.03, "median depth error {med} m");
+
+    // A leftover checkpoint is an interrupted run: refused unless resuming.
+    std::fs::write(checkpoint_path(&out), b"x").unwrap();
+    let err = build_map(&scene, "synthetic", "official", &opts, &out, &mut |_| {}).unwrap_err();
+    assert!(matches!(err, MappingError::Interrupted { .. }), "{err}");
+    assert!(err.to_string().contains("--resume"));
+    // Resuming from a broken checkpoint fails with its name, and the old map is untouched.
+    let before = std::fs::read(&out).unwrap();
+    opts.resume = true;
+    let err = build_map(&scene, "synthetic", "official", &opts, &out, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("room.nlmap.ckpt"), "{err}");
+    assert_eq!(std::fs::read(&out).unwrap(), before);
+    std::fs::remove_file(checkpoint_path(&out)).unwrap();
+
+    // The explicit baseline from the same (now cached) features.
+    let ex_path = dir.path().join("room-explicit.nlmap");
+    opts.resume = false;
+    opts.explicit = true;
+    let ex_report = build_map(
+        &scene,
+        "synthetic",
+        "official",
+        &opts,
+        &ex_path,
+        &mut |_| {},
+    )
+    .unwrap();
+    let ex = ExplicitMap::load(&ex_path).unwrap();
+    assert_eq!(ex.points.len(), side.keypoints_with_depth);
+    assert_eq!(ex_report.surface_points, ex.points.len());
+    assert_eq!(ex.descriptors.len(), ex.points.len() * 64);
+    assert!(
+        ex_report.timings_s.features_s < side.timings_s.features_s,
+        "cached features"
+    );
+}
