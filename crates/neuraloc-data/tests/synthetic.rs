@@ -217,3 +217,41 @@ fn derived_bounds_and_depth_range_fit_the_room() {
     assert!(stats.depth.min > 0.2 && stats.depth.max < 8.0 && stats.depth.valid_fraction == 1.0);
     assert!(stats.trajectory_length > 3.0, "{}", stats.trajectory_length);
 }
+
+#[test]
+fn displaced_depth_camera() {
+    // A Kinect-like 2.5 cm baseline with a slight rotation, and a different colour camera.
+    let t_colour_depth = nalgebra::Isometry3::new(
+        nalgebra::Vector3::new(0.025, 0.002, 0.0),
+        nalgebra::Vector3::new(0.0, 0.01, 0.0),
+    );
+    let config = SynthConfig::small(8)
+        .with_frames(6, 2)
+        .with_colour_camera(default_intrinsics(120, 90))
+        .with_extrinsic(t_colour_depth);
+    let scene = SyntheticScene::new(config).unwrap();
+    let a = scene.load(&scene.mapping()[0]).unwrap();
+    let b = scene.load(&scene.mapping()[1]).unwrap();
+    let (median, n) = common::median_reprojection_disagreement(&a, &b, 1);
+    assert!(n > 2000 && median < 1e-3, "{median} over {n}");
+    // Depth points are surface points seen from the depth camera's own centre.
+    let centre = Point3::from(a.info.pose_depth().translation.vector);
+    let p = a.world_point(80, 60).unwrap();
+    let hit = scene
+        .room()
+        .raycast(&centre, &(p - centre).normalize(), 0.0)
+        .unwrap();
+    assert!((hit.point - p).norm() < 1e-5);
+    // The extrinsic survives the own-data round trip.
+    let dir = tempfile::tempdir().unwrap();
+    scene.write(dir.path()).unwrap();
+    let ds = open(dir.path(), None, None).unwrap();
+    let info = &ds.mapping()[0];
+    assert!(
+        (info.t_colour_depth.to_homogeneous() - t_colour_depth.to_homogeneous())
+            .abs()
+            .max()
+            < 1e-9
+    );
+    assert_eq!(info.k_colour.width, 120);
+}

@@ -91,6 +91,12 @@ impl SynthConfig {
         self
     }
 
+    /// A depth camera displaced from the colour camera (`t_colour_depth`: depth to colour).
+    pub fn with_extrinsic(mut self, t_colour_depth: Pose) -> Self {
+        self.t_colour_depth = t_colour_depth;
+        self
+    }
+
     fn validate(&self) -> Result<()> {
         for k in [&self.k_colour, &self.k_depth] {
             k.validate()
