@@ -5,6 +5,8 @@
 pub mod plot;
 pub mod report;
 pub mod results;
+pub mod run;
 
 pub use report::{write_report, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};
+pub use run::{run_queries, EvalError};

@@ -113,14 +113,19 @@ impl Default for GraphConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LocalizeConfig {
-    /// Reference keyframes retrieved by the global descriptor; the paper uses one reference
-    /// image.
+    /// Reference keyframes retrieved by the global descriptor, their candidates merged. The
+    /// paper uses one reference image found by NetVLAD; our global descriptor (GeM of the
+    /// context map) ranks the right keyframe first less often, and merging three costs little
+    /// (candidates are cached): on the synthetic end-to-end test one reference localized 2 of 8
+    /// queries, three localized all.
     pub top_k: usize,
     /// Query keypoints kept (highest scores first).
     pub max_keypoints: usize,
     pub graph: GraphConfig,
     pub matcher: Matcher,
-    /// RANSAC inlier threshold on the reprojection error, pixels.
+    /// RANSAC inlier threshold on the reprojection error, in pixels of a 640x480 image; scaled
+    /// with the query's image diagonal (a fixed pixel count would be far looser, in angle, on
+    /// a small image and let random matches form a consensus).
     pub ransac_threshold_px: f64,
     pub ransac_confidence: f64,
     pub ransac_max_iterations: usize,
@@ -131,23 +136,27 @@ pub struct LocalizeConfig {
     pub visibility_rel_tol: f64,
     /// Seed of every random choice (RANSAC sampling).
     pub seed: u64,
+    /// Resolution factor of the query image given to the context network (1 = full). The
+    /// context is smooth at stride 16, so half resolution keeps it and quarters its cost.
+    pub context_scale: f32,
 }
 
 impl Default for LocalizeConfig {
     fn default() -> Self {
         Self {
-            top_k: 1,
+            top_k: 3,
             max_keypoints: 2048,
             graph: GraphConfig::default(),
             matcher: Matcher::Assignment,
-            // Rendered descriptors put matches within a few pixels; 8 px at 640x480 keeps the
+            // Rendered descriptors put matches within a few pixels; 6 px at 640x480 keeps the
             // good ones under viewpoint change and the final robust refinement tightens the pose.
-            ransac_threshold_px: 8.0,
+            ransac_threshold_px: 6.0,
             ransac_confidence: 0.9999,
             ransac_max_iterations: 10_000,
             min_inliers: 12,
             visibility_rel_tol: 0.05,
             seed: 0,
+            context_scale: 0.5,
         }
     }
 }
@@ -165,7 +174,11 @@ impl LocalizeConfig {
     /// Checks that the numbers make sense, with a message naming the knob.
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.graph;
-        let checks: [(bool, &str); 8] = [
+        let checks: [(bool, &str); 9] = [
+            (
+                self.context_scale > 0.05 && self.context_scale <= 1.0,
+                "context_scale must be in (0.05, 1]",
+            ),
             (self.top_k >= 1, "top_k must be at least 1"),
             (self.max_keypoints >= 4, "max_keypoints must be at least 4"),
             (
@@ -222,8 +235,8 @@ mod tests {
         let mut c = LocalizeConfig::default();
         c.graph.alpha = f32::NAN;
         assert!(c.validate().unwrap_err().contains("alpha"));
-        let c: LocalizeConfig = toml::from_str("top_k = 3\n[graph]\nalpha = 0.25\n").unwrap();
-        assert_eq!(c.top_k, 3);
+        let c: LocalizeConfig = toml::from_str("top_k = 5\n[graph]\nalpha = 0.25\n").unwrap();
+        assert_eq!(c.top_k, 5);
         assert_eq!(c.graph.alpha, 0.25);
         assert_eq!(
             c.graph.context_threshold,

@@ -332,7 +332,7 @@ pub fn localize_features(
         .collect();
     let world: Vec<_> = pairs.iter().map(|&(_, j)| cand.points[j]).collect();
     let rcfg = RansacConfig {
-        threshold_px: cfg.ransac_threshold_px,
+        threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
         confidence: cfg.ransac_confidence,
         max_iterations: cfg.ransac_max_iterations,
         min_iterations: RansacConfig::default()
@@ -359,6 +359,11 @@ pub fn localize_features(
         }
     }
     Ok(finish(out, start))
+}
+
+/// Image diagonal in pixels (800 for 640x480, the reference of `ransac_threshold_px`).
+fn image_diagonal(k: &Intrinsics) -> f64 {
+    (k.width as f64).hypot(k.height as f64)
 }
 
 fn finish(mut out: Localization, start: Instant) -> Localization {

@@ -1,0 +1,142 @@
+//! Runs the localizer over a dataset's query frames and collects [`QueryRecord`]s, for one or
+//! several variants at once: each query's features are extracted once and every variant runs
+//! on them, so an ablation sweep costs one feature pass; each variant's time includes that
+//! feature time, as a real query would pay it.
+//!
+//! Queries run one after another: each stage is itself parallel, and the per-query timings
+//! then measure what one query costs on the machine.
+
+use super::results::QueryRecord;
+use crate::data::{Dataset, FrameInfo};
+use crate::localize::{
+    localize_features, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer, Variant,
+};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("the split has no query frames")]
+    NoQueries,
+    #[error(transparent)]
+    Localize(#[from] LocalizeError),
+}
+
+/// Localizes every query of `dataset` for each variant; returns one record list per variant,
+/// in the order given. `on_query(done)` is called after each query (for a progress bar).
+/// A query whose image cannot be read or that cannot be localized is a failure with its
+/// reason; a misconfiguration aborts the run.
+pub fn run_queries(
+    map: &dyn LocalizationMap,
+    featurizer: &dyn QueryFeaturizer,
+    dataset: &dyn Dataset,
+    cfg: &LocalizeConfig,
+    variants: &[Variant],
+    limit: Option<usize>,
+    on_query: &mut dyn FnMut(usize, &FrameInfo),
+) -> Result<Vec<Vec<QueryRecord>>, EvalError> {
+    cfg.validate().map_err(LocalizeError::Config)?;
+    let queries = dataset.query();
+    let n = limit.map_or(queries.len(), |l| l.min(queries.len()));
+    if n == 0 {
+        return Err(EvalError::NoQueries);
+    }
+    let cfgs: Vec<LocalizeConfig> = variants
+        .iter()
+        .map(|&v| cfg.clone().with_variant(v))
+        .collect();
+    let mut out: Vec<Vec<QueryRecord>> = vec![Vec::with_capacity(n); variants.len()];
+    let need_context = map.context_dim() > 0
+        && cfgs
+            .iter()
+            .any(|c| c.graph.use_context || c.graph.context_filter);
+    for (qi, info) in queries[..n].iter().enumerate() {
+        let k = info.k_colour;
+        let fail_all = |out: &mut Vec<Vec<QueryRecord>>, why: String, ms: f64| {
+            for recs in out.iter_mut() {
+                recs.push(QueryRecord::new(
+                    info.name.clone(),
+                    Err(why.clone()),
+                    &info.pose,
+                    0,
+                    0,
+                    vec![],
+                    ms,
+                    BTreeMap::new(),
+                ));
+            }
+        };
+        let image = match dataset.load_colour(info) {
+            Ok(img) => img,
+            Err(e) => {
+                fail_all(&mut out, format!("reading the image: {e}"), 0.0);
+                on_query(qi + 1, info);
+                continue;
+            }
+        };
+        // Reading the file is not localization: the clock starts at the decoded image.
+        let t_feat = Instant::now();
+        if image.width() != k.width || image.height() != k.height {
+            let e = LocalizeError::ImageSize {
+                image_w: image.width(),
+                image_h: image.height(),
+                k_w: k.width,
+                k_h: k.height,
+            };
+            fail_all(&mut out, e.to_string(), 0.0);
+            on_query(qi + 1, info);
+            continue;
+        }
+        let feats = match featurizer.featurize(&image, &k, need_context) {
+            Ok(f) => f,
+            Err(e) => {
+                fail_all(
+                    &mut out,
+                    e.to_string(),
+                    t_feat.elapsed().as_secs_f64() * 1e3,
+                );
+                on_query(qi + 1, info);
+                continue;
+            }
+        };
+        let features_ms = t_feat.elapsed().as_secs_f64() * 1e3;
+        for (vi, vcfg) in cfgs.iter().enumerate() {
+            let rec = match localize_features(map, &feats, &k, vcfg) {
+                Ok(l) => {
+                    let mut stage_ms = l.stage_ms.clone();
+                    stage_ms.insert("features".into(), features_ms);
+                    for (name, ms) in &feats.stage_ms {
+                        stage_ms.insert(name.clone(), *ms);
+                    }
+                    let est = l
+                        .pose
+                        .ok_or_else(|| l.failure.clone().unwrap_or_else(|| "no pose".into()));
+                    QueryRecord::new(
+                        info.name.clone(),
+                        est,
+                        &info.pose,
+                        l.inliers,
+                        l.matches,
+                        l.retrieved.iter().map(|r| r.0).collect(),
+                        features_ms + l.total_ms,
+                        stage_ms,
+                    )
+                }
+                Err(e @ LocalizeError::Config(_)) => return Err(e.into()),
+                Err(e) => QueryRecord::new(
+                    info.name.clone(),
+                    Err(e.to_string()),
+                    &info.pose,
+                    0,
+                    0,
+                    vec![],
+                    features_ms,
+                    BTreeMap::new(),
+                ),
+            };
+            out[vi].push(rec);
+        }
+        on_query(qi + 1, info);
+    }
+    Ok(out)
+}
