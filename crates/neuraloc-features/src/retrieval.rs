@@ -22,10 +22,10 @@ pub enum GlobalKind {
 }
 
 /// The default, chosen by measurement (`examples/retrieval_eval.rs`, redkitchen dev split,
-/// 50 queries x 100 mapping frames): every descriptor's top-1 shares >= 10 % of the query's
-/// surface for all queries, but VLAD over XFeat finds the frame with the most overlap for 52 %
-/// of queries (GeM context: 22 %) and reaches 0.95 of the best overlap on average (GeM: 0.86);
-/// the concatenation is no better than VLAD alone.
+/// all 500 queries x 100 mapping frames): every descriptor's top-1 shares >= 10 % of the query's
+/// surface for all queries, but VLAD over XFeat finds the frame with the most overlap for 55.6 %
+/// of queries (GeM context: 29.6 %, concatenation: 53.2 %) and reaches 0.951 of the best
+/// overlap on average (GeM: 0.876, concatenation: 0.944).
 pub const DEFAULT_KIND: GlobalKind = GlobalKind::LocalVlad;
 
 /// A set of L2-normalised global descriptors (one per mapping frame) to search.
