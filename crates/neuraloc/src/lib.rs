@@ -14,3 +14,4 @@ pub mod localize;
 pub mod explicit_map;
 pub mod map_file;
 pub mod mapping;
+pub mod serve;

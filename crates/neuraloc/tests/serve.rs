@@ -1,0 +1,273 @@
+//! The HTTP service on loopback: a real explicit map of the synthetic scene and the real
+//! networks, concurrent clients localizing query frames (PNG bodies, query-parameter, header
+//! and multipart intrinsics), and bad requests (foreign image, missing intrinsics, oversize
+//! body, wrong method and path), after which the service still answers.
+//!
+//! Needs the model weights in shared/models (skipped locally without them, fails under CI).
+
+use neuraloc::data::shared::require_shared;
+use neuraloc::data::{Dataset, SynthConfig, SyntheticScene};
+use neuraloc::localize::candidates::CandidateSettings;
+use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer};
+use neuraloc::mapping::{build_map, MappingOptions};
+use neuraloc::serve::handler::count_points;
+use neuraloc::serve::{MapSummary, ServeOptions, Server, Service};
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::time::Duration;
+
+/// One HTTP/1.1 exchange over a fresh connection; returns the status and the JSON body.
+fn http(addr: SocketAddr, head: &str, body: &[u8]) -> (u16, serde_json::Value) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let req = format!(
+        "{head}\r\nHost: localhost\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).unwrap();
+    // The server may answer (413) and close before the whole body is sent.
+    let _ = s.write_all(body);
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out);
+    let status: u16 = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or_else(|| panic!("no status line in {text:?}"));
+    let json = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| serde_json::from_str(b).unwrap_or(serde_json::Value::Null))
+        .unwrap_or(serde_json::Value::Null);
+    (status, json)
+}
+
+fn png(img: &image::RgbImage) -> Vec<u8> {
+    let mut v = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Png)
+        .unwrap();
+    v
+}
+
+#[test]
+fn service_localizes_concurrently_and_refuses_bad_requests() {
+    let Some(models) = require_shared("models") else {
+        return;
+    };
+    let scene = SyntheticScene::new(SynthConfig::small(5).with_frames(16, 4)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut mopts = MappingOptions::new(models.clone(), dir.path().join("cache"));
+    mopts.explicit = true;
+    let map_path = dir.path().join("synth.nlmap");
+    build_map(
+        &scene,
+        "synthetic",
+        "official",
+        &mopts,
+        &map_path,
+        &mut |_| {},
+    )
+    .unwrap();
+    let opened = open_map(&map_path, CandidateSettings::default()).unwrap();
+    let cfg = LocalizeConfig::default();
+    let featurizer = ModelFeaturizer::for_map(
+        &opened.header.features,
+        &models,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )
+    .unwrap();
+    let points = count_points(&map_path, &opened.header).unwrap();
+    assert!(points > 0);
+    let service = Service {
+        summary: MapSummary {
+            path: map_path.display().to_string(),
+            header: opened.header.clone(),
+            bytes: opened.bytes,
+            points,
+        },
+        map: opened.map,
+        featurizer: Box::new(featurizer),
+        config: cfg,
+    };
+    let max_body = 2 << 20;
+    let opts = ServeOptions {
+        threads: 4,
+        max_body_bytes: max_body,
+        time_limit: Duration::from_secs(60),
+        max_in_flight: 8,
+    };
+    let server = Server::start(service, "127.0.0.1:0", opts).unwrap();
+    let addr = server.addr();
+
+    let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
+    assert_eq!(st, 200, "{health}");
+    assert_eq!(health["status"], "ok");
+    let (st, info) = http(addr, "GET /map HTTP/1.1", b"");
+    assert_eq!(st, 200, "{info}");
+    assert_eq!(info["kind"], "explicit");
+    assert_eq!(
+        info["keyframes"].as_u64().unwrap() as usize,
+        scene.mapping().len()
+    );
+    assert_eq!(info["points"].as_u64().unwrap() as usize, points);
+
+    // Concurrent clients, each localizing a query frame; three ways to give the intrinsics.
+    let queries: Vec<_> = scene.query().to_vec();
+    let answers: Vec<(u16, serde_json::Value, neuraloc::geometry::Pose)> = std::thread::scope(
+        |s| {
+            let handles: Vec<_> = queries
+                .iter()
+                .enumerate()
+                .map(|(i, q)| {
+                    let scene = &scene;
+                    s.spawn(move || {
+                        let img = scene.load_colour(q).unwrap();
+                        let k = q.k_colour;
+                        let body = png(&img);
+                        let (st, v) = match i % 3 {
+                            0 => http(
+                                addr,
+                                &format!(
+                                    "POST /localize?fx={}&fy={}&cx={}&cy={} HTTP/1.1\r\nContent-Type: image/png",
+                                    k.fx, k.fy, k.cx, k.cy
+                                ),
+                                &body,
+                            ),
+                            1 => http(
+                                addr,
+                                &format!(
+                                    "POST /localize HTTP/1.1\r\nX-Intrinsics: {},{},{},{}",
+                                    k.fx, k.fy, k.cx, k.cy
+                                ),
+                                &body,
+                            ),
+                            _ => {
+                                let mut form = Vec::new();
+                                for (n, v) in [("fx", k.fx), ("fy", k.fy), ("cx", k.cx), ("cy", k.cy)] {
+                                    form.extend_from_slice(format!(
+                                        "--BnD\r\nContent-Disposition: form-data; name=\"{n}\"\r\n\r\n{v}\r\n"
+                                    ).as_bytes());
+                                }
+                                form.extend_from_slice(b"--BnD\r\nContent-Disposition: form-data; name=\"image\"; filename=\"q.png\"\r\nContent-Type: image/png\r\n\r\n");
+                                form.extend_from_slice(&body);
+                                form.extend_from_slice(b"\r\n--BnD--\r\n");
+                                http(
+                                    addr,
+                                    "POST /localize HTTP/1.1\r\nContent-Type: multipart/form-data; boundary=BnD",
+                                    &form,
+                                )
+                            }
+                        };
+                        (st, v, q.pose)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        },
+    );
+    let mut localized = 0;
+    for (st, v, gt) in &answers {
+        assert_eq!(*st, 200, "{v}");
+        assert!(
+            v["inliers"].is_u64() && v["total_ms"].as_f64().unwrap() > 0.0,
+            "{v}"
+        );
+        if v["success"] == true {
+            let q: Vec<f64> = serde_json::from_value(v["qw_qx_qy_qz_tx_ty_tz"].clone()).unwrap();
+            let m = &v["t_world_cam"];
+            assert_eq!(m[3][3].as_f64(), Some(1.0));
+            let dt = ((q[4] - gt.translation.x).powi(2)
+                + (q[5] - gt.translation.y).powi(2)
+                + (q[6] - gt.translation.z).powi(2))
+            .sqrt();
+            if dt < 0.1 {
+                localized += 1;
+            }
+        }
+    }
+    assert!(
+        localized * 2 >= answers.len(),
+        "only {localized}/{} queries within 10 cm: {answers:?}",
+        answers.len()
+    );
+
+    // Bad requests: each a 4xx with a reason, none takes the service down.
+    let k = queries[0].k_colour;
+    let kq = format!("fx={}&fy={}&cx={}&cy={}", k.fx, k.fy, k.cx, k.cy);
+    let img = png(&scene.load_colour(&queries[0]).unwrap());
+    let bad: Vec<(String, Vec<u8>, u16, &str)> = vec![
+        (
+            format!("POST /localize?{kq} HTTP/1.1"),
+            b"{\"not\": \"an image\"}".to_vec(),
+            415,
+            "PNG or JPEG",
+        ),
+        (
+            format!("POST /localize?{kq} HTTP/1.1"),
+            img[..img.len() / 2].to_vec(),
+            400,
+            "decode",
+        ),
+        (
+            format!("POST /localize?{kq} HTTP/1.1"),
+            Vec::new(),
+            400,
+            "empty",
+        ),
+        (
+            "POST /localize?fx=100 HTTP/1.1".into(),
+            img.clone(),
+            400,
+            "missing intrinsics",
+        ),
+        (
+            "POST /localize?intrinsics=1,2,3 HTTP/1.1".into(),
+            img.clone(),
+            400,
+            "four numbers",
+        ),
+        (
+            "POST /localize?fx=-5&fy=1&cx=1&cy=1 HTTP/1.1".to_string(),
+            img.clone(),
+            400,
+            "intrinsics",
+        ),
+        (
+            format!("POST /localize?{kq} HTTP/1.1"),
+            vec![0u8; max_body + 1],
+            413,
+            "over the limit",
+        ),
+        ("GET /localize HTTP/1.1".into(), Vec::new(), 405, "POST"),
+        ("DELETE /map HTTP/1.1".into(), Vec::new(), 405, "GET"),
+        (
+            "GET /nowhere HTTP/1.1".into(),
+            Vec::new(),
+            404,
+            "no such endpoint",
+        ),
+        (
+            "POST /localize HTTP/1.1\r\nContent-Type: multipart/form-data; boundary=Q".into(),
+            b"--Q\r\ngarbage".to_vec(),
+            400,
+            "multipart",
+        ),
+    ];
+    for (head, body, want, reason) in &bad {
+        let (st, v) = http(addr, head, body);
+        assert_eq!(st, *want, "{head}: {v}");
+        let e = v["error"].as_str().unwrap_or_default();
+        assert!(e.contains(reason), "{head}: {e:?} lacks {reason:?}");
+    }
+    // A client that sends half a request and hangs up.
+    {
+        let mut s = TcpStream::connect(addr).unwrap();
+        s.write_all(b"POST /localize HTTP/1.1\r\nContent-Length: 1000\r\n\r\nabc")
+            .unwrap();
+    }
+    let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
+    assert_eq!(st, 200, "{health}");
+    assert!(health["served"].as_u64().unwrap() as usize >= answers.len() + bad.len());
+    server.stop();
+}
