@@ -5,12 +5,21 @@ use clap::Subcommand;
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// Absolute pose (P3P/EPnP LO-RANSAC) and assignment, on seeded synthetic problems.
+    Geometry(super::bench_geometry::GeometryArgs),
+    /// Frame input: synthetic rendering and dataset reading, median milliseconds per frame.
+    Data(super::bench_data::DataBenchArgs),
+    /// XFeat, ALIKE-N and DeepLab: median milliseconds per frame.
+    Features(super::bench_features::FeaturesBenchArgs),
     /// Field kernels: hash encoding and MLP forward + backward, GFLOP/s against sgemm.
     Field(super::bench_field::FieldBenchArgs),
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
+        BenchCommand::Geometry(args) => super::bench_geometry::run(args),
+        BenchCommand::Data(args) => super::bench_data::run(args),
+        BenchCommand::Features(args) => super::bench_features::run(args),
         BenchCommand::Field(args) => super::bench_field::run(args),
     }
 }

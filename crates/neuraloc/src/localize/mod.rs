@@ -4,15 +4,19 @@
 
 pub mod candidates;
 pub mod config;
+pub mod featurizer;
 pub mod graph;
 pub mod maps;
+pub mod open;
 pub mod pipeline;
 #[cfg(test)]
 mod tests;
 
 pub use config::{GraphConfig, LocalizeConfig, Matcher, Variant};
+pub use featurizer::ModelFeaturizer;
 pub use graph::{build_graph, GraphError, Side, SparseGraph};
 pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
+pub use open::{open_map, FieldRenderer, OpenedMap};
 pub use pipeline::{
     localize_features, localize_image, retrieve, Localization, LocalizationMap, LocalizeError,
     QueryFeatures, QueryFeaturizer,

@@ -1,0 +1,175 @@
+//! `neuraloc evaluate scene.nlmap DIR --split S --out OUT [--ablations] [--baseline B.nlmap]`:
+//! localizes every query frame of the split, with a progress bar, and writes OUT/results.json,
+//! results.md, trajectory.png, error_cdf.png and index.html. `--ablations` adds the paper's
+//! ablation variants as rows (one feature pass for all of them); `--baseline` adds the explicit
+//! baseline map, localized with the same extractor and PnP.
+
+use super::localize::load_config;
+use anyhow::{bail, Context};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use neuraloc::data::shared::models_dir;
+use neuraloc::evaluate::{run_queries, write_report, Results};
+use neuraloc::localize::candidates::CandidateSettings;
+use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct EvaluateArgs {
+    /// The map to evaluate.
+    pub map: PathBuf,
+    /// The dataset folder.
+    pub dir: PathBuf,
+    /// Which frames are queries: official, blocks, blocks-quick, redkitchen-dev,
+    /// redkitchen-dev-quick, or a split file.
+    #[arg(long, default_value = "official")]
+    pub split: String,
+    /// Output folder for the report.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also run the ablation variants, one table row each.
+    #[arg(long)]
+    pub ablations: bool,
+    /// An explicit baseline map to evaluate beside it (`neuraloc map --explicit`).
+    #[arg(long)]
+    pub baseline: Option<PathBuf>,
+    /// Localization settings (TOML, any subset of the keys of `LocalizeConfig`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Only the first N queries (for a quick look).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Model weights folder (default: NEURALOC_MODELS or shared/models).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+}
+
+fn open(path: &Path, cfg: &LocalizeConfig) -> anyhow::Result<OpenedMap> {
+    let settings = CandidateSettings {
+        visibility_rel_tol: cfg.visibility_rel_tol,
+        ..Default::default()
+    };
+    open_map(path, settings).with_context(|| format!("cannot open the map {}", path.display()))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate_one(
+    opened: &OpenedMap,
+    dataset: &dyn neuraloc::data::Dataset,
+    cfg: &LocalizeConfig,
+    variants: &[Variant],
+    names: &[String],
+    split: &str,
+    models: &Path,
+    limit: Option<usize>,
+) -> anyhow::Result<Vec<Results>> {
+    let featurizer = ModelFeaturizer::for_map(
+        &opened.header.features,
+        models,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )?;
+    let total = limit.map_or(dataset.query().len(), |l| l.min(dataset.query().len()));
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} queries, ETA {eta} {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(format!("{} map", opened.map.kind()));
+    let records = run_queries(
+        opened.map.as_ref(),
+        &featurizer,
+        dataset,
+        cfg,
+        variants,
+        limit,
+        &mut |done, info| {
+            bar.set_position(done as u64);
+            bar.set_message(info.name.clone());
+        },
+    )?;
+    bar.finish_and_clear();
+    let map_name = opened.path.display().to_string();
+    records
+        .into_iter()
+        .zip(names)
+        .map(|(recs, name)| {
+            Results::from_records(
+                name.clone(),
+                map_name.clone(),
+                split,
+                opened.bytes,
+                opened.mapping_seconds,
+                recs,
+            )
+            .map_err(anyhow::Error::from)
+        })
+        .collect()
+}
+
+pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
+    let cfg = load_config(args.config.as_ref())?;
+    let models = match &args.models {
+        Some(m) => m.clone(),
+        None => models_dir().context(
+            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
+        )?,
+    };
+    let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
+        .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
+    for w in &dataset.warnings {
+        eprintln!("warning: {w}");
+    }
+    if neuraloc::data::Dataset::query(&dataset).is_empty() {
+        bail!(
+            "{}: split {:?} has no query frames: nothing to evaluate",
+            args.dir.display(),
+            args.split
+        );
+    }
+    let opened = open(&args.map, &cfg)?;
+    let variants: Vec<Variant> = if args.ablations {
+        Variant::ALL.to_vec()
+    } else {
+        vec![Variant::Full]
+    };
+    let kind = opened.map.kind();
+    let names: Vec<String> = variants
+        .iter()
+        .map(|v| format!("{kind}/{}", v.name()))
+        .collect();
+    let mut all = evaluate_one(
+        &opened,
+        &dataset,
+        &cfg,
+        &variants,
+        &names,
+        &args.split,
+        &models,
+        args.limit,
+    )?;
+    drop(opened);
+    if let Some(b) = &args.baseline {
+        let base = open(b, &cfg)?;
+        let name = format!("{}/baseline", base.map.kind());
+        all.extend(evaluate_one(
+            &base,
+            &dataset,
+            &cfg,
+            &[Variant::Full],
+            &[name],
+            &args.split,
+            &models,
+            args.limit,
+        )?);
+    }
+    let mut main = all.remove(0);
+    main.variants = all;
+    write_report(&main, &args.out)
+        .with_context(|| format!("writing the report to {}", args.out.display()))?;
+    print!("{}", neuraloc::evaluate::report::markdown(&main));
+    eprintln!("report: {}", args.out.join("index.html").display());
+    Ok(())
+}

@@ -1,0 +1,136 @@
+//! Query features with the same networks the map was built with: keypoints and descriptors
+//! from the local extractor named in the map header (XFeat or ALIKE-N), the DeepLab context
+//! map, the context sampled at each keypoint, and the global descriptor (GeM of the context
+//! map, as mapping computes it for keyframes).
+//!
+//! The context network may run on a downscaled copy of the query (`context_scale`): the
+//! context feature is smooth (stride 16), so halving the resolution changes it little and
+//! quarters DeepLab's cost, the largest share of a query's time. Keypoints are always detected
+//! at full resolution.
+
+use super::pipeline::{LocalizeError, QueryFeatures, QueryFeaturizer};
+use crate::geometry::Intrinsics;
+use crate::map_file::FeatureInfo;
+use crate::mapping::features::{CONTEXT_NAME, GEM_P, GLOBAL_NAME};
+use neuraloc_features::deeplab::ContextEncoder;
+use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalModel};
+use neuraloc_features::global::gem;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+/// The loaded networks for query images.
+pub struct ModelFeaturizer {
+    local: Box<dyn LocalFeatureExtractor>,
+    context: ContextEncoder,
+    /// Resolution factor of the context network's input (1 = full resolution).
+    pub context_scale: f32,
+}
+
+impl ModelFeaturizer {
+    /// Loads the extractors a map was built with, from `models_dir`, keeping at most
+    /// `max_keypoints` keypoints; refuses a map whose feature names it does not know.
+    pub fn for_map(
+        info: &FeatureInfo,
+        models_dir: &Path,
+        max_keypoints: usize,
+        context_scale: f32,
+    ) -> Result<Self, LocalizeError> {
+        let family = info.local.name.split('-').next().unwrap_or_default();
+        let model = LocalModel::parse(family)
+            .or_else(|| LocalModel::parse(&info.local.name))
+            .ok_or_else(|| {
+                LocalizeError::Features(format!(
+                    "the map was built with local features {:?}, which this build does not know",
+                    info.local.name
+                ))
+            })?;
+        if info.global.name != GLOBAL_NAME || info.context.name != CONTEXT_NAME {
+            return Err(LocalizeError::Features(format!(
+                "the map's context/global features are {:?}/{:?}; this build computes {CONTEXT_NAME:?}/{GLOBAL_NAME:?}",
+                info.context.name, info.global.name
+            )));
+        }
+        if !(context_scale > 0.05 && context_scale <= 1.0) {
+            return Err(LocalizeError::Config(format!(
+                "context_scale must be in (0.05, 1], got {context_scale}"
+            )));
+        }
+        let local = load_extractor(model, models_dir, max_keypoints)
+            .map_err(|e| LocalizeError::Features(e.to_string()))?;
+        if local.descriptor_dim() != info.local.dim {
+            return Err(LocalizeError::Features(format!(
+                "{} gives {}-d descriptors, the map has {}-d",
+                local.key(),
+                local.descriptor_dim(),
+                info.local.dim
+            )));
+        }
+        let context =
+            ContextEncoder::load(models_dir).map_err(|e| LocalizeError::Features(e.to_string()))?;
+        Ok(Self {
+            local,
+            context,
+            context_scale,
+        })
+    }
+}
+
+impl QueryFeaturizer for ModelFeaturizer {
+    fn featurize(
+        &self,
+        image: &image::RgbImage,
+        _k: &Intrinsics,
+        need_context: bool,
+    ) -> Result<QueryFeatures, LocalizeError> {
+        let mut stage_ms = BTreeMap::new();
+        let t = Instant::now();
+        let img = neuraloc_features::image_input::RgbImage::from_image(image, "query")
+            .map_err(|e| LocalizeError::Features(e.to_string()))?;
+        let local = self.local.extract(&img);
+        stage_ms.insert("features.local".into(), t.elapsed().as_secs_f64() * 1e3);
+
+        // The context network runs for every query: the global descriptor comes from it.
+        let t = Instant::now();
+        let s = self.context_scale;
+        let small;
+        let ctx_input = if s < 1.0 {
+            let w = ((image.width() as f32 * s).round() as u32).max(32);
+            let h = ((image.height() as f32 * s).round() as u32).max(32);
+            small = image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle);
+            &small
+        } else {
+            image
+        };
+        let cmap = self
+            .context
+            .encode(ctx_input)
+            .map_err(|e| LocalizeError::Features(e.to_string()))?;
+        let global = gem(cmap.map(), GEM_P).map_err(|e| LocalizeError::Features(e.to_string()))?;
+        let (sx, sy) = (
+            ctx_input.width() as f64 / image.width() as f64,
+            ctx_input.height() as f64 / image.height() as f64,
+        );
+        let dc = cmap.channels();
+        let mut ctx = Vec::new();
+        if need_context {
+            ctx = vec![0f32; local.len() * dc];
+            for (kp, out) in local.keypoints.iter().zip(ctx.chunks_mut(dc)) {
+                // Pixel centres keep their meaning under the resize: u -> (u + 0.5) s - 0.5.
+                let u = (kp[0] as f64 + 0.5) * sx - 0.5;
+                let v = (kp[1] as f64 + 0.5) * sy - 0.5;
+                cmap.sample_into(u, v, out);
+            }
+        }
+        stage_ms.insert("features.context".into(), t.elapsed().as_secs_f64() * 1e3);
+        Ok(QueryFeatures {
+            keypoints: local.keypoints,
+            desc: local.descriptors,
+            desc_dim: local.dim,
+            ctx,
+            ctx_dim: if need_context { dc } else { 0 },
+            global,
+            stage_ms,
+        })
+    }
+}

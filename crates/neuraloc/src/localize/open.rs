@@ -1,0 +1,168 @@
+//! Opening a map file for localization: reads the header, then builds the neural map (field +
+//! surface points, rendered through [`FieldRenderer`]) or the explicit baseline, behind
+//! [`LocalizationMap`]; also the facts a report needs (file size, mapping time from the
+//! sidecar `<map>.json`).
+
+use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
+use super::maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
+use super::pipeline::LocalizationMap;
+use crate::explicit_map::ExplicitMap;
+use crate::map_file::{read_header, MapFileError, MapHeader, MapKind, NeuralMap};
+use crate::mapping::field_of;
+use neuraloc_field::field::{NeuralField, RenderOptions};
+use std::path::{Path, PathBuf};
+
+/// The trained field as a [`RayRenderer`]: first-surface search, then depth, descriptor and
+/// context rendered around it (no colour: localization does not use it).
+pub struct FieldRenderer {
+    pub field: NeuralField,
+}
+
+impl RayRenderer for FieldRenderer {
+    fn descriptor_dim(&self) -> usize {
+        self.field.config().desc_dim
+    }
+    fn context_dim(&self) -> usize {
+        self.field.config().ctx_dim
+    }
+    fn render_rays(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        near: f32,
+        far: f32,
+    ) -> Result<RenderedRays, String> {
+        let mut opts = RenderOptions::for_field(&self.field, near, far);
+        opts.colour = false;
+        let origins = vec![origin; dirs.len()];
+        let r = self
+            .field
+            .render_rays(&origins, dirs, &opts)
+            .map_err(|e| format!("rendering candidates: {e}"))?;
+        let depth = r
+            .hit
+            .iter()
+            .zip(&r.depth)
+            .map(|(&h, &d)| if h { d } else { f32::NAN })
+            .collect();
+        Ok(RenderedRays {
+            depth,
+            desc: r.descriptor,
+            ctx: r.context,
+        })
+    }
+}
+
+/// A map ready for queries, with what the reports say about it.
+pub struct OpenedMap {
+    pub path: PathBuf,
+    pub header: MapHeader,
+    pub map: Box<dyn LocalizationMap>,
+    pub bytes: u64,
+    /// From the sidecar, when it has a total.
+    pub mapping_seconds: Option<f64>,
+}
+
+/// Opens a neural or explicit map (the header says which).
+pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, MapFileError> {
+    let header = read_header(path)?;
+    let bytes = std::fs::metadata(path)
+        .map_err(|source| MapFileError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .len();
+    let map: Box<dyn LocalizationMap> = match header.kind {
+        MapKind::Explicit => Box::new(ExplicitLocalizationMap::new(ExplicitMap::load(path)?)),
+        MapKind::Neural => {
+            let m = NeuralMap::load(path)?;
+            let field = field_of(&m, path)?;
+            Box::new(NeuralLocalizationMap::new(
+                m.keyframes,
+                m.surface_points,
+                Box::new(FieldRenderer { field }),
+                settings,
+            ))
+        }
+    };
+    Ok(OpenedMap {
+        path: path.to_path_buf(),
+        header,
+        map,
+        bytes,
+        mapping_seconds: sidecar_seconds(path),
+    })
+}
+
+/// The mapping time from `<map>.json` (mapping writes `timings_s.total_s`); also accepted: a
+/// top-level `mapping_seconds` or `total_seconds`, or a
+/// `total_s`/`total` inside a `timings` object, or the sum of that object's numbers.
+pub fn sidecar_seconds(map_path: &Path) -> Option<f64> {
+    let mut p = map_path.as_os_str().to_owned();
+    p.push(".json");
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(PathBuf::from(p)).ok()?).ok()?;
+    for key in ["mapping_seconds", "total_seconds", "seconds"] {
+        if let Some(s) = v.get(key).and_then(|s| s.as_f64()) {
+            return Some(s);
+        }
+    }
+    for obj in ["timings_s", "timings", "phases"] {
+        if let Some(t) = v.get(obj).and_then(|t| t.as_object()) {
+            for key in ["total_s", "total", "total_seconds"] {
+                if let Some(s) = t.get(key).and_then(|s| s.as_f64()) {
+                    return Some(s);
+                }
+            }
+            let sum: f64 = t.values().filter_map(|x| x.as_f64()).sum();
+            if sum > 0.0 {
+                return Some(sum);
+            }
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sidecar_seconds_reads_the_usual_shapes() {
+        let dir = tempfile::tempdir().unwrap();
+        let map = dir.path().join("a.nlmap");
+        assert_eq!(sidecar_seconds(&map), None);
+        std::fs::write(
+            dir.path().join("a.nlmap.json"),
+            br#"{"total_seconds": 12.5}"#,
+        )
+        .unwrap();
+        assert_eq!(sidecar_seconds(&map), Some(12.5));
+        std::fs::write(
+            dir.path().join("a.nlmap.json"),
+            br#"{"timings": {"features": 2.0, "training": 3.0}}"#,
+        )
+        .unwrap();
+        assert_eq!(sidecar_seconds(&map), Some(5.0));
+        std::fs::write(dir.path().join("a.nlmap.json"), b"not json").unwrap();
+        assert_eq!(sidecar_seconds(&map), None);
+    }
+
+    #[test]
+    fn a_missing_or_foreign_map_is_a_clear_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("none.nlmap");
+        let e = open_map(&missing, CandidateSettings::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("none.nlmap"), "{e}");
+        let foreign = dir.path().join("foreign.nlmap");
+        std::fs::write(&foreign, b"PK\x03\x04 this is a zip file, not a map").unwrap();
+        let e = open_map(&foreign, CandidateSettings::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("foreign.nlmap"), "{e}");
+    }
+}

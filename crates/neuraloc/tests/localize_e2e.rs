@@ -1,0 +1,105 @@
+//! End to end on a synthetic scene with the real networks: map the mapping frames (the explicit
+//! map: same features and keypoint lifting as the neural map, no training, so it fits the test
+//! budget), localize every query frame through features, retrieval, candidates, graph,
+//! assignment and PnP, and check the median error; plus the bad-input cases of the issue: a map
+//! of another version, an empty split, an image with no texture.
+//!
+//! Needs the model weights in shared/models (skipped locally without them, fails under CI).
+
+use neuraloc::data::shared::require_shared;
+use neuraloc::data::{SynthConfig, SyntheticScene};
+use neuraloc::evaluate::{run_queries, EvalError, Results};
+use neuraloc::localize::candidates::CandidateSettings;
+use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer, Variant};
+use neuraloc::mapping::{build_map, MappingOptions};
+use std::path::Path;
+
+fn explicit_map(scene: &SyntheticScene, models: &Path, dir: &Path) -> std::path::PathBuf {
+    let mut opts = MappingOptions::new(models.to_path_buf(), dir.join("cache"));
+    opts.explicit = true;
+    let out = dir.join("synth_explicit.nlmap");
+    build_map(scene, "synthetic", "official", &opts, &out, &mut |_| {}).expect("mapping");
+    out
+}
+
+#[test]
+fn synthetic_scene_end_to_end_and_bad_input() {
+    let Some(models) = require_shared("models") else {
+        return;
+    };
+    let scene = SyntheticScene::new(SynthConfig::new(3, 320, 240).with_frames(24, 8)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let map_path = explicit_map(&scene, &models, dir.path());
+    let opened = open_map(&map_path, CandidateSettings::default()).unwrap();
+    let cfg = LocalizeConfig::default();
+    let featurizer = ModelFeaturizer::for_map(
+        &opened.header.features,
+        &models,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )
+    .unwrap();
+
+    // Every query frame, through every stage.
+    let records = run_queries(
+        opened.map.as_ref(),
+        &featurizer,
+        &scene,
+        &cfg,
+        &[Variant::Full],
+        None,
+        &mut |_, _| {},
+    )
+    .unwrap()
+    .remove(0);
+    let r = Results::from_records(
+        "explicit",
+        "synthetic",
+        "official",
+        opened.bytes,
+        None,
+        records,
+    )
+    .unwrap();
+    eprintln!(
+        "synthetic end to end: {} queries, {} failures, median {:?} cm / {:?} deg",
+        r.queries, r.failures, r.median_t_cm, r.median_r_deg
+    );
+    assert_eq!(r.queries, 8);
+    let t = r
+        .median_t_cm
+        .expect("more than half of the queries localized");
+    let rot = r.median_r_deg.unwrap();
+    assert!(t < 5.0 && rot < 2.0, "median {t} cm / {rot} deg");
+
+    // A query image without texture: a counted failure, not a panic or an error.
+    let k = neuraloc::data::Dataset::query(&scene)[0].k_colour;
+    let flat = image::RgbImage::from_pixel(k.width, k.height, image::Rgb([128, 128, 128]));
+    let l = localize_image(opened.map.as_ref(), &featurizer, &flat, &k, &cfg).unwrap();
+    assert!(l.pose.is_none() && l.failure.is_some(), "{l:?}");
+
+    // An empty split: a clear error.
+    let empty = SyntheticScene::new(SynthConfig::small(3).with_frames(4, 0)).unwrap();
+    let e = run_queries(
+        opened.map.as_ref(),
+        &featurizer,
+        &empty,
+        &cfg,
+        &[Variant::Full],
+        None,
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(matches!(e, EvalError::NoQueries), "{e}");
+
+    // A map of another format version: refused, naming the file and the version.
+    let mut bytes = std::fs::read(&map_path).unwrap();
+    bytes[8..12].copy_from_slice(&99u32.to_le_bytes());
+    let other = dir.path().join("other_version.nlmap");
+    std::fs::write(&other, &bytes).unwrap();
+    let e = open_map(&other, CandidateSettings::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("other_version.nlmap") && e.contains("99"), "{e}");
+}
