@@ -113,13 +113,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         map,
         dir: dataset_dir,
         split,
-        out: report.clone(),
+        out: report,
         ablations: false,
         baseline: None,
         config: None,
         limit: None,
         models: Some(models),
     })?;
-    println!("report: {}", report.join("index.html").display());
     Ok(())
 }
