@@ -62,12 +62,10 @@ fn list_images(input: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder, so that no partial
-/// file is ever left under the final name.
+/// Writes `bytes` to `path` atomically (the map file's writer: temporary file, sync, rename).
 fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    neuraloc::map_file::write_atomically(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The picture: the image, the segmentation blended in where it is not background, and each

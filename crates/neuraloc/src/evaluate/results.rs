@@ -247,28 +247,12 @@ pub fn percentile(values: &[f64], q: f64) -> f64 {
 }
 
 /// Writes `bytes` to `path` through a temporary file beside it, so that a crash or a full disk
-/// never leaves a partial file under the final name.
+/// never leaves a partial file under the final name (the map file's writer, with an I/O error).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let tmp = dir.join(format!(".{name}.tmp.{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
+    crate::map_file::write_atomically(path, bytes).map_err(|e| match e {
+        crate::map_file::MapFileError::Io { source, .. } => source,
+        other => std::io::Error::new(std::io::ErrorKind::InvalidInput, other.to_string()),
+    })
 }
 
 #[cfg(test)]
