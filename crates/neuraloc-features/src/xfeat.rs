@@ -1,20 +1,22 @@
 //! The XFeat network (CVPR 2024): grey image in, a 64-d dense descriptor map, 65-channel
 //! keypoint logits (8x8 cells + dustbin) and a reliability heatmap out, all at 1/8 resolution.
 //! The layer list follows `modules/model.py` of verlab/accelerated_features; batch norms
-//! (`affine=False`, eval mode) are folded into the convolutions.
+//! (`affine=False`, eval mode) are folded into the convolutions, which run as direct kernels
+//! on bordered HWC maps (`conv::BorderedConv`, see there why not im2col).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
 
+use crate::conv::{BorderedActivation, BorderedConv, BorderedMap};
 use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
-use crate::gemm_conv::{avg_pool, resize_bilinear, Activation, Conv2d, FeatureMap};
+use crate::gemm_conv::FeatureMap;
 use crate::image_input::{xfeat_input, RgbImage};
 use crate::weights::{WeightTensor, Weights, WeightsError};
+mod ops;
 
 const BN_EPS: f32 = 1e-5;
-const INSTANCE_NORM_EPS: f32 = 1e-5;
 
 /// `(name, c_in, c_out, kernel, stride, pad)` of every conv + BN + ReLU layer.
 const BASIC_LAYERS: &[(&str, usize, usize, usize, usize, usize)] = &[
@@ -44,11 +46,11 @@ const BASIC_LAYERS: &[(&str, usize, usize, usize, usize, usize)] = &[
 ];
 
 /// `(name, c_in, c_out, activation)` of the plain 1x1 convolutions with bias.
-const PLAIN_CONVS: &[(&str, usize, usize, Activation)] = &[
-    ("skip1.1", 1, 24, Activation::None),
-    ("block_fusion.2", 64, 64, Activation::None),
-    ("heatmap_head.2", 64, 1, Activation::Sigmoid),
-    ("keypoint_head.3", 64, 65, Activation::None),
+const PLAIN_CONVS: &[(&str, usize, usize, BorderedActivation)] = &[
+    ("skip1.1", 1, 24, BorderedActivation::None),
+    ("block_fusion.2", 64, 64, BorderedActivation::None),
+    ("heatmap_head.2", 64, 1, BorderedActivation::Sigmoid),
+    ("keypoint_head.3", 64, 65, BorderedActivation::None),
 ];
 
 /// Raw network outputs at 1/8 of the input resolution.
@@ -65,7 +67,16 @@ pub struct XFeatOutput {
 /// The XFeat backbone and heads with weights loaded.
 #[derive(Clone, Debug)]
 pub struct XFeatNet {
-    layers: HashMap<&'static str, Conv2d>,
+    layers: HashMap<&'static str, BorderedConv>,
+}
+
+/// The network outputs as bordered HWC maps (the extraction path reads them directly).
+struct BorderedOutput {
+    feats: BorderedMap,
+    /// 65 channels used of `logits.c`.
+    logits: BorderedMap,
+    /// 1 channel used of `heatmap.c`.
+    heatmap: BorderedMap,
 }
 
 impl XFeatNet {
@@ -75,22 +86,37 @@ impl XFeatNet {
     }
 
     pub fn from_weights(w: &Weights) -> Result<Self, WeightsError> {
+        // Shapes are checked by `Weights::get` and the kernels/strides come from the table
+        // above, which `BorderedConv` supports, so building a layer cannot fail.
+        const TABLE: &str = "XFeat layer table fits BorderedConv";
         let mut layers = HashMap::new();
         for &(name, ci, co, k, s, p) in BASIC_LAYERS {
             let weight = w.get(&format!("{name}.layer.0.weight"), &[co, ci, k, k])?;
             let mean = w.get(&format!("{name}.layer.1.running_mean"), &[co])?;
             let var = w.get(&format!("{name}.layer.1.running_var"), &[co])?;
-            let mut conv = Conv2d::new(weight.to_vec(), co, ci, k, s, p, None, Activation::Relu);
-            conv.fold_batch_norm(mean, var, None, None, BN_EPS);
+            // Eval-mode batch norm without affine parameters: (x - mean) / sqrt(var + eps).
+            let scale: Vec<f32> = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
+            let shift: Vec<f32> = mean.iter().zip(&scale).map(|(m, s)| -m * s).collect();
+            let conv = BorderedConv::new(
+                weight,
+                co,
+                ci,
+                k,
+                s,
+                p,
+                &scale,
+                &shift,
+                BorderedActivation::Relu,
+            )
+            .expect(TABLE);
             layers.insert(name, conv);
         }
         for &(name, ci, co, act) in PLAIN_CONVS {
             let weight = w.get(&format!("{name}.weight"), &[co, ci, 1, 1])?;
             let bias = w.get(&format!("{name}.bias"), &[co])?;
-            layers.insert(
-                name,
-                Conv2d::new(weight.to_vec(), co, ci, 1, 1, 0, Some(bias), act),
-            );
+            let conv =
+                BorderedConv::new(weight, co, ci, 1, 1, 0, &vec![1.0; co], bias, act).expect(TABLE);
+            layers.insert(name, conv);
         }
         Ok(Self { layers })
     }
@@ -136,14 +162,24 @@ impl XFeatNet {
             .expect("random XFeat weights have the expected shapes")
     }
 
-    fn run(&self, name: &str, x: &FeatureMap) -> FeatureMap {
-        self.layers[name].forward(x)
+    fn run(
+        &self,
+        name: &'static str,
+        x: &BorderedMap,
+        post_add: Option<&BorderedMap>,
+        prof: &mut Profile,
+    ) -> BorderedMap {
+        prof.time(name, || {
+            self.layers[name]
+                .forward(x, post_add)
+                .expect("XFeat's layers are chained with matching shapes")
+        })
     }
 
-    fn run_seq(&self, names: &[&str], x: &FeatureMap) -> FeatureMap {
-        let mut y = self.run(names[0], x);
+    fn run_seq(&self, names: &[&'static str], x: &BorderedMap, prof: &mut Profile) -> BorderedMap {
+        let mut y = self.run(names[0], x, None, prof);
         for n in &names[1..] {
-            y = self.run(n, &y);
+            y = self.run(n, &y, None, prof);
         }
         y
     }
@@ -151,6 +187,21 @@ impl XFeatNet {
     /// Runs the network on a grey image (1 x H x W, any affine intensity scale: the instance
     /// norm removes it). H and W must be multiples of 32.
     pub fn forward(&self, grey: &FeatureMap) -> XFeatOutput {
+        self.forward_profiled(grey, &mut Profile::off())
+    }
+
+    /// `forward`, recording the wall time of every stage into `prof`.
+    pub fn forward_profiled(&self, grey: &FeatureMap, prof: &mut Profile) -> XFeatOutput {
+        let out = self.forward_bordered(grey, prof);
+        let (h, w) = (out.feats.h, out.feats.w);
+        prof.time("to_chw", || XFeatOutput {
+            feats: FeatureMap::from_vec(64, h, w, out.feats.to_chw(64)),
+            keypoint_logits: FeatureMap::from_vec(65, h, w, out.logits.to_chw(65)),
+            heatmap: FeatureMap::from_vec(1, h, w, out.heatmap.to_chw(1)),
+        })
+    }
+
+    fn forward_bordered(&self, grey: &FeatureMap, prof: &mut Profile) -> BorderedOutput {
         assert!(
             grey.c == 1
                 && grey.h.is_multiple_of(32)
@@ -159,62 +210,83 @@ impl XFeatNet {
                 && grey.w > 0,
             "XFeat input must be 1 x H x W with H, W multiples of 32"
         );
-        let x = instance_norm(grey);
-        let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2", "block1.3"], &x);
-        let mut skip = self.run("skip1.1", &avg_pool(&x, 4));
-        skip.add_assign(&x1);
-        let x2 = self.run_seq(&["block2.0", "block2.1"], &skip);
-        let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2);
-        let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3);
-        let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4);
-        let mut fused = x3;
-        fused.add_assign(&resize_bilinear(&x4, fused.h, fused.w, false));
-        fused.add_assign(&resize_bilinear(&x5, fused.h, fused.w, false));
+        let x = prof.time("instance_norm", || {
+            ops::instance_norm(&grey.data, grey.h, grey.w)
+        });
+        let pooled = prof.time("avg_pool", || ops::avg_pool(&x, 4));
+        let skip = self.run("skip1.1", &pooled, None, prof);
+        let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2"], &x, prof);
+        // x2 = block2(block1(x) + skip1(x)): the skip is added after block1.3's ReLU.
+        let x1 = self.run("block1.3", &x1, Some(&skip), prof);
+        let x2 = self.run_seq(&["block2.0", "block2.1"], &x1, prof);
+        let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2, prof);
+        let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3, prof);
+        let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4, prof);
+        let fused = prof.time("fusion_resize_add", || {
+            let mut fused = x3;
+            ops::add_upsampled(&mut fused, &x4);
+            ops::add_upsampled(&mut fused, &x5);
+            fused
+        });
         let feats = self.run_seq(
             &["block_fusion.0", "block_fusion.1", "block_fusion.2"],
             &fused,
+            prof,
         );
         let heatmap = self.run_seq(
             &["heatmap_head.0", "heatmap_head.1", "heatmap_head.2"],
             &feats,
+            prof,
         );
-        let keypoint_logits = self.run_seq(
+        let unfolded = prof.time("pixel_unshuffle", || ops::pixel_unshuffle(&x, 8));
+        let logits = self.run_seq(
             &[
                 "keypoint_head.0",
                 "keypoint_head.1",
                 "keypoint_head.2",
                 "keypoint_head.3",
             ],
-            &crate::keypoints::pixel_unshuffle(&x, 8),
+            &unfolded,
+            prof,
         );
-        XFeatOutput {
+        BorderedOutput {
             feats,
-            keypoint_logits,
+            logits,
             heatmap,
         }
     }
 }
 
-/// Per-image normalisation to zero mean, unit variance (biased variance, as PyTorch).
-fn instance_norm(x: &FeatureMap) -> FeatureMap {
-    let n = x.data.len() as f64;
-    let mean = x.data.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x
-        .data
-        .iter()
-        .map(|&v| (v as f64 - mean).powi(2))
-        .sum::<f64>()
-        / n;
-    let inv = 1.0 / (var + INSTANCE_NORM_EPS as f64).sqrt();
-    FeatureMap::from_vec(
-        x.c,
-        x.h,
-        x.w,
-        x.data
-            .iter()
-            .map(|&v| ((v as f64 - mean) * inv) as f32)
-            .collect(),
-    )
+/// Wall time per named stage of a forward pass (or nothing, when off).
+#[derive(Debug, Default)]
+pub struct Profile {
+    on: bool,
+    /// `(stage, seconds)` in execution order.
+    pub stages: Vec<(&'static str, f64)>,
+}
+
+impl Profile {
+    pub fn off() -> Self {
+        Self::default()
+    }
+
+    pub fn on() -> Self {
+        Self {
+            on: true,
+            stages: Vec::new(),
+        }
+    }
+
+    /// Runs `f`, recording its wall time under `name` when on.
+    pub fn time<T>(&mut self, name: &'static str, f: impl FnOnce() -> T) -> T {
+        if !self.on {
+            return f();
+        }
+        let t = std::time::Instant::now();
+        let v = f();
+        self.stages.push((name, t.elapsed().as_secs_f64()));
+        v
+    }
 }
 
 /// XFeat sparse inference as `detectAndCompute` of the reference implementation.
@@ -335,9 +407,17 @@ impl LocalFeatureExtractor for XFeat {
     }
 
     fn extract(&self, image: &RgbImage) -> LocalFeatures {
-        let (x, sx, sy) = xfeat_input(image);
-        let out = self.net.forward(&x);
-        let mut f = self.detect(&out, x.w, x.h, sx, sy);
+        self.extract_profiled(image, &mut Profile::off())
+    }
+}
+
+impl XFeat {
+    /// `extract`, recording the wall time of the input conversion, every network stage and
+    /// the detection into `prof`.
+    pub fn extract_profiled(&self, image: &RgbImage, prof: &mut Profile) -> LocalFeatures {
+        let (x, sx, sy) = prof.time("input", || xfeat_input(image));
+        let out = self.net.forward_profiled(&x, prof);
+        let mut f = prof.time("detect", || self.detect(&out, x.w, x.h, sx, sy));
         f.image_width = image.width;
         f.image_height = image.height;
         f

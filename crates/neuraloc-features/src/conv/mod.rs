@@ -11,18 +11,22 @@
 //! - [`PointwiseConv`]: 1x1 convolution as a `gemm` product over row blocks, with bias,
 //!   activation and an optional residual add fused in the epilogue while the block is in cache.
 //! - [`DenseConv`]: any dense (groups = 1) convolution via im2col of a block of output rows, then
-//!   `gemm`; used for the first 3x3 layer, reusable for XFeat's.
+//!   `gemm`; used for DeepLab's first 3x3 layer.
+//! - [`BorderedConv`]: XFeat's 3x3 / 1x1 dense convolutions on maps with a one-pixel zero
+//!   border ([`BorderedMap`]), direct and register-blocked, no unfolding.
 //!
 //! Padding is [`Padding::Same`] (TensorFlow: output = ceil(input / stride), the odd padding pixel
 //! at the bottom/right) or [`Padding::Explicit`] (PyTorch's `padding=` and any asymmetric case).
 //! Weights are given in PyTorch layout (`[out, in/groups, kh, kw]`) and re-laid out once at
 //! construction.
 
+mod bordered;
 mod dense;
 mod depthwise;
 mod pointwise;
 mod simd;
 
+pub use bordered::{BorderedActivation, BorderedConv, BorderedMap};
 pub use dense::DenseConv;
 pub use depthwise::DepthwiseConv;
 pub use pointwise::PointwiseConv;

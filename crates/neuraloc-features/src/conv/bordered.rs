@@ -1,0 +1,922 @@
+//! Direct dense convolution (3x3 with padding 1, or 1x1; stride 1 or 2) on HWC maps that carry
+//! a one-pixel zero border: XFeat's whole backbone and heads.
+//!
+//! Why not im2col + `gemm`: XFeat's early layers are thin (1..24 channels) at full and half
+//! resolution, where unfolding the input costs more than the product, and its 64-channel
+//! layers are small enough that `gemm`'s packing is a large share. Here a tile of `P`
+//! consecutive output pixels x one block of output channels accumulates in SIMD registers
+//! (output channels in the lanes) over the taps and input channels; every input value is one
+//! broadcast, every weight vector is loaded once per tile, and nothing is unfolded. The zero
+//! border makes every tap of every output pixel a valid read, so the inner loop has no bounds
+//! test. Eval-mode batch norm is folded into the weights; bias, activation and an optional
+//! residual added after the activation (XFeat's skip connection) happen in the tile's
+//! epilogue, while it is in registers.
+//!
+//! Output channels that are not a multiple of the vector width are stored padded (zero
+//! weights), see [`BorderedConv::out_storage`]; callers read the first `out_channels`.
+
+use rayon::prelude::*;
+
+use super::simd::{isa, Isa};
+use super::ConvError;
+
+/// The instruction set the tiles are compiled for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum TileIsa {
+    /// AVX-512 F + VL (32 vector registers) with FMA.
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+/// A batch-1 HWC map of `h x w` pixels inside a one-pixel zero border:
+/// `data[((y + 1) * (w + 2) + x + 1) * c + ch]` is channel `ch` of pixel `(x, y)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BorderedMap {
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
+    pub data: Vec<f32>,
+}
+
+impl BorderedMap {
+    /// A zero map (border and interior).
+    pub fn zeros(h: usize, w: usize, c: usize) -> Self {
+        Self {
+            h,
+            w,
+            c,
+            data: vec![0.0; (h + 2) * (w + 2) * c],
+        }
+    }
+
+    /// Index of channel 0 of interior pixel `(x, y)`.
+    #[inline]
+    pub fn offset(&self, x: usize, y: usize) -> usize {
+        ((y + 1) * (self.w + 2) + x + 1) * self.c
+    }
+
+    pub fn pixel(&self, x: usize, y: usize) -> &[f32] {
+        let o = self.offset(x, y);
+        &self.data[o..o + self.c]
+    }
+
+    /// The interior pixels of row `y`, `w * c` values.
+    pub fn row(&self, y: usize) -> &[f32] {
+        let o = self.offset(0, y);
+        &self.data[o..o + self.w * self.c]
+    }
+
+    pub fn row_mut(&mut self, y: usize) -> &mut [f32] {
+        let o = self.offset(0, y);
+        let n = self.w * self.c;
+        &mut self.data[o..o + n]
+    }
+
+    /// From CHW order (`c_storage >= c` channels, the extra ones zero).
+    pub fn from_chw(c: usize, h: usize, w: usize, chw: &[f32], c_storage: usize) -> Self {
+        assert!(
+            chw.len() == c * h * w && c_storage >= c,
+            "bordered map from CHW"
+        );
+        let mut out = Self::zeros(h, w, c_storage);
+        for y in 0..h {
+            let row = out.row_mut(y);
+            for (x, px) in row.chunks_exact_mut(c_storage).enumerate() {
+                for (ch, v) in px[..c].iter_mut().enumerate() {
+                    *v = chw[(ch * h + y) * w + x];
+                }
+            }
+        }
+        out
+    }
+
+    /// The first `c` channels of the interior in CHW order.
+    pub fn to_chw(&self, c: usize) -> Vec<f32> {
+        assert!(c <= self.c, "bordered map to CHW");
+        let (h, w) = (self.h, self.w);
+        let mut out = vec![0.0f32; c * h * w];
+        let planes: Vec<&mut [f32]> = out.chunks_mut(h * w).collect();
+        planes.into_par_iter().enumerate().for_each(|(ch, plane)| {
+            for y in 0..h {
+                let row = self.row(y);
+                for (x, v) in plane[y * w..(y + 1) * w].iter_mut().enumerate() {
+                    *v = row[x * self.c + ch];
+                }
+            }
+        });
+        out
+    }
+}
+
+/// The activation of a [`BorderedConv`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BorderedActivation {
+    None,
+    Relu,
+    Sigmoid,
+}
+
+/// Which registers one tile uses: a block of output channels and the pixels per tile.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    /// 64 channels in 4 wide vectors, 6 pixels (AVX-512: 24 accumulators of 32 registers).
+    W4,
+    /// 16 channels in 1 wide vector, 8 pixels.
+    W1,
+    /// 16 channels in 2 medium (8-lane) vectors, 6 pixels (AVX2: 12 of 16 registers).
+    M2,
+    /// 24 channels in 3 medium vectors, 4 pixels.
+    M3,
+    /// 8 channels in 1 medium vector, 8 pixels.
+    M1,
+    /// 4 channels in 1 narrow (4-lane) vector, 8 pixels.
+    N1,
+}
+
+impl Kind {
+    fn channels(self) -> usize {
+        match self {
+            Kind::W4 => 64,
+            Kind::W1 | Kind::M2 => 16,
+            Kind::M3 => 24,
+            Kind::M1 => 8,
+            Kind::N1 => 4,
+        }
+    }
+}
+
+/// Stored output channels: a multiple of 8 (4 for up to 4 channels), so that every block of
+/// the plan is whole.
+fn storage_channels(c: usize) -> usize {
+    if c <= 4 {
+        4
+    } else {
+        c.next_multiple_of(8)
+    }
+}
+
+/// The blocks `(first channel, kind)` covering `c` (a storage channel count) for an ISA.
+fn plan(c: usize, isa: TileIsa) -> Vec<(usize, Kind)> {
+    let wide = isa == TileIsa::Avx512;
+    let mut out = Vec::new();
+    let mut co = 0;
+    let mut push = |kind: Kind, co: &mut usize| {
+        out.push((*co, kind));
+        *co += kind.channels();
+    };
+    if c - co == 24 {
+        push(Kind::M3, &mut co);
+    }
+    if wide {
+        while c - co >= 64 {
+            push(Kind::W4, &mut co);
+        }
+        while c - co >= 16 {
+            push(Kind::W1, &mut co);
+        }
+    } else {
+        while c - co >= 16 {
+            push(Kind::M2, &mut co);
+        }
+    }
+    if c - co >= 8 {
+        push(Kind::M1, &mut co);
+    }
+    if c - co >= 4 {
+        push(Kind::N1, &mut co);
+    }
+    debug_assert_eq!(co, c);
+    out
+}
+
+/// A dense convolution with a fused epilogue, for [`BorderedMap`]s.
+#[derive(Clone, Debug)]
+pub struct BorderedConv {
+    cin: usize,
+    cout: usize,
+    cout_storage: usize,
+    k: usize,
+    stride: usize,
+    /// `[tap][cin][cout_storage]`, batch-norm scale folded in, zero in the padding channels.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    act: BorderedActivation,
+}
+
+impl BorderedConv {
+    /// From PyTorch-layout weights `[cout, cin, k, k]` and the per-output-channel epilogue
+    /// `y = act(scale * conv + shift)`. `k` must be 3 (padding 1) or 1 (padding 0).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        weight_oihw: &[f32],
+        cout: usize,
+        cin: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        scale: &[f32],
+        shift: &[f32],
+        act: BorderedActivation,
+    ) -> Result<Self, ConvError> {
+        if !((k == 3 && pad == 1) || (k == 1 && pad == 0)) || !(stride == 1 || stride == 2) {
+            return Err(ConvError::Parameters(format!(
+                "bordered conv needs a 3x3 kernel with padding 1 or a 1x1 one without, stride 1 \
+                 or 2 (got k {k}, pad {pad}, stride {stride})"
+            )));
+        }
+        if cin == 0 || cout == 0 {
+            return Err(ConvError::Parameters("zero channels".into()));
+        }
+        let check = |what, expected, found| {
+            if expected == found {
+                Ok(())
+            } else {
+                Err(ConvError::WeightLength {
+                    what,
+                    expected,
+                    found,
+                })
+            }
+        };
+        check(
+            "conv weight [Cout, Cin, k, k]",
+            cout * cin * k * k,
+            weight_oihw.len(),
+        )?;
+        check("epilogue scale [Cout]", cout, scale.len())?;
+        check("epilogue shift [Cout]", cout, shift.len())?;
+        let cs = storage_channels(cout);
+        let mut weight = vec![0.0f32; k * k * cin * cs];
+        for o in 0..cout {
+            for i in 0..cin {
+                for t in 0..k * k {
+                    weight[(t * cin + i) * cs + o] =
+                        weight_oihw[(o * cin + i) * k * k + t] * scale[o];
+                }
+            }
+        }
+        let mut bias = vec![0.0f32; cs];
+        bias[..cout].copy_from_slice(shift);
+        Ok(Self {
+            cin,
+            cout,
+            cout_storage: cs,
+            k,
+            stride,
+            weight,
+            bias,
+            act,
+        })
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.cin
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.cout
+    }
+
+    /// Channels of the output map (`out_channels` rounded up to a whole vector block).
+    pub fn out_storage(&self) -> usize {
+        self.cout_storage
+    }
+
+    /// Output (height, width) for an input of the given size.
+    pub fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
+        let pad = self.k / 2;
+        (
+            (h + 2 * pad - self.k) / self.stride + 1,
+            (w + 2 * pad - self.k) / self.stride + 1,
+        )
+    }
+
+    /// `act(conv(input))`, plus `post_add` (same shape as the output) after the activation.
+    pub fn forward(
+        &self,
+        input: &BorderedMap,
+        post_add: Option<&BorderedMap>,
+    ) -> Result<BorderedMap, ConvError> {
+        if input.c != self.cin {
+            return Err(ConvError::InputChannels {
+                expected: self.cin,
+                found: input.c,
+            });
+        }
+        if input.h == 0 || input.w == 0 {
+            return Err(ConvError::EmptyOutput {
+                in_h: input.h,
+                in_w: input.w,
+                kh: self.k,
+                kw: self.k,
+            });
+        }
+        let (oh, ow) = self.output_size(input.h, input.w);
+        if let Some(r) = post_add {
+            if (r.h, r.w, r.c) != (oh, ow, self.cout_storage) {
+                return Err(ConvError::Residual {
+                    expected: (oh, ow, self.cout_storage),
+                    found: (r.h, r.w, r.c),
+                });
+            }
+        }
+        let mut out = BorderedMap::zeros(oh, ow, self.cout_storage);
+        self.forward_into(input, post_add, &mut out, tile_isa());
+        Ok(out)
+    }
+
+    /// The convolution into `out` (zeroed, of the output's shape; inputs checked) with the
+    /// tiles of `isa`.
+    fn forward_into(
+        &self,
+        input: &BorderedMap,
+        post_add: Option<&BorderedMap>,
+        out: &mut BorderedMap,
+        isa: TileIsa,
+    ) {
+        let (oh, ow) = (out.h, out.w);
+        let plan = plan(self.cout_storage, isa);
+        let sigmoid = self.act == BorderedActivation::Sigmoid;
+        // Tap offsets relative to the tile's base (bordered input pixel (s*ox, s*oy)): a 3x3
+        // kernel reads rows/columns 0..3 of the bordered input, a 1x1 the centre (1, 1).
+        let iw = input.w + 2;
+        let base = if self.k == 3 { 0 } else { 1 };
+        let taps: Vec<usize> = (0..self.k * self.k)
+            .map(|t| ((base + t / self.k) * iw + base + t % self.k) * self.cin)
+            .collect();
+        let (lo, hi) = match self.act {
+            BorderedActivation::Relu => (0.0, f32::INFINITY),
+            _ => (f32::NEG_INFINITY, f32::INFINITY),
+        };
+        let rows = super::rows_per_task(oh, 1);
+        let n_tasks = oh.div_ceil(rows);
+        let dst = SendPtr(out.data.as_mut_ptr());
+        (0..n_tasks).into_par_iter().for_each(|task| {
+            let d = dst;
+            for oy in task * rows..((task + 1) * rows).min(oh) {
+                let out_off = ((oy + 1) * (ow + 2) + 1) * self.cout_storage;
+                let row = Row {
+                    layer: self,
+                    plan: &plan,
+                    taps: &taps,
+                    input: input.data[oy * self.stride * iw * self.cin..].as_ptr(),
+                    // SAFETY: row `oy` of the interior lies inside `out`.
+                    out: unsafe { d.0.add(out_off) },
+                    residual: post_add
+                        .filter(|_| !sigmoid)
+                        .map(|r| r.data[out_off..].as_ptr()),
+                    ow,
+                    lo,
+                    hi,
+                };
+                // SAFETY: every pointer of `row` covers what `run_row` reads and writes (see
+                // `Row`), rows of different tasks are disjoint, and `isa` was detected.
+                unsafe { run_row_dispatch(isa, &row) };
+            }
+        });
+        if sigmoid {
+            // A tile epilogue has no vector exp; this map is a thin head (one channel).
+            let (c, n) = (self.cout_storage, self.cout);
+            let rows: Vec<&mut [f32]> = out.data.chunks_mut((ow + 2) * c).collect();
+            rows.into_par_iter().enumerate().for_each(|(y, row)| {
+                if y == 0 || y == oh + 1 {
+                    return;
+                }
+                let res = post_add.map(|r| &r.data[y * (ow + 2) * c..(y + 1) * (ow + 2) * c]);
+                for x in 1..=ow {
+                    for ch in x * c..x * c + n {
+                        let v = 1.0 / (1.0 + (-row[ch]).exp());
+                        row[ch] = v + res.map_or(0.0, |r| r[ch]);
+                    }
+                }
+            });
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: each task writes a disjoint set of output rows.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// One output row's work. `input` points at bordered input row `stride * oy`, column 0, and
+/// the `k` rows from there are readable; `out` (and `residual`) at interior pixel 0 of the
+/// output row, `ow * cout_storage` values.
+struct Row<'a> {
+    layer: &'a BorderedConv,
+    plan: &'a [(usize, Kind)],
+    taps: &'a [usize],
+    input: *const f32,
+    out: *mut f32,
+    residual: Option<*const f32>,
+    ow: usize,
+    lo: f32,
+    hi: f32,
+}
+
+/// The best tile ISA of this CPU (`NEURALOC_SIMD=baseline` forces the portable one).
+fn tile_isa() -> TileIsa {
+    static ISA: std::sync::OnceLock<TileIsa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 if is_x86_feature_detected!("avx512vl") => TileIsa::Avx512,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx2Fma => TileIsa::Avx2,
+        Isa::Baseline => TileIsa::Portable,
+    })
+}
+
+/// # Safety
+/// `isa` must be supported by the CPU and `row` valid as documented on [`Row`].
+unsafe fn run_row_dispatch(isa: TileIsa, row: &Row<'_>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use lanes::{F32x16, F32x4, F32x8, Pair};
+        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+        unsafe fn avx512(row: &Row<'_>) {
+            run_row::<F32x16, F32x8, F32x4>(row)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(row: &Row<'_>) {
+            run_row::<Pair<F32x8>, F32x8, F32x4>(row)
+        }
+        match isa {
+            TileIsa::Avx512 => return avx512(row),
+            TileIsa::Avx2 => return avx2(row),
+            TileIsa::Portable => {}
+        }
+    }
+    use lanes::{Pair, Portable4};
+    let _ = isa;
+    run_row::<Pair<Pair<Portable4>>, Pair<Portable4>, Portable4>(row)
+}
+
+/// Every block of the plan over the pixels of one output row.
+#[inline(always)]
+unsafe fn run_row<W: lanes::Simd, M: lanes::Simd, N: lanes::Simd>(r: &Row<'_>) {
+    for &(co, kind) in r.plan {
+        match kind {
+            Kind::W4 => row_block::<W, 4, 6>(r, co),
+            Kind::W1 => row_block::<W, 1, 8>(r, co),
+            Kind::M2 => row_block::<M, 2, 6>(r, co),
+            Kind::M3 => row_block::<M, 3, 4>(r, co),
+            Kind::M1 => row_block::<M, 1, 8>(r, co),
+            Kind::N1 => row_block::<N, 1, 8>(r, co),
+        }
+    }
+}
+
+/// One block of output channels over a row: whole tiles of `P` pixels, then single pixels.
+#[inline(always)]
+unsafe fn row_block<S: lanes::Simd, const NV: usize, const P: usize>(r: &Row<'_>, co: usize) {
+    let l = r.layer;
+    let in_px = l.stride * l.cin;
+    let out_px = l.cout_storage;
+    let mut ox = 0;
+    while ox + P <= r.ow {
+        tile::<S, NV, P>(r, co, ox, in_px, out_px);
+        ox += P;
+    }
+    while ox < r.ow {
+        tile::<S, NV, 1>(r, co, ox, in_px, out_px);
+        ox += 1;
+    }
+}
+
+/// `P` output pixels from `ox` on x `NV` vectors of channels from `co` on, in registers.
+#[inline(always)]
+unsafe fn tile<S: lanes::Simd, const NV: usize, const P: usize>(
+    r: &Row<'_>,
+    co: usize,
+    ox: usize,
+    in_px: usize,
+    out_px: usize,
+) {
+    let l = r.layer;
+    let cin = l.cin;
+    let cs = l.cout_storage;
+    let w = l.weight.as_ptr().add(co);
+    let mut acc = [[S::zero(); NV]; P];
+    for v in 0..NV {
+        let b = S::load(l.bias.as_ptr().add(co + v * S::N));
+        for a in acc.iter_mut() {
+            a[v] = b;
+        }
+    }
+    let inp = r.input.add(ox * in_px);
+    for (t, &toff) in r.taps.iter().enumerate() {
+        let ip = inp.add(toff);
+        let wt = w.add(t * cin * cs);
+        for ci in 0..cin {
+            let mut wv = [S::zero(); NV];
+            for (v, x) in wv.iter_mut().enumerate() {
+                *x = S::load(wt.add(ci * cs + v * S::N));
+            }
+            for (p, a) in acc.iter_mut().enumerate() {
+                let x = S::splat(*ip.add(p * in_px + ci));
+                for v in 0..NV {
+                    a[v] = S::fma(x, wv[v], a[v]);
+                }
+            }
+        }
+    }
+    let (lo, hi) = (S::splat(r.lo), S::splat(r.hi));
+    for (p, a) in acc.iter().enumerate() {
+        let o = (ox + p) * out_px + co;
+        for (v, &y) in a.iter().enumerate() {
+            let mut y = y.max(lo).min(hi);
+            if let Some(res) = r.residual {
+                y = y.add(S::load(res.add(o + v * S::N)));
+            }
+            y.store(r.out.add(o + v * S::N));
+        }
+    }
+}
+
+/// Fixed-width f32 vectors for the tiles: AVX-512 / AVX / SSE registers (with FMA) on x86-64,
+/// plain arrays elsewhere, and pairs of either for wider blocks.
+mod lanes {
+    pub trait Simd: Copy {
+        const N: usize;
+        unsafe fn zero() -> Self;
+        unsafe fn splat(v: f32) -> Self;
+        unsafe fn load(p: *const f32) -> Self;
+        unsafe fn store(self, p: *mut f32);
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self;
+        unsafe fn add(self, o: Self) -> Self;
+        unsafe fn max(self, o: Self) -> Self;
+        unsafe fn min(self, o: Self) -> Self;
+    }
+
+    /// Two vectors side by side.
+    #[derive(Clone, Copy)]
+    pub struct Pair<S>(S, S);
+
+    impl<S: Simd> Simd for Pair<S> {
+        const N: usize = 2 * S::N;
+        #[inline(always)]
+        unsafe fn zero() -> Self {
+            Pair(S::zero(), S::zero())
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> Self {
+            Pair(S::splat(v), S::splat(v))
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Pair(S::load(p), S::load(p.add(S::N)))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            self.0.store(p);
+            self.1.store(p.add(S::N));
+        }
+        #[inline(always)]
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+            Pair(S::fma(a.0, b.0, c.0), S::fma(a.1, b.1, c.1))
+        }
+        #[inline(always)]
+        unsafe fn add(self, o: Self) -> Self {
+            Pair(self.0.add(o.0), self.1.add(o.1))
+        }
+        #[inline(always)]
+        unsafe fn max(self, o: Self) -> Self {
+            Pair(self.0.max(o.0), self.1.max(o.1))
+        }
+        #[inline(always)]
+        unsafe fn min(self, o: Self) -> Self {
+            Pair(self.0.min(o.0), self.1.min(o.1))
+        }
+    }
+
+    /// Four lanes in plain code (the fallback without x86 SIMD; LLVM vectorises it for SSE2
+    /// or NEON).
+    #[derive(Clone, Copy)]
+    pub struct Portable4([f32; 4]);
+
+    impl Simd for Portable4 {
+        const N: usize = 4;
+        #[inline(always)]
+        unsafe fn zero() -> Self {
+            Portable4([0.0; 4])
+        }
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> Self {
+            Portable4([v; 4])
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> Self {
+            Portable4(std::ptr::read_unaligned(p as *const [f32; 4]))
+        }
+        #[inline(always)]
+        unsafe fn store(self, p: *mut f32) {
+            std::ptr::write_unaligned(p as *mut [f32; 4], self.0)
+        }
+        #[inline(always)]
+        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+            Portable4(std::array::from_fn(|i| a.0[i] * b.0[i] + c.0[i]))
+        }
+        #[inline(always)]
+        unsafe fn add(self, o: Self) -> Self {
+            Portable4(std::array::from_fn(|i| self.0[i] + o.0[i]))
+        }
+        #[inline(always)]
+        unsafe fn max(self, o: Self) -> Self {
+            Portable4(std::array::from_fn(|i| self.0[i].max(o.0[i])))
+        }
+        #[inline(always)]
+        unsafe fn min(self, o: Self) -> Self {
+            Portable4(std::array::from_fn(|i| self.0[i].min(o.0[i])))
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    pub use x86::{F32x16, F32x4, F32x8};
+
+    #[cfg(target_arch = "x86_64")]
+    mod x86 {
+        use super::Simd;
+        use std::arch::x86_64::*;
+
+        macro_rules! simd_impl {
+            ($name:ident, $t:ty, $n:expr, $zero:ident, $set1:ident, $loadu:ident, $storeu:ident,
+             $fmadd:ident, $add:ident, $max:ident, $min:ident) => {
+                /// One register of the width in the name; its methods are only called from
+                /// functions compiled with the matching target features.
+                #[derive(Clone, Copy)]
+                pub struct $name($t);
+
+                impl Simd for $name {
+                    const N: usize = $n;
+                    #[inline(always)]
+                    unsafe fn zero() -> Self {
+                        $name($zero())
+                    }
+                    #[inline(always)]
+                    unsafe fn splat(v: f32) -> Self {
+                        $name($set1(v))
+                    }
+                    #[inline(always)]
+                    unsafe fn load(p: *const f32) -> Self {
+                        $name($loadu(p))
+                    }
+                    #[inline(always)]
+                    unsafe fn store(self, p: *mut f32) {
+                        $storeu(p, self.0)
+                    }
+                    #[inline(always)]
+                    unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
+                        $name($fmadd(a.0, b.0, c.0))
+                    }
+                    #[inline(always)]
+                    unsafe fn add(self, o: Self) -> Self {
+                        $name($add(self.0, o.0))
+                    }
+                    #[inline(always)]
+                    unsafe fn max(self, o: Self) -> Self {
+                        $name($max(self.0, o.0))
+                    }
+                    #[inline(always)]
+                    unsafe fn min(self, o: Self) -> Self {
+                        $name($min(self.0, o.0))
+                    }
+                }
+            };
+        }
+
+        simd_impl!(
+            F32x16,
+            __m512,
+            16,
+            _mm512_setzero_ps,
+            _mm512_set1_ps,
+            _mm512_loadu_ps,
+            _mm512_storeu_ps,
+            _mm512_fmadd_ps,
+            _mm512_add_ps,
+            _mm512_max_ps,
+            _mm512_min_ps
+        );
+        simd_impl!(
+            F32x8,
+            __m256,
+            8,
+            _mm256_setzero_ps,
+            _mm256_set1_ps,
+            _mm256_loadu_ps,
+            _mm256_storeu_ps,
+            _mm256_fmadd_ps,
+            _mm256_add_ps,
+            _mm256_max_ps,
+            _mm256_min_ps
+        );
+        simd_impl!(
+            F32x4,
+            __m128,
+            4,
+            _mm_setzero_ps,
+            _mm_set1_ps,
+            _mm_loadu_ps,
+            _mm_storeu_ps,
+            _mm_fmadd_ps,
+            _mm_add_ps,
+            _mm_max_ps,
+            _mm_min_ps
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The textbook convolution on plain CHW arrays in f64.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        x: &[f32],
+        cin: usize,
+        h: usize,
+        w: usize,
+        wt: &[f32],
+        cout: usize,
+        k: usize,
+        s: usize,
+        scale: &[f32],
+        shift: &[f32],
+        act: BorderedActivation,
+    ) -> Vec<f32> {
+        let p = k / 2;
+        let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        let mut out = vec![0.0f32; cout * oh * ow];
+        for o in 0..cout {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = 0.0f64;
+                    for i in 0..cin {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let iy = (oy * s + ky) as isize - p as isize;
+                                let ix = (ox * s + kx) as isize - p as isize;
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                    continue;
+                                }
+                                acc += wt[((o * cin + i) * k + ky) * k + kx] as f64
+                                    * x[(i * h + iy as usize) * w + ix as usize] as f64;
+                            }
+                        }
+                    }
+                    let y = scale[o] as f64 * acc + shift[o] as f64;
+                    out[(o * oh + oy) * ow + ox] = match act {
+                        BorderedActivation::None => y,
+                        BorderedActivation::Relu => y.max(0.0),
+                        BorderedActivation::Sigmoid => 1.0 / (1.0 + (-y).exp()),
+                    } as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn random_vec(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect()
+    }
+
+    /// Every block kind of every ISA this CPU has, odd sizes (partial tiles), both strides,
+    /// both kernels, every activation, the post-activation add, and a clean zero border.
+    #[test]
+    fn bordered_conv_matches_naive() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut isas = vec![TileIsa::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                isas.push(TileIsa::Avx2);
+            }
+            if tile_isa() == TileIsa::Avx512 {
+                isas.push(TileIsa::Avx512);
+            }
+        }
+        let acts = [
+            BorderedActivation::None,
+            BorderedActivation::Relu,
+            BorderedActivation::Sigmoid,
+        ];
+        let mut case = 0;
+        for &(cin, cout) in &[
+            (1, 4),
+            (4, 8),
+            (8, 24),
+            (24, 64),
+            (64, 65),
+            (3, 1),
+            (5, 144),
+        ] {
+            for &(k, s) in &[(3, 1), (3, 2), (1, 1), (1, 2)] {
+                let (h, w) = (rng.gen_range(3..12), rng.gen_range(3..20));
+                let x = random_vec(&mut rng, cin * h * w);
+                let wt = random_vec(&mut rng, cout * cin * k * k);
+                let scale: Vec<f32> = (0..cout).map(|_| rng.gen_range(0.5..2.0)).collect();
+                let shift = random_vec(&mut rng, cout);
+                let act = acts[case % 3];
+                case += 1;
+                let conv =
+                    BorderedConv::new(&wt, cout, cin, k, s, k / 2, &scale, &shift, act).unwrap();
+                let expect = naive(&x, cin, h, w, &wt, cout, k, s, &scale, &shift, act);
+                let input = BorderedMap::from_chw(cin, h, w, &x, cin);
+                let (oh, ow) = conv.output_size(h, w);
+                let cs = conv.out_storage();
+                let res_chw = random_vec(&mut rng, cout * oh * ow);
+                let res = BorderedMap::from_chw(cout, oh, ow, &res_chw, cs);
+                for &isa in &isas {
+                    let run = |post: Option<&BorderedMap>| {
+                        let mut out = BorderedMap::zeros(oh, ow, cs);
+                        conv.forward_into(&input, post, &mut out, isa);
+                        out
+                    };
+                    for post in [None, Some(&res)] {
+                        let out = run(post);
+                        let got = out.to_chw(cout);
+                        let mut err = 0.0f32;
+                        for (i, (&g, &e)) in got.iter().zip(&expect).enumerate() {
+                            let e = e + post.map_or(0.0, |_| res_chw[i]);
+                            err = err.max((g - e).abs());
+                        }
+                        assert!(
+                            err < 1e-4,
+                            "{isa:?} {cin}->{cout} k{k} s{s} {act:?}: max error {err}"
+                        );
+                        // The border stays zero, so the next layer reads zero padding.
+                        let border_sum: f32 = (0..oh + 2)
+                            .flat_map(|y| {
+                                let row = &out.data[y * (ow + 2) * cs..(y + 1) * (ow + 2) * cs];
+                                let inner = y == 0 || y == oh + 1;
+                                row.chunks(cs).enumerate().filter_map(move |(x, px)| {
+                                    (inner || x == 0 || x == ow + 1)
+                                        .then(|| px.iter().map(|v| v.abs()).sum::<f32>())
+                                })
+                            })
+                            .sum();
+                        assert_eq!(border_sum, 0.0, "{isa:?} border");
+                    }
+                }
+                // The public path with the detected ISA.
+                let out = conv.forward(&input, None).unwrap().to_chw(cout);
+                let err = out
+                    .iter()
+                    .zip(&expect)
+                    .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(err < 1e-4, "forward {cin}->{cout} k{k} s{s}: {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_layers_and_inputs_are_refused() {
+        let e = BorderedConv::new(
+            &[0.0; 25],
+            1,
+            1,
+            5,
+            1,
+            2,
+            &[1.0],
+            &[0.0],
+            BorderedActivation::None,
+        );
+        assert!(matches!(e, Err(ConvError::Parameters(_))));
+        let e = BorderedConv::new(
+            &[0.0; 8],
+            1,
+            1,
+            3,
+            1,
+            1,
+            &[1.0],
+            &[0.0],
+            BorderedActivation::None,
+        );
+        assert!(matches!(e, Err(ConvError::WeightLength { .. })));
+        let c = BorderedConv::new(
+            &[0.0; 18],
+            1,
+            2,
+            3,
+            1,
+            1,
+            &[1.0],
+            &[0.0],
+            BorderedActivation::None,
+        )
+        .unwrap();
+        let e = c.forward(&BorderedMap::zeros(4, 4, 3), None);
+        assert!(matches!(e, Err(ConvError::InputChannels { .. })));
+        let e = c.forward(
+            &BorderedMap::zeros(4, 4, 2),
+            Some(&BorderedMap::zeros(4, 5, 4)),
+        );
+        assert!(matches!(e, Err(ConvError::Residual { .. })));
+    }
+}
