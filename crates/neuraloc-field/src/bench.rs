@@ -431,7 +431,7 @@ mod cpu_tests {
             let n = 1 << 16;
             let bounds = Aabb::new([-3.0, -2.0, -1.5], [3.0, 2.0, 1.5]).unwrap();
             let pts = room_points(n, &bounds);
-            for t in [15u32, 16, 19] {
+            for t in [12u32, 15, 16, 19] {
                 let cfg = HashGridConfig {
                     log2_table_size: t,
                     ..Default::default()
@@ -498,6 +498,55 @@ mod cpu_tests {
                 }
             });
             println!("sgemm {rows}x{kk}x{m}: {:.1} GFLOP/s (1 thread, CPU time)", 200.0 * (rows * kk * m) as f64 / t / 1e9);
+        });
+    }
+
+    /// `cargo test -p neuraloc-field --lib bench::cpu_tests::train_iter_cpu -- --ignored
+    /// --nocapture`: CPU milliseconds of one training iteration on one thread, per stage (the
+    /// steadiest figure on a shared machine for comparing kernel variants).
+    #[test]
+    #[ignore = "a benchmark, not a test"]
+    fn train_iter_cpu() {
+        use crate::trainer::{default_field_config, default_truncation, TrainConfig, Trainer};
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let data = synthetic_training_data(8, 8192, 512, 64, 256, 11).unwrap();
+            let field =
+                crate::field::NeuralField::new(default_field_config(&data), *data.bounds(), 1)
+                    .unwrap();
+            let config = TrainConfig::for_data(&data, default_truncation(data.bounds()));
+            let mut trainer = Trainer::new(field, config).unwrap();
+            for _ in 0..3 {
+                trainer.step(&data).unwrap();
+            }
+            trainer.reset_times();
+            let mut t: Vec<f64> = (0..15)
+                .map(|_| {
+                    let s = thread_cpu_secs();
+                    trainer.step(&data).unwrap();
+                    (thread_cpu_secs() - s) * 1e3
+                })
+                .collect();
+            t.sort_by(|a, b| a.total_cmp(b));
+            let tt = trainer.times();
+            let per = |s: f64| 1e3 * s / tt.iterations as f64;
+            println!(
+                "train iter: {:.2} ms CPU (median, 1 thread); wall per stage: batches {:.2} geo_fwd {:.2} render {:.2} geo_mlp_bwd {:.2} geo_grid_bwd {:.2} sem_w {:.2} sem_enc {:.2} sem_mlps {:.2} sem_grid_bwd {:.2} adam {:.2}",
+                t[t.len() / 2],
+                per(tt.batches),
+                per(tt.field.geo_forward),
+                per(tt.field.render_losses),
+                per(tt.field.geo_mlp_backward),
+                per(tt.field.geo_grid_backward),
+                per(tt.field.sem_weights),
+                per(tt.field.sem_encode),
+                per(tt.field.sem_mlps),
+                per(tt.field.sem_grid_backward),
+                per(tt.adam),
+            );
         });
     }
 }

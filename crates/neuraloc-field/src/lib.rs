@@ -5,6 +5,8 @@
 
 pub mod adam;
 pub mod bench;
+#[cfg(target_arch = "x86_64")]
+mod gemm_avx512;
 pub mod gemm_util;
 #[doc(hidden)]
 pub mod gradcheck;

@@ -395,10 +395,22 @@ impl Mlp {
         let per_group = blocks.div_ceil(groups);
         let groups = blocks.div_ceil(per_group);
         let np = self.num_params();
+        // Each layer's weights transposed (`fan_out x fan_in`, row-major, at the layer's
+        // offset), so that the input-gradient product has a row-major right operand.
+        ws.transposed.resize(np, 0.0);
+        for s in &self.layers {
+            let w = &self.params[s.weight..s.bias];
+            let wt = &mut ws.transposed[s.weight..s.bias];
+            for i in 0..s.fan_in {
+                for o in 0..s.fan_out {
+                    wt[o * s.fan_in + i] = w[i * s.fan_out + o];
+                }
+            }
+        }
         let acts = RowsMut::all(&mut ws.acts);
         let d_input = d_input.map(RowsMut::new);
         let layers = &self.layers;
-        let params = &self.params[..];
+        let transposed = &ws.transposed[..];
         ws.groups[..groups]
             .par_iter_mut()
             .enumerate()
@@ -455,7 +467,7 @@ impl Mlp {
                             break;
                         }
                         // delta_prev = delta W^T, times the previous activation's derivative.
-                        let w = &params[s.weight..s.bias];
+                        let wt = &transposed[s.weight..s.bias];
                         let dst: &mut [f32] = if l == 0 {
                             unsafe { d_input.as_ref().unwrap().rows(r0, rows, d_in) }
                         } else {
@@ -470,8 +482,8 @@ impl Mlp {
                             false,
                             delta,
                             Strides::row_major(s.fan_out),
-                            w,
-                            Strides::transposed(s.fan_out),
+                            wt,
+                            Strides::row_major(s.fan_in),
                         );
                         if l > 0 {
                             let act = self.activation(l - 1);
@@ -543,6 +555,8 @@ pub struct MlpWorkspace {
     acts: Vec<Vec<f32>>,
     widths: Vec<usize>,
     groups: Vec<GroupScratch>,
+    /// The weights transposed, for the backward pass.
+    transposed: Vec<f32>,
     rows: usize,
     owner: Option<Vec<usize>>,
 }

@@ -9,9 +9,12 @@ use rayon::prelude::*;
 
 use super::{HashGrid, LevelLayout, FEATURES_PER_LEVEL};
 
-/// Points per block: the block's coordinates (12 B each) and its output rows stay in L1/L2
-/// while the levels are swept.
-const BLOCK: usize = 1024;
+/// Points per block of the level-by-level sweeps: the block's coordinates (12 B each) and its
+/// output rows stay in L2 next to one level's table while the levels are swept.
+const MIN_CHUNK: usize = 256;
+const MAX_CHUNK: usize = 8192;
+/// Points per block of the backward scatter.
+const BLOCK: usize = 8192;
 
 const PRIME_Y: u32 = 2_654_435_761;
 const PRIME_Z: u32 = 805_459_861;
@@ -237,8 +240,29 @@ fn point_grad_level<const DENSE: bool>(
     }
 }
 
-fn encode_block(grid: &HashGrid, pts: &[f32], out: &mut [f32]) {
+fn encode_block(grid: &HashGrid, pts: &[f32], out: &mut [f32], simd: bool) {
     let dim = grid.output_dim();
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        with_relative(grid, pts, |rel, stride| {
+            let n = pts.len() / 3;
+            for (l, lv) in grid.levels.iter().enumerate() {
+                let c = simd_level(grid, lv);
+                let table = level_table(grid, lv);
+                // SAFETY: AVX-512F was detected; `with_relative` pads `rel` to `stride`
+                // (a multiple of the lanes), `out` holds `n` rows of `dim`, and the level's
+                // table is the slice its indices address.
+                unsafe {
+                    if lv.dense {
+                        super::simd::encode_level::<true>(&c, table, rel, stride, n, out, dim, l)
+                    } else {
+                        super::simd::encode_level::<false>(&c, table, rel, stride, n, out, dim, l)
+                    }
+                }
+            }
+        });
+        return;
+    }
     for (l, lv) in grid.levels.iter().enumerate() {
         let fr = &Frame::new(grid, lv);
         let table = level_table(grid, lv);
@@ -252,15 +276,92 @@ fn encode_block(grid: &HashGrid, pts: &[f32], out: &mut [f32]) {
     }
 }
 
-pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32]) {
-    let dim = grid.output_dim();
-    points
-        .par_chunks(BLOCK * 3)
-        .zip(out.par_chunks_mut(BLOCK * dim))
-        .for_each(|(pts, out)| encode_block(grid, pts, out));
+/// The SIMD kernels' view of a level.
+#[cfg(target_arch = "x86_64")]
+fn simd_level(grid: &HashGrid, lv: &LevelLayout) -> super::simd::Level {
+    let fr = Frame::new(grid, lv);
+    super::simd::Level {
+        scale: lv.scale,
+        hi: fr.hi,
+        cmax: std::array::from_fn(|a| lv.dims[a] - 2),
+        sy: lv.dims[0],
+        sz: lv.dims[0] * lv.dims[1],
+        mask: (lv.size as u32).wrapping_sub(1),
+    }
 }
 
-pub(super) fn backward_params(grid: &HashGrid, points: &[f32], d_out: &[f32], grad: &mut [f32]) {
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// Per-thread buffer of [`with_relative`] (kept between calls: no allocation per block).
+    static RELATIVE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on the block's points relative to the box's minimum corner, as a structure of
+/// arrays padded to a multiple of the SIMD lanes (`x` at 0, `y` at `stride`, `z` at
+/// `2 stride`; the padding is the corner itself, a valid point). The subtraction is the one
+/// the scalar kernels do first, so both see the same values.
+#[cfg(target_arch = "x86_64")]
+fn with_relative<R>(grid: &HashGrid, pts: &[f32], f: impl FnOnce(&[f32], usize) -> R) -> R {
+    RELATIVE.with(|buf| {
+        let mut buf = buf.borrow_mut();
+        let n = pts.len() / 3;
+        let stride = n.next_multiple_of(super::simd::LANES);
+        buf.clear();
+        buf.resize(3 * stride, 0.0);
+        let min = grid.bounds.min;
+        let (x, rest) = buf.split_at_mut(stride);
+        let (y, z) = rest.split_at_mut(stride);
+        for (i, p) in pts.chunks_exact(3).enumerate() {
+            x[i] = p[0] - min[0];
+            y[i] = p[1] - min[1];
+            z[i] = p[2] - min[2];
+        }
+        f(&buf, stride)
+    })
+}
+
+/// Points per task: one contiguous chunk per thread (so a level's table is loaded into a
+/// core's cache once per chunk and then visited by every point of it), within bounds that
+/// keep the chunk's rows cache-resident next to the table.
+fn chunk_points(n: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    n.div_ceil(threads)
+        .clamp(MIN_CHUNK, MAX_CHUNK)
+        .next_multiple_of(16)
+}
+
+/// Whether the AVX-512 kernels run on this CPU.
+pub(super) fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        super::simd::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The forward; `simd` (only honoured where [`simd_available`]) picks the AVX-512 kernels.
+pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32], simd: bool) {
+    let simd = simd && simd_available();
+    let dim = grid.output_dim();
+    let chunk = chunk_points(points.len() / 3);
+    points
+        .par_chunks(chunk * 3)
+        .zip(out.par_chunks_mut(chunk * dim))
+        .for_each(|(pts, out)| encode_block(grid, pts, out, simd));
+}
+
+/// The table gradient; `simd` as in [`encode`] (both kernels give the same sums bit for bit).
+pub(super) fn backward_params(
+    grid: &HashGrid,
+    points: &[f32],
+    d_out: &[f32],
+    grad: &mut [f32],
+    simd: bool,
+) {
+    let simd = simd && simd_available();
     let dim = grid.output_dim();
     // Split the gradient into one disjoint slice per level, then deal the levels out to tasks
     // round-robin: coarse (dense, cache-resident) and fine (hashed, cache-missing) levels
@@ -280,6 +381,26 @@ pub(super) fn backward_params(grid: &HashGrid, points: &[f32], d_out: &[f32], gr
     }
     groups.into_par_iter().for_each(|mut group| {
         for (pts, dout) in points.chunks(BLOCK * 3).zip(d_out.chunks(BLOCK * dim)) {
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                with_relative(grid, pts, |rel, stride| {
+                    let n = pts.len() / 3;
+                    for (l, g) in group.iter_mut() {
+                        let lv = &grid.levels[*l];
+                        let c = simd_level(grid, lv);
+                        let g: &mut [[f32; 2]] = bytemuck::cast_slice_mut(g);
+                        // SAFETY: as in `encode_block`, with this level's gradient table.
+                        unsafe {
+                            if lv.dense {
+                                super::simd::scatter_level::<true>(&c, g, rel, stride, n, dout, dim, *l)
+                            } else {
+                                super::simd::scatter_level::<false>(&c, g, rel, stride, n, dout, dim, *l)
+                            }
+                        }
+                    }
+                });
+                continue;
+            }
             for (l, g) in group.iter_mut() {
                 let l = *l;
                 let lv = &grid.levels[l];

@@ -19,6 +19,8 @@
 
 mod kernels;
 mod layout;
+#[cfg(target_arch = "x86_64")]
+mod simd;
 
 pub use layout::{Aabb, LevelLayout, MAX_EXTENT_M};
 
@@ -220,7 +222,7 @@ impl HashGrid {
     pub fn encode(&self, points: &[f32], out: &mut [f32]) -> Result<(), HashGridError> {
         let n = self.check_points(points)?;
         self.check_len("encoding output", out.len(), n * self.output_dim())?;
-        kernels::encode(self, points, out);
+        kernels::encode(self, points, out, true);
         Ok(())
     }
 
@@ -246,7 +248,7 @@ impl HashGrid {
             self.check_len("point gradient", d.len(), n * 3)?;
         }
         if let Some(g) = grad_params {
-            kernels::backward_params(self, points, d_out, g);
+            kernels::backward_params(self, points, d_out, g, true);
         }
         if let Some(d) = d_points {
             kernels::backward_points(self, points, d_out, d);

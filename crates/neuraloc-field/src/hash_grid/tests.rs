@@ -291,3 +291,47 @@ fn bad_input_gets_clear_errors() {
         Err(HashGridError::NonFiniteParam { index: 5 })
     ));
 }
+
+/// The AVX-512 kernels (where this CPU has them) against the scalar ones: the same encoding up
+/// to the rounding of fused multiply-adds, the same table gradient bit for bit, on points
+/// inside and outside the box, a point count that is not a multiple of the SIMD lanes, and
+/// upstream gradients with zero rows (which both kernels skip).
+#[test]
+fn simd_and_scalar_kernels_agree() {
+    if !kernels::simd_available() {
+        eprintln!("no AVX-512 on this CPU: the scalar kernels are the only ones");
+        return;
+    }
+    for cfg in [
+        small_config(),
+        HashGridConfig {
+            levels: 8,
+            log2_table_size: 12,
+            base_resolution: 8,
+            finest_cell_size: 0.01,
+            init_range: 0.5,
+        },
+    ] {
+        let g = HashGrid::new(cfg, room(), 3).unwrap();
+        let n = 4099;
+        let pts = points_in(g.bounds(), n, 21, 0.2);
+        let dim = g.output_dim();
+        let mut simd = vec![0f32; n * dim];
+        let mut scalar = vec![1f32; n * dim];
+        kernels::encode(&g, &pts, &mut simd, true);
+        kernels::encode(&g, &pts, &mut scalar, false);
+        for (a, b) in simd.iter().zip(&scalar) {
+            assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{a} vs {b}");
+        }
+        let mut d_out = test_weights(n * dim, 22);
+        for row in d_out.chunks_exact_mut(dim).step_by(3) {
+            row.fill(0.0);
+        }
+        let mut gs = vec![0f32; g.num_params()];
+        let mut gr = vec![0f32; g.num_params()];
+        kernels::backward_params(&g, &pts, &d_out, &mut gs, true);
+        kernels::backward_params(&g, &pts, &d_out, &mut gr, false);
+        assert_eq!(gs, gr);
+        assert!(gs.iter().any(|v| *v != 0.0));
+    }
+}
