@@ -1,26 +1,11 @@
 //! Times XFeat's full extraction on a redkitchen frame (640x480): median wall and CPU time per
-//! frame, and the median wall time of every stage (network layers, input, detection).
+//! frame, and the median wall and CPU time of every stage (network layers, input, detection).
 //!
 //! `cargo run --release -p neuraloc-features --example xfeat_profile [-- RUNS]`
 
 use neuraloc_features::extractor::LocalFeatureExtractor;
 use neuraloc_features::image_input::RgbImage;
-use neuraloc_features::xfeat::{Profile, XFeat};
-
-/// CPU time (user + system) of this process in ms, from /proc (Linux; 0 elsewhere). On a
-/// machine shared with other jobs wall time says little; CPU time / threads estimates the wall
-/// time on idle cores.
-fn cpu_ms() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11).and_then(|s| s.parse().ok()).unwrap_or(0.0)
-        + f.get(12).and_then(|s| s.parse().ok()).unwrap_or(0.0);
-    ticks * 10.0
-}
+use neuraloc_features::xfeat::{process_cpu_seconds, Profile, XFeat};
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -40,22 +25,23 @@ fn main() -> anyhow::Result<()> {
     let n = xfeat.extract(&img).len(); // warm-up
     let (mut wall, mut cpu) = (Vec::new(), Vec::new());
     for _ in 0..runs {
-        let (t, c0) = (std::time::Instant::now(), cpu_ms());
+        let (t, c0) = (std::time::Instant::now(), process_cpu_seconds());
         xfeat.extract(&img);
         wall.push(t.elapsed().as_secs_f64() * 1e3);
-        cpu.push(cpu_ms() - c0);
+        cpu.push((process_cpu_seconds() - c0) * 1e3);
     }
-    let mut per_stage: Vec<Vec<f64>> = Vec::new();
+    let mut per_stage: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
     let mut names = Vec::new();
     for _ in 0..runs {
         let mut prof = Profile::on();
         xfeat.extract_profiled(&img, &mut prof);
         if per_stage.is_empty() {
-            per_stage = vec![Vec::new(); prof.stages.len()];
-            names = prof.stages.iter().map(|s| s.0).collect();
+            per_stage = vec![(Vec::new(), Vec::new()); prof.stages.len()];
+            names = prof.stages.iter().map(|s| s.name).collect();
         }
         for (v, s) in per_stage.iter_mut().zip(&prof.stages) {
-            v.push(s.1 * 1e3);
+            v.0.push(s.wall_s * 1e3);
+            v.1.push(s.cpu_s * 1e3);
         }
     }
     println!(
@@ -64,12 +50,13 @@ fn main() -> anyhow::Result<()> {
         median(&mut wall),
         median(&mut cpu)
     );
-    let mut sum = 0.0;
-    for (name, v) in names.iter().zip(per_stage.iter_mut()) {
-        let m = median(v);
-        sum += m;
-        println!("  {name:<18} {m:7.2} ms");
+    println!("  {:<18} {:>8} {:>8}", "stage", "wall ms", "CPU ms");
+    let (mut sw, mut sc) = (0.0, 0.0);
+    for (name, (w, c)) in names.iter().zip(per_stage.iter_mut()) {
+        let (w, c) = (median(w), median(c));
+        (sw, sc) = (sw + w, sc + c);
+        println!("  {name:<18} {w:8.2} {c:8.2}");
     }
-    println!("  {:<18} {sum:7.2} ms", "sum of medians");
+    println!("  {:<18} {sw:8.2} {sc:8.2}", "sum of medians");
     Ok(())
 }

@@ -64,6 +64,42 @@ pub fn heatmap_from_logits(logits: &FeatureMap) -> Vec<f32> {
     out
 }
 
+/// Keypoint probability at full resolution (H x W, row-major) from logits stored pixel-major:
+/// cell `(cx, cy)` of the `h x w` grid has its 65 logits at
+/// `logits[offset(cx, cy)..][..65]` (the layout of a bordered HWC map). Same result as
+/// [`heatmap_from_logits`] without a channel-major copy of the logits.
+pub fn heatmap_from_pixel_logits(
+    logits: &[f32],
+    h: usize,
+    w: usize,
+    offset: impl Fn(usize, usize) -> usize + Sync,
+) -> Vec<f32> {
+    let big_w = w * 8;
+    let mut out = vec![0.0f32; h * 8 * big_w];
+    out.par_chunks_mut(8 * big_w)
+        .enumerate()
+        .for_each(|(cy, rows)| {
+            let mut p = [0.0f32; 65];
+            for cx in 0..w {
+                let l = &logits[offset(cx, cy)..][..65];
+                let m = l.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0.0;
+                for (v, &x) in p.iter_mut().zip(l) {
+                    *v = (x - m).exp();
+                    sum += *v;
+                }
+                let inv = 1.0 / sum;
+                for dy in 0..8 {
+                    let dst = &mut rows[dy * big_w + cx * 8..][..8];
+                    for (d, &v) in dst.iter_mut().zip(&p[dy * 8..dy * 8 + 8]) {
+                        *d = v * inv;
+                    }
+                }
+            }
+        });
+    out
+}
+
 /// Max over a (2r+1)^2 window, ignoring pixels outside (PyTorch max-pool padding).
 fn max_filter(map: &[f32], h: usize, w: usize, r: usize) -> Vec<f32> {
     // Separable: rows then columns.
@@ -88,17 +124,39 @@ fn max_filter(map: &[f32], h: usize, w: usize, r: usize) -> Vec<f32> {
     out
 }
 
-/// XFeat's NMS: pixels equal to the max of their (2r+1)^2 window and above `threshold`, in
-/// row-major order, as integer `(x, y)`.
+/// XFeat's NMS: pixels equal to the max of their (2r+1)^2 window (clipped to the map) and
+/// above `threshold`, in row-major order, as integer `(x, y)`.
+///
+/// Only pixels above the threshold can survive, and after XFeat's per-cell softmax they are
+/// few, so each one's window is checked directly instead of max-filtering the whole map: a
+/// pixel equals its window's max exactly when no pixel of the window is larger.
 pub fn nms_positions(map: &[f32], h: usize, w: usize, r: usize, threshold: f32) -> Vec<[u32; 2]> {
-    let local_max = max_filter(map, h, w, r);
-    let mut out = Vec::new();
-    for (i, (&v, &m)) in map.iter().zip(&local_max).enumerate() {
-        if v == m && v > threshold {
-            out.push([(i % w) as u32, (i / w) as u32]);
-        }
-    }
-    out
+    assert_eq!(map.len(), h * w, "nms map size");
+    let rows: Vec<Vec<[u32; 2]>> = (0..h)
+        .into_par_iter()
+        .map(|y| {
+            let row = &map[y * w..(y + 1) * w];
+            let (y0, y1) = (y.saturating_sub(r), (y + r).min(h - 1));
+            let mut out = Vec::new();
+            for (x, &v) in row.iter().enumerate() {
+                // NaN is dropped, as the max-filter comparison did.
+                if v.partial_cmp(&threshold) != Some(std::cmp::Ordering::Greater) {
+                    continue;
+                }
+                let (x0, x1) = (x.saturating_sub(r), (x + r).min(w - 1));
+                let is_max = (y0..=y1).all(|yy| {
+                    map[yy * w + x0..=yy * w + x1]
+                        .iter()
+                        .all(|&u| u.partial_cmp(&v) != Some(std::cmp::Ordering::Greater))
+                });
+                if is_max {
+                    out.push([x as u32, y as u32]);
+                }
+            }
+            out
+        })
+        .collect();
+    rows.concat()
 }
 
 /// ALIKE's `simple_nms`: keeps window maxima, then twice re-admits maxima of what the kept
@@ -308,6 +366,48 @@ mod tests {
         assert_eq!(s[3 * w + 3], 0.5);
         assert_eq!(s[3 * w + 4], 0.0);
         assert_eq!(s[3 * w + 8], 0.3);
+    }
+
+    #[test]
+    fn sparse_nms_equals_max_filter_nms() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for &(h, w, r) in &[(17, 23, 2), (8, 8, 1), (5, 40, 3)] {
+            // Quantised values make ties (plateaus), which must survive as in the max filter.
+            let m: Vec<f32> = (0..h * w)
+                .map(|_| (rng.gen_range(0..12) as f32) * 0.01)
+                .collect();
+            let local_max = max_filter(&m, h, w, r);
+            let expect: Vec<[u32; 2]> = (0..h * w)
+                .filter(|&i| m[i] == local_max[i] && m[i] > 0.05)
+                .map(|i| [(i % w) as u32, (i / w) as u32])
+                .collect();
+            assert_eq!(nms_positions(&m, h, w, r, 0.05), expect);
+        }
+    }
+
+    #[test]
+    fn pixel_major_heatmap_equals_channel_major() {
+        let (h, w) = (3, 4);
+        let chw = FeatureMap::from_vec(
+            65,
+            h,
+            w,
+            (0..65 * h * w)
+                .map(|i| ((i * 7919) % 61) as f32 * 0.3)
+                .collect(),
+        );
+        // Pixel-major with 72 channels of storage per cell.
+        let mut hwc = vec![0.0f32; h * w * 72];
+        for c in 0..65 {
+            for p in 0..h * w {
+                hwc[p * 72 + c] = chw.data[c * h * w + p];
+            }
+        }
+        let a = heatmap_from_logits(&chw);
+        let b = heatmap_from_pixel_logits(&hwc, h, w, |x, y| (y * w + x) * 72);
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().zip(&b).all(|(a, b)| (a - b).abs() < 1e-7));
     }
 
     #[test]

@@ -8,11 +8,13 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 
 use crate::conv::{BorderedActivation, BorderedConv, BorderedMap};
 use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::gemm_conv::FeatureMap;
 use crate::image_input::{xfeat_input, RgbImage};
+use crate::keypoints::DenseMap;
 use crate::weights::{WeightTensor, Weights, WeightsError};
 mod ops;
 
@@ -68,6 +70,41 @@ pub struct XFeatOutput {
 #[derive(Clone, Debug)]
 pub struct XFeatNet {
     layers: HashMap<&'static str, BorderedConv>,
+    pool: BufferPool,
+}
+
+/// Feature-map buffers kept between forward passes: fresh multi-megabyte allocations are
+/// page-faulted in on every frame, which cost about a sixth of XFeat's CPU time.
+#[derive(Debug, Default)]
+struct BufferPool(std::sync::Mutex<Vec<Vec<f32>>>);
+
+impl BufferPool {
+    /// Buffers kept at most (a forward pass has fewer than this alive at once).
+    const MAX: usize = 16;
+
+    /// A buffer for `n` values: the smallest kept one that fits, else the largest (grown).
+    fn take(&self, n: usize) -> Vec<f32> {
+        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let fit = (0..kept.len())
+            .filter(|&i| kept[i].capacity() >= n)
+            .min_by_key(|&i| kept[i].capacity())
+            .or_else(|| (0..kept.len()).max_by_key(|&i| kept[i].capacity()));
+        fit.map(|i| kept.swap_remove(i)).unwrap_or_default()
+    }
+
+    fn give(&self, map: BorderedMap) {
+        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if kept.len() < Self::MAX {
+            kept.push(map.data);
+        }
+    }
+}
+
+impl Clone for BufferPool {
+    /// A clone starts with no buffers of its own.
+    fn clone(&self) -> Self {
+        Self::default()
+    }
 }
 
 /// The network outputs as bordered HWC maps (the extraction path reads them directly).
@@ -118,7 +155,10 @@ impl XFeatNet {
                 BorderedConv::new(weight, co, ci, 1, 1, 0, &vec![1.0; co], bias, act).expect(TABLE);
             layers.insert(name, conv);
         }
-        Ok(Self { layers })
+        Ok(Self {
+            layers,
+            pool: BufferPool::default(),
+        })
     }
 
     /// A network with PyTorch's default initialisation (uniform in +-1/sqrt(fan_in), batch
@@ -170,16 +210,21 @@ impl XFeatNet {
         prof: &mut Profile,
     ) -> BorderedMap {
         prof.time(name, || {
-            self.layers[name]
-                .forward(x, post_add)
+            let layer = &self.layers[name];
+            let (h, w) = layer.output_size(x.h, x.w);
+            let buf = self.pool.take((h + 2) * (w + 2) * layer.out_storage());
+            layer
+                .forward_with_buffer(x, post_add, buf)
                 .expect("XFeat's layers are chained with matching shapes")
         })
     }
 
+    /// The layers in order; each intermediate map goes back to the pool.
     fn run_seq(&self, names: &[&'static str], x: &BorderedMap, prof: &mut Profile) -> BorderedMap {
         let mut y = self.run(names[0], x, None, prof);
         for n in &names[1..] {
-            y = self.run(n, &y, None, prof);
+            let next = self.run(n, &y, None, prof);
+            self.pool.give(std::mem::replace(&mut y, next));
         }
         y
     }
@@ -194,11 +239,19 @@ impl XFeatNet {
     pub fn forward_profiled(&self, grey: &FeatureMap, prof: &mut Profile) -> XFeatOutput {
         let out = self.forward_bordered(grey, prof);
         let (h, w) = (out.feats.h, out.feats.w);
-        prof.time("to_chw", || XFeatOutput {
+        let chw = prof.time("to_chw", || XFeatOutput {
             feats: FeatureMap::from_vec(64, h, w, out.feats.to_chw(64)),
             keypoint_logits: FeatureMap::from_vec(65, h, w, out.logits.to_chw(65)),
             heatmap: FeatureMap::from_vec(1, h, w, out.heatmap.to_chw(1)),
-        })
+        });
+        self.recycle(out);
+        chw
+    }
+
+    fn recycle(&self, out: BorderedOutput) {
+        self.pool.give(out.feats);
+        self.pool.give(out.logits);
+        self.pool.give(out.heatmap);
     }
 
     fn forward_bordered(&self, grey: &FeatureMap, prof: &mut Profile) -> BorderedOutput {
@@ -210,16 +263,27 @@ impl XFeatNet {
                 && grey.w > 0,
             "XFeat input must be 1 x H x W with H, W multiples of 32"
         );
+        let (h, w) = (grey.h, grey.w);
         let x = prof.time("instance_norm", || {
-            ops::instance_norm(&grey.data, grey.h, grey.w)
+            let buf = self.pool.take((h + 2) * (w + 2));
+            ops::instance_norm(&grey.data, h, w, buf)
         });
-        let pooled = prof.time("avg_pool", || ops::avg_pool(&x, 4));
+        let (pooled, unfolded) = prof.time("pool_unshuffle", || {
+            let pooled = ops::avg_pool(&x, 4, self.pool.take((h / 4 + 2) * (w / 4 + 2)));
+            let buf = self.pool.take((h / 8 + 2) * (w / 8 + 2) * 64);
+            (pooled, ops::pixel_unshuffle(&x, 8, buf))
+        });
         let skip = self.run("skip1.1", &pooled, None, prof);
         let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2"], &x, prof);
         // x2 = block2(block1(x) + skip1(x)): the skip is added after block1.3's ReLU.
-        let x1 = self.run("block1.3", &x1, Some(&skip), prof);
-        let x2 = self.run_seq(&["block2.0", "block2.1"], &x1, prof);
+        let x1b = self.run("block1.3", &x1, Some(&skip), prof);
+        for m in [x, pooled, skip, x1] {
+            self.pool.give(m);
+        }
+        let x2 = self.run_seq(&["block2.0", "block2.1"], &x1b, prof);
+        self.pool.give(x1b);
         let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2, prof);
+        self.pool.give(x2);
         let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3, prof);
         let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4, prof);
         let fused = prof.time("fusion_resize_add", || {
@@ -228,17 +292,19 @@ impl XFeatNet {
             ops::add_upsampled(&mut fused, &x5);
             fused
         });
+        self.pool.give(x4);
+        self.pool.give(x5);
         let feats = self.run_seq(
             &["block_fusion.0", "block_fusion.1", "block_fusion.2"],
             &fused,
             prof,
         );
+        self.pool.give(fused);
         let heatmap = self.run_seq(
             &["heatmap_head.0", "heatmap_head.1", "heatmap_head.2"],
             &feats,
             prof,
         );
-        let unfolded = prof.time("pixel_unshuffle", || ops::pixel_unshuffle(&x, 8));
         let logits = self.run_seq(
             &[
                 "keypoint_head.0",
@@ -249,6 +315,7 @@ impl XFeatNet {
             &unfolded,
             prof,
         );
+        self.pool.give(unfolded);
         BorderedOutput {
             feats,
             logits,
@@ -257,12 +324,38 @@ impl XFeatNet {
     }
 }
 
-/// Wall time per named stage of a forward pass (or nothing, when off).
+/// The first `c` channels of a bordered map's interior as a pixel-major dense map.
+fn dense_from_bordered(m: &BorderedMap, c: usize) -> DenseMap {
+    let mut data = vec![0.0f32; m.h * m.w * c];
+    data.par_chunks_mut(m.w * c)
+        .enumerate()
+        .for_each(|(y, dst)| {
+            for (d, src) in dst.chunks_exact_mut(c).zip(m.row(y).chunks_exact(m.c)) {
+                d.copy_from_slice(&src[..c]);
+            }
+        });
+    DenseMap {
+        c,
+        h: m.h,
+        w: m.w,
+        data,
+    }
+}
+
+/// Wall and CPU time per named stage of a forward pass (or nothing, when off).
 #[derive(Debug, Default)]
 pub struct Profile {
     on: bool,
-    /// `(stage, seconds)` in execution order.
-    pub stages: Vec<(&'static str, f64)>,
+    /// The stages in execution order.
+    pub stages: Vec<Stage>,
+}
+
+/// One timed stage: wall seconds, and CPU seconds of the whole process (all threads) over it.
+#[derive(Clone, Copy, Debug)]
+pub struct Stage {
+    pub name: &'static str,
+    pub wall_s: f64,
+    pub cpu_s: f64,
 }
 
 impl Profile {
@@ -277,16 +370,37 @@ impl Profile {
         }
     }
 
-    /// Runs `f`, recording its wall time under `name` when on.
+    /// Runs `f`, recording its wall and CPU time under `name` when on.
     pub fn time<T>(&mut self, name: &'static str, f: impl FnOnce() -> T) -> T {
         if !self.on {
             return f();
         }
-        let t = std::time::Instant::now();
+        let (t, c) = (std::time::Instant::now(), process_cpu_seconds());
         let v = f();
-        self.stages.push((name, t.elapsed().as_secs_f64()));
+        self.stages.push(Stage {
+            name,
+            wall_s: t.elapsed().as_secs_f64(),
+            cpu_s: process_cpu_seconds() - c,
+        });
         v
     }
+}
+
+/// CPU time (user + system, all threads) of this process, in seconds; 0 where unknown. On a
+/// machine shared with other jobs wall time says little, CPU time says what the work costs.
+pub fn process_cpu_seconds() -> f64 {
+    #[cfg(unix)]
+    {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: clock_gettime writes one timespec through a valid pointer.
+        if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
+        }
+    }
+    0.0
 }
 
 /// XFeat sparse inference as `detectAndCompute` of the reference implementation.
@@ -320,11 +434,26 @@ impl XFeat {
     /// Keypoints, scores and descriptors from the raw outputs for a network input of
     /// `w x h`, scaled back to the image by `(sx, sy)`.
     pub fn detect(&self, out: &XFeatOutput, w: usize, h: usize, sx: f32, sy: f32) -> LocalFeatures {
-        use crate::keypoints::{
-            grid_coord, heatmap_from_logits, l2_normalize_rows, nms_positions, top_k, DenseMap,
-            Interp,
-        };
-        let kp_prob = heatmap_from_logits(&out.keypoint_logits);
+        let kp_prob = crate::keypoints::heatmap_from_logits(&out.keypoint_logits);
+        let reliability = DenseMap::from_chw(&out.heatmap);
+        let dense = DenseMap::from_chw(&out.feats);
+        self.detect_maps(kp_prob, &reliability, dense, w, h, sx, sy)
+    }
+
+    /// `detect` on the full-resolution keypoint probability (h x w), the reliability map and
+    /// the raw (unnormalised) descriptor map, both pixel-major at 1/8.
+    #[allow(clippy::too_many_arguments)]
+    fn detect_maps(
+        &self,
+        kp_prob: Vec<f32>,
+        reliability: &DenseMap,
+        mut dense: DenseMap,
+        w: usize,
+        h: usize,
+        sx: f32,
+        sy: f32,
+    ) -> LocalFeatures {
+        use crate::keypoints::{grid_coord, l2_normalize_rows, nms_positions, top_k, Interp};
         let positions = nms_positions(&kp_prob, h, w, self.nms_radius, self.detection_threshold);
         let prob_map = DenseMap {
             c: 1,
@@ -332,12 +461,11 @@ impl XFeat {
             w,
             data: kp_prob,
         };
-        let reliability = DenseMap::from_chw(&out.heatmap);
-        let (hf, wf) = (out.feats.h, out.feats.w);
-        let mut tmp = [0.0f32; 2];
+        let (hf, wf) = (dense.h, dense.w);
         let scores: Vec<f32> = positions
-            .iter()
+            .par_iter()
             .map(|&[x, y]| {
+                let mut tmp = [0.0f32; 1];
                 if x == 0 && y == 0 {
                     // The reference marks (0, 0) as padding and discards it.
                     return -1.0;
@@ -347,14 +475,14 @@ impl XFeat {
                     grid_coord(x, w, w, false),
                     grid_coord(y, h, h, false),
                     Interp::Nearest,
-                    &mut tmp[..1],
+                    &mut tmp,
                 );
                 let p = tmp[0];
                 reliability.sample(
                     grid_coord(x, w, wf, false),
                     grid_coord(y, h, hf, false),
                     Interp::Bilinear,
-                    &mut tmp[..1],
+                    &mut tmp,
                 );
                 p * tmp[0]
             })
@@ -363,19 +491,21 @@ impl XFeat {
             .into_iter()
             .filter(|&i| scores[i] > 0.0)
             .collect();
-        let mut dense = DenseMap::from_chw(&out.feats);
         l2_normalize_rows(&mut dense.data, dense.c);
         let dim = dense.c;
         let mut descriptors = vec![0.0f32; order.len() * dim];
-        for (row, &i) in descriptors.chunks_exact_mut(dim).zip(&order) {
-            let [x, y] = positions[i];
-            dense.sample(
-                grid_coord(x as f32, w, wf, false),
-                grid_coord(y as f32, h, hf, false),
-                Interp::Bicubic,
-                row,
-            );
-        }
+        descriptors
+            .par_chunks_exact_mut(dim)
+            .zip(order.par_iter())
+            .for_each(|(row, &i)| {
+                let [x, y] = positions[i];
+                dense.sample(
+                    grid_coord(x as f32, w, wf, false),
+                    grid_coord(y as f32, h, hf, false),
+                    Interp::Bicubic,
+                    row,
+                );
+            });
         l2_normalize_rows(&mut descriptors, dim);
         LocalFeatures {
             model: self.key(),
@@ -416,8 +546,23 @@ impl XFeat {
     /// the detection into `prof`.
     pub fn extract_profiled(&self, image: &RgbImage, prof: &mut Profile) -> LocalFeatures {
         let (x, sx, sy) = prof.time("input", || xfeat_input(image));
-        let out = self.net.forward_profiled(&x, prof);
-        let mut f = prof.time("detect", || self.detect(&out, x.w, x.h, sx, sy));
+        let out = self.net.forward_bordered(&x, prof);
+        let (hf, wf) = (out.feats.h, out.feats.w);
+        let kp_prob = prof.time("keypoint_softmax", || {
+            crate::keypoints::heatmap_from_pixel_logits(&out.logits.data, hf, wf, |cx, cy| {
+                out.logits.offset(cx, cy)
+            })
+        });
+        let (reliability, dense) = prof.time("dense_maps", || {
+            (
+                dense_from_bordered(&out.heatmap, 1),
+                dense_from_bordered(&out.feats, 64),
+            )
+        });
+        self.net.recycle(out);
+        let mut f = prof.time("detect", || {
+            self.detect_maps(kp_prob, &reliability, dense, x.w, x.h, sx, sy)
+        });
         f.image_width = image.width;
         f.image_height = image.height;
         f

@@ -50,6 +50,20 @@ impl BorderedMap {
         }
     }
 
+    /// A map whose storage is `buf` (reused, resized as needed): the border is zeroed, the
+    /// interior is left as it was, for a producer that overwrites every interior value.
+    pub fn with_buffer(h: usize, w: usize, c: usize, mut buf: Vec<f32>) -> Self {
+        let row = (w + 2) * c;
+        buf.resize((h + 2) * row, 0.0);
+        buf[..row].fill(0.0);
+        buf[(h + 1) * row..].fill(0.0);
+        for y in 1..=h {
+            buf[y * row..y * row + c].fill(0.0);
+            buf[(y + 1) * row - c..(y + 1) * row].fill(0.0);
+        }
+        Self { h, w, c, data: buf }
+    }
+
     /// Index of channel 0 of interior pixel `(x, y)`.
     #[inline]
     pub fn offset(&self, x: usize, y: usize) -> usize {
@@ -298,6 +312,17 @@ impl BorderedConv {
         input: &BorderedMap,
         post_add: Option<&BorderedMap>,
     ) -> Result<BorderedMap, ConvError> {
+        self.forward_with_buffer(input, post_add, Vec::new())
+    }
+
+    /// `forward` into the storage of `buf` (any content; reusing buffers saves the page
+    /// faults of fresh allocations, a large share of the time of the thin full-size layers).
+    pub fn forward_with_buffer(
+        &self,
+        input: &BorderedMap,
+        post_add: Option<&BorderedMap>,
+        buf: Vec<f32>,
+    ) -> Result<BorderedMap, ConvError> {
         if input.c != self.cin {
             return Err(ConvError::InputChannels {
                 expected: self.cin,
@@ -321,13 +346,13 @@ impl BorderedConv {
                 });
             }
         }
-        let mut out = BorderedMap::zeros(oh, ow, self.cout_storage);
+        let mut out = BorderedMap::with_buffer(oh, ow, self.cout_storage, buf);
         self.forward_into(input, post_add, &mut out, tile_isa());
         Ok(out)
     }
 
-    /// The convolution into `out` (zeroed, of the output's shape; inputs checked) with the
-    /// tiles of `isa`.
+    /// The convolution into `out` (of the output's shape, zero border, any interior; inputs
+    /// checked) with the tiles of `isa`.
     fn forward_into(
         &self,
         input: &BorderedMap,
@@ -832,7 +857,10 @@ mod tests {
                 let res = BorderedMap::from_chw(cout, oh, ow, &res_chw, cs);
                 for &isa in &isas {
                     let run = |post: Option<&BorderedMap>| {
-                        let mut out = BorderedMap::zeros(oh, ow, cs);
+                        // A reused buffer full of garbage: the border must be re-zeroed and
+                        // every interior value overwritten.
+                        let junk = vec![f32::NAN; (oh + 3) * (ow + 2) * cs];
+                        let mut out = BorderedMap::with_buffer(oh, ow, cs, junk);
                         conv.forward_into(&input, post, &mut out, isa);
                         out
                     };
@@ -853,10 +881,10 @@ mod tests {
                             .flat_map(|y| {
                                 let row = &out.data[y * (ow + 2) * cs..(y + 1) * (ow + 2) * cs];
                                 let inner = y == 0 || y == oh + 1;
-                                row.chunks(cs).enumerate().filter_map(move |(x, px)| {
-                                    (inner || x == 0 || x == ow + 1)
-                                        .then(|| px.iter().map(|v| v.abs()).sum::<f32>())
-                                })
+                                row.chunks(cs)
+                                    .enumerate()
+                                    .filter(move |(x, _)| inner || *x == 0 || *x == ow + 1)
+                                    .map(|(_, px)| px.iter().map(|v| v.abs()).sum::<f32>())
                             })
                             .sum();
                         assert_eq!(border_sum, 0.0, "{isa:?} border");

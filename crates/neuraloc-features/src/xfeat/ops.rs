@@ -1,7 +1,8 @@
 //! The steps of XFeat's forward pass that are not convolutions, on bordered HWC maps
 //! ([`BorderedMap`]): the instance-normalised grey input, its 4x4 average pool (the skip
 //! branch), its 8x8 space-to-depth (the keypoint head's input) and the bilinear upsample-and-add
-//! that fuses the three pyramid levels. Each is one pass over memory, threads over rows.
+//! that fuses the three pyramid levels. Each is one pass over memory, threads over rows; the
+//! producers write into a caller's (reused) buffer and overwrite every interior value.
 
 use rayon::prelude::*;
 
@@ -12,7 +13,7 @@ const INSTANCE_NORM_EPS: f64 = 1e-5;
 
 /// The grey image normalised to zero mean and unit (biased) variance, as PyTorch's
 /// `InstanceNorm2d` without affine parameters, as a one-channel bordered map.
-pub fn instance_norm(grey: &[f32], h: usize, w: usize) -> BorderedMap {
+pub fn instance_norm(grey: &[f32], h: usize, w: usize, buf: Vec<f32>) -> BorderedMap {
     assert_eq!(grey.len(), h * w, "grey image size");
     let n = grey.len() as f64;
     // Sums in f64 per row, then over rows: exact enough for any image size.
@@ -27,7 +28,7 @@ pub fn instance_norm(grey: &[f32], h: usize, w: usize) -> BorderedMap {
         .sum::<f64>()
         / n;
     let inv = 1.0 / (var + INSTANCE_NORM_EPS).sqrt();
-    let mut out = BorderedMap::zeros(h, w, 1);
+    let mut out = BorderedMap::with_buffer(h, w, 1, buf);
     let rows: Vec<&mut [f32]> = out.data.chunks_mut(w + 2).skip(1).take(h).collect();
     rows.into_par_iter().enumerate().for_each(|(y, row)| {
         for (d, &v) in row[1..=w].iter_mut().zip(&grey[y * w..(y + 1) * w]) {
@@ -38,10 +39,13 @@ pub fn instance_norm(grey: &[f32], h: usize, w: usize) -> BorderedMap {
 }
 
 /// Non-overlapping `k x k` average pooling of a one-channel map (sizes divisible by `k`).
-pub fn avg_pool(x: &BorderedMap, k: usize) -> BorderedMap {
-    assert!(x.c == 1 && x.h % k == 0 && x.w % k == 0, "avg_pool input");
+pub fn avg_pool(x: &BorderedMap, k: usize, buf: Vec<f32>) -> BorderedMap {
+    assert!(
+        x.c == 1 && x.h.is_multiple_of(k) && x.w.is_multiple_of(k),
+        "avg_pool input"
+    );
     let (ho, wo) = (x.h / k, x.w / k);
-    let mut out = BorderedMap::zeros(ho, wo, 1);
+    let mut out = BorderedMap::with_buffer(ho, wo, 1, buf);
     let inv = 1.0 / (k * k) as f32;
     let rows: Vec<&mut [f32]> = out.data.chunks_mut(wo + 2).skip(1).take(ho).collect();
     rows.into_par_iter().enumerate().for_each(|(oy, row)| {
@@ -58,13 +62,13 @@ pub fn avg_pool(x: &BorderedMap, k: usize) -> BorderedMap {
 
 /// Space-to-depth of a one-channel map: `(h/s) x (w/s) x s*s`, channel `dy * s + dx` of cell
 /// `(cx, cy)` is pixel `(cx*s + dx, cy*s + dy)` (the layout of XFeat's `_unfold2d`).
-pub fn pixel_unshuffle(x: &BorderedMap, s: usize) -> BorderedMap {
+pub fn pixel_unshuffle(x: &BorderedMap, s: usize, buf: Vec<f32>) -> BorderedMap {
     assert!(
-        x.c == 1 && x.h % s == 0 && x.w % s == 0,
+        x.c == 1 && x.h.is_multiple_of(s) && x.w.is_multiple_of(s),
         "pixel_unshuffle input"
     );
     let (ho, wo, c) = (x.h / s, x.w / s, s * s);
-    let mut out = BorderedMap::zeros(ho, wo, c);
+    let mut out = BorderedMap::with_buffer(ho, wo, c, buf);
     let rows: Vec<&mut [f32]> = out.data.chunks_mut((wo + 2) * c).skip(1).take(ho).collect();
     rows.into_par_iter().enumerate().for_each(|(cy, row)| {
         for dy in 0..s {
@@ -117,13 +121,19 @@ mod tests {
     fn ops_match_the_channel_major_versions() {
         let (h, w) = (16, 24);
         let g = ramp(1, h, w);
-        let x = instance_norm(&g, h, w);
+        let x = instance_norm(&g, h, w, vec![f32::NAN; 7]);
         let m: f32 = x.to_chw(1).iter().sum::<f32>() / (h * w) as f32;
         let v: f32 = x.to_chw(1).iter().map(|v| (v - m).powi(2)).sum::<f32>() / (h * w) as f32;
         assert!(m.abs() < 1e-5 && (v - 1.0).abs() < 1e-4, "{m} {v}");
         let chw = FeatureMap::from_vec(1, h, w, x.to_chw(1));
-        assert_eq!(avg_pool(&x, 4).to_chw(1), chw_avg_pool(&chw, 4).data);
-        let u = pixel_unshuffle(&x, 8);
+        let pooled = avg_pool(&x, 4, vec![f32::NAN; 2000]).to_chw(1);
+        let expect = chw_avg_pool(&chw, 4).data;
+        assert_eq!(pooled.len(), expect.len());
+        assert!(pooled
+            .iter()
+            .zip(&expect)
+            .all(|(a, b)| (a - b).abs() < 1e-6));
+        let u = pixel_unshuffle(&x, 8, Vec::new());
         assert_eq!(
             u.to_chw(64),
             crate::keypoints::pixel_unshuffle(&chw, 8).data
