@@ -143,19 +143,54 @@ impl Adam {
     /// One step with learning rate `lr`: `params -= lr * m_hat / (sqrt(v_hat) + eps)`.
     /// Non-finite gradients are the caller's to catch (the trainer checks the loss).
     pub fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32) -> Result<(), AdamError> {
+        let k = self.begin_step(params.len(), grads.len(), lr)?;
+        params
+            .par_chunks_mut(CHUNK)
+            .zip(grads.par_chunks(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| update(&k, p, Grad::Read(g), m, v));
+        Ok(())
+    }
+
+    /// [`Adam::step`], and zeroes `grads` on the way (ready for the next accumulation): the
+    /// same update, without a separate pass over a gradient of millions of table entries.
+    pub fn step_and_clear(
+        &mut self,
+        params: &mut [f32],
+        grads: &mut [f32],
+        lr: f32,
+    ) -> Result<(), AdamError> {
+        let k = self.begin_step(params.len(), grads.len(), lr)?;
+        params
+            .par_chunks_mut(CHUNK)
+            .zip(grads.par_chunks_mut(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| update(&k, p, Grad::Clear(g), m, v));
+        Ok(())
+    }
+
+    /// Checks the lengths, counts the step and returns its coefficients.
+    fn begin_step(
+        &mut self,
+        params: usize,
+        grads: usize,
+        lr: f32,
+    ) -> Result<Coefficients, AdamError> {
         let n = self.m.len();
-        if params.len() != n {
+        if params != n {
             return Err(AdamError::WrongLength {
                 what: "Adam parameters",
                 expected: n,
-                got: params.len(),
+                got: params,
             });
         }
-        if grads.len() != n {
+        if grads != n {
             return Err(AdamError::WrongLength {
                 what: "Adam gradients",
                 expected: n,
-                got: grads.len(),
+                got: grads,
             });
         }
         self.step += 1;
@@ -169,26 +204,78 @@ impl Adam {
         // Bias corrections folded into the step size and eps (the standard rearrangement).
         let c1 = 1.0 - f64::from(beta1).powf(t);
         let c2 = 1.0 - f64::from(beta2).powf(t);
-        let step_size = (f64::from(lr) * c2.sqrt() / c1) as f32;
-        let eps_hat = (f64::from(eps) * c2.sqrt()) as f32;
-        let decay = lr * weight_decay;
-        params
-            .par_chunks_mut(CHUNK)
-            .zip(grads.par_chunks(CHUNK))
-            .zip(self.m.par_chunks_mut(CHUNK))
-            .zip(self.v.par_chunks_mut(CHUNK))
-            .for_each(|(((p, g), m), v)| {
-                for i in 0..p.len() {
-                    let gi = g[i];
-                    let mi = beta1 * m[i] + (1.0 - beta1) * gi;
-                    let vi = beta2 * v[i] + (1.0 - beta2) * gi * gi;
-                    m[i] = mi;
-                    v[i] = vi;
-                    p[i] -= step_size * mi / (vi.sqrt() + eps_hat) + decay * p[i];
-                }
-            });
-        Ok(())
+        Ok(Coefficients {
+            beta1,
+            beta2,
+            step_size: (f64::from(lr) * c2.sqrt() / c1) as f32,
+            eps_hat: (f64::from(eps) * c2.sqrt()) as f32,
+            decay: lr * weight_decay,
+        })
     }
+}
+
+/// The scalars of one step.
+struct Coefficients {
+    beta1: f32,
+    beta2: f32,
+    step_size: f32,
+    eps_hat: f32,
+    decay: f32,
+}
+
+/// A chunk's gradient: read, or read and zeroed.
+enum Grad<'a> {
+    Read(&'a [f32]),
+    Clear(&'a mut [f32]),
+}
+
+/// The update of one parameter.
+#[inline(always)]
+fn update_one(k: &Coefficients, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+    let mi = k.beta1 * *m + (1.0 - k.beta1) * g;
+    let vi = k.beta2 * *v + (1.0 - k.beta2) * g * g;
+    *m = mi;
+    *v = vi;
+    *p -= k.step_size * mi / (vi.sqrt() + k.eps_hat) + k.decay * *p;
+}
+
+/// The update of one chunk, written over zipped slices so that it vectorises (no bounds
+/// checks), and compiled for AVX-512 where the CPU has it (the square roots and divisions
+/// take half the instructions there; the rest is memory traffic).
+fn update(k: &Coefficients, p: &mut [f32], g: Grad, m: &mut [f32], v: &mut [f32]) {
+    #[inline(always)]
+    fn body(k: &Coefficients, p: &mut [f32], g: Grad, m: &mut [f32], v: &mut [f32]) {
+        match g {
+            Grad::Read(g) => {
+                for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    update_one(k, p, g, m, v);
+                }
+            }
+            Grad::Clear(g) => {
+                for (((p, g), m), v) in p
+                    .iter_mut()
+                    .zip(g.iter_mut())
+                    .zip(m.iter_mut())
+                    .zip(v.iter_mut())
+                {
+                    update_one(k, p, std::mem::take(g), m, v);
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        unsafe fn wide(k: &Coefficients, p: &mut [f32], g: Grad, m: &mut [f32], v: &mut [f32]) {
+            body(k, p, g, m, v)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected on this CPU.
+            unsafe { wide(k, p, g, m, v) };
+            return;
+        }
+    }
+    body(k, p, g, m, v)
 }
 
 /// How the learning rate evolves: a linear warm-up from 0 over `warmup_steps`, then a decay.
@@ -378,5 +465,34 @@ mod tests {
         }
         .validate()
         .is_err());
+    }
+}
+
+#[cfg(test)]
+mod speed_probe {
+    #[test]
+    #[ignore]
+    fn adam_speed_probe() {
+        let n = 2_900_000;
+        let mut p = vec![0.1f32; n];
+        let g = crate::gradcheck::test_weights(n, 1);
+        let mut opt = super::Adam::new(n, super::AdamConfig::default()).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            for _ in 0..3 {
+                opt.step(&mut p, &g, 1e-3).unwrap();
+            }
+            let t = std::time::Instant::now();
+            for _ in 0..20 {
+                opt.step(&mut p, &g, 1e-3).unwrap();
+            }
+            println!(
+                "adam step {:.2} ms (1 thread)",
+                t.elapsed().as_secs_f64() * 1e3 / 20.0
+            );
+        });
     }
 }

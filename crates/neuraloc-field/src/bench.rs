@@ -523,7 +523,11 @@ mod cpu_tests {
                 trainer.step(&data).unwrap();
             }
             trainer.reset_times();
-            let mut t: Vec<f64> = (0..15)
+            let iters = std::env::var("NEURALOC_TRAIN_ITERS")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(15);
+            let mut t: Vec<f64> = (0..iters)
                 .map(|_| {
                     let s = thread_cpu_secs();
                     trainer.step(&data).unwrap();
@@ -534,8 +538,9 @@ mod cpu_tests {
             let tt = trainer.times();
             let per = |s: f64| 1e3 * s / tt.iterations as f64;
             println!(
-                "train iter: {:.2} ms CPU (median, 1 thread); wall per stage: batches {:.2} geo_fwd {:.2} render {:.2} geo_mlp_bwd {:.2} geo_grid_bwd {:.2} sem_w {:.2} sem_enc {:.2} sem_mlps {:.2} sem_grid_bwd {:.2} adam {:.2}",
+                "train iter: {:.2} ms CPU (median, 1 thread; min {:.2}); wall per stage: batches {:.2} geo_fwd {:.2} render {:.2} geo_mlp_bwd {:.2} geo_grid_bwd {:.2} sem_w {:.2} sem_enc {:.2} sem_mlps {:.2} sem_grid_bwd {:.2} adam {:.2}",
                 t[t.len() / 2],
+                t[0],
                 per(tt.batches),
                 per(tt.field.geo_forward),
                 per(tt.field.render_losses),

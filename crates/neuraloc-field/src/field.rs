@@ -339,6 +339,15 @@ fn resize(v: &mut Vec<f32>, n: usize) {
     v.resize(n, 0.0);
 }
 
+/// Makes `v` `n` long without zeroing what it already holds, for buffers the next pass
+/// overwrites entirely (zero-filling them cost a few percent of an iteration).
+fn resize_for_overwrite(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+    v.truncate(n);
+}
+
 fn check_len(what: &str, got: usize, expected: usize) -> Result<(), FieldError> {
     if got != expected {
         return Err(FieldError::WrongLength {
@@ -352,7 +361,7 @@ fn check_len(what: &str, got: usize, expected: usize) -> Result<(), FieldError> 
 
 /// Writes `o + z d` for every sample of every ray into `points` (`rays x samples x 3`).
 fn ray_points(origins: &[[f32; 3]], dirs: &[[f32; 3]], z: &[f32], s: usize, points: &mut Vec<f32>) {
-    resize(points, z.len() * 3);
+    resize_for_overwrite(points, z.len() * 3);
     points
         .par_chunks_mut(s * 3)
         .zip(z.par_chunks(s))
@@ -584,11 +593,11 @@ impl NeuralField {
     fn geometry_forward(&self, points: &[f32], ws: &mut FieldWorkspace) -> Result<(), FieldError> {
         let n = points.len() / 3;
         let f = self.config.geo_feature_dim;
-        resize(&mut ws.enc, n * self.geo_grid.output_dim());
+        resize_for_overwrite(&mut ws.enc, n * self.geo_grid.output_dim());
         self.geo_grid.encode(points, &mut ws.enc)?;
         let out = self.geo_mlp.forward(&ws.enc, &mut ws.geo_ws)?;
-        resize(&mut ws.sigma, n);
-        resize(&mut ws.feat, n * f);
+        resize_for_overwrite(&mut ws.sigma, n);
+        resize_for_overwrite(&mut ws.feat, n * f);
         ws.sigma
             .par_chunks_mut(4096)
             .zip(ws.feat.par_chunks_mut(4096 * f))
@@ -674,8 +683,8 @@ impl NeuralField {
         let n = r * s;
         let mut clock = Instant::now();
         self.geometry_forward(&points, ws)?;
-        resize(&mut ws.w, n);
-        resize(&mut ws.sums, r);
+        resize_for_overwrite(&mut ws.w, n);
+        resize_for_overwrite(&mut ws.sums, r);
         let sigma = &ws.sigma;
         ws.w.par_chunks_mut(s)
             .zip(ws.sums.par_iter_mut())
@@ -705,7 +714,7 @@ impl NeuralField {
         }
         ws.active_off.push(ws.active.len());
         let m = ws.active.len();
-        resize(&mut ws.feat_active, m * f);
+        resize_for_overwrite(&mut ws.feat_active, m * f);
         for (dst, &j) in ws.feat_active.chunks_exact_mut(f).zip(&ws.active) {
             dst.copy_from_slice(&ws.feat[j * f..(j + 1) * f]);
         }
@@ -812,7 +821,7 @@ impl NeuralField {
                 ws.d_feat[j * f..(j + 1) * f].copy_from_slice(src);
             }
         }
-        resize(&mut ws.d_geo, n * (1 + f));
+        resize_for_overwrite(&mut ws.d_geo, n * (1 + f));
         ws.d_geo
             .par_chunks_mut(4096 * (1 + f))
             .zip(ws.d_sigma.par_chunks(4096))
@@ -823,7 +832,7 @@ impl NeuralField {
                     gi[1..].copy_from_slice(dfi);
                 }
             });
-        resize(&mut ws.d_enc, ws.enc.len());
+        resize_for_overwrite(&mut ws.d_enc, ws.enc.len());
         self.geo_mlp.backward(
             &ws.enc,
             &ws.d_geo,
@@ -849,7 +858,7 @@ impl NeuralField {
         ws: &mut FieldWorkspace,
     ) -> Result<(), FieldError> {
         self.geometry_forward(points, ws)?;
-        resize(&mut ws.w, z.len());
+        resize_for_overwrite(&mut ws.w, z.len());
         let rc = self.config.render;
         let sigma = &ws.sigma;
         ws.w.par_chunks_mut(s)
@@ -873,7 +882,7 @@ impl NeuralField {
         let hdim = head.trunk.output_dim();
         let hidden = head.trunk.forward(&ws.sem_enc, &mut ws.trunk_ws[hi])?;
         let r = ws.w.len() / s;
-        resize(&mut ws.rendered, r * hdim);
+        resize_for_overwrite(&mut ws.rendered, r * hdim);
         ws.rendered
             .par_chunks_mut(hdim)
             .zip(ws.w.par_chunks(s))
@@ -893,7 +902,7 @@ impl NeuralField {
         g_head: &mut [f32],
     ) -> Result<(), FieldError> {
         let hdim = head.trunk.output_dim();
-        resize(&mut ws.d_rendered, ws.rendered.len());
+        resize_for_overwrite(&mut ws.d_rendered, ws.rendered.len());
         head.head.backward(
             &ws.rendered,
             &ws.d_out,
@@ -902,7 +911,7 @@ impl NeuralField {
             Some(&mut ws.d_rendered),
         )?;
         let n = ws.w.len();
-        resize(&mut ws.d_hidden, n * hdim);
+        resize_for_overwrite(&mut ws.d_hidden, n * hdim);
         let d_rendered = &ws.d_rendered;
         ws.d_hidden
             .par_chunks_mut(s * hdim)
@@ -916,7 +925,7 @@ impl NeuralField {
                     }
                 }
             });
-        resize(&mut ws.d_tmp, ws.sem_enc.len());
+        resize_for_overwrite(&mut ws.d_tmp, ws.sem_enc.len());
         head.trunk.backward(
             &ws.sem_enc,
             &ws.d_hidden,
@@ -969,7 +978,7 @@ impl NeuralField {
         let mut clock = Instant::now();
         self.band_weights(&points, batch.z, s, ws)?;
         ws.times.sem_weights += lap(&mut clock);
-        resize(&mut ws.sem_enc, r * s * self.sem_grid.output_dim());
+        resize_for_overwrite(&mut ws.sem_enc, r * s * self.sem_grid.output_dim());
         self.sem_grid.encode(&points, &mut ws.sem_enc)?;
         resize(&mut ws.d_sem_enc, ws.sem_enc.len());
         ws.times.sem_encode += lap(&mut clock);

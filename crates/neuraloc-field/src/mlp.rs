@@ -432,9 +432,8 @@ impl Mlp {
                     let dy = &d_output[r0 * d_out..(r0 + rows) * d_out];
                     let act = self.activation(top);
                     let delta = &mut delta_a[..rows * d_out];
-                    for ((dl, &g), &yv) in delta.iter_mut().zip(dy).zip(y.iter()) {
-                        *dl = g * act.derivative_from_output(yv);
-                    }
+                    delta.copy_from_slice(dy);
+                    scale_by_derivative(delta, y, act);
                     let (mut cur, mut nxt) = (&mut *delta_a, &mut *delta_b);
                     for l in (0..layers.len()).rev() {
                         let s = layers[l];
@@ -487,9 +486,7 @@ impl Mlp {
                         );
                         if l > 0 {
                             let act = self.activation(l - 1);
-                            for (d, &yv) in dst.iter_mut().zip(x) {
-                                *d *= act.derivative_from_output(yv);
-                            }
+                            scale_by_derivative(dst, x, act);
                             std::mem::swap(&mut cur, &mut nxt);
                         }
                     }
@@ -524,6 +521,23 @@ fn apply_bias_act(row: &mut [f32], bias: &[f32], act: Activation) {
             .iter_mut()
             .zip(bias)
             .for_each(|(y, b)| *y = act.apply(*y + b)),
+    }
+}
+
+/// `d *= f'(x)` given the activation's outputs `y`, element-wise.
+#[inline(always)]
+fn scale_by_derivative(d: &mut [f32], y: &[f32], act: Activation) {
+    // One match per call, not per element, so each arm's loop vectorises.
+    match act {
+        Activation::Identity => {}
+        Activation::Relu => d
+            .iter_mut()
+            .zip(y)
+            .for_each(|(d, &y)| *d = if y > 0.0 { *d } else { 0.0 }),
+        _ => d
+            .iter_mut()
+            .zip(y)
+            .for_each(|(d, &y)| *d *= act.derivative_from_output(y)),
     }
 }
 

@@ -474,6 +474,8 @@ pub struct Trainer {
     optimisers: Vec<Adam>,
     iteration: u64,
     grads: FieldGrads,
+    /// Whether `grads` may hold anything but zeros.
+    grads_dirty: bool,
     ws: FieldWorkspace,
     times: TrainTimes,
     geo: BatchBuffers,
@@ -496,6 +498,7 @@ impl Trainer {
             optimisers,
             iteration: 0,
             grads,
+            grads_dirty: false,
             ws: FieldWorkspace::new(),
             times: TrainTimes::default(),
             geo: BatchBuffers::default(),
@@ -562,7 +565,12 @@ impl Trainer {
         let cfg = &self.config;
         let seed = cfg.seed;
         let mut rng = stream_rng(seed, it, 0);
-        self.grads.zero();
+        // Adam zeroes the gradients as it consumes them; only a step that failed half-way
+        // leaves some behind.
+        if self.grads_dirty {
+            self.grads.zero();
+        }
+        self.grads_dirty = true;
 
         // Pixel rays for the geometry.
         let nr = cfg.rays_per_batch;
@@ -747,8 +755,9 @@ impl Trainer {
             } else {
                 lr_mlp
             };
-            opt.step(params, &self.grads.blocks[b], lr)?;
+            opt.step_and_clear(params, &mut self.grads.blocks[b], lr)?;
         }
+        self.grads_dirty = false;
         let adam = t_adam.elapsed().as_secs_f64();
         self.times.adam += adam;
         self.times.batches +=

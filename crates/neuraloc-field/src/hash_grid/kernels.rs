@@ -353,7 +353,7 @@ pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32], simd: boo
         .for_each(|(pts, out)| encode_block(grid, pts, out, simd));
 }
 
-/// The table gradient; `simd` as in [`encode`] (both kernels give the same sums bit for bit).
+/// The table gradient; `simd` as in [`encode`] (the kernels' sums differ by rounding only).
 pub(super) fn backward_params(
     grid: &HashGrid,
     points: &[f32],

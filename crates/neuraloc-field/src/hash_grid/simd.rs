@@ -10,8 +10,13 @@
 //!
 //! The arithmetic is the scalar kernels' operation for operation (same clamps, same
 //! truncation, same weight products), except that the forward accumulates with fused
-//! multiply-adds. The table-gradient scatter stays scalar and in point order, so its sums are
-//! the scalar kernel's bit for bit and do not depend on the thread count.
+//! multiply-adds. The table-gradient scatter stays scalar and in point order; it first sums the
+//! contributions of consecutive points that share a cell, so its sums differ from the scalar
+//! kernel's by rounding only, and, like them, do not depend on the thread count (the points
+//! are cut into the same blocks and batches whatever the number of threads).
+
+// The corner loops index several parallel arrays by corner number, as the maths reads.
+#![allow(clippy::needless_range_loop)]
 
 use std::arch::x86_64::*;
 
@@ -44,6 +49,8 @@ pub(super) struct Level {
 
 /// Where 16 points fall in one level.
 struct Cells {
+    /// The cell per axis.
+    c: [__m512i; 3],
     idx: [__m512i; 8],
     w: [__m512; 8],
 }
@@ -106,7 +113,7 @@ unsafe fn locate<const DENSE: bool>(lv: &Level, rel: *const f32, stride: usize, 
             *v = _mm512_and_si512(h, mask);
         }
     }
-    Cells { idx, w }
+    Cells { c, idx, w }
 }
 
 /// Lane permutations that repeat each of 8 weights twice (one per feature of a pair).
@@ -183,8 +190,8 @@ pub(super) unsafe fn encode_level<const DENSE: bool>(
 }
 
 /// Scatter-adds level `l`'s gradient of `n` points into the level's gradient table `g`, in
-/// point order (corner order within a point), skipping points whose two upstream gradients
-/// are zero, exactly as the scalar kernel does.
+/// point order (corner order within a point), one write per run of consecutive points in the
+/// same cell, skipping batches of 16 whose upstream gradients are all zero.
 ///
 /// # Safety
 /// As [`encode_level`], with `g` in place of the table and `d_out` in place of `out`.
@@ -214,19 +221,10 @@ pub(super) unsafe fn scatter_level<const DENSE: bool>(
         let zero = _mm512_setzero_pd();
         let d_lo = _mm512_castpd_ps(_mm512_mask_i32gather_pd::<8>(zero, m_lo, off_lo, base));
         let d_hi = _mm512_castpd_ps(_mm512_mask_i32gather_pd::<8>(zero, m_hi, off_hi, base));
-        // Points with a nonzero gradient (either feature), one bit each.
+        // A batch whose upstream gradients are all zero adds nothing.
         let nz_lo = _mm512_cmpneq_ps_mask(d_lo, _mm512_setzero_ps());
         let nz_hi = _mm512_cmpneq_ps_mask(d_hi, _mm512_setzero_ps());
-        let mut live = 0u32;
-        for j in 0..8 {
-            if nz_lo & (3 << (2 * j)) != 0 {
-                live |= 1 << j;
-            }
-            if nz_hi & (3 << (2 * j)) != 0 {
-                live |= 1 << (j + 8);
-            }
-        }
-        if live == 0 {
+        if nz_lo == 0 && nz_hi == 0 {
             continue;
         }
         let cell = locate::<DENSE>(lv, relp, stride, b);
@@ -242,15 +240,53 @@ pub(super) unsafe fn scatter_level<const DENSE: bool>(
                 _mm512_mul_ps(_mm512_permutexvar_ps(dup_hi, cell.w[k]), d_hi),
             );
         }
-        while live != 0 {
-            let j = live.trailing_zeros() as usize;
-            live &= live - 1;
+        // Bit j: point j lies in the same cell as point j - 1. Consecutive samples of a ray
+        // often do (always, at the coarse levels); their contributions are summed in
+        // registers and written once, instead of a chain of read-modify-writes of the same
+        // entries that waits on store forwarding.
+        let mut same = 0xfffe_u16;
+        for a in 0..3 {
+            let prev = _mm512_alignr_epi32::<15>(cell.c[a], cell.c[a]);
+            same &= _mm512_cmpeq_epi32_mask(cell.c[a], prev);
+        }
+        let valid = (n - b).min(LANES);
+        let valid_mask = ((1u32 << valid) - 1) as u16;
+        let mut starts = !same & valid_mask;
+        if starts == valid_mask {
+            // Every point in its own cell (the fine levels): no runs to find, no branches.
+            for j in 0..valid {
+                for k in 0..8 {
+                    // SAFETY: `locate` keeps indices below the level's size (the length of
+                    // `g`).
+                    let e = &mut *gp.add(idx[k][j] as usize);
+                    let v = prod[k][j];
+                    e[0] += v[0];
+                    e[1] += v[1];
+                }
+            }
+            continue;
+        }
+        while starts != 0 {
+            let start = starts.trailing_zeros() as usize;
+            starts &= starts - 1;
+            let end = if starts == 0 {
+                valid
+            } else {
+                starts.trailing_zeros() as usize
+            };
+            let mut acc = [[0f32; 2]; 8];
             for k in 0..8 {
-                // SAFETY: `locate` keeps indices below the level's size (the length of `g`).
-                let e = &mut *gp.add(idx[k][j] as usize);
-                let v = prod[k][j];
-                e[0] += v[0];
-                e[1] += v[1];
+                acc[k] = prod[k][start];
+                for j in start + 1..end {
+                    acc[k][0] += prod[k][j][0];
+                    acc[k][1] += prod[k][j][1];
+                }
+            }
+            for k in 0..8 {
+                // SAFETY: as above; every point of the run has the same corner entries.
+                let e = &mut *gp.add(idx[k][start] as usize);
+                e[0] += acc[k][0];
+                e[1] += acc[k][1];
             }
         }
     }

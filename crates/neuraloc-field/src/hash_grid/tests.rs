@@ -292,8 +292,8 @@ fn bad_input_gets_clear_errors() {
     ));
 }
 
-/// The AVX-512 kernels (where this CPU has them) against the scalar ones: the same encoding up
-/// to the rounding of fused multiply-adds, the same table gradient bit for bit, on points
+/// The AVX-512 kernels (where this CPU has them) against the scalar ones: the same encoding and
+/// table gradient up to rounding (fused multiply-adds, sums over runs of points), on points
 /// inside and outside the box, a point count that is not a multiple of the SIMD lanes, and
 /// upstream gradients with zero rows (which both kernels skip).
 #[test]
@@ -314,7 +314,18 @@ fn simd_and_scalar_kernels_agree() {
     ] {
         let g = HashGrid::new(cfg, room(), 3).unwrap();
         let n = 4099;
-        let pts = points_in(g.bounds(), n, 21, 0.2);
+        // Random points, then rays of 24 samples (runs of points in one cell).
+        let mut pts = points_in(g.bounds(), n / 2, 21, 0.2);
+        let ends = points_in(g.bounds(), 2 * n.div_ceil(48), 23, 0.0);
+        for (i, e) in ends.chunks_exact(6).enumerate() {
+            for s in 0..24 {
+                if pts.len() < 3 * n {
+                    let t = s as f32 / 23.0 + 0.001 * i as f32;
+                    pts.extend((0..3).map(|a| e[a] + t * (e[3 + a] - e[a])));
+                }
+            }
+        }
+        assert_eq!(pts.len(), 3 * n);
         let dim = g.output_dim();
         let mut simd = vec![0f32; n * dim];
         let mut scalar = vec![1f32; n * dim];
@@ -331,7 +342,10 @@ fn simd_and_scalar_kernels_agree() {
         let mut gr = vec![0f32; g.num_params()];
         kernels::backward_params(&g, &pts, &d_out, &mut gs, true);
         kernels::backward_params(&g, &pts, &d_out, &mut gr, false);
-        assert_eq!(gs, gr);
-        assert!(gs.iter().any(|v| *v != 0.0));
+        let scale = gr.iter().fold(0f32, |m, v| m.max(v.abs()));
+        for (a, b) in gs.iter().zip(&gr) {
+            assert!((a - b).abs() <= 1e-5 * scale, "{a} vs {b}");
+        }
+        assert!(scale > 0.0);
     }
 }
