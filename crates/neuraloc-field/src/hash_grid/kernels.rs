@@ -13,8 +13,9 @@ use super::{HashGrid, LevelLayout, FEATURES_PER_LEVEL};
 /// output rows stay in L2 next to one level's table while the levels are swept.
 const MIN_CHUNK: usize = 256;
 const MAX_CHUNK: usize = 8192;
-/// Points per block of the backward scatter.
-const BLOCK: usize = 8192;
+/// Points per block of the backward scatter: a training batch's geometry samples in one block,
+/// so each level's gradient table is brought into cache once per call.
+const BLOCK: usize = 16384;
 
 const PRIME_Y: u32 = 2_654_435_761;
 const PRIME_Z: u32 = 805_459_861;
