@@ -5,6 +5,7 @@
 //! Start with [`open`] (format auto-detection) or [`synth::SyntheticScene`]; both give a
 //! [`Dataset`] whose [`FrameInfo`] lists are light and whose frames load on demand.
 
+pub mod consistency;
 pub mod dataset;
 pub mod error;
 pub mod formats;
