@@ -1,12 +1,14 @@
-//! `neuraloc bench features`: median wall time per frame of XFeat and ALIKE-N (640x480, full
-//! extraction: network, detection, descriptors) and of the DeepLab context encoder (641x481),
-//! on a redkitchen frame (or a seeded synthetic image when the data set is absent).
+//! `neuraloc bench features`: median wall and CPU time per frame of XFeat and ALIKE-N
+//! (640x480, full extraction: network, detection, descriptors) and of the DeepLab context
+//! encoder (641x481), on a redkitchen frame (or a seeded synthetic image when the data set is
+//! absent).
 
 use anyhow::Context;
 use clap::Args;
 use neuraloc_features::deeplab::ContextEncoder;
 use neuraloc_features::extractor::{load_extractor, LocalModel};
 use neuraloc_features::image_input::RgbImage;
+use neuraloc_features::xfeat::process_cpu_seconds;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -24,17 +26,23 @@ pub struct FeaturesBenchArgs {
     pub models: Option<PathBuf>,
 }
 
-fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+/// Median wall and CPU (user + system, all threads) milliseconds per call of `f`, after one
+/// warm-up call. CPU time is the figure to trust on a machine shared with other jobs.
+fn median_ms(runs: usize, mut f: impl FnMut()) -> (f64, f64) {
     f();
-    let mut t: Vec<f64> = (0..runs.max(1))
+    let (mut wall, mut cpu): (Vec<f64>, Vec<f64>) = (0..runs.max(1))
         .map(|_| {
-            let s = Instant::now();
+            let (s, c) = (Instant::now(), process_cpu_seconds());
             f();
-            s.elapsed().as_secs_f64() * 1e3
+            (
+                s.elapsed().as_secs_f64() * 1e3,
+                (process_cpu_seconds() - c) * 1e3,
+            )
         })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+        .unzip();
+    wall.sort_by(f64::total_cmp);
+    cpu.sort_by(f64::total_cmp);
+    (wall[wall.len() / 2], cpu[cpu.len() / 2])
 }
 
 fn test_image() -> anyhow::Result<(image::RgbImage, &'static str)> {
@@ -67,11 +75,11 @@ pub fn run(args: FeaturesBenchArgs) -> anyhow::Result<()> {
     let deeplab = ContextEncoder::load(&models)?;
     let mut n_xfeat = 0;
     let rgb = RgbImage::from_image(&vga, source)?;
-    let xfeat_ms = median_ms(args.runs, || n_xfeat = xfeat.extract(&rgb).len());
+    let (xfeat_ms, xfeat_cpu_ms) = median_ms(args.runs, || n_xfeat = xfeat.extract(&rgb).len());
     let mut n_alike = 0;
-    let alike_ms = median_ms(args.runs, || n_alike = alike.extract(&rgb).len());
+    let (alike_ms, alike_cpu_ms) = median_ms(args.runs, || n_alike = alike.extract(&rgb).len());
     let mut deeplab_err = None;
-    let deeplab_ms = median_ms(args.runs, || {
+    let (deeplab_ms, deeplab_cpu_ms) = median_ms(args.runs, || {
         if let Err(e) = deeplab.encode(&deeplab_img) {
             deeplab_err = Some(e);
         }
@@ -85,6 +93,9 @@ pub fn run(args: FeaturesBenchArgs) -> anyhow::Result<()> {
             "xfeat_ms": xfeat_ms,
             "alike_ms": alike_ms,
             "deeplab_ms": deeplab_ms,
+            "xfeat_cpu_ms": xfeat_cpu_ms,
+            "alike_cpu_ms": alike_cpu_ms,
+            "deeplab_cpu_ms": deeplab_cpu_ms,
             "threads": threads,
             "runs": args.runs,
             "image": source,
@@ -97,9 +108,13 @@ pub fn run(args: FeaturesBenchArgs) -> anyhow::Result<()> {
             "features on {source}, {threads} threads, median of {} runs:",
             args.runs
         );
-        println!("  XFeat   640x480  {xfeat_ms:8.1} ms  ({n_xfeat} keypoints)");
-        println!("  ALIKE-N 640x480  {alike_ms:8.1} ms  ({n_alike} keypoints)");
-        println!("  DeepLab 641x481  {deeplab_ms:8.1} ms");
+        println!(
+            "  XFeat   640x480  {xfeat_ms:8.1} ms wall {xfeat_cpu_ms:8.1} ms CPU  ({n_xfeat} keypoints)"
+        );
+        println!(
+            "  ALIKE-N 640x480  {alike_ms:8.1} ms wall {alike_cpu_ms:8.1} ms CPU  ({n_alike} keypoints)"
+        );
+        println!("  DeepLab 641x481  {deeplab_ms:8.1} ms wall {deeplab_cpu_ms:8.1} ms CPU");
     }
     Ok(())
 }
