@@ -1,8 +1,10 @@
 //! Fully connected networks with hand-written forward and backward passes on batches of
 //! points: any layer sizes, a hidden activation (ReLU, Softplus, ...), an output activation
-//! (linear by default). Products go through the `gemm` crate on row blocks of [`BLOCK_ROWS`]
-//! points, blocks spread over rayon threads; every buffer lives in an [`MlpWorkspace`] that is
-//! reused across calls, so the steady state allocates nothing.
+//! (linear by default). Products go through [`crate::gemm_util::sgemm`] (an AVX-512 kernel for
+//! these skinny shapes where the CPU has it, else the `gemm` crate) on row blocks of
+//! [`BLOCK_ROWS`] points, blocks spread over rayon threads; every operand is row-major (the
+//! backward keeps a transposed copy of the weights for the input gradient); every buffer lives
+//! in an [`MlpWorkspace`] that is reused across calls, so the steady state allocates nothing.
 //!
 //! Layout: the parameters are one flat vector, layer after layer, each layer's weight matrix
 //! `W` (`fan_in x fan_out`, row-major, so `y = x W + b` is a plain product on row-major
