@@ -7,7 +7,7 @@
 //!   k-means (k-means++ seeding, Lloyd iterations) on the mapping frames' descriptors:
 //!   residuals to the nearest centre summed per centre, each block L2-normalised
 //!   (intra-normalisation), signed square root, then the whole vector L2-normalised.
-//! - [`concat`]: weighted concatenation of L2-normalised parts, so that the cosine of two
+//! - [`concat()`]: weighted concatenation of L2-normalised parts, so that the cosine of two
 //!   concatenations is the weighted mean of the parts' cosines.
 //!
 //! Every descriptor is L2-normalised, so similarity is a dot product.

@@ -4,7 +4,7 @@
 //!
 //! It is stored in the `.nlmap` container (`MapKind::Explicit`): same magic, version, header,
 //! keyframes and checksum, with three f32/u32 sections instead of the field: `points.xyz`
-//! [N, 3] (world, metres), `points.desc` [N, D] and `points.keyframe` [N] (the keyframe that
+//! \[N, 3\] (world, metres), `points.desc` \[N, D\] and `points.keyframe` \[N\] (the keyframe that
 //! observed each point, for frustum selection at query time). Points are not deduplicated:
 //! each observation keeps its own descriptor, which is the point of the baseline.
 

@@ -35,6 +35,9 @@ enum Command {
     Evaluate(cli::evaluate::EvaluateArgs),
     /// HTTP localization service: POST an image, get its pose as JSON.
     Serve(cli::serve::ServeArgs),
+    /// The configuration file: `print` shows the effective one, documented.
+    #[command(subcommand)]
+    Config(cli::config::ConfigCommand),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -49,5 +52,6 @@ fn main() -> anyhow::Result<()> {
         Command::Localize(args) => cli::localize::run(args),
         Command::Evaluate(args) => cli::evaluate::run(args),
         Command::Serve(args) => cli::serve::run(args),
+        Command::Config(command) => cli::config::run(command),
     }
 }

@@ -197,7 +197,7 @@ pub struct Keyframe {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MapHeader {
     pub kind: MapKind,
-    /// "neuraloc <version>".
+    /// "neuraloc `<version>`".
     pub created_by: String,
     pub features: FeatureInfo,
     pub bounds: SceneBounds,

@@ -1,7 +1,10 @@
 //! The HTTP service on loopback: a real explicit map of the synthetic scene and the real
 //! networks, concurrent clients localizing query frames (PNG bodies, query-parameter, header
 //! and multipart intrinsics), and bad requests (foreign image, missing intrinsics, oversize
-//! body, wrong method and path), after which the service still answers.
+//! body, wrong method and path), after which the service still answers; and slow clients: one
+//! that sends its headers and stalls, one that trickles its request byte by byte, more of them
+//! than there are workers, each dropped with a 408 within the limits while the service keeps
+//! answering others.
 //!
 //! Needs the model weights in shared/models (skipped locally without them, fails under CI).
 
@@ -96,6 +99,8 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         max_body_bytes: max_body,
         time_limit: Duration::from_secs(60),
         max_in_flight: 8,
+        read_timeout: Duration::from_millis(800),
+        request_read_limit: Duration::from_secs(3),
     };
     let server = Server::start(service, "127.0.0.1:0", opts).unwrap();
     let addr = server.addr();
@@ -269,5 +274,95 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
     let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
     assert_eq!(st, 200, "{health}");
     assert!(health["served"].as_u64().unwrap() as usize >= answers.len() + bad.len());
+
+    slow_clients(addr, 4);
     server.stop();
+}
+
+/// Reads a whole response from a client socket; the status code (0 when none came).
+fn status_of(s: &mut TcpStream) -> (u16, String) {
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out).into_owned();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, text)
+}
+
+/// Clients that stall or trickle do not hold the workers: each gets a 408 within the read
+/// limits (0.8 s of silence, 3 s for a whole request), and while more of them than there are
+/// `workers` are connected, a well-behaved client is still answered.
+fn slow_clients(addr: SocketAddr, workers: usize) {
+    use std::time::Instant;
+    // Headers sent, body promised, then silence.
+    let stalled: Vec<TcpStream> = (0..workers + 2)
+        .map(|_| {
+            let mut s = TcpStream::connect(addr).unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+            s.write_all(
+                b"POST /localize?fx=1&fy=1&cx=1&cy=1 HTTP/1.1\r\nContent-Length: 5000\r\n\r\nabc",
+            )
+            .unwrap();
+            s
+        })
+        .collect();
+    // Headers never finished.
+    let mut half_head = TcpStream::connect(addr).unwrap();
+    half_head
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    half_head
+        .write_all(b"GET /health HTTP/1.1\r\nHost: x")
+        .unwrap();
+
+    // Meanwhile a normal client gets its answer, within the time it takes the workers to drop
+    // the stalled ones (not forever).
+    let t = Instant::now();
+    let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
+    assert_eq!(st, 200, "{health}");
+    assert!(t.elapsed() < Duration::from_secs(10), "{:?}", t.elapsed());
+
+    let t = Instant::now();
+    for mut s in stalled.into_iter().chain([half_head]) {
+        let (st, text) = status_of(&mut s);
+        assert_eq!(st, 408, "{text}");
+        assert!(text.contains("request timeout"), "{text}");
+    }
+    assert!(t.elapsed() < Duration::from_secs(10), "{:?}", t.elapsed());
+
+    // A trickle: one byte every 0.3 s never trips the silence limit but runs past the
+    // whole-request limit.
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let t = Instant::now();
+    let head = b"POST /localize?fx=1&fy=1&cx=1&cy=1 HTTP/1.1\r\nContent-Length: 100000\r\n\r\n";
+    s.write_all(head).unwrap();
+    // Trickle until the answer comes (reading between bytes, so that the answer is taken
+    // before the server closes).
+    let mut got = Vec::new();
+    while t.elapsed() < Duration::from_secs(8) && got.is_empty() {
+        std::thread::sleep(Duration::from_millis(300));
+        let _ = s.write_all(b"x");
+        s.set_nonblocking(true).unwrap();
+        let mut buf = [0u8; 4096];
+        if let Ok(n) = s.read(&mut buf) {
+            got.extend_from_slice(&buf[..n]);
+        }
+        s.set_nonblocking(false).unwrap();
+    }
+    let (_, rest) = status_of(&mut s);
+    let text = format!("{}{rest}", String::from_utf8_lossy(&got));
+    let st: u16 = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    assert_eq!(st, 408, "{text}");
+    assert!(text.contains("time limit"), "{text}");
+    assert!(t.elapsed() < Duration::from_secs(8), "{:?}", t.elapsed());
+    let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
+    assert_eq!(st, 200, "{health}");
 }

@@ -1,5 +1,5 @@
 //! Dataset readers and format auto-detection. Each reader lists candidate frames (names, files,
-//! where the pose comes from, the official role); [`finish`] then applies the split, reads the
+//! where the pose comes from, the official role); `finish` then applies the split, reads the
 //! poses of the frames kept (in parallel), checks that the files exist, and builds the
 //! [`DiskDataset`].
 

@@ -2,13 +2,12 @@
 //! localizes every query frame of the split, with a progress bar, and writes OUT/results.json,
 //! results.md, trajectory.png, error_cdf.png and index.html. `--ablations` adds the paper's
 //! ablation variants as rows (one feature pass for all of them); `--baseline` adds the explicit
-//! baseline map, localized with the same extractor and PnP.
+//! baseline map, localized with the same extractor and PnP. The effective config, with its
+//! provenance, goes to OUT/config.toml.
 
-use super::localize::load_config;
 use anyhow::{bail, Context};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use neuraloc::data::shared::models_dir;
 use neuraloc::evaluate::{run_queries, write_report, Results};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
@@ -33,13 +32,15 @@ pub struct EvaluateArgs {
     /// An explicit baseline map to evaluate beside it (`neuraloc map --explicit`).
     #[arg(long)]
     pub baseline: Option<PathBuf>,
-    /// Localization settings (TOML, any subset of the keys of `LocalizeConfig`).
+    /// Settings (TOML; `[localize]` and `[features]` are used here; see `neuraloc config
+    /// print`). Flags given here win over the file.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Only the first N queries (for a quick look).
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Model weights folder (default: NEURALOC_MODELS or shared/models).
+    /// Model weights folder (config: features.models_dir; default NEURALOC_MODELS or
+    /// shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
 }
@@ -110,13 +111,10 @@ fn evaluate_one(
 }
 
 pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
-    let cfg = load_config(args.config.as_ref())?;
-    let models = match &args.models {
-        Some(m) => m.clone(),
-        None => models_dir().context(
-            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
-        )?,
-    };
+    let mut config = super::config::load(args.config.as_deref())?;
+    let models = super::config::models_dir(&mut config, args.models.as_ref())?;
+    super::config::validate(&config, args.config.as_deref())?;
+    let cfg = config.localize.clone();
     let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
         .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
     for w in &dataset.warnings {
@@ -169,6 +167,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     main.variants = all;
     write_report(&main, &args.out)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;
+    super::config::write_effective(&args.out.join("config.toml"), &config, Some(&models))?;
     print!("{}", neuraloc::evaluate::report::markdown(&main));
     eprintln!("report: {}", args.out.join("index.html").display());
     Ok(())

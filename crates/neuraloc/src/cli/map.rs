@@ -1,16 +1,22 @@
-//! `neuraloc map DIR --split S --out scene.nlmap [--explicit]`: builds the neural map (or the
-//! explicit baseline) of a dataset's mapping frames, with a progress bar per phase, and writes
-//! `scene.nlmap.json` beside it. An interrupted run leaves no map file, only its training
-//! checkpoint; the next run refuses to overwrite that checkpoint unless given `--resume`.
+//! `neuraloc map DIR --split S --out scene.nlmap [--explicit] [--config FILE]`: builds the
+//! neural map (or the explicit baseline) of a dataset's mapping frames, with a progress bar
+//! per phase, and writes `scene.nlmap.json` (the report) and `scene.nlmap.config.toml` (the
+//! effective config with its provenance) beside it.
+//!
+//! A crash or Ctrl-C leaves no map file, only the training checkpoint (`<out>.ckpt`, with its
+//! fingerprint `<out>.ckpt.fit.json`). The next run over the same dataset and settings resumes
+//! from it and says so; `--restart` discards it; a checkpoint of other data or settings is an
+//! error that says what differs. Temporary files of a killed run are removed by the next one.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use neuraloc::data::shared::models_dir;
+use neuraloc::config::{map_config_path, Auto};
 use neuraloc::features::extractor::LocalModel;
-use neuraloc::mapping::{build_map, sidecar_path, MappingEvent, MappingOptions};
+use neuraloc::mapping::checkpoint_fit::fit_path;
+use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingEvent};
 
 #[derive(Args, Debug)]
 pub struct MapArgs {
@@ -25,60 +31,118 @@ pub struct MapArgs {
     /// Build the explicit baseline (one f32 descriptor per mapping keypoint) instead.
     #[arg(long)]
     pub explicit: bool,
-    /// Local features: xfeat or alike-n.
-    #[arg(long, default_value = "xfeat")]
-    pub features: String,
-    /// Keypoints per frame (0: the extractor's default).
-    #[arg(long, default_value_t = 0)]
-    pub top_k: usize,
-    /// Training iterations (default: the trainer's, 10,000).
+    /// Settings (TOML; see `neuraloc config print`). Flags given here win over the file.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Local features: xfeat or alike-n (default: the config's features.extractor).
+    #[arg(long)]
+    pub features: Option<String>,
+    /// Keypoints per frame, 0: the extractor's default (config: features.mapping_keypoints).
+    #[arg(long)]
+    pub top_k: Option<usize>,
+    /// Training iterations (config: mapping.iterations; default the trainer's, 10,000).
     #[arg(long)]
     pub iterations: Option<u64>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Model weights folder (default: NEURALOC_MODELS or shared/models).
+    /// Seed of mapping (config: mapping.seed, default 0).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Model weights folder (config: features.models_dir; default NEURALOC_MODELS or
+    /// shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
-    /// Feature cache folder (default: NEURALOC_CACHE or ~/.cache/neuraloc/features).
+    /// Feature cache folder (config: features.cache_dir; default NEURALOC_CACHE or
+    /// ~/.cache/neuraloc/features).
     #[arg(long)]
     pub cache: Option<PathBuf>,
-    /// Continue an interrupted run from its checkpoint (`<out>.ckpt`).
-    #[arg(long)]
+    /// Resume an interrupted run from its checkpoint (the default; kept for scripts).
+    #[arg(long, conflicts_with = "restart")]
     pub resume: bool,
+    /// Discard the checkpoint of an interrupted run and start over.
+    #[arg(long)]
+    pub restart: bool,
 }
 
-/// The default feature cache folder.
-pub fn default_cache_dir() -> PathBuf {
-    if let Some(dir) = std::env::var_os("NEURALOC_CACHE") {
-        return PathBuf::from(dir);
+/// Removes the temporary files that a killed run left beside `out` (`.<name>.<pid>.partial`,
+/// `.<name>.ckpt.tmp-<pid>`), unless their process still runs.
+fn remove_stale_temp_files(out: &Path) {
+    let Some(name) = out.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return;
+    };
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    // Without /proc there is no telling whether the writer still runs: leave the files.
+    if !Path::new("/proc/self").exists() {
+        return;
     }
-    let home = std::env::var_os("HOME")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| ".".into());
-    home.join(".cache").join("neuraloc").join("features")
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    let prefix = format!(".{name}.");
+    for e in entries.flatten() {
+        let f = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = f.strip_prefix(&prefix) else {
+            continue;
+        };
+        let pid = if let Some(r) = rest.strip_suffix(".partial") {
+            r.rsplit('.').next()
+        } else {
+            rest.rsplit_once(".tmp-").map(|(_, p)| p)
+        };
+        let Some(pid) = pid.and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let p = e.path();
+            if std::fs::remove_file(&p).is_ok() {
+                eprintln!("removed {} (left by an interrupted run)", p.display());
+            }
+        }
+    }
 }
 
 pub fn run(args: MapArgs) -> anyhow::Result<()> {
-    let models = match args.models {
-        Some(m) => m,
-        None => models_dir().context(
-            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
-        )?,
-    };
-    let local_model = LocalModel::parse(&args.features)
-        .with_context(|| format!("unknown --features {:?} (xfeat or alike-n)", args.features))?;
+    let mut cfg = super::config::load(args.config.as_deref())?;
+    if let Some(f) = &args.features {
+        cfg.features.extractor = LocalModel::parse(f)
+            .with_context(|| format!("unknown --features {f:?} (xfeat or alike-n)"))?;
+    }
+    if let Some(k) = args.top_k {
+        cfg.features.mapping_keypoints = k;
+    }
+    if let Some(n) = args.iterations {
+        cfg.mapping.iterations = Auto::Value(n);
+    }
+    if let Some(s) = args.seed {
+        cfg.mapping.seed = s;
+    }
+    if let Some(c) = &args.cache {
+        cfg.features.cache_dir = Auto::Value(c.clone());
+    }
+    let models = super::config::models_dir(&mut cfg, args.models.as_ref())?;
+    super::config::validate(&cfg, args.config.as_deref())?;
+
     let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
         .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
     for w in &dataset.warnings {
         eprintln!("warning: {w}");
     }
-    let mut opts = MappingOptions::new(models, args.cache.unwrap_or_else(default_cache_dir));
-    opts.local_model = local_model;
-    opts.top_k = args.top_k;
-    opts.iterations = args.iterations;
-    opts.seed = args.seed;
+    remove_stale_temp_files(&args.out);
+    let ckpt = checkpoint_path(&args.out);
+    if args.restart {
+        for p in [ckpt.clone(), fit_path(&args.out)] {
+            if p.exists() {
+                std::fs::remove_file(&p)
+                    .with_context(|| format!("cannot remove {}", p.display()))?;
+                eprintln!("--restart: removed {}", p.display());
+            }
+        }
+    }
+    let mut opts = cfg.mapping_options(models.clone(), cfg.cache_dir());
     opts.explicit = args.explicit;
-    opts.resume = args.resume;
+    // A checkpoint that fits this run is resumed; one that does not is an error below.
+    opts.resume = true;
 
     let mut bar: Option<ProgressBar> = None;
     let style = ProgressStyle::with_template(
@@ -104,30 +168,47 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
             iteration,
             checkpoint,
         } => eprintln!(
-            "resuming at iteration {iteration} from {}",
+            "resuming at iteration {iteration} from {} (pass --restart to start over)",
             checkpoint.display()
         ),
     };
-    let report = build_map(
+    let result = build_map(
         &dataset,
         &args.dir.display().to_string(),
         &args.split,
         &opts,
         &args.out,
         &mut on_event,
-    )
-    .with_context(|| format!("mapping {} failed", args.dir.display()))?;
+    );
+    let report = match result {
+        Ok(r) => r,
+        Err(e @ MappingError::CheckpointMismatch { .. }) => {
+            return Err(anyhow::Error::new(e).context(format!(
+                "mapping {} failed: the leftover checkpoint is not this run's; pass --restart \
+                 to discard it",
+                args.dir.display()
+            )))
+        }
+        Err(e) => {
+            return Err(
+                anyhow::Error::new(e).context(format!("mapping {} failed", args.dir.display()))
+            )
+        }
+    };
     if let Some(b) = bar.take() {
         b.finish();
     }
+    let config_file = map_config_path(&args.out);
+    super::config::write_effective(&config_file, &cfg, Some(&models))?;
     println!(
-        "wrote {} ({:.2} MB, {} keyframes, {} surface points) in {:.1} s; report {}",
+        "wrote {} ({:.2} MB, {} keyframes, {} surface points) in {:.1} s; report {}, config {}",
         args.out.display(),
         report.map_bytes as f64 / 1e6,
         report.keyframes,
         report.surface_points,
         report.timings_s.total_s,
-        sidecar_path(&args.out).display()
+        sidecar_path(&args.out).display(),
+        config_file.display()
     );
     Ok(())
 }

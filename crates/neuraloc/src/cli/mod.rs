@@ -5,6 +5,7 @@ pub mod bench_data;
 pub mod bench_features;
 pub mod bench_field;
 pub mod bench_geometry;
+pub mod config;
 pub mod dataset;
 pub mod demo;
 pub mod evaluate;

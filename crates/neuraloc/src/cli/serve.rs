@@ -1,68 +1,69 @@
 //! `neuraloc serve scene.nlmap --addr 127.0.0.1:PORT`: the localization HTTP service (see
 //! `neuraloc::serve` for the endpoints and limits). Loads the map and the networks once, then
-//! serves until killed.
+//! serves until killed. The limits come from the config's `[serve]` section; flags win.
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use clap::Args;
-use neuraloc::data::shared::models_dir;
-use neuraloc::localize::candidates::CandidateSettings;
-use neuraloc::localize::{open_map, ModelFeaturizer};
-use neuraloc::serve::{MapSummary, ServeOptions, Server, Service};
+use neuraloc::config::Auto;
+use neuraloc::serve::{MapSummary, Server, Service};
+use neuraloc::Localizer;
 use std::path::PathBuf;
-use std::time::Duration;
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
     /// The map (`neuraloc map` output, neural or explicit).
     pub map: PathBuf,
-    /// Address to listen on (port 0: any free port, printed at start).
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    pub addr: String,
-    /// HTTP worker threads (default: the number of cores, 2 to 16).
+    /// Address to listen on, port 0: any free port, printed at start (config: serve.addr,
+    /// default 127.0.0.1:8080).
+    #[arg(long)]
+    pub addr: Option<String>,
+    /// HTTP worker threads (config: serve.threads; default the number of cores, 2 to 16).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Largest accepted request body, in MiB.
-    #[arg(long, default_value_t = 32)]
-    pub max_body_mib: usize,
-    /// Longest a localization may take before the client gets a 503, in seconds.
-    #[arg(long, default_value_t = 30.0)]
-    pub time_limit_s: f64,
-    /// Localization settings (TOML, any subset of the keys of `LocalizeConfig`).
+    /// Largest accepted request body, in MiB (config: serve.max_body_mib, default 32).
+    #[arg(long)]
+    pub max_body_mib: Option<usize>,
+    /// Longest a localization may take before the client gets a 503, in seconds (config:
+    /// serve.time_limit_s, default 30).
+    #[arg(long)]
+    pub time_limit_s: Option<f64>,
+    /// Longest silence of a client sending its request before a 408, in seconds (config:
+    /// serve.read_timeout_s, default 10).
+    #[arg(long)]
+    pub read_timeout_s: Option<f64>,
+    /// Settings (TOML; `[serve]`, `[localize]` and `[features]` are used here; see
+    /// `neuraloc config print`). Flags given here win over the file.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model weights folder (default: NEURALOC_MODELS or shared/models).
+    /// Model weights folder (config: features.models_dir; default NEURALOC_MODELS or
+    /// shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let cfg = super::localize::load_config(args.config.as_ref())?;
-    let models = match &args.models {
-        Some(m) => m.clone(),
-        None => models_dir().context(
-            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
-        )?,
-    };
-    if !(args.time_limit_s.is_finite() && args.time_limit_s > 0.0) {
-        bail!("--time-limit-s must be a positive number of seconds");
+    let mut cfg = super::config::load(args.config.as_deref())?;
+    let s = &mut cfg.serve;
+    if let Some(a) = &args.addr {
+        s.addr = a.clone();
     }
-    let opened = open_map(
-        &args.map,
-        CandidateSettings {
-            visibility_rel_tol: cfg.visibility_rel_tol,
-            ..Default::default()
-        },
-    )
-    .with_context(|| format!("cannot open the map {}", args.map.display()))?;
-    if opened.map.num_keyframes() == 0 {
-        bail!("{}: the map has no keyframes", args.map.display());
+    if let Some(t) = args.threads {
+        s.threads = Auto::Value(t);
     }
-    let featurizer = ModelFeaturizer::for_map(
-        &opened.header.features,
-        &models,
-        cfg.max_keypoints,
-        cfg.context_scale,
-    )?;
+    if let Some(m) = args.max_body_mib {
+        s.max_body_mib = m;
+    }
+    if let Some(t) = args.time_limit_s {
+        s.time_limit_s = t;
+    }
+    if let Some(t) = args.read_timeout_s {
+        s.read_timeout_s = t;
+    }
+    let models = super::config::models_dir(&mut cfg, args.models.as_ref())?;
+    super::config::validate(&cfg, args.config.as_deref())?;
+    let localizer = Localizer::open_with_models(&args.map, &cfg.localize, &models)
+        .with_context(|| format!("cannot open the map {}", args.map.display()))?;
+    let (opened, featurizer, config) = localizer.into_parts();
     let points =
         neuraloc::serve::handler::count_points(&opened.path, &opened.header).unwrap_or_default();
     let service = Service {
@@ -73,17 +74,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             points,
         },
         map: opened.map,
-        featurizer: Box::new(featurizer),
-        config: cfg,
+        featurizer,
+        config,
     };
-    let mut opts = ServeOptions::default();
-    if let Some(t) = args.threads {
-        opts.threads = t;
-        opts.max_in_flight = 2 * t;
-    }
-    opts.max_body_bytes = args.max_body_mib.max(1) << 20;
-    opts.time_limit = Duration::from_secs_f64(args.time_limit_s);
-    let server = Server::start(service, &args.addr, opts)?;
+    let server = Server::start(service, &cfg.serve.addr, cfg.serve.options())?;
     eprintln!(
         "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map)",
         args.map.display(),

@@ -69,7 +69,7 @@ impl Variant {
 
 /// The matching graph's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GraphConfig {
     /// Weight of the context similarity in e_ij. Below 1 because the context feature is smooth
     /// (stride 16): it separates regions, not neighbouring keypoints, so it should reorder
@@ -111,11 +111,12 @@ impl Default for GraphConfig {
 
 /// Everything `localize` needs besides the map and the image.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LocalizeConfig {
     /// Reference keyframes retrieved by the global descriptor, their candidates merged. The
-    /// paper uses one reference image found by NetVLAD; our global descriptor (GeM of the
-    /// context map) ranks the right keyframe first less often, and merging three costs little
+    /// paper uses one reference image found by NetVLAD; our global descriptors (VLAD over the
+    /// local descriptors, or GeM of the context map) rank the right keyframe first less often
+    /// (VLAD: for about half of the redkitchen queries), and merging three costs little
     /// (candidates are cached): on the synthetic end-to-end test one reference localized 2 of 8
     /// queries, three localized all.
     pub top_k: usize,

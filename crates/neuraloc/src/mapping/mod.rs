@@ -7,6 +7,7 @@
 //! `checkpoint_every` iterations; a run that finds one refuses to start over it unless told to
 //! resume (or the checkpoint is deleted), and the map itself is only ever written whole.
 
+pub mod checkpoint_fit;
 pub mod features;
 pub mod rays;
 pub mod registered;
@@ -89,6 +90,9 @@ pub struct MappingOptions {
     pub checkpoint_every: u64,
     /// Continue from the checkpoint of an interrupted run.
     pub resume: bool,
+    /// Overrides of the trainer's batch settings and loss weights (`[train]` of the config).
+    #[serde(default)]
+    pub train: crate::config::TrainSettings,
 }
 
 impl MappingOptions {
@@ -107,6 +111,7 @@ impl MappingOptions {
             explicit: false,
             checkpoint_every: 1000,
             resume: false,
+            train: Default::default(),
         }
     }
 }
@@ -227,8 +232,23 @@ pub fn build_map(
     let data = TrainingData::new(gathered.rays, aabb, desc_dim, ctx_dim)?;
     report.training_rays = data.num_pixel_rays();
     let field_config = field_config_for(&data, opts)?;
+    let mut train = TrainConfig::for_data(&data, field_config.truncation);
+    if let Some(n) = opts.iterations {
+        train = train.with_iterations(n);
+    }
+    opts.train.apply(&mut train);
+    train.seed = opts.seed;
+    let fit = checkpoint_fit::CheckpointFit::new(&gathered.keyframes, data.num_pixel_rays(), opts);
+    let fit_file = checkpoint_fit::fit_path(out);
     let mut trainer = if opts.resume && ckpt.exists() {
+        fit.check(&fit_file, &ckpt)?;
         let trainer = Trainer::resume(&ckpt)?;
+        if trainer.config() != &train {
+            return Err(MappingError::CheckpointMismatch {
+                checkpoint: ckpt,
+                detail: "its training configuration differs".into(),
+            });
+        }
         if trainer.field().config() != &field_config || trainer.field().bounds() != &aabb {
             return Err(MappingError::CheckpointMismatch {
                 checkpoint: ckpt,
@@ -242,11 +262,7 @@ pub fn build_map(
         report.resumed_from = Some(trainer.iteration());
         trainer
     } else {
-        let mut train = TrainConfig::for_data(&data, field_config.truncation);
-        if let Some(n) = opts.iterations {
-            train = train.with_iterations(n);
-        }
-        train.seed = opts.seed;
+        fit.write(&fit_file)?;
         let field =
             NeuralField::new(field_config.clone(), aabb, opts.seed).map_err(TrainError::from)?;
         Trainer::new(field, train)?
@@ -312,6 +328,7 @@ pub fn build_map(
     report.write(&sidecar_path(out))?;
     // The run is complete: its checkpoint is no longer needed.
     let _ = std::fs::remove_file(&ckpt);
+    let _ = std::fs::remove_file(&fit_file);
     Ok(report)
 }
 

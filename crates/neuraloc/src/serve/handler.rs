@@ -1,16 +1,18 @@
-//! Routing and answering one HTTP request: reads the body within the size limit, runs the
-//! localization within the time limit, and turns every outcome (a pose, a failure to localize,
-//! a malformed request, an internal error, a panic) into a JSON response.
+//! Routing and answering one HTTP request: reads the head and body within the size and time
+//! limits (`http.rs`), runs the localization within its time limit, and turns every outcome
+//! (a pose, a failure to localize, a malformed or stalled request, an internal error, a panic)
+//! into a JSON response.
 
+use super::http::{Conn, Head, ReadFailure};
 use super::request::{decode_image, image_and_intrinsics, query_pairs, url_path, Rejection};
 use super::ServeOptions;
-use crate::geometry::pose::pose_to_wxyz_t;
 use crate::localize::{
     localize_image, Localization, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer,
 };
+use crate::localizer::localization_json;
 use crate::map_file::MapHeader;
 use serde_json::{json, Value};
-use std::io::Read;
+use std::net::TcpStream;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
@@ -61,57 +63,79 @@ fn reject(r: Rejection) -> Answer {
     (r.status, json!({"error": r.reason, "status": r.status}))
 }
 
-/// Answers one request; never panics and never leaves the client without a response.
-pub(super) fn handle(shared: &Shared, mut rq: tiny_http::Request) {
-    let answer = catch_unwind(AssertUnwindSafe(|| route(shared, &mut rq))).unwrap_or_else(|p| {
+/// What to answer (nothing when the client is gone) and whether unread body bytes must be
+/// drained before closing.
+type Outcome = Option<(Answer, bool)>;
+
+/// Reads and answers one request on `stream`; never panics, and answers every client that is
+/// still there.
+pub(super) fn handle(shared: &Shared, stream: TcpStream) {
+    let mut conn = Conn::new(
+        stream,
+        shared.opts.read_timeout,
+        shared.opts.request_read_limit,
+    );
+    let outcome = catch_unwind(AssertUnwindSafe(|| route(shared, &mut conn))).unwrap_or_else(|p| {
         let why = p
             .downcast_ref::<String>()
             .cloned()
             .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
             .unwrap_or_else(|| "unknown".into());
-        reject(Rejection::new(
-            500,
-            format!("internal error (panic: {why})"),
+        Some((
+            reject(Rejection::new(
+                500,
+                format!("internal error (panic: {why})"),
+            )),
+            true,
         ))
     });
+    let Some(((status, body), drain)) = outcome else {
+        return;
+    };
     shared.served.fetch_add(1, Ordering::Relaxed);
-    let (status, body) = answer;
-    let header = tiny_http::Header::from_bytes(&b"Content-Type"[..], &b"application/json"[..])
-        .expect("a constant header is valid");
-    let response = tiny_http::Response::from_string(body.to_string())
-        .with_status_code(status)
-        .with_header(header);
-    // A client that hung up cannot be answered; nothing else to do.
-    let _ = rq.respond(response);
+    conn.respond(status, &body.to_string(), drain);
 }
 
-fn route(shared: &Shared, rq: &mut tiny_http::Request) -> Answer {
-    use tiny_http::Method;
-    let url = rq.url().to_string();
-    let path = url_path(&url);
-    let method = rq.method().clone();
-    let allowed = match path {
+fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
+    let mut head = match conn.read_head() {
+        Ok(h) => h,
+        Err(ReadFailure::Gone) => return None,
+        Err(ReadFailure::Reject(r)) => return Some((reject(r), true)),
+    };
+    let path = url_path(&head.target).to_string();
+    let unread = head.content_length > 0;
+    let allowed = match path.as_str() {
         "/health" | "/map" => "GET",
         "/localize" => "POST",
         _ => {
-            return reject(Rejection::new(
+            let r = Rejection::new(
                 404,
                 format!("no such endpoint {path:?}: POST /localize, GET /health, GET /map"),
-            ))
+            );
+            return Some((reject(r), unread));
         }
     };
-    match (path, &method) {
-        ("/health", Method::Get) => (200, health(shared)),
-        ("/map", Method::Get) => (200, map_info(&shared.service)),
-        ("/localize", Method::Post) => match localize(shared, rq) {
-            Ok(v) => (200, v),
-            Err(r) => reject(r),
-        },
+    let answer = match (path.as_str(), head.method.as_str()) {
+        ("/health", "GET") => (200, health(shared)),
+        ("/map", "GET") => (200, map_info(&shared.service)),
+        ("/localize", "POST") => {
+            let body = match conn.read_body(&mut head, shared.opts.max_body_bytes) {
+                Ok(b) => b,
+                Err(ReadFailure::Gone) => return None,
+                Err(ReadFailure::Reject(r)) => return Some((reject(r), true)),
+            };
+            let a = match localize(shared, &head, &body) {
+                Ok(v) => (200, v),
+                Err(r) => reject(r),
+            };
+            return Some((a, false));
+        }
         _ => reject(Rejection::new(
             405,
-            format!("{method} {path}: method not allowed, use {allowed}"),
+            format!("{} {path}: method not allowed, use {allowed}", head.method),
         )),
-    }
+    };
+    Some((answer, unread))
 }
 
 fn health(shared: &Shared) -> Value {
@@ -137,31 +161,6 @@ fn map_info(s: &Service) -> Value {
     })
 }
 
-/// Reads the body, refusing more than `max` bytes (by the declared length before reading, or
-/// while reading when the length is not declared).
-fn read_body(rq: &mut tiny_http::Request, max: usize) -> Result<Vec<u8>, Rejection> {
-    let too_big = |n: String| {
-        Rejection::new(
-            413,
-            format!("request body of {n} bytes is over the limit of {max} bytes"),
-        )
-    };
-    if let Some(n) = rq.body_length() {
-        if n > max {
-            return Err(too_big(n.to_string()));
-        }
-    }
-    let mut body = Vec::new();
-    rq.as_reader()
-        .take(max as u64 + 1)
-        .read_to_end(&mut body)
-        .map_err(|e| Rejection::bad(format!("reading the request body: {e}")))?;
-    if body.len() > max {
-        return Err(too_big(format!("more than {max}")));
-    }
-    Ok(body)
-}
-
 /// Decrements the in-flight count when the localization ends, timed out or not.
 struct InFlight(Arc<AtomicUsize>);
 impl Drop for InFlight {
@@ -170,19 +169,11 @@ impl Drop for InFlight {
     }
 }
 
-fn localize(shared: &Shared, rq: &mut tiny_http::Request) -> Result<Value, Rejection> {
+fn localize(shared: &Shared, head: &Head, body: &[u8]) -> Result<Value, Rejection> {
     let start = Instant::now();
-    let body = read_body(rq, shared.opts.max_body_bytes)?;
-    let mut pairs = query_pairs(rq.url());
-    let mut content_type = None;
-    for h in rq.headers() {
-        let k = h.field.as_str().as_str().to_string();
-        if k.eq_ignore_ascii_case("content-type") {
-            content_type = Some(h.value.as_str().to_string());
-        }
-        pairs.push((k, h.value.as_str().to_string()));
-    }
-    let (bytes, pinhole) = image_and_intrinsics(&body, content_type.as_deref(), &pairs)?;
+    let mut pairs = query_pairs(&head.target);
+    pairs.extend(head.headers.iter().cloned());
+    let (bytes, pinhole) = image_and_intrinsics(body, head.header("content-type"), &pairs)?;
     let image = decode_image(bytes)?;
     let k = pinhole.with_size(image.width(), image.height())?;
     let decode_ms = start.elapsed().as_secs_f64() * 1e3;
@@ -252,32 +243,12 @@ fn localize_rejection(e: LocalizeError) -> Rejection {
 }
 
 fn answer(s: &Service, l: &Localization, decode_ms: f64, start: Instant) -> Value {
-    let matrix = l.pose.map(|p| {
-        let m = p.to_homogeneous();
-        (0..4)
-            .map(|r| (0..4).map(|c| m[(r, c)]).collect::<Vec<f64>>())
-            .collect::<Vec<_>>()
-    });
-    let retrieved: Vec<Value> = l
-        .retrieved
-        .iter()
-        .map(|&(i, score)| json!({"index": i, "name": s.map.keyframe(i).name, "score": score}))
-        .collect();
-    json!({
-        "success": l.pose.is_some(),
-        "failure": l.failure,
-        "t_world_cam": matrix,
-        "qw_qx_qy_qz_tx_ty_tz": l.pose.map(|p| pose_to_wxyz_t(&p)),
-        "inliers": l.inliers,
-        "matches": l.matches,
-        "keypoints": l.keypoints,
-        "candidates": l.candidates,
-        "retrieved": retrieved,
-        "stage_ms": l.stage_ms,
-        "localize_ms": l.total_ms,
-        "decode_ms": decode_ms,
-        "total_ms": start.elapsed().as_secs_f64() * 1e3,
-    })
+    let mut v = localization_json(s.map.as_ref(), l);
+    // The pipeline's time, and the request's whole time (decoding included).
+    v["localize_ms"] = json!(l.total_ms);
+    v["decode_ms"] = json!(decode_ms);
+    v["total_ms"] = json!(start.elapsed().as_secs_f64() * 1e3);
+    v
 }
 
 /// The number of stored 3D points of a map file (the rows of its point section), which the

@@ -9,22 +9,29 @@
 //!
 //! A malformed request gets a 4xx with `{"error": reason}`; the service keeps running whatever
 //! a request holds (a panic in a handler is caught and answered with a 500). Limits: bodies over
-//! `max_body_bytes` get a 413 before they are read; a localization that runs past
-//! `time_limit` is answered with a 503 (it cannot be interrupted, so it finishes in the
-//! background and counts against `max_in_flight`, beyond which new work gets a 503 too).
+//! `max_body_bytes` get a 413 before they are read; a client silent for `read_timeout`, or
+//! not done sending its request within `request_read_limit`, gets a 408 and is dropped, so a
+//! stalled or trickling client holds a worker for a bounded time only; a localization that
+//! runs past `time_limit` is answered with a 503 (it cannot be interrupted, so it finishes in
+//! the background and counts against `max_in_flight`, beyond which new work gets a 503 too).
+//! Connections waiting for a worker queue up to `4 x threads`; beyond that a new connection
+//! gets an immediate 503.
 //!
-//! tiny_http (synchronous, small) is used rather than an async stack: each request is hundreds
-//! of milliseconds of CPU work in the pipeline, so a thread per worker costs nothing measurable.
+//! Synchronous threads rather than an async stack: each request is hundreds of milliseconds of
+//! CPU work in the pipeline, so a thread per worker costs nothing measurable. The wire format is
+//! in [`http`] (why it is not a server crate: see there).
 
 pub mod handler;
+pub mod http;
 pub mod request;
 
 pub use handler::{MapSummary, Service};
 pub use request::Rejection;
 
-use std::net::SocketAddr;
+use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -40,6 +47,10 @@ pub struct ServeOptions {
     /// Localizations running at once (including timed-out ones still finishing) beyond which a
     /// new one is refused with a 503.
     pub max_in_flight: usize,
+    /// Longest silence of a client while it sends its request (then a 408).
+    pub read_timeout: Duration,
+    /// Longest a client may take to send its whole request, head and body (then a 408).
+    pub request_read_limit: Duration,
 }
 
 impl Default for ServeOptions {
@@ -52,6 +63,8 @@ impl Default for ServeOptions {
             max_body_bytes: 32 << 20,
             time_limit: Duration::from_secs(30),
             max_in_flight: 2 * threads,
+            read_timeout: Duration::from_secs(10),
+            request_read_limit: Duration::from_secs(60),
         }
     }
 }
@@ -68,58 +81,94 @@ pub enum ServeError {
 /// A running service: its address, and a way to stop it.
 pub struct Server {
     addr: SocketAddr,
-    http: Arc<tiny_http::Server>,
     stop: Arc<AtomicBool>,
+    acceptor: JoinHandle<()>,
     workers: Vec<JoinHandle<()>>,
+}
+
+/// Answers a connection that no worker can take now, without reading it.
+fn refuse_busy(stream: TcpStream) {
+    let conn = http::Conn::new(stream, Duration::from_secs(1), Duration::from_secs(1));
+    let body = serde_json::json!({
+        "error": "busy: too many connections waiting; retry later",
+        "status": 503,
+    });
+    conn.respond(503, &body.to_string(), true);
+}
+
+fn worker_loop(queue: &Mutex<Receiver<TcpStream>>, shared: &handler::Shared) {
+    loop {
+        // The lock is held only while waiting for the next connection.
+        let next = match queue.lock() {
+            Ok(q) => q.recv(),
+            Err(_) => return,
+        };
+        match next {
+            Ok(stream) => handler::handle(shared, stream),
+            Err(_) => return, // the acceptor stopped
+        }
+    }
 }
 
 impl Server {
     /// Listens on `addr` (port 0: an ephemeral port) and serves `service` from `opts.threads`
     /// worker threads until [`Server::stop`].
     pub fn start(service: Service, addr: &str, opts: ServeOptions) -> Result<Self, ServeError> {
-        if opts.threads == 0 || opts.max_in_flight == 0 || opts.max_body_bytes == 0 {
+        let limits_ok = [opts.read_timeout, opts.request_read_limit]
+            .iter()
+            .all(|d| !d.is_zero());
+        if opts.threads == 0 || opts.max_in_flight == 0 || opts.max_body_bytes == 0 || !limits_ok {
             return Err(ServeError::Options(format!(
-                "threads, max_in_flight and max_body_bytes must be positive: {opts:?}"
+                "threads, max_in_flight, max_body_bytes and the read limits must be positive: \
+                 {opts:?}"
             )));
         }
-        let http = tiny_http::Server::http(addr).map_err(|e| ServeError::Bind {
+        let bind = |reason: String| ServeError::Bind {
             addr: addr.to_string(),
-            reason: e.to_string(),
-        })?;
-        let local = http.server_addr().to_ip().ok_or_else(|| ServeError::Bind {
-            addr: addr.to_string(),
-            reason: "not an IP address".into(),
-        })?;
-        let http = Arc::new(http);
+            reason,
+        };
+        let listener = TcpListener::bind(addr).map_err(|e| bind(e.to_string()))?;
+        let local = listener.local_addr().map_err(|e| bind(e.to_string()))?;
         let stop = Arc::new(AtomicBool::new(false));
-        let service = Arc::new(handler::Shared::new(service, opts.clone()));
+        let shared = Arc::new(handler::Shared::new(service, opts.clone()));
+        let (tx, rx) = sync_channel::<TcpStream>(4 * opts.threads);
+        let rx = Arc::new(Mutex::new(rx));
         let mut workers = Vec::with_capacity(opts.threads);
         for i in 0..opts.threads {
-            let (http, halt, service) = (http.clone(), stop.clone(), service.clone());
+            let (rx, shared) = (rx.clone(), shared.clone());
             let worker = std::thread::Builder::new()
                 .name(format!("neuraloc-http-{i}"))
-                .spawn(move || {
-                    while !halt.load(Ordering::Relaxed) {
-                        // Accept errors (a client that vanished) are not the server's end.
-                        if let Ok(Some(rq)) = http.recv_timeout(Duration::from_millis(100)) {
-                            handler::handle(&service, rq);
-                        }
-                    }
-                });
-            match worker {
-                Ok(w) => workers.push(w),
-                Err(e) => {
-                    stop.store(true, Ordering::Relaxed);
-                    return Err(ServeError::Options(format!(
-                        "cannot start worker threads: {e}"
-                    )));
-                }
-            }
+                .spawn(move || worker_loop(&rx, &shared))
+                .map_err(|e| ServeError::Options(format!("cannot start worker threads: {e}")))?;
+            workers.push(worker);
         }
+        let halt = stop.clone();
+        let acceptor = std::thread::Builder::new()
+            .name("neuraloc-accept".into())
+            .spawn(move || {
+                for stream in listener.incoming() {
+                    if halt.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    // Accept errors (a client that vanished, no file descriptors left for a
+                    // moment) are not the server's end.
+                    let Ok(stream) = stream else {
+                        std::thread::sleep(Duration::from_millis(10));
+                        continue;
+                    };
+                    match tx.try_send(stream) {
+                        Ok(()) => {}
+                        Err(TrySendError::Full(s)) => refuse_busy(s),
+                        Err(TrySendError::Disconnected(_)) => break,
+                    }
+                }
+                // Dropping `tx` ends the workers once the queue is empty.
+            })
+            .map_err(|e| ServeError::Options(format!("cannot start the acceptor: {e}")))?;
         Ok(Self {
             addr: local,
-            http,
             stop,
+            acceptor,
             workers,
         })
     }
@@ -129,20 +178,29 @@ impl Server {
         self.addr
     }
 
-    /// Blocks until the workers end (they end only after [`Server::stop`] from elsewhere, so
-    /// the CLI calls this to serve forever).
+    /// Blocks until the service ends (only after [`Server::stop`] from elsewhere, so the CLI
+    /// calls this to serve forever).
     pub fn wait(self) {
+        let _ = self.acceptor.join();
         for w in self.workers {
             let _ = w.join();
         }
     }
 
-    /// Stops accepting requests and waits for the workers to finish the ones they hold.
+    /// Stops accepting connections and waits for the workers to finish the ones they hold.
     pub fn stop(self) {
         self.stop.store(true, Ordering::Relaxed);
-        self.http.unblock();
-        for w in self.workers {
-            let _ = w.join();
-        }
+        // Wake the acceptor, blocked in accept(), with a connection of our own.
+        let wake = match self.addr.ip() {
+            std::net::IpAddr::V4(ip) if ip.is_unspecified() => {
+                SocketAddr::new(std::net::Ipv4Addr::LOCALHOST.into(), self.addr.port())
+            }
+            std::net::IpAddr::V6(ip) if ip.is_unspecified() => {
+                SocketAddr::new(std::net::Ipv6Addr::LOCALHOST.into(), self.addr.port())
+            }
+            _ => self.addr,
+        };
+        let _ = TcpStream::connect_timeout(&wake, Duration::from_secs(1));
+        self.wait();
     }
 }

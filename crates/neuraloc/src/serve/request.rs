@@ -8,6 +8,7 @@
 //! streaming machinery (and async runtimes) the service does not use.
 
 use crate::geometry::Intrinsics;
+use crate::localizer::{parse_intrinsics, parse_number};
 use image::{ImageFormat, ImageReader, Limits};
 use std::io::Cursor;
 
@@ -92,16 +93,7 @@ pub fn url_path(url: &str) -> &str {
 }
 
 fn number(name: &str, v: &str) -> Result<f64, Rejection> {
-    let x: f64 = v
-        .trim()
-        .parse()
-        .map_err(|_| Rejection::bad(format!("intrinsics: {name}={v:?} is not a number")))?;
-    if !x.is_finite() {
-        return Err(Rejection::bad(format!(
-            "intrinsics: {name}={v:?} is not finite"
-        )));
-    }
-    Ok(x)
+    parse_number(name, v).map_err(|e| Rejection::bad(format!("intrinsics: {e}")))
 }
 
 /// The intrinsics from `(name, value)` sources, looked up in order: a combined
@@ -117,18 +109,9 @@ pub fn intrinsics_from(pairs: &[(String, String)]) -> Result<Pinhole, Rejection>
         })
     };
     if let Some(all) = get("intrinsics") {
-        let v: Vec<&str> = all.split(',').collect();
-        if v.len() != 4 {
-            return Err(Rejection::bad(format!(
-                "intrinsics={all:?}: expected four numbers fx,fy,cx,cy"
-            )));
-        }
-        return Ok(Pinhole {
-            fx: number("fx", v[0])?,
-            fy: number("fy", v[1])?,
-            cx: number("cx", v[2])?,
-            cy: number("cy", v[3])?,
-        });
+        let [fx, fy, cx, cy] = parse_intrinsics(&all)
+            .map_err(|e| Rejection::bad(format!("intrinsics={all:?}: {e}")))?;
+        return Ok(Pinhole { fx, fy, cx, cy });
     }
     let mut out = [0.0; 4];
     let mut missing = Vec::new();

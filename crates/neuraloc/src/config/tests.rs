@@ -1,0 +1,176 @@
+use super::*;
+
+fn leaf_paths(t: &toml::Table, prefix: &str, out: &mut Vec<String>, sections: &mut Vec<String>) {
+    for (k, v) in t {
+        let p = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v.as_table() {
+            Some(sub) => {
+                sections.push(p.clone());
+                leaf_paths(sub, &p, out, sections);
+            }
+            None => out.push(p),
+        }
+    }
+}
+
+#[test]
+fn every_key_is_documented_and_no_description_is_stale() {
+    let t = toml::Table::try_from(Config::default()).unwrap();
+    let (mut leaves, mut sections) = (Vec::new(), Vec::new());
+    leaf_paths(&t, "", &mut leaves, &mut sections);
+    assert!(leaves.len() > 40, "{leaves:?}");
+    let undocumented: Vec<_> = leaves
+        .iter()
+        .chain(&sections)
+        .filter(|p| render::doc(p).is_none())
+        .collect();
+    assert!(undocumented.is_empty(), "no description: {undocumented:?}");
+    let stale: Vec<_> = DOCS
+        .iter()
+        .filter(|(p, _)| !leaves.contains(&p.to_string()) && !sections.contains(&p.to_string()))
+        .collect();
+    assert!(stale.is_empty(), "described but not a key: {stale:?}");
+}
+
+#[test]
+fn rendered_config_parses_back_and_comments_every_key() {
+    let mut c = Config::default();
+    c.mapping.iterations = Auto::Value(1500);
+    c.mapping.voxel_size_m = 0.02;
+    c.train.kl_temperature = Auto::Value(0.2);
+    c.features.cache_dir = Auto::Value("/tmp/some cache".into());
+    c.localize.graph.alpha = 0.3;
+    c.provenance = Some(Provenance::of_this_run(None, 1, 2));
+    let text = render(&c);
+    let back = Config::parse(&text, Path::new("rendered.toml")).unwrap();
+    assert_eq!(back, c);
+    // Each key line sits under a comment line, which ends with the default.
+    let lines: Vec<&str> = text.lines().collect();
+    let mut in_provenance = false;
+    for (i, l) in lines.iter().enumerate() {
+        if l.starts_with('[') {
+            in_provenance = *l == "[provenance]";
+        } else if l.contains(" = ") && !l.starts_with('#') && !in_provenance {
+            assert!(lines[i - 1].starts_with('#'), "no comment above {l:?}");
+        }
+    }
+    assert!(text.contains("# Training iterations; \"auto\": the trainer's default (10,000). Default: \"auto\".\niterations = 1500\n"), "{text}");
+    // f32 values print with their own digits, not widened to f64.
+    assert!(text.contains("kl_temperature = 0.2\n"), "{text}");
+    assert!(text.contains("max_relative_depth_step = 0.05\n"), "{text}");
+}
+
+#[test]
+fn the_example_file_is_the_documented_defaults() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../neuraloc.toml.example");
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert_eq!(Config::parse(&text, &path).unwrap(), Config::default());
+    assert_eq!(
+        text,
+        render(&Config::default()),
+        "neuraloc.toml.example is out of date: regenerate it with `neuraloc config print > neuraloc.toml.example`"
+    );
+}
+
+#[test]
+fn partial_files_take_defaults_and_unknown_keys_or_bad_values_name_the_key() {
+    let p = Path::new("my.toml");
+    let c = Config::parse(
+        "[mapping]\niterations = 300\n[localize]\ntop_k = 5\n[localize.graph]\nalpha = 0.25\n\
+         [features]\nextractor = \"alike-n\"\nmodels_dir = \"/w/models\"\n",
+        p,
+    )
+    .unwrap();
+    assert_eq!(c.mapping.iterations, Auto::Value(300));
+    assert_eq!(c.mapping.seed, 0);
+    assert_eq!(c.localize.top_k, 5);
+    assert_eq!(c.localize.graph.alpha, 0.25);
+    assert_eq!(c.features.extractor, LocalModel::AlikeN);
+    assert_eq!(c.models_dir(), Some(PathBuf::from("/w/models")));
+    assert_eq!(c.serve, ServeSettings::default());
+
+    let bad = |text: &str| Config::parse(text, p).unwrap_err().to_string();
+    for (text, words) in [
+        ("[mapping]\niteration = 3\n", &["my.toml", "iteration"][..]),
+        ("[localize.graph]\nalfa = 3\n", &["my.toml", "alfa"]),
+        ("[nonsense]\n", &["my.toml", "nonsense"]),
+        (
+            "[mapping]\niterations = \"lots\"\n",
+            &["my.toml", "iterations", "auto"],
+        ),
+        (
+            "[mapping]\nvoxel_size_m = \"big\"\n",
+            &["my.toml", "voxel_size_m"],
+        ),
+        (
+            "[mapping]\nvoxel_size_m = -1.0\n",
+            &["my.toml", "mapping.voxel_size_m"],
+        ),
+        ("[mapping]\niterations = 0\n", &["mapping.iterations"]),
+        ("[localize.graph]\nalpha = nan\n", &["localize.graph.alpha"]),
+        (
+            "[serve]\nread_timeout_s = 0.0\n",
+            &["serve.", "read_timeout_s"],
+        ),
+        ("[features]\nextractor = \"sift\"\n", &["my.toml", "sift"]),
+        (
+            "[mapping]\nray_pixel_stride = 4\nray_context_stride = 6\n",
+            &["ray_context_stride"],
+        ),
+    ] {
+        let e = bad(text);
+        for w in words {
+            assert!(e.contains(w), "{text:?}: {e:?} lacks {w:?}");
+        }
+    }
+    let e = Config::load(Path::new("/nonexistent/x.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("/nonexistent/x.toml"), "{e}");
+}
+
+#[test]
+fn mapping_options_and_serve_options_follow_the_config() {
+    let mut c = Config::default();
+    let d = c.mapping_options("m".into(), "c".into());
+    let o = MappingOptions::new("m".into(), "c".into());
+    assert_eq!(
+        (
+            d.iterations,
+            d.seed,
+            d.voxel_size,
+            d.checkpoint_every,
+            d.rays
+        ),
+        (
+            o.iterations,
+            o.seed,
+            o.voxel_size,
+            o.checkpoint_every,
+            o.rays
+        )
+    );
+    c.mapping.ray_pixel_stride = Auto::Value(3);
+    c.mapping.iterations = Auto::Value(7);
+    c.train.rays_per_batch = Auto::Value(99);
+    c.train.loss.kl = 0.5;
+    let d = c.mapping_options("m".into(), "c".into());
+    assert_eq!(
+        d.rays,
+        Some(RayOptions {
+            pixel_stride: 3,
+            context_stride: 6
+        })
+    );
+    assert_eq!(d.iterations, Some(7));
+    assert_eq!(d.train.rays_per_batch, Auto::Value(99));
+    c.serve.threads = Auto::Value(3);
+    c.serve.read_timeout_s = 1.5;
+    let s = c.serve.options();
+    assert_eq!((s.threads, s.max_in_flight), (3, 6));
+    assert_eq!(s.read_timeout, std::time::Duration::from_millis(1500));
+}
