@@ -1,19 +1,22 @@
 //! Retrieval on real redkitchen frames, a small subset of the dev split (20 mapping frames, 10
-//! queries) to stay in the test budget: the top-1 frame by the GeM context descriptor must see
-//! the query's surface, and must beat picking a mapping frame at random by a wide margin (so
-//! the test fails for a descriptor that carries no information about place). The full split's
-//! figures come from `examples/retrieval_eval.rs`.
+//! queries) to stay in the test budget: the top-1 frame by each global descriptor (GeM of the
+//! DeepLab context map; VLAD over XFeat descriptors with a codebook learnt on the 20 mapping
+//! frames, as mapping does it) must see the query's surface, and must beat picking a mapping
+//! frame at random by a wide margin (so the test fails for a descriptor that carries no
+//! information about place). The full split's figures come from `examples/retrieval_eval.rs`.
 
 use neuraloc_data::shared::require_shared;
 use neuraloc_data::Dataset;
 use neuraloc_features::deeplab::ContextEncoder;
-use neuraloc_features::global::{gem, GEM_P};
+use neuraloc_features::extractor::{load_extractor, LocalModel};
+use neuraloc_features::global::{gem, KMeansOptions, Vlad, GEM_P};
+use neuraloc_features::image_input::RgbImage;
 use neuraloc_features::retrieval::{
     overlap_matrix, score_retrieval, OverlapOptions, RetrievalIndex,
 };
 
 #[test]
-fn gem_context_retrieves_overlapping_frames() {
+fn gem_context_and_vlad_retrieve_overlapping_frames() {
     let Some(dir) = require_shared("data/7scenes-redkitchen") else {
         return;
     };
@@ -22,6 +25,7 @@ fn gem_context_retrieves_overlapping_frames() {
     };
     let ds = neuraloc_data::open(&dir, None, Some("redkitchen-dev-quick")).unwrap();
     let enc = ContextEncoder::load(&models).unwrap();
+    let xfeat = load_extractor(LocalModel::Xfeat, &models, 2048).unwrap();
     let pick = |infos: &[neuraloc_data::FrameInfo], step: usize| -> Vec<_> {
         infos
             .iter()
@@ -29,7 +33,9 @@ fn gem_context_retrieves_overlapping_frames() {
             .map(|info| {
                 let f = ds.load(info).unwrap();
                 let g = gem(enc.encode(&f.colour).unwrap().map(), GEM_P).unwrap();
-                ((f.info, f.depth), g)
+                let img = RgbImage::from_image(&f.colour, &f.info.name).unwrap();
+                let local = xfeat.extract(&img).descriptors;
+                ((f.info, f.depth), g, local)
             })
             .collect()
     };
@@ -40,13 +46,6 @@ fn gem_context_retrieves_overlapping_frames() {
     let refs: Vec<_> = mapping.iter().map(|m| m.0.clone()).collect();
     let qs: Vec<_> = queries.iter().map(|q| q.0.clone()).collect();
     let overlap = overlap_matrix(&qs, &refs, OverlapOptions::default());
-    let index =
-        RetrievalIndex::new(&mapping.iter().map(|m| m.1.clone()).collect::<Vec<_>>()).unwrap();
-    let top: Vec<usize> = queries
-        .iter()
-        .map(|q| index.top_k(&q.1, 1).unwrap()[0].0)
-        .collect();
-    let s = score_retrieval(&top, &overlap, 0.1);
     // What a random pick would get: the mean over queries of the mean overlap of a row.
     let random_rel: f64 = overlap
         .iter()
@@ -56,13 +55,45 @@ fn gem_context_retrieves_overlapping_frames() {
         })
         .sum::<f64>()
         / overlap.len() as f64;
-    eprintln!(
-        "subset: top-1 shares >= 10% of the surface for {:.2} of queries, best {:.2}, relative overlap {:.2} (random {:.2})",
-        s.shares_surface, s.best_found, s.mean_relative_overlap, random_rel
-    );
-    assert!(s.shares_surface >= 0.9, "{s:?}");
-    assert!(
-        s.mean_relative_overlap > random_rel + 0.3,
-        "{s:?} vs random {random_rel}"
-    );
+
+    // VLAD as mapping builds it: a seeded codebook on the mapping frames' descriptors.
+    let all: Vec<f32> = mapping.iter().flat_map(|m| m.2.iter().copied()).collect();
+    let vlad = Vlad::train(
+        &all,
+        64,
+        KMeansOptions {
+            k: 64,
+            iterations: 10,
+            max_samples: 20_000,
+            seed: 0,
+        },
+    )
+    .unwrap();
+    let encode = |d: &[f32]| vlad.encode(d).unwrap();
+    let kinds: [(&str, Vec<Vec<f32>>, Vec<Vec<f32>>); 2] = [
+        (
+            "gem-context",
+            mapping.iter().map(|m| m.1.clone()).collect(),
+            queries.iter().map(|q| q.1.clone()).collect(),
+        ),
+        (
+            "vlad-xfeat",
+            mapping.iter().map(|m| encode(&m.2)).collect(),
+            queries.iter().map(|q| encode(&q.2)).collect(),
+        ),
+    ];
+    for (name, refs, qs) in &kinds {
+        let index = RetrievalIndex::new(refs).unwrap();
+        let top: Vec<usize> = qs.iter().map(|q| index.top_k(q, 1).unwrap()[0].0).collect();
+        let s = score_retrieval(&top, &overlap, 0.1);
+        eprintln!(
+            "{name}, subset: top-1 shares >= 10% of the surface for {:.2} of queries, best {:.2}, relative overlap {:.2} (random {:.2})",
+            s.shares_surface, s.best_found, s.mean_relative_overlap, random_rel
+        );
+        assert!(s.shares_surface >= 0.9, "{name}: {s:?}");
+        assert!(
+            s.mean_relative_overlap > random_rel + 0.3,
+            "{name}: {s:?} vs random {random_rel}"
+        );
+    }
 }
