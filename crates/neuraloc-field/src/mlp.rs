@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::gemm_util::{sgemm, Strides};
 
-/// Rows (points) per block: a block's activations (`BLOCK_ROWS x width` floats) stay in L2.
-pub const BLOCK_ROWS: usize = 256;
+/// Rows (points) per block: a block's activations (`BLOCK_ROWS x width` floats) stay in L1/L2,
+/// and the per-ray semantic heads (128-256 rays a batch) still split over two threads.
+pub const BLOCK_ROWS: usize = 128;
 
 /// Weight-gradient accumulators: at most this many groups of blocks, whatever the thread count.
 const MAX_GROUPS: usize = 16;
