@@ -382,7 +382,12 @@ impl BorderedConv {
             for oy in task * rows..((task + 1) * rows).min(oh) {
                 let out_off = ((oy + 1) * (ow + 2) + 1) * self.cout_storage;
                 let row = Row {
-                    layer: self,
+                    cin: self.cin,
+                    cs: self.cout_storage,
+                    in_px: self.stride * self.cin,
+                    weight: &self.weight,
+                    bias: &self.bias,
+                    residual_first: false,
                     plan: &plan,
                     taps: &taps,
                     input: input.data[oy * self.stride * iw * self.cin..].as_ptr(),
@@ -420,6 +425,57 @@ impl BorderedConv {
     }
 }
 
+/// A 1x1 convolution over `n` contiguous HWC pixels with the tiles of this module:
+/// `out = clamp(input * weight_t + bias + residual, lo, hi)` (`weight_t` is `[cin][cout]`).
+/// Returns false, doing nothing, when `cout` is not a whole number of vector blocks (a multiple
+/// of 8, or 4); the caller then uses another kernel.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn pointwise_pixels(
+    weight_t: &[f32],
+    bias: &[f32],
+    cin: usize,
+    cout: usize,
+    input: &[f32],
+    out: &mut [f32],
+    residual: Option<&[f32]>,
+    lo: f32,
+    hi: f32,
+) -> bool {
+    if storage_channels(cout) != cout {
+        return false;
+    }
+    let n = out.len() / cout;
+    assert!(
+        weight_t.len() == cin * cout
+            && bias.len() == cout
+            && input.len() == n * cin
+            && out.len() == n * cout
+            && residual.is_none_or(|r| r.len() == out.len()),
+        "pointwise_pixels buffer sizes"
+    );
+    let plan = plan(cout, tile_isa());
+    let row = Row {
+        cin,
+        cs: cout,
+        in_px: cin,
+        weight: weight_t,
+        bias,
+        residual_first: true,
+        plan: &plan,
+        taps: &[0],
+        input: input.as_ptr(),
+        out: out.as_mut_ptr(),
+        residual: residual.map(|r| r.as_ptr()),
+        ow: n,
+        lo,
+        hi,
+    };
+    // SAFETY: the sizes were checked above: `n` pixels of `cin` inputs, `cout` outputs and
+    // residuals, one tap at offset 0; `out` is exclusively borrowed.
+    unsafe { run_row_dispatch(tile_isa(), &row) };
+    true
+}
+
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
 // SAFETY: each task writes a disjoint set of output rows.
@@ -430,7 +486,15 @@ unsafe impl Sync for SendPtr {}
 /// the `k` rows from there are readable; `out` (and `residual`) at interior pixel 0 of the
 /// output row, `ow * cout_storage` values.
 struct Row<'a> {
-    layer: &'a BorderedConv,
+    /// Input channels, stored output channels, input values between consecutive output
+    /// pixels, weights `[tap][cin][cs]` and bias `[cs]`.
+    cin: usize,
+    cs: usize,
+    in_px: usize,
+    weight: &'a [f32],
+    bias: &'a [f32],
+    /// Whether the residual is added before the activation (MobileNetV2) or after (XFeat).
+    residual_first: bool,
     plan: &'a [(usize, Kind)],
     taps: &'a [usize],
     input: *const f32,
@@ -496,9 +560,7 @@ unsafe fn run_row<W: lanes::Simd, M: lanes::Simd, N: lanes::Simd>(r: &Row<'_>) {
 /// One block of output channels over a row: whole tiles of `P` pixels, then single pixels.
 #[inline(always)]
 unsafe fn row_block<S: lanes::Simd, const NV: usize, const P: usize>(r: &Row<'_>, co: usize) {
-    let l = r.layer;
-    let in_px = l.stride * l.cin;
-    let out_px = l.cout_storage;
+    let (in_px, out_px) = (r.in_px, r.cs);
     let mut ox = 0;
     while ox + P <= r.ow {
         tile::<S, NV, P>(r, co, ox, in_px, out_px);
@@ -519,13 +581,11 @@ unsafe fn tile<S: lanes::Simd, const NV: usize, const P: usize>(
     in_px: usize,
     out_px: usize,
 ) {
-    let l = r.layer;
-    let cin = l.cin;
-    let cs = l.cout_storage;
-    let w = l.weight.as_ptr().add(co);
+    let (cin, cs) = (r.cin, r.cs);
+    let w = r.weight.as_ptr().add(co);
     let mut acc = [[S::zero(); NV]; P];
     for v in 0..NV {
-        let b = S::load(l.bias.as_ptr().add(co + v * S::N));
+        let b = S::load(r.bias.as_ptr().add(co + v * S::N));
         for a in acc.iter_mut() {
             a[v] = b;
         }
@@ -551,9 +611,13 @@ unsafe fn tile<S: lanes::Simd, const NV: usize, const P: usize>(
     for (p, a) in acc.iter().enumerate() {
         let o = (ox + p) * out_px + co;
         for (v, &y) in a.iter().enumerate() {
-            let mut y = y.max(lo).min(hi);
-            if let Some(res) = r.residual {
-                y = y.add(S::load(res.add(o + v * S::N)));
+            let mut y = y;
+            match r.residual {
+                Some(res) if r.residual_first => {
+                    y = y.add(S::load(res.add(o + v * S::N))).max(lo).min(hi);
+                }
+                Some(res) => y = y.max(lo).min(hi).add(S::load(res.add(o + v * S::N))),
+                None => y = y.max(lo).min(hi),
             }
             y.store(r.out.add(o + v * S::N));
         }

@@ -112,6 +112,11 @@ fn pointwise_matches_naive_with_residual() {
         (5, 7, 24, 147),
         (13, 6, 96, 33),
         (31, 41, 40, 17),
+        // Whole vector blocks (the register-tiled path): 64, 16 + 8-wide tails, many blocks.
+        (9, 11, 24, 144),
+        (3, 17, 160, 96),
+        (6, 7, 32, 8),
+        (2, 13, 64, 4),
     ]
     .iter()
     .enumerate()
