@@ -476,6 +476,84 @@ pub(super) fn pointwise_pixels(
     true
 }
 
+/// A 3x3 convolution (dilation 1) of a plain HWC map (`in_h x in_w x cin`) into `out`
+/// (`oh x ow x cout`) with the tiles of this module, through a zero-bordered copy of the
+/// input: `out = clamp(conv + bias, lo, hi)`, `weight_t` `[tap][cin][cout]`. Returns false,
+/// doing nothing, when the padding before the first pixel exceeds one, the last taps would
+/// need more than one pixel of padding after, or `cout` is not whole vector blocks.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn dense3x3_hwc(
+    weight_t: &[f32],
+    bias: &[f32],
+    cin: usize,
+    cout: usize,
+    stride: (usize, usize),
+    pad_before: (usize, usize),
+    input: (&[f32], usize, usize),
+    out: (&mut [f32], usize, usize),
+    lo: f32,
+    hi: f32,
+) -> bool {
+    let (data, in_h, in_w) = input;
+    let (out, oh, ow) = out;
+    let fits = |o: usize, s: usize, pad: usize, n: usize| {
+        pad <= 1 && o > 0 && (o - 1) * s + 2 + (1 - pad) <= n + 1
+    };
+    if storage_channels(cout) != cout
+        || !fits(oh, stride.0, pad_before.0, in_h)
+        || !fits(ow, stride.1, pad_before.1, in_w)
+    {
+        return false;
+    }
+    assert!(
+        weight_t.len() == 9 * cin * cout
+            && bias.len() == cout
+            && data.len() == in_h * in_w * cin
+            && out.len() == oh * ow * cout,
+        "dense3x3_hwc buffer sizes"
+    );
+    let mut b = BorderedMap::with_buffer(in_h, in_w, cin, Vec::new());
+    for y in 0..in_h {
+        b.row_mut(y)
+            .copy_from_slice(&data[y * in_w * cin..(y + 1) * in_w * cin]);
+    }
+    let iw = in_w + 2;
+    let (by, bx) = (1 - pad_before.0, 1 - pad_before.1);
+    let taps: Vec<usize> = (0..9)
+        .map(|t| ((by + t / 3) * iw + bx + t % 3) * cin)
+        .collect();
+    let isa = tile_isa();
+    let plan = plan(cout, isa);
+    let rows = super::rows_per_task(oh, 1);
+    let dst = SendPtr(out.as_mut_ptr());
+    (0..oh.div_ceil(rows)).into_par_iter().for_each(|task| {
+        let d = dst;
+        for oy in task * rows..((task + 1) * rows).min(oh) {
+            let row = Row {
+                cin,
+                cs: cout,
+                in_px: stride.1 * cin,
+                weight: weight_t,
+                bias,
+                residual_first: false,
+                plan: &plan,
+                taps: &taps,
+                input: b.data[oy * stride.0 * iw * cin..].as_ptr(),
+                // SAFETY: output row `oy` lies inside `out` (sizes checked above).
+                out: unsafe { d.0.add(oy * ow * cout) },
+                residual: None,
+                ow,
+                lo,
+                hi,
+            };
+            // SAFETY: `fits` checked that every tap of every output pixel reads inside the
+            // bordered copy; rows of different tasks are disjoint.
+            unsafe { run_row_dispatch(isa, &row) };
+        }
+    });
+    true
+}
+
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
 // SAFETY: each task writes a disjoint set of output rows.

@@ -3,10 +3,13 @@
 //! matrix (columns ordered ky, kx, c so that a patch row is a few contiguous copies from the HWC
 //! input), multiplies it by the re-laid-out weights and applies bias and activation in place.
 //!
-//! With few input channels (an RGB or grey first layer) the patch matrix is too thin for a
-//! matrix product to pay off, so a direct kernel is used instead: per output pixel the output
-//! channels sit in registers and every (tap, input channel) adds a broadcast input value times a
-//! weight row.
+//! 3x3 kernels (dilation 1, at most one pixel of padding, whole vector blocks of outputs) go
+//! to the register-tiled kernel of `bordered` through a zero-bordered copy of the input: on
+//! DeepLab's first layer (3 -> 32 channels) it is several times faster than the direct kernel
+//! below. With few input channels otherwise (an RGB or grey first layer) the patch matrix is
+//! too thin for a matrix product to pay off, so a direct kernel is used instead: per output
+//! pixel the output channels sit in registers and every (tap, input channel) adds a broadcast
+//! input value times a weight row.
 
 use rayon::prelude::*;
 
@@ -118,6 +121,25 @@ impl DenseConv {
         let (oh, ow) = (geom.y.output, geom.x.output);
         let mut out = Hwc::zeros(oh, ow, self.cout);
         let (lo, hi) = self.activation.bounds();
+        let w = &self.window;
+        if w.kh == 3
+            && w.kw == 3
+            && w.dilation == (1, 1)
+            && super::bordered::dense3x3_hwc(
+                &self.weight_t,
+                &self.bias,
+                self.cin,
+                self.cout,
+                w.stride,
+                (geom.y.pad_before, geom.x.pad_before),
+                (&input.data, input.height, input.width),
+                (&mut out.data, oh, ow),
+                lo,
+                hi,
+            )
+        {
+            return Ok(out);
+        }
         if self.cin <= DIRECT_MAX_CIN
             && self.window.kh <= DIRECT_MAX_K
             && self.window.kw <= DIRECT_MAX_K
