@@ -241,6 +241,7 @@ fn point_grad_level<const DENSE: bool>(
     }
 }
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
 fn encode_block(grid: &HashGrid, pts: &[f32], out: &mut [f32], simd: bool) {
     let dim = grid.output_dim();
     #[cfg(target_arch = "x86_64")]
@@ -355,6 +356,7 @@ pub(super) fn encode(grid: &HashGrid, points: &[f32], out: &mut [f32], simd: boo
 }
 
 /// The table gradient; `simd` as in [`encode`] (the kernels' sums differ by rounding only).
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
 pub(super) fn backward_params(
     grid: &HashGrid,
     points: &[f32],
