@@ -14,6 +14,9 @@ pub enum DatasetCommand {
     Info(InfoArgs),
     /// Write a procedural synthetic room (colour, depth, exact poses) in the own-data format.
     Synth(SynthArgs),
+    /// How far each query's ground-truth pose is from where its depth says it is, relative to
+    /// the mapping frames' depth (point-to-plane ICP): the floor under localization errors.
+    Consistency(super::consistency::ConsistencyArgs),
 }
 
 #[derive(Args)]
@@ -70,6 +73,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
     match command {
         DatasetCommand::Info(args) => info(args),
         DatasetCommand::Synth(args) => synth(args),
+        DatasetCommand::Consistency(args) => super::consistency::run(args),
     }
 }
 
