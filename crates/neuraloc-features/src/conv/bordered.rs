@@ -142,6 +142,8 @@ enum Kind {
     M2,
     /// 24 channels in 3 medium vectors, 4 pixels.
     M3,
+    /// 24 channels in 3 medium vectors, 8 pixels (AVX-512 VL: 24 of 32 ymm registers).
+    M3x8,
     /// 8 channels in 1 medium vector, 8 pixels.
     M1,
     /// 4 channels in 1 narrow (4-lane) vector, 8 pixels.
@@ -153,7 +155,7 @@ impl Kind {
         match self {
             Kind::W4 => 64,
             Kind::W1 | Kind::M2 => 16,
-            Kind::M3 => 24,
+            Kind::M3 | Kind::M3x8 => 24,
             Kind::M1 => 8,
             Kind::N1 => 4,
         }
@@ -180,7 +182,7 @@ fn plan(c: usize, isa: TileIsa) -> Vec<(usize, Kind)> {
         *co += kind.channels();
     };
     if c - co == 24 {
-        push(Kind::M3, &mut co);
+        push(if wide { Kind::M3x8 } else { Kind::M3 }, &mut co);
     }
     if wide {
         while c - co >= 64 {
@@ -629,6 +631,7 @@ unsafe fn run_row<W: lanes::Simd, M: lanes::Simd, N: lanes::Simd>(r: &Row<'_>) {
             Kind::W1 => row_block::<W, 1, 8>(r, co),
             Kind::M2 => row_block::<M, 2, 6>(r, co),
             Kind::M3 => row_block::<M, 3, 4>(r, co),
+            Kind::M3x8 => row_block::<M, 3, 8>(r, co),
             Kind::M1 => row_block::<M, 1, 8>(r, co),
             Kind::N1 => row_block::<N, 1, 8>(r, co),
         }
