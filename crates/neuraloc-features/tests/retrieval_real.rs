@@ -15,6 +15,9 @@ use neuraloc_features::retrieval::{
     overlap_matrix, score_retrieval, OverlapOptions, RetrievalIndex,
 };
 
+/// A descriptor's name, mapping-frame descriptors and query descriptors.
+type Kind<'a> = (&'a str, Vec<Vec<f32>>, Vec<Vec<f32>>);
+
 #[test]
 fn gem_context_and_vlad_retrieve_overlapping_frames() {
     let Some(dir) = require_shared("data/7scenes-redkitchen") else {
@@ -70,7 +73,7 @@ fn gem_context_and_vlad_retrieve_overlapping_frames() {
     )
     .unwrap();
     let encode = |d: &[f32]| vlad.encode(d).unwrap();
-    let kinds: [(&str, Vec<Vec<f32>>, Vec<Vec<f32>>); 2] = [
+    let kinds: [Kind<'_>; 2] = [
         (
             "gem-context",
             mapping.iter().map(|m| m.1.clone()).collect(),

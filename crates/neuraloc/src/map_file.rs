@@ -14,6 +14,12 @@
 //! localization error), keyframe global descriptors as f16, and the sparse surface points as u16
 //! per axis quantized in the scene bounds (a step of extent / 65535: 0.1 mm in a 6 m room).
 //!
+//! Retrieval: `header.features.global` names what the keyframe descriptors are. For VLAD
+//! (the default, see `mapping::features::RetrievalKind`) the codebook learnt on the mapping
+//! frames travels with the map in the f32 section `retrieval.vlad_centres` [k, local dim]
+//! (in memory: [`MapHeader::vlad`]), so that localization encodes a query exactly as mapping
+//! encoded the keyframes. Version 2 added that section; version-1 maps are refused.
+//!
 //! The same container carries the explicit baseline map (`MapKind::Explicit`, see
 //! `explicit_map.rs`), with f32 sections. Files are written to a temporary file beside the target
 //! and renamed, so an interrupted write never leaves a partial map. Loading checks magic, version,
@@ -25,6 +31,7 @@ use std::path::{Path, PathBuf};
 
 use half::f16;
 use nalgebra::Point3;
+use neuraloc_features::global::Vlad;
 use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t};
 use neuraloc_geometry::{Intrinsics, Pose};
 use serde::{Deserialize, Serialize};
@@ -35,7 +42,9 @@ use sha2::{Digest, Sha256};
 pub const MAGIC: [u8; 8] = *b"NLMAP\0\x1a\n";
 /// The version of the layout and of the meaning of its contents. Bump it whenever either changes:
 /// a map of another version is refused rather than misread.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
+/// The section holding the VLAD codebook of the keyframe descriptors.
+pub const VLAD_SECTION: &str = "retrieval.vlad_centres";
 
 const PREAMBLE: usize = 8 + 4 + 8;
 const CHECKSUM_LEN: usize = 32;
@@ -204,6 +213,10 @@ pub struct MapHeader {
     /// Field configuration, trainer settings, mapping settings: whatever is needed to rebuild
     /// the model from the tensors and to reproduce the map.
     pub hyper: serde_json::Value,
+    /// The VLAD codebook when the keyframe descriptors are VLAD vectors (stored as the binary
+    /// section [`VLAD_SECTION`], not in the JSON).
+    #[serde(skip)]
+    pub vlad: Option<Vlad>,
 }
 
 impl MapHeader {
@@ -219,7 +232,14 @@ impl MapHeader {
             features,
             bounds,
             hyper,
+            vlad: None,
         }
+    }
+
+    /// The same header with a VLAD codebook.
+    pub fn with_vlad(mut self, vlad: Option<Vlad>) -> Self {
+        self.vlad = vlad;
+        self
     }
 }
 
@@ -508,6 +528,21 @@ impl Container {
             sections: Vec::new(),
         };
         c.push_f16(path, "keyframes.global", &[keyframes.len(), gdim], &globals)?;
+        if let Some(v) = &header.vlad {
+            if v.dim() != header.features.local.dim || v.output_dim() != gdim {
+                return Err(invalid(
+                    path,
+                    format!(
+                        "VLAD codebook of {} x {} does not give the header's {gdim}-d global \
+                         descriptors of {}-d local ones",
+                        v.k(),
+                        v.dim(),
+                        header.features.local.dim
+                    ),
+                ));
+            }
+            c.push_f32(path, VLAD_SECTION, &[v.k(), v.dim()], v.centres().to_vec())?;
+        }
         Ok(c)
     }
 
@@ -697,11 +732,29 @@ impl Container {
         if cursor != payload.len() as u64 {
             return Err(corrupt(path, "payload is longer than its sections"));
         }
-        Ok(Self {
+        let mut c = Self {
             header: file_header.header,
             keyframes: file_header.keyframes,
             sections,
-        })
+        };
+        if c.sections.iter().any(|s| s.info.name == VLAD_SECTION) {
+            let ldim = c.header.features.local.dim;
+            let centres = c.take_f32(path, VLAD_SECTION, Some(ldim))?;
+            let vlad = Vlad::from_centres(centres, ldim)
+                .map_err(|e| corrupt(path, format!("VLAD codebook: {e}")))?;
+            if vlad.output_dim() != c.header.features.global.dim {
+                return Err(corrupt(
+                    path,
+                    format!(
+                        "VLAD codebook gives {}-d descriptors, the keyframes have {}-d",
+                        vlad.output_dim(),
+                        c.header.features.global.dim
+                    ),
+                ));
+            }
+            c.header.vlad = Some(vlad);
+        }
+        Ok(c)
     }
 
     pub fn expect_kind(&self, path: &Path, expected: MapKind) -> Result<(), MapFileError> {
@@ -1092,6 +1145,30 @@ pub(crate) mod tests {
         map.keyframes[1].global.pop();
         assert!(map.save(&path).is_err());
         assert!(fs::read_dir(dir.path()).unwrap().next().is_none());
+    }
+
+    #[test]
+    fn vlad_codebook_round_trips_and_must_fit_the_descriptors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("vlad.nlmap");
+        let mut map = sample_map();
+        // 2 centres of the 64-d local descriptors would give 128-d keyframe descriptors; the
+        // sample keyframes have 8-d ones, so a map saying 4 x 2 fits only with 2-d locals.
+        map.header.features.local.dim = 2;
+        let centres: Vec<f32> = (0..8).map(|i| i as f32 * 0.25 - 1.0).collect();
+        map.header.vlad = Some(Vlad::from_centres(centres.clone(), 2).unwrap());
+        map.save(&path).unwrap();
+        let back = NeuralMap::load(&path).unwrap();
+        assert_eq!(back.header.vlad.as_ref().unwrap().centres(), &centres[..]);
+        assert_eq!(read_header(&path).unwrap().vlad, map.header.vlad);
+        assert_eq!(back.field_tensors.len(), map.field_tensors.len());
+
+        // A codebook that does not produce the keyframes' dimension is refused on write.
+        map.header.vlad = Some(Vlad::from_centres(centres[..6].to_vec(), 2).unwrap());
+        let bad = dir.path().join("bad.nlmap");
+        let e = map.save(&bad).unwrap_err();
+        assert!(e.to_string().contains("VLAD"), "{e}");
+        assert!(!bad.exists());
     }
 
     #[test]

@@ -8,6 +8,7 @@
 
 use neuraloc::data::shared::require_shared;
 use neuraloc::data::{SynthConfig, SyntheticScene};
+use neuraloc::evaluate::retrieval::retrieval_quality;
 use neuraloc::evaluate::{run_queries, EvalError, Results};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer, Variant};
@@ -71,6 +72,14 @@ fn synthetic_scene_end_to_end_and_bad_input() {
         .expect("more than half of the queries localized");
     let rot = r.median_r_deg.unwrap();
     assert!(t < 5.0 && rot < 2.0, "median {t} cm / {rot} deg");
+
+    // Retrieval is by VLAD with the map's codebook, and finds keyframes that see the query's
+    // surface (judged by the scene's depth).
+    assert!(opened.map.vlad().is_some());
+    let q = retrieval_quality(&scene, opened.map.as_ref(), &r.records).unwrap();
+    eprintln!("synthetic retrieval: {q:?}");
+    assert_eq!(q.queries, 8);
+    assert!(q.top1_shares_surface >= 0.75, "{q:?}");
 
     // A query image without texture: a counted failure, not a panic or an error.
     let k = neuraloc::data::Dataset::query(&scene)[0].k_colour;

@@ -13,6 +13,24 @@ use neuraloc::mapping::{
     build_map, checkpoint_path, field_of, sidecar_path, MappingError, MappingOptions,
 };
 
+/// Files under `dir`, recursively.
+fn count_files(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| {
+                    let p = e.path();
+                    if p.is_dir() {
+                        count_files(&p)
+                    } else {
+                        1
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
 fn median(mut v: Vec<f32>) -> f32 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -58,6 +76,19 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     let map = NeuralMap::load(&out).unwrap();
     assert_eq!(map.keyframes.len(), 8);
     assert_eq!(map.header.features.local.dim, 64);
+    // Retrieval by VLAD (the default): the codebook learnt on the mapping frames travels with
+    // the map, and every keyframe holds its unit-length VLAD vector.
+    let vlad = map
+        .header
+        .vlad
+        .as_ref()
+        .expect("a VLAD codebook in the map");
+    assert_eq!(vlad.dim(), 64);
+    assert_eq!(map.header.features.global.dim, vlad.output_dim());
+    for kf in &map.keyframes {
+        let n = kf.global.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-2, "keyframe {} norm {n}", kf.name);
+    }
     let field = field_of(&map, &out).unwrap();
     let info = &scene.mapping()[3];
     eprintln!("phase timings: {:?}", side.timings_s);
@@ -113,6 +144,8 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     std::fs::remove_file(checkpoint_path(&out)).unwrap();
 
     // The explicit baseline from the same (now cached) features.
+    let cache_entries = count_files(&dir.path().join("cache"));
+    assert_eq!(cache_entries, 8, "one cache entry per mapping frame");
     let ex_path = dir.path().join("room-explicit.nlmap");
     opts.resume = false;
     opts.explicit = true;
@@ -129,8 +162,13 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     assert_eq!(ex.points.len(), side.keypoints_with_depth);
     assert_eq!(ex_report.surface_points, ex.points.len());
     assert_eq!(ex.descriptors.len(), ex.points.len() * 64);
-    assert!(
-        ex_report.timings_s.features_s < side.timings_s.features_s,
+    // The same seeded codebook from the same features.
+    assert_eq!(ex.header.vlad, map.header.vlad);
+    // The features came from the cache: no entry was added (a wall-time comparison would
+    // be at the mercy of the machine's load).
+    assert_eq!(
+        count_files(&dir.path().join("cache")),
+        cache_entries,
         "cached features"
     );
 }

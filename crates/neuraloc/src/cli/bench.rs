@@ -13,6 +13,8 @@ pub enum BenchCommand {
     Features(super::bench_features::FeaturesBenchArgs),
     /// Field kernels: hash encoding and MLP forward + backward, GFLOP/s against sgemm.
     Field(super::bench_field::FieldBenchArgs),
+    /// Localization of query frames, every stage: medians and p95 in milliseconds.
+    Localize(super::bench_localize::LocalizeBenchArgs),
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
@@ -21,5 +23,6 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Data(args) => super::bench_data::run(args),
         BenchCommand::Features(args) => super::bench_features::run(args),
         BenchCommand::Field(args) => super::bench_field::run(args),
+        BenchCommand::Localize(args) => super::bench_localize::run(args),
     }
 }

@@ -130,6 +130,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         },
         resume: false,
         restart: false,
+        retrieval: None,
+        no_kl: false,
     })?;
 
     let report = args.out.join("report");
@@ -141,6 +143,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         out: report,
         ablations: false,
         baseline: None,
+        ablation_map_no_kl: None,
         config: args.config.clone(),
         limit: None,
         models: Some(models),

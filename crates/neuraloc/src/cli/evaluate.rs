@@ -32,6 +32,10 @@ pub struct EvaluateArgs {
     /// An explicit baseline map to evaluate beside it (`neuraloc map --explicit`).
     #[arg(long)]
     pub baseline: Option<PathBuf>,
+    /// A neural map of the same data trained without L_kl (`neuraloc map --no-kl`): adds
+    /// the paper's ablation (c) baseline row (full method on that map).
+    #[arg(long)]
+    pub ablation_map_no_kl: Option<PathBuf>,
     /// Settings (TOML; `[localize]` and `[features]` are used here; see `neuraloc config
     /// print`). Flags given here win over the file.
     #[arg(long)]
@@ -148,6 +152,11 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         &models,
         args.limit,
     )?;
+    neuraloc::evaluate::retrieval::attach_retrieval_quality(
+        &mut all,
+        opened.map.as_ref(),
+        &dataset,
+    );
     drop(opened);
     if let Some(b) = &args.baseline {
         let base = open(b, &cfg)?;
@@ -158,6 +167,20 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             &cfg,
             &[Variant::Full],
             &[name],
+            &args.split,
+            &models,
+            args.limit,
+        )?);
+    }
+    if let Some(p) = &args.ablation_map_no_kl {
+        let m = open(p, &cfg)?;
+        neuraloc::evaluate::ablation::check_no_kl_map(&m.header, p).map_err(anyhow::Error::msg)?;
+        all.extend(evaluate_one(
+            &m,
+            &dataset,
+            &cfg,
+            &[Variant::Full],
+            &[neuraloc::evaluate::ablation::NO_KL_ROW.to_string()],
             &args.split,
             &models,
             args.limit,

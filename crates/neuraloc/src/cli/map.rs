@@ -60,6 +60,13 @@ pub struct MapArgs {
     /// Discard the checkpoint of an interrupted run and start over.
     #[arg(long)]
     pub restart: bool,
+    /// Keyframe descriptors for retrieval: vlad (default) or gem.
+    #[arg(long)]
+    pub retrieval: Option<String>,
+    /// Train without the alignment loss L_kl (the baseline of the ablation (c) row of
+    /// `evaluate --ablation-map-no-kl`).
+    #[arg(long)]
+    pub no_kl: bool,
 }
 
 /// Removes the temporary files that a killed run left beside `out` (`.<name>.<pid>.partial`,
@@ -141,6 +148,11 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
     }
     let mut opts = cfg.mapping_options(models.clone(), cfg.cache_dir());
     opts.explicit = args.explicit;
+    if let Some(r) = &args.retrieval {
+        opts.retrieval.kind = neuraloc::mapping::features::RetrievalKind::parse(r)
+            .with_context(|| format!("unknown --retrieval {r:?} (vlad or gem)"))?;
+    }
+    opts.no_kl |= args.no_kl;
     // A checkpoint that fits this run is resumed; one that does not is an error below.
     opts.resume = true;
 

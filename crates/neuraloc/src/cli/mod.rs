@@ -5,6 +5,7 @@ pub mod bench_data;
 pub mod bench_features;
 pub mod bench_field;
 pub mod bench_geometry;
+pub mod bench_localize;
 pub mod config;
 pub mod consistency;
 pub mod dataset;

@@ -2,9 +2,11 @@
 //! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
 //! PNG plots, index.html: [`report`]).
 
+pub mod ablation;
 pub mod plot;
 pub mod report;
 pub mod results;
+pub mod retrieval;
 pub mod run;
 
 pub use report::{write_report, ReportError};

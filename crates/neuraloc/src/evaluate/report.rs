@@ -98,6 +98,17 @@ pub fn markdown(results: &Results) -> String {
             stages.join(", ")
         ));
     }
+    if let Some(q) = &results.retrieval {
+        md.push_str(&format!(
+            "\nRetrieval (`{}`, {} queries): the top-1 keyframe sees >= 10 % of the query's surface for {:.1} %, is the best keyframe for {:.1} % (mean {:.3} of the best overlap); one of the retrieved keyframes does for {:.1} %.\n",
+            results.map,
+            q.queries,
+            100.0 * q.top1_shares_surface,
+            100.0 * q.top1_is_best,
+            q.top1_relative_overlap,
+            100.0 * q.any_retrieved_shares_surface
+        ));
+    }
     md
 }
 

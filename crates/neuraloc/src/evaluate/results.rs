@@ -135,6 +135,9 @@ pub struct Results {
     pub localize_ms_p95: f64,
     /// Median milliseconds per stage over the queries.
     pub stage_ms_median: BTreeMap<String, f64>,
+    /// Retrieval judged by surface overlap (when the dataset has the map's frames and depth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrieval: Option<super::retrieval::RetrievalQuality>,
     pub records: Vec<QueryRecord>,
     /// Further variants evaluated in the same run (ablations, the baseline map), each with its
     /// own records; empty inside those variants.
@@ -190,6 +193,7 @@ impl Results {
             localize_ms_median: percentile(&times, 0.5),
             localize_ms_p95: percentile(&times, 0.95),
             stage_ms_median,
+            retrieval: None,
             records,
             variants: Vec::new(),
         })

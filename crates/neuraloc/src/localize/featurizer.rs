@@ -1,7 +1,9 @@
 //! Query features with the same networks the map was built with: keypoints and descriptors
 //! from the local extractor named in the map header (XFeat or ALIKE-N), the DeepLab context
-//! map, the context sampled at each keypoint, and the global descriptor (GeM of the context
-//! map, as mapping computes it for keyframes).
+//! map, the context sampled at each keypoint, and, for maps whose keyframes store GeM context
+//! descriptors, the query's GeM. A VLAD map's query descriptor is encoded by the pipeline with
+//! the map's codebook (`pipeline::query_global`), so then the context network runs only when
+//! the graph uses context.
 //!
 //! The context network may run on a downscaled copy of the query (`context_scale`): the
 //! context feature is smooth (stride 16), so halving the resolution changes it little and
@@ -11,7 +13,7 @@
 use super::pipeline::{LocalizeError, QueryFeatures, QueryFeaturizer};
 use crate::geometry::Intrinsics;
 use crate::map_file::FeatureInfo;
-use crate::mapping::features::{CONTEXT_NAME, GEM_P, GLOBAL_NAME};
+use crate::mapping::features::{RetrievalKind, CONTEXT_NAME, GEM_P};
 use neuraloc_features::deeplab::ContextEncoder;
 use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalModel};
 use neuraloc_features::global::gem;
@@ -25,6 +27,8 @@ pub struct ModelFeaturizer {
     context: ContextEncoder,
     /// Resolution factor of the context network's input (1 = full resolution).
     pub context_scale: f32,
+    /// What the map's keyframes store for retrieval.
+    retrieval: RetrievalKind,
 }
 
 impl ModelFeaturizer {
@@ -45,12 +49,14 @@ impl ModelFeaturizer {
                     info.local.name
                 ))
             })?;
-        if info.global.name != GLOBAL_NAME || info.context.name != CONTEXT_NAME {
+        let retrieval = RetrievalKind::of(info);
+        let Some(retrieval) = retrieval.filter(|_| info.context.name == CONTEXT_NAME) else {
             return Err(LocalizeError::Features(format!(
-                "the map's context/global features are {:?}/{:?}; this build computes {CONTEXT_NAME:?}/{GLOBAL_NAME:?}",
+                "the map's context/global features are {:?}/{:?}; this build computes \
+                 {CONTEXT_NAME:?} and VLAD or GeM global descriptors",
                 info.context.name, info.global.name
             )));
-        }
+        };
         if !(context_scale > 0.05 && context_scale <= 1.0) {
             return Err(LocalizeError::Config(format!(
                 "context_scale must be in (0.05, 1], got {context_scale}"
@@ -72,6 +78,7 @@ impl ModelFeaturizer {
             local,
             context,
             context_scale,
+            retrieval,
         })
     }
 }
@@ -90,7 +97,18 @@ impl QueryFeaturizer for ModelFeaturizer {
         let local = self.local.extract(&img);
         stage_ms.insert("features.local".into(), t.elapsed().as_secs_f64() * 1e3);
 
-        // The context network runs for every query: the global descriptor comes from it.
+        // With GeM retrieval the context network runs for every query: the global descriptor
+        // comes from it.
+        let want_gem = self.retrieval == RetrievalKind::Gem;
+        if !need_context && !want_gem {
+            return Ok(QueryFeatures {
+                keypoints: local.keypoints,
+                desc: local.descriptors,
+                desc_dim: local.dim,
+                stage_ms,
+                ..Default::default()
+            });
+        }
         let t = Instant::now();
         let s = self.context_scale;
         let small;
@@ -106,7 +124,11 @@ impl QueryFeaturizer for ModelFeaturizer {
             .context
             .encode(ctx_input)
             .map_err(|e| LocalizeError::Features(e.to_string()))?;
-        let global = gem(cmap.map(), GEM_P).map_err(|e| LocalizeError::Features(e.to_string()))?;
+        let global = if want_gem {
+            gem(cmap.map(), GEM_P).map_err(|e| LocalizeError::Features(e.to_string()))?
+        } else {
+            Vec::new()
+        };
         let (sx, sy) = (
             ctx_input.width() as f64 / image.width() as f64,
             ctx_input.height() as f64 / image.height() as f64,

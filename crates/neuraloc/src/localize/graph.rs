@@ -9,6 +9,14 @@
 //! shortlist of its best columns by descriptor; the 256-d context cosine is computed only on
 //! that shortlist, so the dense context product (4x the descriptor one) never happens. All
 //! inputs are L2-normalised row-major f32 slices, so dot products are cosines.
+//!
+//! The shortlist is measured, not only cheaper: on the redkitchen quick split (50 queries, a
+//! 1,500-iteration VLAD map, 2026-12-14, under heavy machine load) the default 16 gave
+//! 3.61 cm / 1.07 deg, recall (5 cm, 5 deg) 68 %; a shortlist of 128, 4.05 cm / 1.09 deg, 68 %;
+//! the exact e_ij over every candidate pair (`graph.shortlist` above the candidate count),
+//! 4.21 cm / 1.17 deg, 64 %, with the graph stage about 60x slower (14.8 s against 0.24 s per
+//! query). Far down a keypoint's descriptor ranking the context term (smooth, stride 16) only
+//! adds pairs that agree in region but not in point, and they compete in the assignment.
 
 use super::config::GraphConfig;
 use rayon::prelude::*;

@@ -10,6 +10,7 @@ use super::pipeline::{KeyframeView, LocalizationMap};
 use crate::explicit_map::ExplicitMap;
 use crate::map_file::Keyframe;
 use nalgebra::Point3;
+use neuraloc_features::global::Vlad;
 use std::sync::Arc;
 
 fn view(k: &Keyframe) -> KeyframeView<'_> {
@@ -70,6 +71,9 @@ impl LocalizationMap for ExplicitLocalizationMap {
             ))
         })
     }
+    fn vlad(&self) -> Option<&Vlad> {
+        self.map.header.vlad.as_ref()
+    }
 }
 
 /// A neural map ready for queries: keyframes, surface points and the field that renders them.
@@ -78,6 +82,8 @@ pub struct NeuralLocalizationMap {
     pub surface: Vec<Point3<f64>>,
     pub renderer: Box<dyn RayRenderer>,
     pub settings: CandidateSettings,
+    /// The codebook of VLAD keyframe descriptors (`None`: GeM keyframes).
+    pub vlad: Option<Vlad>,
     cache: CandidateCache,
 }
 
@@ -93,8 +99,15 @@ impl NeuralLocalizationMap {
             surface,
             renderer,
             settings,
+            vlad: None,
             cache: CandidateCache::default(),
         }
+    }
+
+    /// The same map with the VLAD codebook its keyframe descriptors were encoded with.
+    pub fn with_vlad(mut self, vlad: Option<Vlad>) -> Self {
+        self.vlad = vlad;
+        self
     }
 
     /// Keyframes whose candidates are in memory.
@@ -133,5 +146,8 @@ impl LocalizationMap for NeuralLocalizationMap {
                 &self.settings,
             )
         })
+    }
+    fn vlad(&self) -> Option<&Vlad> {
+        self.vlad.as_ref()
     }
 }

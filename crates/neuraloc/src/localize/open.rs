@@ -77,12 +77,15 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
         MapKind::Neural => {
             let m = NeuralMap::load(path)?;
             let field = field_of(&m, path)?;
-            Box::new(NeuralLocalizationMap::new(
-                m.keyframes,
-                m.surface_points,
-                Box::new(FieldRenderer { field }),
-                settings,
-            ))
+            Box::new(
+                NeuralLocalizationMap::new(
+                    m.keyframes,
+                    m.surface_points,
+                    Box::new(FieldRenderer { field }),
+                    settings,
+                )
+                .with_vlad(m.header.vlad),
+            )
         }
     };
     Ok(OpenedMap {

@@ -20,6 +20,7 @@ use crate::geometry::{
     estimate_absolute_pose, Intrinsics, PnpError, Pose, RansacConfig, RansacOutcome,
 };
 use nalgebra::Point2;
+use neuraloc_features::global::Vlad;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
@@ -71,6 +72,11 @@ pub trait LocalizationMap: Send + Sync {
     fn context_dim(&self) -> usize;
     /// Candidate points of keyframe `i`, computed on first use and cached.
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String>;
+    /// The VLAD codebook when the keyframes store VLAD descriptors (then the query's is
+    /// encoded from its local descriptors); `None`: they store what the featurizer computes.
+    fn vlad(&self) -> Option<&Vlad> {
+        None
+    }
 }
 
 /// Features of one query image.
@@ -85,7 +91,7 @@ pub struct QueryFeatures {
     /// asked for.
     pub ctx: Vec<f32>,
     pub ctx_dim: usize,
-    /// Global descriptor for retrieval.
+    /// Global descriptor for retrieval (GeM maps; empty when the map's codebook encodes it).
     pub global: Vec<f32>,
     /// Milliseconds of the extraction's parts (e.g. "features.local", "features.context").
     pub stage_ms: BTreeMap<String, f64>,
@@ -188,6 +194,21 @@ pub fn retrieve(map: &dyn LocalizationMap, global: &[f32], k: usize) -> Vec<(usi
     scored
 }
 
+/// The query's global descriptor in the map's terms: VLAD of its best `m` local descriptors
+/// with the map's codebook (as mapping encoded the keyframes), else the featurizer's.
+pub fn query_global(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    m: usize,
+) -> Result<Vec<f32>, LocalizeError> {
+    match map.vlad() {
+        Some(v) => v
+            .encode(&q.desc[..m * q.desc_dim])
+            .map_err(|e| LocalizeError::Features(format!("VLAD of the query: {e}"))),
+        None => Ok(q.global.clone()),
+    }
+}
+
 /// Localizes from already extracted features (everything after the feature stage).
 pub fn localize_features(
     map: &dyn LocalizationMap,
@@ -236,7 +257,8 @@ pub fn localize_features(
     }
 
     let t = Instant::now();
-    out.retrieved = retrieve(map, &q.global, cfg.top_k);
+    let global = query_global(map, q, m)?;
+    out.retrieved = retrieve(map, &global, cfg.top_k);
     out.stage_ms.insert("retrieval".into(), ms_since(t));
     if out.retrieved.is_empty() {
         return Ok(finish(out.fail("no keyframe to retrieve"), start));

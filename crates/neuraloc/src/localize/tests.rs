@@ -457,3 +457,68 @@ fn an_image_that_does_not_fit_the_intrinsics_is_an_error() {
         "{e}"
     );
 }
+
+#[test]
+fn a_vlad_map_encodes_the_query_with_its_codebook() {
+    use neuraloc_features::global::{KMeansOptions, Vlad};
+    // Each keyframe's VLAD from the descriptors of the wall points it sees, as mapping does.
+    let room = Room::new(5);
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let kfs = keyframes(8);
+    let per_kf: Vec<Vec<f32>> = kfs
+        .iter()
+        .map(|kf| {
+            let mut d = Vec::new();
+            for (_, p) in visible(&kf.pose, &mut rng).into_iter().take(400) {
+                room.desc.eval(&p, &mut d);
+            }
+            d
+        })
+        .collect();
+    let all: Vec<f32> = per_kf.concat();
+    let opts = KMeansOptions {
+        k: 8,
+        iterations: 10,
+        max_samples: 10_000,
+        seed: 1,
+    };
+    let vlad = Vlad::train(&all, DG, opts).unwrap();
+    let mut vkfs = kfs.clone();
+    for (kf, d) in vkfs.iter_mut().zip(&per_kf) {
+        kf.global = vlad.encode(d).unwrap();
+    }
+    let map = NeuralLocalizationMap::new(
+        vkfs,
+        landmarks(),
+        Box::new(Room::new(5)),
+        CandidateSettings {
+            max_candidates: 2500,
+            ..Default::default()
+        },
+    )
+    .with_vlad(Some(vlad.clone()));
+    let cfg = LocalizeConfig {
+        top_k: 1,
+        ..Default::default()
+    };
+    // A query made of keyframe 5's own descriptors retrieves keyframe 5, whatever the
+    // featurizer's own (here: misleading, GeM-like) global descriptor says.
+    let mut q = query(&room, &kfs[5].pose, 0, 0, 1);
+    q.desc = per_kf[5].clone();
+    q.keypoints = vec![[10.0, 10.0]; per_kf[5].len() / DG];
+    q.ctx = vec![0.25; q.keypoints.len() * DC];
+    q.global = global_of(&kfs[1].pose);
+    let g = super::pipeline::query_global(&map, &q, q.keypoints.len()).unwrap();
+    assert_eq!(g.len(), 8 * DG);
+    let out = localize_features(&map, &q, &intrinsics(), &cfg).unwrap();
+    assert_eq!(out.retrieved[0].0, 5, "{:?}", out.retrieved);
+    assert!(out.retrieved[0].1 > 0.99);
+    // Without the codebook the same map would have compared the featurizer's descriptor.
+    let plain = neural_map(5);
+    let out = localize_features(&plain, &q, &intrinsics(), &cfg).unwrap();
+    assert_eq!(out.retrieved[0].0, 1);
+    // And real queries localize through VLAD retrieval.
+    let (t, _, failures) = run_all(&map, &room, &LocalizeConfig::default());
+    assert!(failures <= 1, "t {t:?}");
+    assert!(median(t.clone()) < 1.5, "{t:?}");
+}

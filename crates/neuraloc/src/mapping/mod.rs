@@ -90,6 +90,13 @@ pub struct MappingOptions {
     pub checkpoint_every: u64,
     /// Continue from the checkpoint of an interrupted run.
     pub resume: bool,
+    /// The keyframes' global descriptors (VLAD by default, or GeM).
+    #[serde(default)]
+    pub retrieval: features::RetrievalOptions,
+    /// Train without the similarity-alignment loss L_kl (its weight set to 0): the map of the
+    /// paper's ablation (c) baseline.
+    #[serde(default)]
+    pub no_kl: bool,
     /// Overrides of the trainer's batch settings and loss weights (`[train]` of the config).
     #[serde(default)]
     pub train: crate::config::TrainSettings,
@@ -111,6 +118,8 @@ impl MappingOptions {
             explicit: false,
             checkpoint_every: 1000,
             resume: false,
+            retrieval: features::RetrievalOptions::default(),
+            no_kl: false,
             train: Default::default(),
         }
     }
@@ -155,6 +164,8 @@ struct Gathered {
     keypoints: usize,
     lifted: usize,
     features: FeatureInfo,
+    /// The codebook of VLAD keyframe descriptors.
+    vlad: Option<neuraloc_features::global::Vlad>,
 }
 
 /// Builds the map of `dataset`'s mapping frames into `out` (and `<out>.json`).
@@ -207,7 +218,8 @@ pub fn build_map(
             gathered.features.clone(),
             bounds,
             serde_json::json!({ "mapping": opts }),
-        );
+        )
+        .with_vlad(gathered.vlad.clone());
         let map = ExplicitMap {
             header,
             keyframes: gathered.keyframes,
@@ -238,6 +250,9 @@ pub fn build_map(
     }
     opts.train.apply(&mut train);
     train.seed = opts.seed;
+    if opts.no_kl {
+        train.loss.kl = 0.0;
+    }
     let fit = checkpoint_fit::CheckpointFit::new(&gathered.keyframes, data.num_pixel_rays(), opts);
     let fit_file = checkpoint_fit::fit_path(out);
     let mut trainer = if opts.resume && ckpt.exists() {
@@ -310,7 +325,8 @@ pub fn build_map(
         "mapping": opts,
     });
     let map = NeuralMap {
-        header: MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper),
+        header: MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper)
+            .with_vlad(gathered.vlad),
         field_tensors: field
             .tensors()
             .into_iter()
@@ -372,7 +388,9 @@ fn gather(
         keypoints: 0,
         lifted: 0,
         features,
+        vlad: None,
     };
+    let mut retrieval = features::RetrievalBuilder::new(opts.retrieval, opts.seed, frames.len());
     for (fi, info) in frames.iter().enumerate() {
         let frame = dataset.load(info)?;
         if !frame.depth.iter().any(|z| z.is_finite() && *z > 0.0) {
@@ -381,6 +399,7 @@ fn gather(
             });
         }
         let f = pipeline.extract(&frame)?;
+        retrieval.add(fi, &f.local);
         let registered = RegisteredDepth::from_frame(&frame);
         let depths: Vec<f32> = f
             .local
@@ -437,6 +456,7 @@ fn gather(
             ),
         });
     }
+    g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?;
     Ok(g)
 }
 

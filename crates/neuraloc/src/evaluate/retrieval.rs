@@ -1,0 +1,113 @@
+//! How well retrieval did on a split, judged by geometry rather than by the final pose: for
+//! each query, the share of its measured surface that the retrieved keyframe sees (query depth
+//! back-projected and reprojected into the keyframe's depth, kept where that depth agrees;
+//! `neuraloc_features::retrieval`), against the best keyframe of the map. It tells a retrieval
+//! failure from a matching or PnP failure, and compares global descriptors (VLAD, GeM) on the
+//! same map.
+//!
+//! It needs the mapping frames of the map in the dataset (matched by keyframe name) and depth
+//! for the queries; without them there is no score (`None`), not an error.
+
+use super::results::{QueryRecord, Results};
+use crate::data::{Dataset, FrameInfo};
+use crate::localize::LocalizationMap;
+use neuraloc_features::retrieval::{score_retrieval, OverlapOptions, QuerySurface};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+
+/// A retrieved frame "shares surface" when it sees at least this share of the query's.
+pub const MIN_SHARED: f64 = 0.1;
+
+/// Retrieval against the surface-overlap ground truth.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrievalQuality {
+    /// Queries scored (those that reached retrieval and have depth).
+    pub queries: usize,
+    /// Share of queries whose top-1 keyframe sees >= 10 % of their surface.
+    pub top1_shares_surface: f64,
+    /// Share of queries whose top-1 keyframe is the one that sees most of their surface.
+    pub top1_is_best: f64,
+    /// Mean of overlap(top-1) / overlap(best keyframe).
+    pub top1_relative_overlap: f64,
+    /// Share of queries for which one of the retrieved keyframes sees >= 10 %.
+    pub any_retrieved_shares_surface: f64,
+}
+
+/// Scores the retrievals recorded in `records` (one query each) against the geometry of
+/// `dataset`; `None` when the map's keyframes are not the dataset's mapping frames or no query
+/// has depth.
+pub fn retrieval_quality(
+    dataset: &dyn Dataset,
+    map: &dyn LocalizationMap,
+    records: &[QueryRecord],
+) -> Option<RetrievalQuality> {
+    let by_name: HashMap<&str, &FrameInfo> = dataset
+        .mapping()
+        .iter()
+        .chain(dataset.query())
+        .map(|f| (f.name.as_str(), f))
+        .collect();
+    let keyframes: Vec<&FrameInfo> = (0..map.num_keyframes())
+        .map(|i| by_name.get(map.keyframe(i).name).copied())
+        .collect::<Option<_>>()?;
+    let opts = OverlapOptions::default();
+    let ref_depth: Vec<Vec<f32>> = keyframes
+        .par_iter()
+        .map(|f| dataset.load_depth(f).ok())
+        .collect::<Option<_>>()?;
+    let rows: Vec<(Vec<usize>, Vec<f64>)> = records
+        .par_iter()
+        .filter(|r| !r.retrieved.is_empty())
+        .filter_map(|r| {
+            let info = by_name.get(r.name.as_str())?;
+            let depth = dataset.load_depth(info).ok()?;
+            let s = QuerySurface::new(info, &depth, opts);
+            if s.is_empty() {
+                return None;
+            }
+            let row = keyframes
+                .iter()
+                .zip(&ref_depth)
+                .map(|(k, d)| s.seen_by(k, d, opts))
+                .collect();
+            Some((r.retrieved.clone(), row))
+        })
+        .collect();
+    if rows.is_empty() {
+        return None;
+    }
+    let top1: Vec<usize> = rows.iter().map(|r| r.0[0]).collect();
+    let overlap: Vec<Vec<f64>> = rows.iter().map(|r| r.1.clone()).collect();
+    let s = score_retrieval(&top1, &overlap, MIN_SHARED);
+    let any = rows
+        .iter()
+        .filter(|(ret, row)| {
+            ret.iter()
+                .any(|&k| row.get(k).is_some_and(|&v| v > MIN_SHARED))
+        })
+        .count();
+    Some(RetrievalQuality {
+        queries: rows.len(),
+        top1_shares_surface: s.shares_surface,
+        top1_is_best: s.best_found,
+        top1_relative_overlap: s.mean_relative_overlap,
+        any_retrieved_shares_surface: any as f64 / rows.len() as f64,
+    })
+}
+
+/// Scores the retrievals of `results[0]` (every variant of one run retrieves the same
+/// keyframes: they share the query features) and attaches the score to each of them.
+pub fn attach_retrieval_quality(
+    results: &mut [Results],
+    map: &dyn LocalizationMap,
+    dataset: &dyn Dataset,
+) {
+    let Some(first) = results.first() else {
+        return;
+    };
+    let q = retrieval_quality(dataset, map, &first.records);
+    for r in results.iter_mut() {
+        r.retrieval = q.clone();
+    }
+}
