@@ -105,3 +105,30 @@ fn dataset_info_summary() {
         );
     }
 }
+
+/// The dev split's ground truth is itself inconsistent where KinectFusion drifted: query 300,
+/// recorded right after mapping frame 295, agrees with the mapping frames' depth to half a
+/// centimetre, while query 130 needs about 5 cm to sit on the surfaces of frames 85-95 (the
+/// `dataset consistency` report, which bounds every localization error on this split).
+#[test]
+fn ground_truth_consistency_separates_a_drifted_query_from_a_clean_one() {
+    use neuraloc_data::consistency::{align_frame, overlapping_frames, IcpConfig, ReferenceDepth};
+    let Some(dir) = require_shared("data/7scenes-redkitchen") else {
+        return;
+    };
+    let ds = open(&dir, None, Some("redkitchen-dev")).unwrap();
+    let correction_cm = |name: &str| {
+        let frame = ds.load(ds.frame(name).unwrap()).unwrap();
+        let refs: Vec<ReferenceDepth> = overlapping_frames(&frame, ds.mapping(), 3)
+            .into_iter()
+            .map(|info| ReferenceDepth::from_frame(&ds.load(info).unwrap()))
+            .collect();
+        let a = align_frame(&frame, &refs, &IcpConfig::default()).unwrap();
+        assert!(a.median_residual_m < 0.01, "{name}: {a:?}");
+        a.translation_m * 100.0
+    };
+    let clean = correction_cm("frame-000300");
+    let drifted = correction_cm("frame-000130");
+    assert!(clean < 1.5, "frame 300 needs {clean} cm");
+    assert!(drifted > 3.0, "frame 130 needs only {drifted} cm");
+}
