@@ -60,6 +60,7 @@ pub mod localize;
 pub mod localizer;
 
 pub mod explicit_map;
+pub mod field_check;
 pub mod map_file;
 pub mod mapping;
 pub mod serve;

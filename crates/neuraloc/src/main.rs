@@ -24,7 +24,8 @@ enum Command {
     Map(cli::map::MapArgs),
     /// The surface of a neural map as a coloured PLY mesh.
     Mesh(cli::mesh::MeshArgs),
-    /// Dataset folders: `info` describes one, `synth` writes a synthetic scene.
+    /// Dataset folders: `info` describes one, `synth` writes a synthetic scene, `consistency`
+    /// checks its ground truth against its depth.
     #[command(subcommand)]
     Dataset(cli::dataset::DatasetCommand),
     /// Local features (XFeat / ALIKE-N) of an image or a folder, with a picture.
@@ -33,6 +34,9 @@ enum Command {
     Localize(cli::localize::LocalizeArgs),
     /// Localizes a split's query frames and writes the results report.
     Evaluate(cli::evaluate::EvaluateArgs),
+    /// A neural map's rendered depth, descriptors and context against the sensors at a split's
+    /// query frames.
+    CheckField(cli::check_field::CheckFieldArgs),
     /// HTTP localization service: POST an image, get its pose as JSON.
     Serve(cli::serve::ServeArgs),
     /// The configuration file: `print` shows the effective one, documented.
@@ -51,6 +55,7 @@ fn main() -> anyhow::Result<()> {
         Command::Features(args) => cli::features::run(args),
         Command::Localize(args) => cli::localize::run(args),
         Command::Evaluate(args) => cli::evaluate::run(args),
+        Command::CheckField(args) => cli::check_field::run(args),
         Command::Serve(args) => cli::serve::run(args),
         Command::Config(command) => cli::config::run(command),
     }

@@ -6,6 +6,7 @@ pub mod bench_features;
 pub mod bench_field;
 pub mod bench_geometry;
 pub mod bench_localize;
+pub mod check_field;
 pub mod config;
 pub mod consistency;
 pub mod dataset;
