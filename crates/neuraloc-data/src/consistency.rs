@@ -433,12 +433,7 @@ fn summarize_alignments(per_frame: Vec<FrameConsistency>) -> ConsistencyReport {
         .collect();
     t.sort_by(f64::total_cmp);
     r.sort_by(f64::total_cmp);
-    let rank = |v: &[f64], q: f64| -> f64 {
-        if v.is_empty() {
-            return f64::NAN;
-        }
-        v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
-    };
+    let rank = neuraloc_geometry::metrics::nearest_rank;
     let within = |cm: f64| {
         if t.is_empty() {
             0.0

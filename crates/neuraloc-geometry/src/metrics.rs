@@ -43,6 +43,14 @@ pub struct SceneSummary {
     pub recall_10cm_5deg: f64,
 }
 
+/// Nearest-rank quantile (`q` in 0..=1) of values already sorted ascending; NaN when empty.
+pub fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
 /// Median with `None` standing for +infinity; `None` when the median itself is infinite or there
 /// are no values. For an even count the mean of the two middle values is used.
 pub fn median_with_failures(values: &[Option<f64>]) -> Option<f64> {

@@ -11,6 +11,7 @@ use neuraloc_field::field::{FieldError, NeuralField, RenderOptions};
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::geometry::metrics::nearest_rank;
 use crate::localize::{LocalizeError, QueryFeaturizer};
 
 /// What is sampled per frame.
@@ -116,8 +117,8 @@ pub fn check_field(
     let rays: usize = samples.iter().map(|s| s.summary.depth_rays).sum();
     Ok(FieldCheckReport {
         frames: samples.len(),
-        depth_median_error_cm: 100.0 * quantile(&depth, 0.5),
-        depth_p90_error_cm: 100.0 * quantile(&depth, 0.9),
+        depth_median_error_cm: 100.0 * nearest_rank(&depth, 0.5),
+        depth_p90_error_cm: 100.0 * nearest_rank(&depth, 0.9),
         depth_within_2cm: fraction(&depth, |e| e <= 0.02),
         depth_hit_fraction: if rays == 0 {
             0.0
@@ -247,7 +248,7 @@ fn check_frame(
         depth_hits: depth_errors.len(),
         depth_median_error_m: {
             depth_errors.sort_by(f64::total_cmp);
-            quantile(&depth_errors, 0.5)
+            nearest_rank(&depth_errors, 0.5)
         },
         keypoints: hits.len(),
         descriptor_cosine_mean: mean(&desc_cos),
@@ -275,14 +276,6 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
     }
 }
 
-/// Nearest-rank quantile of sorted values; NaN when empty.
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
-}
-
 fn mean(v: &[f64]) -> f64 {
     if v.is_empty() {
         f64::NAN
@@ -305,9 +298,9 @@ mod tests {
 
     #[test]
     fn quantiles_and_cosines() {
-        assert!(quantile(&[], 0.5).is_nan());
-        assert_eq!(quantile(&[1.0, 2.0, 3.0, 4.0], 0.5), 2.0);
-        assert_eq!(quantile(&[1.0, 2.0, 3.0, 4.0], 0.9), 4.0);
+        assert!(nearest_rank(&[], 0.5).is_nan());
+        assert_eq!(nearest_rank(&[1.0, 2.0, 3.0, 4.0], 0.5), 2.0);
+        assert_eq!(nearest_rank(&[1.0, 2.0, 3.0, 4.0], 0.9), 4.0);
         assert!((cosine(&[1.0, 0.0], &[2.0, 0.0]) - 1.0).abs() < 1e-12);
         assert!(cosine(&[1.0, 0.0], &[0.0, 3.0]).abs() < 1e-12);
         assert_eq!(cosine(&[0.0, 0.0], &[1.0, 0.0]), 0.0);

@@ -67,11 +67,8 @@ impl Drop for Scratch {
 
 /// Median and 95th percentile (nearest rank) of a sample.
 fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
     v.sort_by(f64::total_cmp);
-    let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    let rank = |q| neuraloc::geometry::metrics::nearest_rank(&v, q);
     (rank(0.5), rank(0.95))
 }
 

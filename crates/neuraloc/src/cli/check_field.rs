@@ -6,12 +6,13 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use neuraloc::data::{open, Dataset};
 use neuraloc::field_check::{check_field, FieldCheckOptions, FieldCheckReport};
 use neuraloc::localize::featurizer::ModelFeaturizer;
-use neuraloc::map_file::{read_header, write_atomically, MapKind, NeuralMap};
+use neuraloc::map_file::{read_header, MapKind, NeuralMap};
 use neuraloc::mapping::field_of;
+
+use super::report_output::{emit_report, query_progress};
 
 #[derive(Args)]
 pub struct CheckFieldArgs {
@@ -67,10 +68,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     if dataset.query().is_empty() {
         bail!("{}: the split has no query frames", args.dir.display());
     }
-    let bar = ProgressBar::new(dataset.query().len() as u64).with_style(
-        ProgressStyle::with_template("rendering queries {bar:30} {pos}/{len} {eta}")
-            .expect("a valid template"),
-    );
+    let bar = query_progress(dataset.query().len(), "rendering");
     let tick = || bar.inc(1);
     let opts = FieldCheckOptions {
         depth_stride: args.depth_stride.max(1),
@@ -78,16 +76,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     let report = check_field(&field, &featurizer, &dataset, &opts, &tick)
         .with_context(|| format!("checking {} on {}", args.map.display(), args.dir.display()))?;
     bar.finish_and_clear();
-    let json = serde_json::to_string_pretty(&report)?;
-    if let Some(out) = &args.out {
-        write_atomically(out, json.as_bytes())?;
-    }
-    if args.json {
-        println!("{json}");
-    } else {
-        print_summary(&report);
-    }
-    Ok(())
+    emit_report(&report, args.out.as_deref(), args.json, print_summary)
 }
 
 fn print_summary(r: &FieldCheckReport) {

@@ -7,11 +7,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use neuraloc_data::consistency::{check_queries, ConsistencyReport, IcpConfig};
 use neuraloc_data::{open, Format};
 
-use neuraloc::map_file::write_atomically;
+use super::report_output::{emit_report, query_progress};
 
 #[derive(Args)]
 pub struct ConsistencyArgs {
@@ -55,24 +54,12 @@ pub fn run(args: ConsistencyArgs) -> anyhow::Result<()> {
         stride: args.stride.max(1),
         ..IcpConfig::default()
     };
-    let bar = ProgressBar::new(dataset.query.len() as u64).with_style(
-        ProgressStyle::with_template("aligning queries {bar:30} {pos}/{len} {eta}")
-            .expect("a valid template"),
-    );
+    let bar = query_progress(dataset.query.len(), "aligning");
     let tick = || bar.inc(1);
     let report = check_queries(&dataset, args.references, &cfg, &tick)
         .with_context(|| format!("checking {}", args.dir.display()))?;
     bar.finish_and_clear();
-    let json = serde_json::to_string_pretty(&report)?;
-    if let Some(out) = &args.out {
-        write_atomically(out, json.as_bytes())?;
-    }
-    if args.json {
-        println!("{json}");
-    } else {
-        print_summary(&report);
-    }
-    Ok(())
+    emit_report(&report, args.out.as_deref(), args.json, print_summary)
 }
 
 fn print_summary(r: &ConsistencyReport) {

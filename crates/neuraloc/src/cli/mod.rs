@@ -16,4 +16,5 @@ pub mod features;
 pub mod localize;
 pub mod map;
 pub mod mesh;
+pub mod report_output;
 pub mod serve;

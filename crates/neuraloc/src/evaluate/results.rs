@@ -246,8 +246,7 @@ pub fn percentile(values: &[f64], q: f64) -> f64 {
     }
     let mut v = values.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
-    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    v[rank - 1]
+    crate::geometry::metrics::nearest_rank(&v, q)
 }
 
 /// Writes `bytes` to `path` through a temporary file beside it, so that a crash or a full disk
