@@ -39,9 +39,18 @@ pub(crate) fn freiburg_intrinsics(n: u32) -> Option<Intrinsics> {
 
 fn sensor_of(dir: &Path) -> Option<u32> {
     let abs = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
-    abs.ancestors().find_map(|a| {
-        let name = a.file_name()?.to_str()?.to_ascii_lowercase();
-        (1..=3).find(|n| name.contains(&format!("freiburg{n}")) || name.contains(&format!("fr{n}")))
+    abs.ancestors()
+        .find_map(|a| sensor_in_name(a.file_name()?.to_str()?))
+}
+
+/// The sensor named by one folder name: `freiburg2` anywhere, or `fr2` as a whole word
+/// (`fr2_desk`, `tum-fr2`). The short form must stand alone because random names such as a
+/// temporary folder `.tmpyWfR2d` contain it by chance.
+fn sensor_in_name(name: &str) -> Option<u32> {
+    let name = name.to_ascii_lowercase();
+    let words: Vec<&str> = name.split(|c: char| !c.is_ascii_alphanumeric()).collect();
+    (1..=3).find(|n| {
+        name.contains(&format!("freiburg{n}")) || words.iter().any(|w| *w == format!("fr{n}"))
     })
 }
 
@@ -145,4 +154,23 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
         skip_nonfinite_poses: false,
         warnings,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sensor_in_name;
+
+    #[test]
+    fn sensor_from_folder_names() {
+        assert_eq!(sensor_in_name("rgbd_dataset_freiburg1_xyz"), Some(1));
+        assert_eq!(sensor_in_name("fr3_office"), Some(3));
+        assert_eq!(sensor_in_name("tum-FR2"), Some(2));
+        assert_eq!(
+            sensor_in_name(".tmpyWfR2d"),
+            None,
+            "fr2 inside a random word"
+        );
+        assert_eq!(sensor_in_name("frame2"), None);
+        assert_eq!(sensor_in_name("desk"), None);
+    }
 }
