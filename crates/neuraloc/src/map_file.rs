@@ -18,7 +18,9 @@
 //! (the default, see `mapping::features::RetrievalKind`) the codebook learnt on the mapping
 //! frames travels with the map in the f32 section `retrieval.vlad_centres` [k, local dim]
 //! (in memory: [`MapHeader::vlad`]), so that localization encodes a query exactly as mapping
-//! encoded the keyframes. Version 2 added that section; version-1 maps are refused.
+//! encoded the keyframes. Version 2 added that section. Version 3 groups the surface points by
+//! the keyframe that observed them (section `points.keyframe_start`, see [`NeuralMap`]) instead
+//! of merging them across keyframes; older maps are refused.
 //!
 //! The same container carries the explicit baseline map (`MapKind::Explicit`, see
 //! `explicit_map.rs`), with f32 sections. Files are written to a temporary file beside the target
@@ -42,9 +44,11 @@ use sha2::{Digest, Sha256};
 pub const MAGIC: [u8; 8] = *b"NLMAP\0\x1a\n";
 /// The version of the layout and of the meaning of its contents. Bump it whenever either changes:
 /// a map of another version is refused rather than misread.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 /// The section holding the VLAD codebook of the keyframe descriptors.
 pub const VLAD_SECTION: &str = "retrieval.vlad_centres";
+/// The section of keyframe `i`'s first surface point (u32, one per keyframe plus the end).
+pub const KEYFRAME_START_SECTION: &str = "points.keyframe_start";
 
 const PREAMBLE: usize = 8 + 4 + 8;
 const CHECKSUM_LEN: usize = 32;
@@ -269,8 +273,14 @@ pub struct NeuralMap {
     /// The field's parameters, by name; `header.hyper["field"]` says how to assemble them.
     pub field_tensors: Vec<Tensor>,
     pub keyframes: Vec<Keyframe>,
-    /// Surface points in world coordinates (after quantization when loaded from a file).
+    /// Surface points in world coordinates (after quantization when loaded from a file),
+    /// grouped by keyframe: see [`NeuralMap::keyframe_points`].
     pub surface_points: Vec<Point3<f64>>,
+    /// Where each keyframe's points start in `surface_points`, plus the end: keyframe `i` owns
+    /// `keyframe_start[i]..keyframe_start[i + 1]`. Points are kept per keyframe, each lifted
+    /// with that keyframe's own depth and pose, because merging observations of several frames
+    /// mixes their pose errors (on redkitchen merged points localized 0.5 cm worse).
+    pub keyframe_start: Vec<u32>,
 }
 
 impl NeuralMap {
@@ -278,15 +288,35 @@ impl NeuralMap {
         self.field_tensors.iter().find(|t| t.name == name)
     }
 
+    /// The surface points observed by keyframe `i` (empty for an index out of range).
+    pub fn keyframe_points(&self, i: usize) -> &[Point3<f64>] {
+        keyframe_slice(&self.surface_points, &self.keyframe_start, i)
+    }
+
+    /// Checks that `keyframe_start` partitions the points among the keyframes.
+    fn check_grouping(&self) -> Result<(), String> {
+        check_keyframe_start(
+            &self.keyframe_start,
+            self.keyframes.len(),
+            self.surface_points.len(),
+        )
+    }
+
     /// Writes the map atomically; returns the file's size in bytes.
     pub fn save(&self, path: &Path) -> Result<u64, MapFileError> {
         if self.header.kind != MapKind::Neural {
             return Err(invalid(path, "a NeuralMap must have kind `neural`"));
         }
+        self.check_grouping().map_err(|e| invalid(path, e))?;
         let mut c = Container::new(path, &self.header, &self.keyframes)?;
         for t in &self.field_tensors {
             c.push_f16(path, &format!("field.{}", t.name), &t.shape, &t.data)?;
         }
+        c.push(
+            KEYFRAME_START_SECTION,
+            vec![self.keyframe_start.len()],
+            SectionData::U32(self.keyframe_start.clone()),
+        );
         let mut q = Vec::with_capacity(self.surface_points.len() * 3);
         for p in &self.surface_points {
             if !p.iter().all(|v| v.is_finite()) {
@@ -308,11 +338,14 @@ impl NeuralMap {
         c.expect_kind(path, MapKind::Neural)?;
         let keyframes = c.take_keyframes(path)?;
         let q = c.take_u16(path, "points.q16", Some(3))?;
+        let keyframe_start = c.take_u32(path, KEYFRAME_START_SECTION, None)?;
         let bounds = c.header.bounds;
-        let surface_points = q
+        let surface_points: Vec<_> = q
             .chunks_exact(3)
             .map(|c| bounds.dequantize([c[0], c[1], c[2]]))
             .collect();
+        check_keyframe_start(&keyframe_start, keyframes.len(), surface_points.len())
+            .map_err(|e| corrupt(path, e))?;
         let mut field_tensors = Vec::new();
         for s in std::mem::take(&mut c.sections) {
             let Some(name) = s.info.name.strip_prefix("field.") else {
@@ -332,8 +365,37 @@ impl NeuralMap {
             field_tensors,
             keyframes,
             surface_points,
+            keyframe_start,
         })
     }
+}
+
+/// `points[start[i]..start[i + 1]]`, empty when `i` is out of range.
+pub fn keyframe_slice<'a, T>(points: &'a [T], start: &[u32], i: usize) -> &'a [T] {
+    match (start.get(i), start.get(i + 1)) {
+        (Some(&a), Some(&b)) if a <= b && b as usize <= points.len() => {
+            &points[a as usize..b as usize]
+        }
+        _ => &[],
+    }
+}
+
+/// Checks that `start` (one entry per keyframe plus the end) partitions `points` points.
+pub fn check_keyframe_start(start: &[u32], keyframes: usize, points: usize) -> Result<(), String> {
+    if start.len() != keyframes + 1 {
+        return Err(format!(
+            "{} keyframe point offsets for {keyframes} keyframes (expected {})",
+            start.len(),
+            keyframes + 1
+        ));
+    }
+    if start[0] != 0 || start.windows(2).any(|w| w[0] > w[1]) || start[keyframes] as usize != points
+    {
+        return Err(format!(
+            "the keyframe point offsets do not split the {points} surface points in order"
+        ));
+    }
+    Ok(())
 }
 
 /// Reads only the header of a map file (any kind), after the full verification.
@@ -984,6 +1046,29 @@ pub(crate) mod tests {
                     Point3::new(-1.0 + 3.0 * t, 1.5 - 2.0 * t * t, 3.0 * (1.0 - t))
                 })
                 .collect(),
+            // The middle keyframe observed nothing.
+            keyframe_start: vec![0, 20, 20, 50],
+        }
+    }
+
+    #[test]
+    fn keyframe_point_offsets_must_partition_the_points() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.nlmap");
+        for bad in [
+            vec![0, 20, 50],
+            vec![1, 20, 20, 50],
+            vec![0, 30, 20, 50],
+            vec![0, 20, 20, 49],
+        ] {
+            let mut map = sample_map();
+            map.keyframe_start = bad.clone();
+            let err = map.save(&path).unwrap_err().to_string();
+            assert!(
+                err.contains("bad.nlmap") && err.contains("offsets"),
+                "{bad:?}: {err}"
+            );
+            assert!(!path.exists(), "no file is written");
         }
     }
 
@@ -1024,6 +1109,11 @@ pub(crate) mod tests {
         for (a, b) in map.surface_points.iter().zip(&back.surface_points) {
             assert!((a - b).norm() <= tol, "{a} vs {b}");
         }
+        assert_eq!(back.keyframe_start, map.keyframe_start);
+        assert_eq!(back.keyframe_points(0).len(), 20);
+        assert!(back.keyframe_points(1).is_empty());
+        assert_eq!(back.keyframe_points(2).len(), 30);
+        assert!(back.keyframe_points(3).is_empty(), "out of range");
         // No temporary file is left beside the map.
         let names: Vec<_> = fs::read_dir(dir.path()).unwrap().collect();
         assert_eq!(names.len(), 1);

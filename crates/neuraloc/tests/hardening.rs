@@ -187,6 +187,7 @@ fn damaged_and_foreign_files_are_clear_errors_never_panics() {
         surface_points: (0..10)
             .map(|i| Point3::new(0.1 * i as f64 - 0.5, 0.0, 0.2))
             .collect(),
+        keyframe_start: vec![0, 4, 10],
     };
     let path = dir.path().join("neural.nlmap");
     neural.save(&path).unwrap();

@@ -98,8 +98,8 @@ pub struct MappingSettings {
     pub iterations: Auto<u64>,
     /// Iterations between training checkpoints.
     pub checkpoint_every: u64,
-    /// Surface points closer than this share one voxel (metres).
-    pub voxel_size_m: f64,
+    /// Surface points kept per keyframe ("auto": from the map budget).
+    pub points_per_keyframe: Auto<usize>,
     /// Keypoints on depth edges (3x3 depth spread above this fraction of the depth) are not
     /// lifted to 3D.
     pub max_relative_depth_step: f32,
@@ -118,7 +118,7 @@ impl Default for MappingSettings {
             seed: o.seed,
             iterations: o.iterations.map_or(Auto::Auto, Auto::Value),
             checkpoint_every: o.checkpoint_every,
-            voxel_size_m: o.voxel_size,
+            points_per_keyframe: o.points_per_keyframe.map_or(Auto::Auto, Auto::Value),
             max_relative_depth_step: o.max_relative_depth_step,
             map_budget_bytes: o.map_budget_bytes,
             ray_pixel_stride: Auto::Auto,
@@ -299,9 +299,9 @@ impl Config {
                 "must be at least 1",
             ),
             (
-                positive(m.voxel_size_m),
-                "mapping.voxel_size_m",
-                "must be a positive number of metres",
+                m.points_per_keyframe != Auto::Value(0),
+                "mapping.points_per_keyframe",
+                "must be at least 1 (or \"auto\")",
             ),
             (
                 positive(m.max_relative_depth_step as f64),
@@ -393,7 +393,7 @@ impl Config {
         o.top_k = self.features.mapping_keypoints;
         o.iterations = m.iterations.get();
         o.seed = m.seed;
-        o.voxel_size = m.voxel_size_m;
+        o.points_per_keyframe = m.points_per_keyframe.get();
         o.max_relative_depth_step = m.max_relative_depth_step;
         o.map_budget_bytes = m.map_budget_bytes;
         o.checkpoint_every = m.checkpoint_every;

@@ -15,7 +15,7 @@ pub const DOCS: &[(&str, &str)] = &[
     ("mapping.seed", "Seed of the field's initialisation and of the training samples."),
     ("mapping.iterations", "Training iterations; \"auto\": the trainer's default (10,000)."),
     ("mapping.checkpoint_every", "Iterations between training checkpoints (`<map>.ckpt`, from which an interrupted run resumes)."),
-    ("mapping.voxel_size_m", "Lifted keypoints closer than this (metres) merge into one surface point."),
+    ("mapping.points_per_keyframe", "Surface points kept per keyframe (its best-scoring lifted keypoints, spread over the image); \"auto\": what the map budget leaves after the field and keyframes, at most 4096."),
     ("mapping.max_relative_depth_step", "A keypoint whose 3x3 depth spread exceeds this fraction of its depth sits on a depth edge and is not lifted."),
     ("mapping.map_budget_bytes", "Byte budget of the map file: the hash tables are sized from it and the scene bounds."),
     ("mapping.ray_pixel_stride", "Every n-th depth pixel in both directions becomes a training ray; \"auto\": about 160 rays per image row."),

@@ -40,7 +40,7 @@ fn every_key_is_documented_and_no_description_is_stale() {
 fn rendered_config_parses_back_and_comments_every_key() {
     let mut c = Config::default();
     c.mapping.iterations = Auto::Value(1500);
-    c.mapping.voxel_size_m = 0.02;
+    c.mapping.points_per_keyframe = Auto::Value(1000);
     c.train.kl_temperature = Auto::Value(0.2);
     c.features.cache_dir = Auto::Value("/tmp/some cache".into());
     c.localize.graph.alpha = 0.3;
@@ -103,12 +103,12 @@ fn partial_files_take_defaults_and_unknown_keys_or_bad_values_name_the_key() {
             &["my.toml", "iterations", "auto"],
         ),
         (
-            "[mapping]\nvoxel_size_m = \"big\"\n",
-            &["my.toml", "voxel_size_m"],
+            "[mapping]\npoints_per_keyframe = \"big\"\n",
+            &["my.toml", "points_per_keyframe"],
         ),
         (
-            "[mapping]\nvoxel_size_m = -1.0\n",
-            &["my.toml", "mapping.voxel_size_m"],
+            "[mapping]\npoints_per_keyframe = 0\n",
+            &["my.toml", "mapping.points_per_keyframe"],
         ),
         ("[mapping]\niterations = 0\n", &["mapping.iterations"]),
         ("[localize.graph]\nalpha = nan\n", &["localize.graph.alpha"]),
@@ -142,14 +142,14 @@ fn mapping_options_and_serve_options_follow_the_config() {
         (
             d.iterations,
             d.seed,
-            d.voxel_size,
+            d.points_per_keyframe,
             d.checkpoint_every,
             d.rays
         ),
         (
             o.iterations,
             o.seed,
-            o.voxel_size,
+            o.points_per_keyframe,
             o.checkpoint_every,
             o.rays
         )

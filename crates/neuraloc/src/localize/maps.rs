@@ -1,6 +1,6 @@
-//! The two maps behind [`LocalizationMap`]: the neural map (surface points + a field that
-//! renders descriptors and context) and the explicit baseline (stored descriptors), each with
-//! its per-keyframe candidate cache.
+//! The two maps behind [`LocalizationMap`]: the neural map (each keyframe's surface points + a
+//! field that renders descriptors and context) and the explicit baseline (stored descriptors),
+//! each with its per-keyframe candidate cache.
 
 use super::candidates::{
     explicit_candidates, neural_candidates, CandidateCache, CandidateSettings, Candidates,
@@ -8,7 +8,7 @@ use super::candidates::{
 };
 use super::pipeline::{KeyframeView, LocalizationMap};
 use crate::explicit_map::ExplicitMap;
-use crate::map_file::Keyframe;
+use crate::map_file::{check_keyframe_start, keyframe_slice, Keyframe};
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;
 use std::sync::Arc;
@@ -76,10 +76,14 @@ impl LocalizationMap for ExplicitLocalizationMap {
     }
 }
 
-/// A neural map ready for queries: keyframes, surface points and the field that renders them.
+/// A neural map ready for queries: keyframes, their surface points and the field that renders
+/// them.
 pub struct NeuralLocalizationMap {
     pub keyframes: Vec<Keyframe>,
-    pub surface: Vec<Point3<f64>>,
+    /// Surface points grouped by keyframe: keyframe `i` owns
+    /// `surface[keyframe_start[i]..keyframe_start[i + 1]]` (see `map_file::NeuralMap`).
+    surface: Vec<Point3<f64>>,
+    keyframe_start: Vec<u32>,
     pub renderer: Box<dyn RayRenderer>,
     pub settings: CandidateSettings,
     /// The codebook of VLAD keyframe descriptors (`None`: GeM keyframes).
@@ -88,20 +92,24 @@ pub struct NeuralLocalizationMap {
 }
 
 impl NeuralLocalizationMap {
+    /// Fails when `keyframe_start` does not split `surface` among the keyframes in order.
     pub fn new(
         keyframes: Vec<Keyframe>,
         surface: Vec<Point3<f64>>,
+        keyframe_start: Vec<u32>,
         renderer: Box<dyn RayRenderer>,
         settings: CandidateSettings,
-    ) -> Self {
-        Self {
+    ) -> Result<Self, String> {
+        check_keyframe_start(&keyframe_start, keyframes.len(), surface.len())?;
+        Ok(Self {
             keyframes,
             surface,
+            keyframe_start,
             renderer,
             settings,
             vlad: None,
             cache: CandidateCache::default(),
-        }
+        })
     }
 
     /// The same map with the VLAD codebook its keyframe descriptors were encoded with.
@@ -138,13 +146,17 @@ impl LocalizationMap for NeuralLocalizationMap {
             .get(i)
             .ok_or_else(|| format!("keyframe {i} does not exist"))?;
         self.cache.get_or_compute(i, || {
-            neural_candidates(
-                &self.surface,
+            let mut c = neural_candidates(
+                keyframe_slice(&self.surface, &self.keyframe_start, i),
                 &kf.pose,
                 &kf.intrinsics,
                 self.renderer.as_ref(),
                 &self.settings,
-            )
+            )?;
+            // Ids index the whole point list, so that merged keyframes keep them apart.
+            let first = self.keyframe_start[i];
+            c.ids.iter_mut().for_each(|id| *id += first);
+            Ok(c)
         })
     }
     fn vlad(&self) -> Option<&Vlad> {

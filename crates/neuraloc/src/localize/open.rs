@@ -77,15 +77,18 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
         MapKind::Neural => {
             let m = NeuralMap::load(path)?;
             let field = field_of(&m, path)?;
-            Box::new(
-                NeuralLocalizationMap::new(
-                    m.keyframes,
-                    m.surface_points,
-                    Box::new(FieldRenderer { field }),
-                    settings,
-                )
-                .with_vlad(m.header.vlad),
+            let map = NeuralLocalizationMap::new(
+                m.keyframes,
+                m.surface_points,
+                m.keyframe_start,
+                Box::new(FieldRenderer { field }),
+                settings,
             )
+            .map_err(|detail| MapFileError::Corrupt {
+                path: path.to_path_buf(),
+                detail,
+            })?;
+            Box::new(map.with_vlad(m.header.vlad))
         }
     };
     Ok(OpenedMap {

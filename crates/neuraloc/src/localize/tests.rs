@@ -213,16 +213,37 @@ fn visible(pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<(Point2<f64>, Point3<f64>)>
     v
 }
 
+/// The landmarks grouped by the keyframes that see them (a landmark seen by two keyframes is
+/// listed twice), and where each keyframe's group starts: the layout of a neural map's points.
+fn points_per_keyframe(kfs: &[Keyframe]) -> (Vec<Point3<f64>>, Vec<u32>) {
+    let k = intrinsics();
+    let all = landmarks();
+    let (mut points, mut start) = (Vec::new(), vec![0u32]);
+    for kf in kfs {
+        let inv = kf.pose.inverse();
+        points.extend(all.iter().filter(|p| {
+            k.project(&(inv * **p))
+                .is_some_and(|px: Point2<f64>| k.contains(&px))
+        }));
+        start.push(points.len() as u32);
+    }
+    (points, start)
+}
+
 fn neural_map(room_seed: u64) -> NeuralLocalizationMap {
+    let kfs = keyframes(8);
+    let (points, start) = points_per_keyframe(&kfs);
     NeuralLocalizationMap::new(
-        keyframes(8),
-        landmarks(),
+        kfs,
+        points,
+        start,
         Box::new(Room::new(room_seed)),
         CandidateSettings {
             max_candidates: 2500,
             ..Default::default()
         },
     )
+    .unwrap()
 }
 
 /// The baseline: for each keyframe, the wall points behind a grid of its pixels, each with
@@ -487,15 +508,18 @@ fn a_vlad_map_encodes_the_query_with_its_codebook() {
     for (kf, d) in vkfs.iter_mut().zip(&per_kf) {
         kf.global = vlad.encode(d).unwrap();
     }
+    let (points, start) = points_per_keyframe(&vkfs);
     let map = NeuralLocalizationMap::new(
         vkfs,
-        landmarks(),
+        points,
+        start,
         Box::new(Room::new(5)),
         CandidateSettings {
             max_candidates: 2500,
             ..Default::default()
         },
     )
+    .unwrap()
     .with_vlad(Some(vlad.clone()));
     let cfg = LocalizeConfig {
         top_k: 1,

@@ -36,7 +36,7 @@ use features::{FeatureError, FeaturePipeline};
 use rays::{frame_rays, KeypointTargets, RayOptions};
 use registered::RegisteredDepth;
 use report::{MappingReport, PhaseTimes};
-use surface::{lift_keypoints, VoxelMerger};
+use surface::{keyframe_points, lift_keypoints, points_per_keyframe, LiftedKeypoint};
 
 /// Why mapping failed.
 #[derive(Debug, thiserror::Error)]
@@ -76,8 +76,10 @@ pub struct MappingOptions {
     /// Training iterations (`None`: the trainer's default, 10,000).
     pub iterations: Option<u64>,
     pub seed: u64,
-    /// Surface points closer than this share one voxel (metres).
-    pub voxel_size: f64,
+    /// Surface points kept per keyframe (`None`: what the map budget leaves, see
+    /// `surface::points_per_keyframe`).
+    #[serde(default)]
+    pub points_per_keyframe: Option<usize>,
     /// A keypoint whose 3x3 depth neighbourhood varies by more than this fraction of its
     /// depth sits on a depth edge and is not lifted.
     pub max_relative_depth_step: f32,
@@ -111,7 +113,7 @@ impl MappingOptions {
             cache_dir,
             iterations: None,
             seed: 0,
-            voxel_size: 0.01,
+            points_per_keyframe: None,
             max_relative_depth_step: 0.05,
             rays: None,
             map_budget_bytes: 8_000_000,
@@ -157,7 +159,9 @@ pub fn sidecar_path(map: &Path) -> PathBuf {
 struct Gathered {
     rays: Vec<neuraloc_field::trainer::FrameRays>,
     keyframes: Vec<Keyframe>,
-    surface: VoxelMerger,
+    /// Per mapping frame: its keypoints with depth, the pixels of all its keypoints, and the
+    /// colour image size (the surface points are chosen from them once the budget is known).
+    frames_lifted: Vec<FrameLifted>,
     explicit_points: Vec<Point3<f32>>,
     explicit_desc: Vec<f32>,
     explicit_kf: Vec<u32>,
@@ -324,16 +328,32 @@ pub fn build_map(
         "train": train_config,
         "mapping": opts,
     });
+    let header =
+        MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper).with_vlad(gathered.vlad);
+    let field_tensors: Vec<Tensor> = field
+        .tensors()
+        .into_iter()
+        .map(|(name, data)| Tensor::new(name, vec![data.len()], data.to_vec()))
+        .collect();
+    let cap = opts.points_per_keyframe.unwrap_or_else(|| {
+        let other = bytes_besides_points(&header, &field_tensors, &gathered.keyframes);
+        points_per_keyframe(opts.map_budget_bytes, other, gathered.keyframes.len())
+    });
+    let mut surface_points = Vec::new();
+    let mut keyframe_start = vec![0u32];
+    for f in &gathered.frames_lifted {
+        surface_points.extend(keyframe_points(
+            &f.lifted, &f.pixels, f.width, f.height, cap,
+        ));
+        keyframe_start.push(surface_points.len() as u32);
+    }
+    report.points_per_keyframe = cap;
     let map = NeuralMap {
-        header: MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper)
-            .with_vlad(gathered.vlad),
-        field_tensors: field
-            .tensors()
-            .into_iter()
-            .map(|(name, data)| Tensor::new(name, vec![data.len()], data.to_vec()))
-            .collect(),
+        header,
+        field_tensors,
         keyframes: gathered.keyframes,
-        surface_points: gathered.surface.points(),
+        surface_points,
+        keyframe_start,
     };
     report.keyframes = map.keyframes.len();
     report.surface_points = map.surface_points.len();
@@ -346,6 +366,24 @@ pub fn build_map(
     let _ = std::fs::remove_file(&ckpt);
     let _ = std::fs::remove_file(&fit_file);
     Ok(report)
+}
+
+/// One mapping frame's lifted keypoints, kept until the point budget is known.
+struct FrameLifted {
+    lifted: Vec<LiftedKeypoint>,
+    pixels: Vec<[f32; 2]>,
+    width: u32,
+    height: u32,
+}
+
+/// What a neural map file takes besides its surface points: field tensors and keyframe
+/// descriptors (f16), the VLAD codebook (f32), the point offsets and the JSON header (about
+/// 300 bytes per keyframe, plus the hyper-parameters).
+fn bytes_besides_points(header: &MapHeader, tensors: &[Tensor], keyframes: &[Keyframe]) -> usize {
+    let field: usize = tensors.iter().map(|t| t.data.len() * 2).sum();
+    let global: usize = keyframes.iter().map(|k| k.global.len() * 2).sum();
+    let vlad = header.vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
+    field + global + vlad + 4 * (keyframes.len() + 1) + 400 * keyframes.len() + 16_384
 }
 
 /// The paper's field for `data`, with hash tables sized so that the map fits the budget
@@ -381,7 +419,7 @@ fn gather(
     let mut g = Gathered {
         rays: Vec::new(),
         keyframes: Vec::with_capacity(frames.len()),
-        surface: VoxelMerger::new(opts.voxel_size),
+        frames_lifted: Vec::with_capacity(frames.len()),
         explicit_points: Vec::new(),
         explicit_desc: Vec::new(),
         explicit_kf: Vec::new(),
@@ -420,7 +458,6 @@ fn gather(
         g.keypoints += f.local.len();
         g.lifted += lifted.len();
         for l in &lifted {
-            g.surface.add(&l.world);
             if opts.explicit {
                 g.explicit_points.push(l.world.cast::<f32>());
                 g.explicit_desc
@@ -440,6 +477,15 @@ fn gather(
             g.rays
                 .extend(frame_rays(&frame, &targets, Some(&f.context), &ray_opts));
         }
+        let n_lifted = lifted.len();
+        if !opts.explicit {
+            g.frames_lifted.push(FrameLifted {
+                lifted,
+                pixels: f.local.keypoints.clone(),
+                width: frame.info.k_colour.width,
+                height: frame.info.k_colour.height,
+            });
+        }
         g.keyframes.push(Keyframe {
             name: info.name.clone(),
             pose: info.pose,
@@ -452,7 +498,7 @@ fn gather(
                 "{}: {} keypoints, {} with depth",
                 info.name,
                 f.local.len(),
-                lifted.len()
+                n_lifted
             ),
         });
     }

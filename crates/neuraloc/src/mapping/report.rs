@@ -34,8 +34,10 @@ pub struct MappingReport {
     pub keyframes: usize,
     pub keypoints: usize,
     pub keypoints_with_depth: usize,
-    /// Neural map: voxel-merged surface points; explicit map: stored points.
+    /// Neural map: surface points of all keyframes; explicit map: stored points.
     pub surface_points: usize,
+    /// Neural map: the cap on surface points per keyframe (from the budget unless set).
+    pub points_per_keyframe: usize,
     pub training_rays: usize,
     pub iterations: u64,
     pub resumed_from: Option<u64>,
@@ -59,6 +61,7 @@ impl MappingReport {
             keypoints: 0,
             keypoints_with_depth: 0,
             surface_points: 0,
+            points_per_keyframe: 0,
             training_rays: 0,
             iterations: 0,
             resumed_from: None,

@@ -1,8 +1,11 @@
 //! The map's sparse surface points: mapping keypoints with valid depth, lifted to world
-//! coordinates and merged on a voxel grid, so that a place seen by many keyframes keeps one
-//! point (the mean of the observations in its voxel) instead of one per observation.
-
-use std::collections::HashMap;
+//! coordinates, kept per keyframe (each with that keyframe's own depth and pose) and thinned to
+//! a budget so that they spread over the keyframe's image.
+//!
+//! Why not one merged point per place: the poses of mapping frames disagree with each other by
+//! a couple of centimetres (the ground truth's own error, see `neuraloc_data::consistency`), and
+//! averaging the observations of many frames gives a point cloud that no single camera agrees
+//! with. Localizing against one keyframe's own points was 0.5 cm more accurate on redkitchen.
 
 use nalgebra::{Point2, Point3};
 use neuraloc_data::FrameInfo;
@@ -43,77 +46,127 @@ pub fn lift_keypoints(
         .collect()
 }
 
-/// Merges points that fall in the same cubic voxel.
-#[derive(Debug, Clone)]
-pub struct VoxelMerger {
-    voxel: f64,
-    cells: HashMap<[i64; 3], ([f64; 3], u32)>,
-    /// First-seen order of the cells, so the output does not depend on hash order.
-    order: Vec<[i64; 3]>,
+/// The surface points of one keyframe: at most `cap` of its lifted keypoints, first the best
+/// scoring one in each cell of a grid of about `cap` cells over the image (so that they cover
+/// it, which keeps PnP well conditioned), then the best remaining ones.
+/// `lifted` is in the keypoints' order (best score first), `keypoints` are their pixels.
+pub fn keyframe_points(
+    lifted: &[LiftedKeypoint],
+    keypoints: &[[f32; 2]],
+    width: u32,
+    height: u32,
+    cap: usize,
+) -> Vec<Point3<f64>> {
+    if lifted.len() <= cap {
+        return lifted.iter().map(|l| l.world).collect();
+    }
+    let cell = ((width as f64 * height as f64) / cap.max(1) as f64)
+        .sqrt()
+        .max(1.0);
+    let cols = (width as f64 / cell).ceil().max(1.0) as usize;
+    let rows = (height as f64 / cell).ceil().max(1.0) as usize;
+    let mut taken = vec![false; cols * rows];
+    let mut chosen = vec![false; lifted.len()];
+    let mut count = 0;
+    for (i, l) in lifted.iter().enumerate() {
+        let [x, y] = keypoints[l.index];
+        let cx = ((x.max(0.0) as f64 / cell) as usize).min(cols - 1);
+        let cy = ((y.max(0.0) as f64 / cell) as usize).min(rows - 1);
+        if !taken[cy * cols + cx] && count < cap {
+            taken[cy * cols + cx] = true;
+            chosen[i] = true;
+            count += 1;
+        }
+    }
+    for c in chosen.iter_mut() {
+        if count >= cap {
+            break;
+        }
+        if !*c {
+            *c = true;
+            count += 1;
+        }
+    }
+    lifted
+        .iter()
+        .zip(&chosen)
+        .filter(|(_, c)| **c)
+        .map(|(l, _)| l.world)
+        .collect()
 }
 
-impl VoxelMerger {
-    /// `voxel`: edge length in metres (finite, positive).
-    pub fn new(voxel: f64) -> Self {
-        assert!(voxel.is_finite() && voxel > 0.0, "voxel size {voxel}");
-        Self {
-            voxel,
-            cells: HashMap::new(),
-            order: Vec::new(),
-        }
-    }
+/// Bytes per stored surface point (three u16 coordinates).
+pub const BYTES_PER_POINT: usize = 6;
+/// More points than this per keyframe add little: localization's candidate grid has about as
+/// many cells.
+pub const MAX_POINTS_PER_KEYFRAME: usize = 4096;
+/// Fewer than this per keyframe and PnP starves; a budget too small for it is exceeded.
+pub const MIN_POINTS_PER_KEYFRAME: usize = 256;
 
-    pub fn add(&mut self, p: &Point3<f64>) {
-        if !p.iter().all(|v| v.is_finite()) {
-            return;
-        }
-        let key = [0, 1, 2].map(|a| (p[a] / self.voxel).floor() as i64);
-        let entry = self.cells.entry(key).or_insert_with(|| {
-            self.order.push(key);
-            ([0.0; 3], 0)
-        });
-        for a in 0..3 {
-            entry.0[a] += p[a];
-        }
-        entry.1 += 1;
-    }
-
-    pub fn len(&self) -> usize {
-        self.order.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.order.is_empty()
-    }
-
-    /// The mean of each voxel's points, in first-seen order.
-    pub fn points(&self) -> Vec<Point3<f64>> {
-        self.order
-            .iter()
-            .map(|k| {
-                let (s, n) = self.cells[k];
-                Point3::new(s[0] / n as f64, s[1] / n as f64, s[2] / n as f64)
-            })
-            .collect()
-    }
+/// The per-keyframe point cap that keeps the map within `budget` bytes when everything else
+/// (field, keyframes) takes `other_bytes`, clamped to
+/// `MIN_POINTS_PER_KEYFRAME..=MAX_POINTS_PER_KEYFRAME`.
+pub fn points_per_keyframe(budget: usize, other_bytes: usize, keyframes: usize) -> usize {
+    let left = budget.saturating_sub(other_bytes);
+    (left / (BYTES_PER_POINT * keyframes.max(1)))
+        .clamp(MIN_POINTS_PER_KEYFRAME, MAX_POINTS_PER_KEYFRAME)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn lifted(n: usize) -> (Vec<LiftedKeypoint>, Vec<[f32; 2]>) {
+        // Best scores crowd the top-left corner; the rest are spread over a 64x48 image.
+        let kps: Vec<[f32; 2]> = (0..n)
+            .map(|i| {
+                if i < n / 2 {
+                    [(i % 4) as f32, (i / 4 % 4) as f32]
+                } else {
+                    [(i * 7 % 64) as f32, (i * 13 % 48) as f32]
+                }
+            })
+            .collect();
+        let l = (0..n)
+            .map(|i| LiftedKeypoint {
+                index: i,
+                depth: 1.0,
+                world: Point3::new(i as f64, 0.0, 1.0),
+            })
+            .collect();
+        (l, kps)
+    }
+
     #[test]
-    fn merges_within_a_voxel_only() {
-        let mut m = VoxelMerger::new(0.01);
-        m.add(&Point3::new(0.001, 0.002, 0.003));
-        m.add(&Point3::new(0.003, 0.004, 0.005));
-        m.add(&Point3::new(0.011, 0.0, 0.0));
-        m.add(&Point3::new(-0.001, 0.0, 0.0));
-        m.add(&Point3::new(f64::NAN, 0.0, 0.0));
-        assert_eq!(m.len(), 3);
-        let pts = m.points();
-        assert!((pts[0] - Point3::new(0.002, 0.003, 0.004)).norm() < 1e-12);
-        assert!((pts[1].x - 0.011).abs() < 1e-12);
-        assert!((pts[2].x + 0.001).abs() < 1e-12);
+    fn keeps_everything_under_the_cap() {
+        let (l, k) = lifted(40);
+        let p = keyframe_points(&l, &k, 64, 48, 40);
+        assert_eq!(p.len(), 40);
+        assert_eq!(p[39].x, 39.0, "in keypoint order");
+    }
+
+    #[test]
+    fn thinning_spreads_over_the_image_and_fills_the_cap() {
+        let (l, k) = lifted(400);
+        let p = keyframe_points(&l, &k, 64, 48, 48);
+        assert_eq!(p.len(), 48);
+        // The 200 best are all in a 4x4 corner: spreading keeps only one of them per cell
+        // (the corner is one cell of 8x8 pixels), not the first 48 by score.
+        let corner = p.iter().filter(|q| q.x < 200.0).count();
+        assert!(corner <= 2, "{corner} points from the crowded corner");
+        assert!(p.iter().any(|q| q.x == 0.0), "the best keypoint is kept");
+    }
+
+    #[test]
+    fn the_cap_follows_the_budget() {
+        assert_eq!(points_per_keyframe(8_000_000, 6_800_000, 100), 2000);
+        assert_eq!(
+            points_per_keyframe(8_000_000, 9_000_000, 100),
+            MIN_POINTS_PER_KEYFRAME
+        );
+        assert_eq!(
+            points_per_keyframe(100_000_000, 0, 10),
+            MAX_POINTS_PER_KEYFRAME
+        );
     }
 }
