@@ -74,8 +74,10 @@ pub enum ConsistencyError {
 /// The outcome of aligning one frame.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Alignment {
-    /// The frame's colour-camera pose after the correction (`T_world_cam`).
-    #[serde(skip)]
+    /// The frame's colour-camera pose after the correction (`T_world_cam`); in JSON as
+    /// `[qw, qx, qy, qz, tx, ty, tz]`, so that localization errors can also be measured
+    /// against the pose consistent with the mapping frames' depth.
+    #[serde(serialize_with = "serialize_wxyz_t")]
     pub corrected_pose: Pose,
     /// How far the camera centre moves, metres.
     pub translation_m: f64,
@@ -89,6 +91,10 @@ pub struct Alignment {
     /// Directions of motion the overlapping surfaces do not constrain (0 = all six are):
     /// the correction leaves them alone.
     pub degenerate_directions: usize,
+}
+
+fn serialize_wxyz_t<S: serde::Serializer>(pose: &Pose, s: S) -> Result<S::Ok, S::Error> {
+    serde::Serialize::serialize(&neuraloc_geometry::pose::pose_to_wxyz_t(pose), s)
 }
 
 /// One reference frame's depth as points and normals in its depth camera, per pixel.
@@ -527,6 +533,16 @@ mod tests {
             "the correction must undo the shift: {a:?}"
         );
         assert!(dt < 2e-3 && dr < 0.1, "left {dt} m, {dr} deg");
+        // The report carries the corrected pose as [qw, qx, qy, qz, tx, ty, tz].
+        let json = serde_json::to_value(&a).unwrap();
+        let stored: Vec<f64> = serde_json::from_value(json["corrected_pose"].clone()).unwrap();
+        let back = neuraloc_geometry::pose::pose_from_quaternion(
+            [stored[4], stored[5], stored[6]],
+            [stored[0], stored[1], stored[2], stored[3]],
+        )
+        .unwrap();
+        assert!((back.translation.vector - a.corrected_pose.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&a.corrected_pose.rotation) < 1e-9);
     }
 
     #[test]
