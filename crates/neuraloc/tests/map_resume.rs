@@ -16,7 +16,9 @@ use neuraloc::mapping::report::MappingReport;
 use neuraloc::mapping::{checkpoint_path, sidecar_path};
 
 const BIN: &str = env!("CARGO_BIN_EXE_neuraloc");
-const ITERATIONS: u64 = 280;
+// Far more iterations than the interruptions need: a run must still be training when the
+// test, polling for its checkpoint on a loaded machine, sends the signal.
+const ITERATIONS: u64 = 800;
 const EVERY: u64 = 40;
 
 fn start_map(scene: &Path, out: &Path, config: &Path, log: &Path, extra: &[&str]) -> Child {
@@ -55,7 +57,7 @@ fn wait_for_checkpoint(child: &mut Child, ckpt: &Path, before: Option<SystemTime
             );
         }
         assert!(t.elapsed() < Duration::from_secs(120), "no checkpoint");
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(Duration::from_millis(2));
     }
 }
 
@@ -138,7 +140,10 @@ fn killed_and_interrupted_mapping_resumes_to_a_complete_map() {
         .unwrap();
     assert!(st.success());
     let status = child.wait().unwrap();
-    assert!(!status.success(), "{status}");
+    assert!(
+        !status.success(),
+        "the run ended ({status}) before SIGINT reached it"
+    );
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("resuming at iteration"), "{text}");
     no_map("after SIGINT");

@@ -60,7 +60,7 @@ pub struct MapArgs {
     /// Discard the checkpoint of an interrupted run and start over.
     #[arg(long)]
     pub restart: bool,
-    /// Keyframe descriptors for retrieval: vlad (default) or gem.
+    /// Keyframe descriptors for retrieval: vlad or gem (overrides `mapping.retrieval`).
     #[arg(long)]
     pub retrieval: Option<String>,
     /// Train without the alignment loss L_kl (the baseline of the ablation (c) row of

@@ -25,6 +25,7 @@ use neuraloc_field::trainer::TrainConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::localize::LocalizeConfig;
+use crate::mapping::features::RetrievalKind;
 use crate::mapping::rays::RayOptions;
 use crate::mapping::MappingOptions;
 
@@ -109,6 +110,11 @@ pub struct MappingSettings {
     pub ray_pixel_stride: Auto<u32>,
     /// Training rays on this coarser grid also carry context.
     pub ray_context_stride: Auto<u32>,
+    /// The keyframes' global descriptor, which queries are retrieved with.
+    pub retrieval: RetrievalKind,
+    /// Centres of the VLAD codebook (the keyframe descriptor has this many times the local
+    /// descriptor's dimension).
+    pub vlad_clusters: usize,
 }
 
 impl Default for MappingSettings {
@@ -123,6 +129,8 @@ impl Default for MappingSettings {
             map_budget_bytes: o.map_budget_bytes,
             ray_pixel_stride: Auto::Auto,
             ray_context_stride: Auto::Auto,
+            retrieval: o.retrieval.kind,
+            vlad_clusters: o.retrieval.clusters,
         }
     }
 }
@@ -287,7 +295,7 @@ impl Config {
         }
         let m = &self.mapping;
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &str, &str); 13] = [
+        let checks: [(bool, &str, &str); 14] = [
             (
                 m.iterations != Auto::Value(0),
                 "mapping.iterations",
@@ -297,6 +305,11 @@ impl Config {
                 m.checkpoint_every >= 1,
                 "mapping.checkpoint_every",
                 "must be at least 1",
+            ),
+            (
+                (2..=1024).contains(&m.vlad_clusters),
+                "mapping.vlad_clusters",
+                "must be from 2 to 1024",
             ),
             (
                 m.points_per_keyframe != Auto::Value(0),
@@ -396,6 +409,8 @@ impl Config {
         o.points_per_keyframe = m.points_per_keyframe.get();
         o.max_relative_depth_step = m.max_relative_depth_step;
         o.map_budget_bytes = m.map_budget_bytes;
+        o.retrieval.kind = m.retrieval;
+        o.retrieval.clusters = m.vlad_clusters;
         o.checkpoint_every = m.checkpoint_every;
         o.rays = match (m.ray_pixel_stride, m.ray_context_stride) {
             (Auto::Auto, Auto::Auto) => None,

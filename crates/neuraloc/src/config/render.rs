@@ -19,6 +19,8 @@ pub const DOCS: &[(&str, &str)] = &[
     ("mapping.max_relative_depth_step", "A keypoint whose 3x3 depth spread exceeds this fraction of its depth sits on a depth edge and is not lifted."),
     ("mapping.map_budget_bytes", "Byte budget of the map file: the hash tables are sized from it and the scene bounds."),
     ("mapping.ray_pixel_stride", "Every n-th depth pixel in both directions becomes a training ray; \"auto\": about 160 rays per image row."),
+    ("mapping.retrieval", "Global descriptor of the keyframes, which queries are retrieved with: \"vlad\" (over the local descriptors, codebook learnt on the mapping frames and stored in the map) or \"gem\" (of the context map)."),
+    ("mapping.vlad_clusters", "Centres of the VLAD codebook; a keyframe descriptor has this many times the local descriptor's dimension (f16 in the map)."),
     ("mapping.ray_context_stride", "Training rays on this coarser grid also carry the context target; \"auto\": twice ray_pixel_stride."),
     ("train", "Batch settings of training; \"auto\": what the trainer derives for the data. The sampling range and truncation always come from the data."),
     ("train.rays_per_batch", "Pixel rays per iteration (colour, depth, SDF, free-space losses)."),

@@ -158,7 +158,13 @@ fn mapping_options_and_serve_options_follow_the_config() {
     c.mapping.iterations = Auto::Value(7);
     c.train.rays_per_batch = Auto::Value(99);
     c.train.loss.kl = 0.5;
+    c.mapping.retrieval = crate::mapping::features::RetrievalKind::Gem;
+    c.mapping.vlad_clusters = 32;
     let d = c.mapping_options("m".into(), "c".into());
+    assert_eq!(
+        (d.retrieval.kind, d.retrieval.clusters),
+        (crate::mapping::features::RetrievalKind::Gem, 32)
+    );
     assert_eq!(
         d.rays,
         Some(RayOptions {
