@@ -6,6 +6,9 @@
 //!
 //! Needs the model weights in shared/models (skipped locally without them, fails under CI).
 
+#![cfg(unix)]
+
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime};
@@ -16,15 +19,23 @@ use neuraloc::mapping::report::MappingReport;
 use neuraloc::mapping::{checkpoint_path, sidecar_path};
 
 const BIN: &str = env!("CARGO_BIN_EXE_neuraloc");
-// Far more iterations than the interruptions need: a run must still be training when the
-// test, polling for its checkpoint on a loaded machine, sends the signal.
-const ITERATIONS: u64 = 800;
+const ITERATIONS: u64 = 280;
 const EVERY: u64 = 40;
 
 fn start_map(scene: &Path, out: &Path, config: &Path, log: &Path, extra: &[&str]) -> Child {
     let log = std::fs::File::create(log).unwrap();
-    Command::new(BIN)
-        .arg("map")
+    let mut cmd = Command::new(BIN);
+    // A command a non-interactive shell runs in the background (`cmd &`) starts with SIGINT
+    // ignored, and its children inherit that: the map would then shrug off the test's Ctrl-C.
+    // Restore the default action, which is what a terminal's Ctrl-C meets.
+    // SAFETY: `signal` is async-signal-safe, and nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    cmd.arg("map")
         .arg(scene)
         .arg("--out")
         .arg(out)
