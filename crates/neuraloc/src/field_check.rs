@@ -218,30 +218,22 @@ fn check_frame(
     let dd = features.desc_dim;
     let cd = features.ctx_dim;
     let hits: Vec<usize> = (0..kp_dirs.len()).filter(|&i| sem.hit[i]).collect();
-    let desc_cos: Vec<f64> = if sem_opts.descriptor {
+    // Cosine between the 2D and the rendered rows of the rays that hit, for one feature.
+    let hit_cosines = |rendered: bool, two_d: &[f32], three_d: &[f32], dim: usize| -> Vec<f64> {
+        if !rendered {
+            return Vec::new();
+        }
         hits.par_iter()
             .map(|&i| {
                 cosine(
-                    &features.desc[i * dd..(i + 1) * dd],
-                    &sem.descriptor[i * dd..(i + 1) * dd],
+                    &two_d[i * dim..(i + 1) * dim],
+                    &three_d[i * dim..(i + 1) * dim],
                 )
             })
             .collect()
-    } else {
-        Vec::new()
     };
-    let ctx_cos: Vec<f64> = if sem_opts.context {
-        hits.par_iter()
-            .map(|&i| {
-                cosine(
-                    &features.ctx[i * cd..(i + 1) * cd],
-                    &sem.context[i * cd..(i + 1) * cd],
-                )
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let desc_cos = hit_cosines(sem_opts.descriptor, &features.desc, &sem.descriptor, dd);
+    let ctx_cos = hit_cosines(sem_opts.context, &features.ctx, &sem.context, cd);
     let summary = FrameFieldCheck {
         name: info.name.clone(),
         depth_rays: dirs.len(),

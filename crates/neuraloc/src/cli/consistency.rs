@@ -1,27 +1,21 @@
 //! `neuraloc dataset consistency DIR --split S`: how far each query's ground-truth pose is from
 //! where its depth says it is, relative to the mapping frames' depth (see
-//! `neuraloc_data::consistency`). This is the floor under every localization error measured
-//! against those poses: a tracker's drift between a query and the mapping frames it revisits.
+//! `neuraloc_data::consistency`): a tracker's drift between a query and the mapping frames it
+//! revisits. The JSON report carries each corrected pose, to measure localization against too.
 
 use std::path::PathBuf;
 
+use super::dataset::DatasetSource;
+use super::report_output::{emit_report, query_progress};
 use anyhow::Context;
 use clap::Args;
 use neuraloc_data::consistency::{check_queries, ConsistencyReport, IcpConfig};
-use neuraloc_data::{open, Format};
 
-use super::report_output::{emit_report, query_progress};
-
+// `--split` names the split whose query frames are checked against its mapping frames.
 #[derive(Args)]
 pub struct ConsistencyArgs {
-    /// The dataset folder.
-    pub dir: PathBuf,
-    /// The format; detected from the files when not given.
-    #[arg(long)]
-    pub format: Option<String>,
-    /// The split whose query frames are checked against its mapping frames.
-    #[arg(long)]
-    pub split: Option<String>,
+    #[command(flatten)]
+    pub source: DatasetSource,
     /// Mapping frames each query is aligned to (those that see most of it).
     #[arg(long, default_value_t = 3)]
     pub references: usize,
@@ -37,16 +31,12 @@ pub struct ConsistencyArgs {
 }
 
 pub fn run(args: ConsistencyArgs) -> anyhow::Result<()> {
-    let format = args
-        .format
-        .as_deref()
-        .map(str::parse::<Format>)
-        .transpose()?;
-    let dataset = open(&args.dir, format, args.split.as_deref())?;
+    let dataset = args.source.open()?;
+    let dir = &args.source.dir;
     anyhow::ensure!(
         !dataset.query.is_empty() && !dataset.mapping.is_empty(),
         "{}: the split needs both mapping and query frames ({} and {})",
-        args.dir.display(),
+        dir.display(),
         dataset.mapping.len(),
         dataset.query.len()
     );
@@ -57,7 +47,7 @@ pub fn run(args: ConsistencyArgs) -> anyhow::Result<()> {
     let bar = query_progress(dataset.query.len(), "aligning");
     let tick = || bar.inc(1);
     let report = check_queries(&dataset, args.references, &cfg, &tick)
-        .with_context(|| format!("checking {}", args.dir.display()))?;
+        .with_context(|| format!("checking {}", dir.display()))?;
     bar.finish_and_clear();
     emit_report(&report, args.out.as_deref(), args.json, print_summary)
 }

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
 use neuraloc_data::synth::default_intrinsics;
-use neuraloc_data::{open, summarize, Format, StatsOptions, SynthConfig, SyntheticScene};
+use neuraloc_data::{
+    open, summarize, DiskDataset, Format, StatsOptions, SynthConfig, SyntheticScene,
+};
 
 #[derive(Subcommand)]
 pub enum DatasetCommand {
@@ -15,12 +17,13 @@ pub enum DatasetCommand {
     /// Write a procedural synthetic room (colour, depth, exact poses) in the own-data format.
     Synth(SynthArgs),
     /// How far each query's ground-truth pose is from where its depth says it is, relative to
-    /// the mapping frames' depth (point-to-plane ICP): the floor under localization errors.
+    /// the mapping frames' depth (point-to-plane ICP): the ground truth's drift.
     Consistency(super::consistency::ConsistencyArgs),
 }
 
+/// A dataset folder with its format and split: what the dataset subcommands read.
 #[derive(Args)]
-pub struct InfoArgs {
+pub struct DatasetSource {
     /// The dataset folder.
     pub dir: PathBuf,
     /// The format (7scenes, 7scenes-flat, 12scenes, replica-semnerf, replica-niceslam, tum,
@@ -31,6 +34,24 @@ pub struct InfoArgs {
     /// redkitchen-dev-quick, or the path of a split file (`mapping NAME` / `query NAME` lines).
     #[arg(long)]
     pub split: Option<String>,
+}
+
+impl DatasetSource {
+    /// Opens the folder with the given (or detected) format and split.
+    pub fn open(&self) -> anyhow::Result<DiskDataset> {
+        let format = self
+            .format
+            .as_deref()
+            .map(str::parse::<Format>)
+            .transpose()?;
+        Ok(open(&self.dir, format, self.split.as_deref())?)
+    }
+}
+
+#[derive(Args)]
+pub struct InfoArgs {
+    #[command(flatten)]
+    pub source: DatasetSource,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -78,18 +99,13 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
 }
 
 fn info(args: InfoArgs) -> anyhow::Result<()> {
-    let format = args
-        .format
-        .as_deref()
-        .map(str::parse::<Format>)
-        .transpose()?;
-    let dataset = open(&args.dir, format, args.split.as_deref())?;
+    let dataset = args.source.open()?;
     let options = StatsOptions {
         max_frames: args.stats_frames.max(1),
         ..StatsOptions::default()
     };
     let summary = summarize(&dataset, options)
-        .with_context(|| format!("summarising {}", args.dir.display()))?;
+        .with_context(|| format!("summarising {}", args.source.dir.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
