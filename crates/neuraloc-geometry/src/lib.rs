@@ -8,6 +8,7 @@
 pub mod assignment;
 pub mod bench;
 pub mod camera;
+pub mod distortion;
 pub mod epnp;
 pub mod metrics;
 pub mod p3p;
@@ -19,6 +20,7 @@ pub mod synthetic;
 
 pub use assignment::{max_weight_matching_dense, max_weight_matching_sparse, Matching};
 pub use camera::Intrinsics;
+pub use distortion::{DistortionError, RadialDistortion};
 pub use pose::{Pose, PoseError};
 pub use ransac::{estimate_absolute_pose, PnpError, PoseEstimate, RansacConfig, RansacOutcome};
 pub use rigid::CamFromWorld;

@@ -12,6 +12,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::geometry::metrics::nearest_rank;
+use crate::geometry::RadialDistortion;
 use crate::localize::{LocalizeError, QueryFeaturizer};
 
 /// What is sampled per frame.
@@ -19,11 +20,17 @@ use crate::localize::{LocalizeError, QueryFeaturizer};
 pub struct FieldCheckOptions {
     /// Every `depth_stride`-th depth pixel, in both directions, is a depth ray.
     pub depth_stride: u32,
+    /// The colour camera's distortion (the map's): keypoint rays go through the undistorted
+    /// keypoints.
+    pub colour_distortion: RadialDistortion,
 }
 
 impl Default for FieldCheckOptions {
     fn default() -> Self {
-        Self { depth_stride: 8 }
+        Self {
+            depth_stride: 8,
+            colour_distortion: RadialDistortion::NONE,
+        }
     }
 }
 
@@ -68,6 +75,9 @@ pub struct FieldCheckReport {
     pub frames: usize,
     /// Over all depth rays of all frames pooled.
     pub depth_median_error_cm: f64,
+    /// Median of rendered - measured z-depth (signed): negative when the field's surface sits
+    /// in front of the measured one. A bias here shifts every rendered feature along its ray.
+    pub depth_median_signed_error_cm: f64,
     pub depth_p90_error_cm: f64,
     pub depth_within_2cm: f64,
     pub depth_hit_fraction: f64,
@@ -80,7 +90,10 @@ pub struct FieldCheckReport {
 /// Per-frame raw values, pooled by [`check_field`].
 struct FrameSamples {
     summary: FrameFieldCheck,
+    /// Signed, rendered - measured; `pool` sorts them by value, so the absolute errors are
+    /// taken before pooling.
     depth_errors: Vec<f64>,
+    depth_abs_errors: Vec<f64>,
     desc_cos: Vec<f64>,
     ctx_cos: Vec<f64>,
 }
@@ -111,13 +124,15 @@ pub fn check_field(
         v.sort_by(f64::total_cmp);
         v
     };
-    let depth = pool(|s| &s.depth_errors);
+    let depth = pool(|s| &s.depth_abs_errors);
+    let signed = pool(|s| &s.depth_errors);
     let desc = pool(|s| &s.desc_cos);
     let ctx = pool(|s| &s.ctx_cos);
     let rays: usize = samples.iter().map(|s| s.summary.depth_rays).sum();
     Ok(FieldCheckReport {
         frames: samples.len(),
         depth_median_error_cm: 100.0 * nearest_rank(&depth, 0.5),
+        depth_median_signed_error_cm: 100.0 * nearest_rank(&signed, 0.5),
         depth_p90_error_cm: 100.0 * nearest_rank(&depth, 0.9),
         depth_within_2cm: fraction(&depth, |e| e <= 0.02),
         depth_hit_fraction: if rays == 0 {
@@ -182,10 +197,11 @@ fn check_frame(
     let rendered = field
         .render_rays(&origins, &dirs, &depth_opts)
         .map_err(render_err)?;
-    let mut depth_errors: Vec<f64> = (0..dirs.len())
+    let depth_errors: Vec<f64> = (0..dirs.len())
         .filter(|&i| rendered.hit[i])
-        .map(|i| (rendered.depth[i] as f64 * z_per_metre[i] - measured[i]).abs())
+        .map(|i| rendered.depth[i] as f64 * z_per_metre[i] - measured[i])
         .collect();
+    let mut depth_abs_errors: Vec<f64> = depth_errors.iter().map(|e| e.abs()).collect();
 
     // Descriptors and context: the query's own keypoints, along the colour camera's rays.
     let features = featurizer
@@ -200,7 +216,8 @@ fn check_frame(
         .keypoints
         .iter()
         .map(|p| {
-            let d_cam = kc.ray_direction(&Point2::new(p[0] as f64, p[1] as f64));
+            let ideal = opts.colour_distortion.undistort_keypoint(&kc, *p);
+            let d_cam = kc.ray_direction(&Point2::new(ideal[0] as f64, ideal[1] as f64));
             let d = (info.pose.rotation * d_cam.normalize()).cast::<f32>();
             [d.x, d.y, d.z]
         })
@@ -239,8 +256,8 @@ fn check_frame(
         depth_rays: dirs.len(),
         depth_hits: depth_errors.len(),
         depth_median_error_m: {
-            depth_errors.sort_by(f64::total_cmp);
-            nearest_rank(&depth_errors, 0.5)
+            depth_abs_errors.sort_by(f64::total_cmp);
+            nearest_rank(&depth_abs_errors, 0.5)
         },
         keypoints: hits.len(),
         descriptor_cosine_mean: mean(&desc_cos),
@@ -249,6 +266,7 @@ fn check_frame(
     Ok(FrameSamples {
         summary,
         depth_errors,
+        depth_abs_errors,
         desc_cos,
         ctx_cos,
     })

@@ -35,6 +35,7 @@ use half::f16;
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;
 use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t};
+use neuraloc_geometry::RadialDistortion;
 use neuraloc_geometry::{Intrinsics, Pose};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -221,6 +222,11 @@ pub struct MapHeader {
     /// section [`VLAD_SECTION`], not in the JSON).
     #[serde(skip)]
     pub vlad: Option<Vlad>,
+    /// Radial distortion of the mapping frames' colour camera (estimated at mapping or
+    /// given); queries taken with that camera are undistorted with it. Absent: a pinhole
+    /// camera, as in maps written before it existed.
+    #[serde(default, skip_serializing_if = "RadialDistortion::is_none")]
+    pub colour_distortion: RadialDistortion,
 }
 
 impl MapHeader {
@@ -237,7 +243,14 @@ impl MapHeader {
             bounds,
             hyper,
             vlad: None,
+            colour_distortion: RadialDistortion::NONE,
         }
+    }
+
+    /// The same header with the colour camera's distortion.
+    pub fn with_colour_distortion(mut self, d: RadialDistortion) -> Self {
+        self.colour_distortion = d;
+        self
     }
 
     /// The same header with a VLAD codebook.
@@ -929,6 +942,10 @@ impl Container {
             meta.intrinsics
                 .validate()
                 .map_err(|e| corrupt(path, format!("keyframe {} intrinsics: {e}", meta.name)))?;
+            self.header
+                .colour_distortion
+                .validate(&meta.intrinsics)
+                .map_err(|e| corrupt(path, format!("keyframe {}: {e}", meta.name)))?;
             let global = globals[i * gdim..(i + 1) * gdim]
                 .iter()
                 .map(|h| h.to_f32())
@@ -1259,6 +1276,30 @@ pub(crate) mod tests {
         let e = map.save(&bad).unwrap_err();
         assert!(e.to_string().contains("VLAD"), "{e}");
         assert!(!bad.exists());
+    }
+
+    #[test]
+    fn colour_distortion_round_trips_and_a_folding_one_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lens.nlmap");
+        let mut map = sample_map();
+        assert!(map.header.colour_distortion.is_none());
+        map.header.colour_distortion = RadialDistortion::new(-0.065, 0.01);
+        map.save(&path).unwrap();
+        let back = NeuralMap::load(&path).unwrap();
+        assert_eq!(back.header.colour_distortion, map.header.colour_distortion);
+        // Without one, the header says nothing (maps from before it existed read as pinhole).
+        let plain = dir.path().join("plain.nlmap");
+        sample_map().save(&plain).unwrap();
+        assert!(read_header(&plain).unwrap().colour_distortion.is_none());
+        // A model with no inverse inside the keyframes' images cannot be used.
+        map.header.colour_distortion = RadialDistortion::new(-3.0, 0.0);
+        let bad = dir.path().join("folding.nlmap");
+        let e = map
+            .save(&bad)
+            .and_then(|_| NeuralMap::load(&bad).map(|_| 0))
+            .unwrap_err();
+        assert!(e.to_string().contains("folds over"), "{e}");
     }
 
     #[test]

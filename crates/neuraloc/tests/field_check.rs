@@ -28,12 +28,20 @@ fn a_trained_map_renders_held_out_views_and_an_untrained_one_does_not() {
     let tick = || {
         frames.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     };
-    let cfg = FieldCheckOptions { depth_stride: 4 };
+    let cfg = FieldCheckOptions {
+        depth_stride: 4,
+        ..Default::default()
+    };
     let trained = check_field(&field, &featurizer, &scene, &cfg, &tick).unwrap();
     assert_eq!(trained.frames, 3);
     assert_eq!(frames.into_inner(), 3);
     assert!(trained.depth_hit_fraction > 0.9, "{trained:?}");
     assert!(trained.depth_median_error_cm < 3.0, "{trained:?}");
+    // The signed median lies within the absolute one.
+    assert!(
+        trained.depth_median_signed_error_cm.abs() <= trained.depth_median_error_cm + 1e-9,
+        "{trained:?}"
+    );
     assert!(trained.descriptor_cosine_mean > 0.6, "{trained:?}");
     assert!(trained.context_cosine_mean > 0.6, "{trained:?}");
 

@@ -9,7 +9,7 @@
 use neuraloc::data::shared::require_shared;
 use neuraloc::data::{SynthConfig, SyntheticScene};
 use neuraloc::evaluate::retrieval::retrieval_quality;
-use neuraloc::evaluate::{run_queries, EvalError, Results};
+use neuraloc::evaluate::{run_queries, EvalError, Results, RunEvent};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer, Variant};
 use neuraloc::mapping::{build_map, MappingOptions};
@@ -21,6 +21,11 @@ fn explicit_map(scene: &SyntheticScene, models: &Path, dir: &Path) -> std::path:
     let out = dir.join("synth_explicit.nlmap");
     build_map(scene, "synthetic", "official", &opts, &out, &mut |_| {}).expect("mapping");
     out
+}
+
+/// Whether an estimate is within 5 cm of the truth (then its inliers are true matches).
+fn close_to_truth(truth: &neuraloc::geometry::Pose, est: &neuraloc::geometry::Pose) -> bool {
+    (truth.translation.vector - est.translation.vector).norm() < 0.05
 }
 
 #[test]
@@ -41,7 +46,8 @@ fn synthetic_scene_end_to_end_and_bad_input() {
     )
     .unwrap();
 
-    // Every query frame, through every stage.
+    // Every query frame, through every stage; the matches are kept as `--dump-matches` does.
+    let mut matches = Vec::new();
     let records = run_queries(
         opened.map.as_ref(),
         &featurizer,
@@ -49,10 +55,48 @@ fn synthetic_scene_end_to_end_and_bad_input() {
         &cfg,
         &[Variant::Full],
         None,
-        &mut |_, _| {},
+        &mut |event| {
+            if let RunEvent::Localized {
+                query,
+                localization,
+                ..
+            } = event
+            {
+                matches.push((query.clone(), localization.clone()));
+            }
+        },
     )
     .unwrap()
     .remove(0);
+    // The scene's poses are exact: the inliers of a localized query reproject at its true pose
+    // near their keypoints, and they are the matches the estimate agrees with.
+    assert_eq!(matches.len(), 8);
+    for (info, l) in &matches {
+        let Some(est) = l.pose else { continue };
+        assert_eq!(l.correspondences.len(), l.matches);
+        assert_eq!(
+            l.correspondences.iter().filter(|c| c.inlier).count(),
+            l.inliers
+        );
+        let reproj = |pose: &neuraloc::geometry::Pose, c: &neuraloc::localize::Correspondence| {
+            let p = pose.inverse() * nalgebra::Point3::from(c.point.map(|v| v));
+            info.k_colour.project(&p).map_or(f64::INFINITY, |px| {
+                (px.x - c.pixel[0] as f64).hypot(px.y - c.pixel[1] as f64)
+            })
+        };
+        let inliers: Vec<_> = l.correspondences.iter().filter(|c| c.inlier).collect();
+        let at_estimate = inliers.iter().filter(|c| reproj(&est, c) < 8.0).count();
+        assert_eq!(at_estimate, inliers.len(), "{}", info.name);
+        let mut at_truth: Vec<f64> = inliers.iter().map(|c| reproj(&info.pose, c)).collect();
+        at_truth.sort_by(f64::total_cmp);
+        if close_to_truth(&info.pose, &est) {
+            assert!(
+                at_truth[at_truth.len() / 2] < 3.0,
+                "{}: {at_truth:?}",
+                info.name
+            );
+        }
+    }
     let r = Results::from_records(
         "explicit",
         "synthetic",
@@ -96,7 +140,7 @@ fn synthetic_scene_end_to_end_and_bad_input() {
         &cfg,
         &[Variant::Full],
         None,
-        &mut |_, _| {},
+        &mut |_| {},
     )
     .unwrap_err();
     assert!(matches!(e, EvalError::NoQueries), "{e}");

@@ -55,7 +55,7 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
         }
     })
     .unwrap();
-    assert_eq!(phases, ["features", "training"]);
+    assert_eq!(phases, ["lens", "features", "training"]);
     assert!(
         !checkpoint_path(&out).exists(),
         "a finished run removes its checkpoint"
@@ -66,6 +66,9 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     assert_eq!(side.iterations, 120);
     assert_eq!(side.mapping_frames, 8);
     assert_eq!(side.keyframes, 8);
+    // The synthetic camera is a pinhole one: no distortion is invented for it.
+    assert_eq!(side.lens.source, "none", "{:?}", side.lens);
+    assert_eq!(side.lens.k1, 0.0);
     assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
     assert!(side.timings_s.training_s > 0.0 && side.timings_s.total_s >= side.timings_s.training_s);
     assert!(side.final_losses["total"].as_f64().unwrap().is_finite());

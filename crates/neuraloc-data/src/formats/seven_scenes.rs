@@ -5,6 +5,8 @@
 //! Cameras: depth fx = fy = 585, colour fx = fy = 525 (the value used by DSAC*, ACE and
 //! others), both centred at (320, 240), 640x480; the colour camera is taken to share the depth
 //! camera's pose (identity extrinsic). Depth in millimetres, 0 and 65535 = no measurement.
+//! The colour camera's lens distortion is not published: the images are read as they are, and
+//! mapping estimates it (`mapping.colour_distortion`).
 
 use std::path::Path;
 

@@ -72,6 +72,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     let tick = || bar.inc(1);
     let opts = FieldCheckOptions {
         depth_stride: args.depth_stride.max(1),
+        colour_distortion: map.header.colour_distortion,
     };
     let report = check_field(&field, &featurizer, &dataset, &opts, &tick)
         .with_context(|| format!("checking {} on {}", args.map.display(), args.dir.display()))?;
@@ -82,9 +83,10 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
 fn print_summary(r: &FieldCheckReport) {
     println!("{} query frames rendered", r.frames);
     println!(
-        "depth: median error {:.2} cm, 90th percentile {:.2} cm, within 2 cm {:.1} %, rays that \
-         found a surface {:.1} %",
+        "depth: median error {:.2} cm (signed median {:+.2} cm), 90th percentile {:.2} cm, \
+         within 2 cm {:.1} %, rays that found a surface {:.1} %",
         r.depth_median_error_cm,
+        r.depth_median_signed_error_cm,
         r.depth_p90_error_cm,
         100.0 * r.depth_within_2cm,
         100.0 * r.depth_hit_fraction

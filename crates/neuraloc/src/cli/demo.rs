@@ -147,6 +147,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         config: args.config.clone(),
         limit: None,
         models: Some(models),
+        dump_matches: false,
     })?;
     Ok(())
 }

@@ -8,7 +8,8 @@
 use anyhow::{bail, Context};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use neuraloc::evaluate::{run_queries, write_report, Results};
+use neuraloc::evaluate::matches::MatchDump;
+use neuraloc::evaluate::{run_queries, write_report, Results, RunEvent};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
 use std::path::{Path, PathBuf};
@@ -47,6 +48,10 @@ pub struct EvaluateArgs {
     /// shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
+    /// Also write every query's 2D-3D matches (pixel, map point, score, inlier flag) with its
+    /// intrinsics, truth and estimate to OUT/matches/<variant>.jsonl.
+    #[arg(long)]
+    pub dump_matches: bool,
 }
 
 fn open(path: &Path, cfg: &LocalizeConfig) -> anyhow::Result<OpenedMap> {
@@ -67,6 +72,7 @@ fn evaluate_one(
     split: &str,
     models: &Path,
     limit: Option<usize>,
+    dump_dir: Option<&Path>,
 ) -> anyhow::Result<Vec<Results>> {
     let featurizer = ModelFeaturizer::for_map(
         &opened.header.features,
@@ -83,6 +89,11 @@ fn evaluate_one(
         .expect("valid template"),
     );
     bar.set_prefix(format!("{} map", opened.map.kind()));
+    let mut dump = dump_dir
+        .map(|d| MatchDump::create(d, names))
+        .transpose()
+        .context("starting the match dump")?;
+    let mut dump_error = None;
     let records = run_queries(
         opened.map.as_ref(),
         &featurizer,
@@ -90,12 +101,31 @@ fn evaluate_one(
         cfg,
         variants,
         limit,
-        &mut |done, info| {
-            bar.set_position(done as u64);
-            bar.set_message(info.name.clone());
+        &mut |event| match event {
+            RunEvent::QueryDone { done, query } => {
+                bar.set_position(done as u64);
+                bar.set_message(query.name.clone());
+            }
+            RunEvent::Localized {
+                variant,
+                query,
+                localization,
+            } => {
+                if let (Some(d), None) = (dump.as_mut(), &dump_error) {
+                    dump_error = d.record(variant, query, localization).err();
+                }
+            }
         },
     )?;
     bar.finish_and_clear();
+    if let Some(e) = dump_error {
+        return Err(anyhow::Error::from(e).context("writing the match dump"));
+    }
+    if let Some(d) = dump {
+        for p in d.finish().context("finishing the match dump")? {
+            eprintln!("matches: {}", p.display());
+        }
+    }
     let map_name = opened.path.display().to_string();
     records
         .into_iter()
@@ -132,6 +162,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         );
     }
     let opened = open(&args.map, &cfg)?;
+    let dump_dir = args.dump_matches.then(|| args.out.join("matches"));
     let variants: Vec<Variant> = if args.ablations {
         Variant::ALL.to_vec()
     } else {
@@ -151,6 +182,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         &args.split,
         &models,
         args.limit,
+        dump_dir.as_deref(),
     )?;
     neuraloc::evaluate::retrieval::attach_retrieval_quality(
         &mut all,
@@ -170,6 +202,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             &args.split,
             &models,
             args.limit,
+            dump_dir.as_deref(),
         )?);
     }
     if let Some(p) = &args.ablation_map_no_kl {
@@ -184,6 +217,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             &args.split,
             &models,
             args.limit,
+            dump_dir.as_deref(),
         )?);
     }
     let mut main = all.remove(0);

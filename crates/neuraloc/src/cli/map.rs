@@ -210,6 +210,28 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
     if let Some(b) = bar.take() {
         b.finish();
     }
+    let lens = &report.lens;
+    match lens.source.as_str() {
+        "estimated" => println!(
+            "colour lens: k1 = {:+.3}, estimated from {} matches in {} frame pairs (median \
+             reprojection {:.2} px, {:.2} px as a pinhole camera)",
+            lens.k1,
+            lens.matches,
+            lens.pairs,
+            lens.median_residual_px_fitted,
+            lens.median_residual_px_pinhole
+        ),
+        "given" => println!(
+            "colour lens: k1 = {:+.3}, k2 = {:+.3} (given)",
+            lens.k1, lens.k2
+        ),
+        _ if lens.pairs > 0 => println!(
+            "colour lens: pinhole (the fitted k1 {:+.3} did not explain {} matches clearly \
+             better)",
+            lens.fitted_k1, lens.matches
+        ),
+        _ => println!("colour lens: pinhole"),
+    }
     let config_file = map_config_path(&args.out);
     super::config::write_effective(&config_file, &cfg, Some(&models))?;
     println!(

@@ -115,6 +115,11 @@ pub struct MappingSettings {
     /// Centres of the VLAD codebook (the keyframe descriptor has this many times the local
     /// descriptor's dimension).
     pub vlad_clusters: usize,
+    /// Radial distortion [k1, k2] of the colour camera: "auto" estimates k1 from the mapping
+    /// frames' poses and depth (kept only when it explains their matches clearly better than
+    /// a pinhole camera); [0, 0] is a pinhole camera. Queries taken with the same intrinsics
+    /// are undistorted with it.
+    pub colour_distortion: Auto<[f64; 2]>,
 }
 
 impl Default for MappingSettings {
@@ -131,6 +136,7 @@ impl Default for MappingSettings {
             ray_context_stride: Auto::Auto,
             retrieval: o.retrieval.kind,
             vlad_clusters: o.retrieval.clusters,
+            colour_distortion: Auto::Auto,
         }
     }
 }
@@ -295,7 +301,7 @@ impl Config {
         }
         let m = &self.mapping;
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &str, &str); 14] = [
+        let checks: [(bool, &str, &str); 15] = [
             (
                 m.iterations != Auto::Value(0),
                 "mapping.iterations",
@@ -310,6 +316,13 @@ impl Config {
                 (2..=1024).contains(&m.vlad_clusters),
                 "mapping.vlad_clusters",
                 "must be from 2 to 1024",
+            ),
+            (
+                m.colour_distortion
+                    .get()
+                    .is_none_or(|d| d.iter().all(|v| v.is_finite())),
+                "mapping.colour_distortion",
+                "must be \"auto\" or two finite numbers [k1, k2]",
             ),
             (
                 m.points_per_keyframe != Auto::Value(0),
@@ -412,6 +425,10 @@ impl Config {
         o.retrieval.kind = m.retrieval;
         o.retrieval.clusters = m.vlad_clusters;
         o.checkpoint_every = m.checkpoint_every;
+        o.colour_distortion = m
+            .colour_distortion
+            .get()
+            .map(|[k1, k2]| crate::geometry::RadialDistortion::new(k1, k2));
         o.rays = match (m.ray_pixel_stride, m.ray_context_stride) {
             (Auto::Auto, Auto::Auto) => None,
             (p, c) => {

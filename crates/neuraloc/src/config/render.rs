@@ -21,6 +21,7 @@ pub const DOCS: &[(&str, &str)] = &[
     ("mapping.ray_pixel_stride", "Every n-th depth pixel in both directions becomes a training ray; \"auto\": about 160 rays per image row."),
     ("mapping.retrieval", "Global descriptor of the keyframes, which queries are retrieved with: \"vlad\" (over the local descriptors, codebook learnt on the mapping frames and stored in the map) or \"gem\" (of the context map)."),
     ("mapping.vlad_clusters", "Centres of the VLAD codebook; a keyframe descriptor has this many times the local descriptor's dimension (f16 in the map)."),
+    ("mapping.colour_distortion", "Radial distortion [k1, k2] of the colour camera. \"auto\": k1 estimated from the mapping frames' poses and depth (keypoints of frame pairs lifted and reprojected), kept only when it explains their matches clearly and consistently better than a pinhole camera; [0.0, 0.0]: a pinhole camera. Queries with the mapping camera's intrinsics are undistorted with it."),
     ("mapping.ray_context_stride", "Training rays on this coarser grid also carry the context target; \"auto\": twice ray_pixel_stride."),
     ("train", "Batch settings of training; \"auto\": what the trainer derives for the data. The sampling range and truncation always come from the data."),
     ("train.rays_per_batch", "Pixel rays per iteration (colour, depth, SDF, free-space losses)."),

@@ -174,6 +174,29 @@ fn mapping_options_and_serve_options_follow_the_config() {
     );
     assert_eq!(d.iterations, Some(7));
     assert_eq!(d.train.rays_per_batch, Auto::Value(99));
+    // The lens: estimated by default, or given.
+    assert_eq!(d.colour_distortion, None);
+    let given = Config::parse(
+        "[mapping]\ncolour_distortion = [-0.05, 0.01]\n",
+        Path::new("lens.toml"),
+    )
+    .unwrap();
+    assert_eq!(
+        given
+            .mapping_options("m".into(), "c".into())
+            .colour_distortion,
+        Some(crate::geometry::RadialDistortion::new(-0.05, 0.01))
+    );
+    let e = Config::parse(
+        "[mapping]\ncolour_distortion = [nan, 0.0]\n",
+        Path::new("nan.toml"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("mapping.colour_distortion") && e.contains("nan.toml"),
+        "{e}"
+    );
     c.serve.threads = Auto::Value(3);
     c.serve.read_timeout_s = 1.5;
     let s = c.serve.options();

@@ -1,8 +1,10 @@
 //! Evaluation of a localizer on a split: the per-query records and the summary that
 //! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
-//! PNG plots, index.html: [`report`]).
+//! PNG plots, index.html: [`report`]), and the optional dump of every query's matches
+//! ([`matches`]).
 
 pub mod ablation;
+pub mod matches;
 pub mod plot;
 pub mod report;
 pub mod results;
@@ -11,4 +13,4 @@ pub mod run;
 
 pub use report::{write_report, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};
-pub use run::{run_queries, EvalError};
+pub use run::{run_queries, EvalError, RunEvent};

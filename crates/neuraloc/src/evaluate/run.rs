@@ -9,7 +9,8 @@
 use super::results::QueryRecord;
 use crate::data::{Dataset, FrameInfo};
 use crate::localize::{
-    localize_features, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer, Variant,
+    localize_features, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
+    QueryFeaturizer, Variant,
 };
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -22,8 +23,21 @@ pub enum EvalError {
     Localize(#[from] LocalizeError),
 }
 
+/// What [`run_queries`] reports as it goes.
+pub enum RunEvent<'a> {
+    /// Variant `variant` of a query was localized (or failed to be) from its features: what
+    /// the records leave out, e.g. the matches, can be kept from here.
+    Localized {
+        variant: usize,
+        query: &'a FrameInfo,
+        localization: &'a Localization,
+    },
+    /// A query is finished (all variants); `done` queries so far (for a progress bar).
+    QueryDone { done: usize, query: &'a FrameInfo },
+}
+
 /// Localizes every query of `dataset` for each variant; returns one record list per variant,
-/// in the order given. `on_query(done)` is called after each query (for a progress bar).
+/// in the order given, and reports each step to `on_event`.
 /// A query whose image cannot be read or that cannot be localized is a failure with its
 /// reason; a misconfiguration aborts the run.
 pub fn run_queries(
@@ -33,7 +47,7 @@ pub fn run_queries(
     cfg: &LocalizeConfig,
     variants: &[Variant],
     limit: Option<usize>,
-    on_query: &mut dyn FnMut(usize, &FrameInfo),
+    on_event: &mut dyn FnMut(RunEvent),
 ) -> Result<Vec<Vec<QueryRecord>>, EvalError> {
     cfg.validate().map_err(LocalizeError::Config)?;
     let queries = dataset.query();
@@ -70,7 +84,10 @@ pub fn run_queries(
             Ok(img) => img,
             Err(e) => {
                 fail_all(&mut out, format!("reading the image: {e}"), 0.0);
-                on_query(qi + 1, info);
+                on_event(RunEvent::QueryDone {
+                    done: qi + 1,
+                    query: info,
+                });
                 continue;
             }
         };
@@ -84,7 +101,10 @@ pub fn run_queries(
                 k_h: k.height,
             };
             fail_all(&mut out, e.to_string(), 0.0);
-            on_query(qi + 1, info);
+            on_event(RunEvent::QueryDone {
+                done: qi + 1,
+                query: info,
+            });
             continue;
         }
         let feats = match featurizer.featurize(&image, &k, need_context) {
@@ -95,7 +115,10 @@ pub fn run_queries(
                     e.to_string(),
                     t_feat.elapsed().as_secs_f64() * 1e3,
                 );
-                on_query(qi + 1, info);
+                on_event(RunEvent::QueryDone {
+                    done: qi + 1,
+                    query: info,
+                });
                 continue;
             }
         };
@@ -103,6 +126,11 @@ pub fn run_queries(
         for (vi, vcfg) in cfgs.iter().enumerate() {
             let rec = match localize_features(map, &feats, &k, vcfg) {
                 Ok(l) => {
+                    on_event(RunEvent::Localized {
+                        variant: vi,
+                        query: info,
+                        localization: &l,
+                    });
                     let mut stage_ms = l.stage_ms.clone();
                     stage_ms.insert("features".into(), features_ms);
                     for (name, ms) in &feats.stage_ms {
@@ -136,7 +164,10 @@ pub fn run_queries(
             };
             out[vi].push(rec);
         }
-        on_query(qi + 1, info);
+        on_event(RunEvent::QueryDone {
+            done: qi + 1,
+            query: info,
+        });
     }
     Ok(out)
 }

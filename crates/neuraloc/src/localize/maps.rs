@@ -8,6 +8,7 @@ use super::candidates::{
 };
 use super::pipeline::{KeyframeView, LocalizationMap};
 use crate::explicit_map::ExplicitMap;
+use crate::geometry::RadialDistortion;
 use crate::map_file::{check_keyframe_start, keyframe_slice, Keyframe};
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;
@@ -74,6 +75,9 @@ impl LocalizationMap for ExplicitLocalizationMap {
     fn vlad(&self) -> Option<&Vlad> {
         self.map.header.vlad.as_ref()
     }
+    fn colour_distortion(&self) -> RadialDistortion {
+        self.map.header.colour_distortion
+    }
 }
 
 /// A neural map ready for queries: keyframes, their surface points and the field that renders
@@ -88,6 +92,8 @@ pub struct NeuralLocalizationMap {
     pub settings: CandidateSettings,
     /// The codebook of VLAD keyframe descriptors (`None`: GeM keyframes).
     pub vlad: Option<Vlad>,
+    /// The mapping frames' colour distortion.
+    pub colour_distortion: RadialDistortion,
     cache: CandidateCache,
 }
 
@@ -108,8 +114,15 @@ impl NeuralLocalizationMap {
             renderer,
             settings,
             vlad: None,
+            colour_distortion: RadialDistortion::NONE,
             cache: CandidateCache::default(),
         })
+    }
+
+    /// The same map with its mapping camera's distortion.
+    pub fn with_colour_distortion(mut self, d: RadialDistortion) -> Self {
+        self.colour_distortion = d;
+        self
     }
 
     /// The same map with the VLAD codebook its keyframe descriptors were encoded with.
@@ -161,5 +174,8 @@ impl LocalizationMap for NeuralLocalizationMap {
     }
     fn vlad(&self) -> Option<&Vlad> {
         self.vlad.as_ref()
+    }
+    fn colour_distortion(&self) -> RadialDistortion {
+        self.colour_distortion
     }
 }

@@ -18,6 +18,6 @@ pub use graph::{build_graph, GraphError, Side, SparseGraph};
 pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
 pub use open::{open_map, FieldRenderer, OpenedMap};
 pub use pipeline::{
-    localize_features, localize_image, query_global, retrieve, Localization, LocalizationMap,
-    LocalizeError, QueryFeatures, QueryFeaturizer,
+    localize_features, localize_image, query_global, retrieve, Correspondence, Localization,
+    LocalizationMap, LocalizeError, QueryFeatures, QueryFeaturizer,
 };

@@ -88,7 +88,10 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
                 path: path.to_path_buf(),
                 detail,
             })?;
-            Box::new(map.with_vlad(m.header.vlad))
+            Box::new(
+                map.with_vlad(m.header.vlad)
+                    .with_colour_distortion(m.header.colour_distortion),
+            )
         }
     };
     Ok(OpenedMap {

@@ -17,7 +17,8 @@ use super::config::{LocalizeConfig, Matcher};
 use super::graph::{build_graph, GraphError, Side};
 use crate::geometry::assignment::{max_weight_matching_sparse, AssignmentError};
 use crate::geometry::{
-    estimate_absolute_pose, Intrinsics, PnpError, Pose, RansacConfig, RansacOutcome,
+    estimate_absolute_pose, Intrinsics, PnpError, Pose, RadialDistortion, RansacConfig,
+    RansacOutcome,
 };
 use nalgebra::Point2;
 use neuraloc_features::global::Vlad;
@@ -77,6 +78,21 @@ pub trait LocalizationMap: Send + Sync {
     fn vlad(&self) -> Option<&Vlad> {
         None
     }
+    /// Radial distortion of the camera the mapping frames were taken with.
+    fn colour_distortion(&self) -> RadialDistortion {
+        RadialDistortion::NONE
+    }
+    /// The distortion of a query camera with intrinsics `k`: the mapping camera's when `k` is
+    /// its pinhole model (the same camera), else none (another camera, whose distortion the
+    /// map cannot know).
+    fn query_distortion(&self, k: &Intrinsics) -> RadialDistortion {
+        let same_camera = self.num_keyframes() > 0 && self.keyframe(0).intrinsics == k;
+        if same_camera {
+            self.colour_distortion()
+        } else {
+            RadialDistortion::NONE
+        }
+    }
 }
 
 /// Features of one query image.
@@ -108,6 +124,22 @@ pub trait QueryFeaturizer: Send + Sync {
     ) -> Result<QueryFeatures, LocalizeError>;
 }
 
+/// One 2D-3D match that PnP was given: what `evaluate --dump-matches` writes, to study where
+/// matches land (e.g. their reprojection at the ground-truth pose).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Correspondence {
+    /// The query keypoint as observed, pixels (PnP used its undistorted pixel).
+    pub pixel: [f32; 2],
+    /// Index of the matched point in the map's point list.
+    pub point_id: u32,
+    /// World position of that point, metres.
+    pub point: [f64; 3],
+    /// Its matching score e_ij.
+    pub score: f32,
+    /// Whether it is an inlier of the returned pose (false for all when there is none).
+    pub inlier: bool,
+}
+
 /// The outcome of one query.
 #[derive(Debug, Clone, Default)]
 pub struct Localization {
@@ -123,6 +155,8 @@ pub struct Localization {
     pub matches: usize,
     pub inliers: usize,
     pub ransac_iterations: usize,
+    /// The matches given to PnP, with their inlier flags.
+    pub correspondences: Vec<Correspondence>,
     /// Retrieved keyframes (index, cosine), best first.
     pub retrieved: Vec<(usize, f32)>,
     /// Milliseconds per stage.
@@ -324,12 +358,8 @@ pub fn localize_features(
     out.stage_ms.insert("graph".into(), ms_since(t));
 
     let t = Instant::now();
-    let pairs: Vec<(usize, usize)> = match cfg.matcher {
-        Matcher::NearestNeighbour => graph
-            .nearest_neighbour()
-            .into_iter()
-            .map(|(i, j, _)| (i, j))
-            .collect(),
+    let pairs: Vec<(usize, usize, f32)> = match cfg.matcher {
+        Matcher::NearestNeighbour => graph.nearest_neighbour(),
         Matcher::Assignment => {
             let edges: Vec<(usize, usize, f64)> = (0..graph.rows)
                 .flat_map(|i| graph.row(i).map(move |(j, s)| (i, j, s as f64)))
@@ -337,7 +367,7 @@ pub fn localize_features(
             max_weight_matching_sparse(graph.rows, graph.cols, &edges, gcfg.min_score as f64)?
                 .pairs
                 .into_iter()
-                .map(|(i, j, _)| (i, j))
+                .map(|(i, j, s)| (i, j, s as f32))
                 .collect()
         }
     };
@@ -348,11 +378,26 @@ pub fn localize_features(
     }
 
     let t = Instant::now();
+    // PnP works on pinhole pixels: the keypoints are undistorted first.
+    let lens = map.query_distortion(k);
     let pixels: Vec<Point2<f64>> = pairs
         .iter()
-        .map(|&(i, _)| Point2::new(q.keypoints[i][0] as f64, q.keypoints[i][1] as f64))
+        .map(|&(i, _, _)| {
+            let kp = q.keypoints[i];
+            lens.undistort(k, &Point2::new(kp[0] as f64, kp[1] as f64))
+        })
         .collect();
-    let world: Vec<_> = pairs.iter().map(|&(_, j)| cand.points[j]).collect();
+    let world: Vec<_> = pairs.iter().map(|&(_, j, _)| cand.points[j]).collect();
+    out.correspondences = pairs
+        .iter()
+        .map(|&(i, j, score)| Correspondence {
+            pixel: q.keypoints[i],
+            point_id: cand.ids[j],
+            point: cand.points[j].coords.into(),
+            score,
+            inlier: false,
+        })
+        .collect();
     let rcfg = RansacConfig {
         threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
         confidence: cfg.ransac_confidence,
@@ -370,6 +415,9 @@ pub fn localize_features(
     match outcome {
         RansacOutcome::Pose(p) => {
             out.inliers = p.num_inliers;
+            for (c, &inlier) in out.correspondences.iter_mut().zip(&p.inliers) {
+                c.inlier = inlier;
+            }
             out.pose = Some(p.t_world_cam);
         }
         RansacOutcome::NoPose { best_inliers, .. } => {

@@ -9,6 +9,7 @@
 
 pub mod checkpoint_fit;
 pub mod features;
+pub mod lens;
 pub mod rays;
 pub mod registered;
 pub mod report;
@@ -29,6 +30,7 @@ use neuraloc_field::trainer::{
 use serde::{Deserialize, Serialize};
 
 use crate::explicit_map::ExplicitMap;
+use crate::geometry::RadialDistortion;
 use crate::map_file::{
     FeatureInfo, Keyframe, MapFileError, MapHeader, MapKind, NeuralMap, SceneBounds, Tensor,
 };
@@ -62,6 +64,8 @@ pub enum MappingError {
     CheckpointMismatch { checkpoint: PathBuf, detail: String },
     #[error("scene bounds: {0}")]
     Bounds(String),
+    #[error("colour distortion: {0}")]
+    Distortion(#[from] crate::geometry::DistortionError),
 }
 
 /// Settings of a mapping run. Everything scene-dependent is derived from the data.
@@ -102,6 +106,10 @@ pub struct MappingOptions {
     /// Overrides of the trainer's batch settings and loss weights (`[train]` of the config).
     #[serde(default)]
     pub train: crate::config::TrainSettings,
+    /// Radial distortion of the colour camera: `None` estimates it from the mapping frames
+    /// (see `lens`); `Some` is given (all zero: a pinhole camera).
+    #[serde(default)]
+    pub colour_distortion: Option<RadialDistortion>,
 }
 
 impl MappingOptions {
@@ -123,6 +131,7 @@ impl MappingOptions {
             retrieval: features::RetrievalOptions::default(),
             no_kl: false,
             train: Default::default(),
+            colour_distortion: None,
         }
     }
 }
@@ -204,9 +213,45 @@ pub fn build_map(
     .map_err(|e| MappingError::Bounds(e.to_string()))?;
     times.bounds_s = t.elapsed().as_secs_f64();
 
+    // The colour camera's distortion, before anything is lifted with it.
+    let t = Instant::now();
+    let pipeline = FeaturePipeline::load(opts)?;
+    let (distortion, lens_report) = match opts.colour_distortion {
+        Some(d) => {
+            for f in frames {
+                d.validate(&f.k_colour)?;
+            }
+            let report = lens::LensReport {
+                source: if d.is_none() { "none" } else { "given" }.into(),
+                k1: d.k1,
+                k2: d.k2,
+                ..Default::default()
+            };
+            (d, report)
+        }
+        None => {
+            on_event(MappingEvent::Phase {
+                name: "lens",
+                total: 1,
+            });
+            let found = lens::calibrate(
+                dataset,
+                &pipeline,
+                opts.max_relative_depth_step,
+                &lens::LensOptions::default(),
+            )?;
+            on_event(MappingEvent::Progress {
+                done: 1,
+                message: format!("k1 {:+.3} ({})", found.1.fitted_k1, found.1.source),
+            });
+            found
+        }
+    };
+    times.lens_s = t.elapsed().as_secs_f64();
+
     // Features and rays, frame by frame.
     let t = Instant::now();
-    let gathered = gather(dataset, opts, on_event)?;
+    let gathered = gather(dataset, opts, &pipeline, &distortion, on_event)?;
     times.features_s = t.elapsed().as_secs_f64();
 
     let mut report = MappingReport::new(dataset_label, split_label, out, opts);
@@ -214,6 +259,7 @@ pub fn build_map(
     report.keypoints = gathered.keypoints;
     report.keypoints_with_depth = gathered.lifted;
     report.bounds = bounds;
+    report.lens = lens_report;
 
     if opts.explicit {
         let t = Instant::now();
@@ -223,7 +269,8 @@ pub fn build_map(
             bounds,
             serde_json::json!({ "mapping": opts }),
         )
-        .with_vlad(gathered.vlad.clone());
+        .with_vlad(gathered.vlad.clone())
+        .with_colour_distortion(distortion);
         let map = ExplicitMap {
             header,
             keyframes: gathered.keyframes,
@@ -328,8 +375,9 @@ pub fn build_map(
         "train": train_config,
         "mapping": opts,
     });
-    let header =
-        MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper).with_vlad(gathered.vlad);
+    let header = MapHeader::new(MapKind::Neural, gathered.features, bounds, hyper)
+        .with_vlad(gathered.vlad)
+        .with_colour_distortion(distortion);
     let field_tensors: Vec<Tensor> = field
         .tensors()
         .into_iter()
@@ -407,10 +455,11 @@ fn field_config_for(
 fn gather(
     dataset: &dyn Dataset,
     opts: &MappingOptions,
+    pipeline: &FeaturePipeline,
+    distortion: &RadialDistortion,
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<Gathered, MappingError> {
     let frames = dataset.mapping();
-    let pipeline = FeaturePipeline::load(opts)?;
     let features = pipeline.info();
     on_event(MappingEvent::Phase {
         name: "features",
@@ -444,6 +493,7 @@ fn gather(
             .keypoints
             .iter()
             .map(|k| {
+                let k = distortion.undistort_keypoint(&frame.info.k_colour, *k);
                 registered
                     .at_keypoint(k[0], k[1], opts.max_relative_depth_step)
                     .unwrap_or(0.0)
@@ -453,6 +503,7 @@ fn gather(
             &frame.info,
             &registered,
             &f.local.keypoints,
+            distortion,
             opts.max_relative_depth_step,
         );
         g.keypoints += f.local.len();
@@ -474,8 +525,13 @@ fn gather(
                 descriptors: &f.local.descriptors,
                 depths: &depths,
             };
-            g.rays
-                .extend(frame_rays(&frame, &targets, Some(&f.context), &ray_opts));
+            g.rays.extend(frame_rays(
+                &frame,
+                &targets,
+                Some(&f.context),
+                distortion,
+                &ray_opts,
+            ));
         }
         let n_lifted = lifted.len();
         if !opts.explicit {

@@ -7,6 +7,10 @@
 //! - keypoint rays are cast from the COLOUR camera through the 2D keypoints, with the
 //!   keypoints' descriptors (and context) as targets and the registered depth along the ray.
 //!
+//! The colour camera's radial distortion (`lens`) is applied where the colour image is touched:
+//! keypoint rays go through the keypoint's pinhole pixel, and a pixel ray's colour and context
+//! are read where its point is observed (the pinhole projection, distorted).
+//!
 //! Context targets are 1 KB per ray (256 f32), so only a sparser grid of pixel rays carries
 //! them: those rays go to a second `FrameRays` of the same frame (with no keypoints), and the
 //! trainer, which draws pixel rays uniformly over all frames, finds a fixed share of context
@@ -15,6 +19,7 @@
 use nalgebra::{Point2, Point3, Vector3};
 use neuraloc_data::Frame;
 use neuraloc_field::trainer::{FrameRays, RaySet};
+use neuraloc_geometry::RadialDistortion;
 
 /// A dense context feature map over the colour image.
 pub trait ContextSource: Sync {
@@ -55,11 +60,11 @@ impl RayOptions {
 
 /// What one frame contributes besides its pixels.
 pub struct KeypointTargets<'a> {
-    /// Colour-image pixels.
+    /// Observed colour-image pixels.
     pub keypoints: &'a [[f32; 2]],
     /// `keypoints.len() x dim`, unit rows.
     pub descriptors: &'a [f32],
-    /// z-depth in the colour camera per keypoint, 0 where unknown.
+    /// z-depth in the colour camera per keypoint (at its pinhole pixel), 0 where unknown.
     pub depths: &'a [f32],
 }
 
@@ -89,6 +94,7 @@ pub fn frame_rays(
     frame: &Frame,
     targets: &KeypointTargets,
     context: Option<&dyn ContextSource>,
+    distortion: &RadialDistortion,
     opts: &RayOptions,
 ) -> Vec<FrameRays> {
     let info = &frame.info;
@@ -116,7 +122,8 @@ pub fn frame_rays(
                 kc.project(&(t_cd * Point3::from(d_cam * z as f64)))
             } else {
                 kc.project(&Point3::from(t_cd.rotation * d_cam))
-            };
+            }
+            .map(|p| distortion.distort(kc, &p));
             let Some(pixel) = pixel.filter(|p| kc.contains(p)) else {
                 continue;
             };
@@ -148,7 +155,8 @@ pub fn frame_rays(
         targets.descriptors.len() / targets.keypoints.len()
     };
     for (i, k) in targets.keypoints.iter().enumerate() {
-        let d_cam = kc.ray_direction(&Point2::new(k[0] as f64, k[1] as f64));
+        let ideal = distortion.undistort_keypoint(kc, *k);
+        let d_cam = kc.ray_direction(&Point2::new(ideal[0] as f64, ideal[1] as f64));
         let n = d_cam.norm();
         kp.origins.push(o_colour);
         kp.directions.push(to_f32(&(r_wc * (d_cam / n))));
@@ -238,7 +246,7 @@ mod tests {
             descriptors: &[0.6, 0.8],
             depths: &[1.5],
         };
-        let sets = frame_rays(&f, &targets, Some(&Where), &opts);
+        let sets = frame_rays(&f, &targets, Some(&Where), &RadialDistortion::NONE, &opts);
         assert_eq!(sets.len(), 2);
         let (plain, ctx) = (&sets[0].pixels, &sets[1].pixels);
         assert_eq!(plain.len() + ctx.len(), 16 * 12);
@@ -296,9 +304,62 @@ mod tests {
             descriptors: &[],
             depths: &[],
         };
-        let sets = frame_rays(&f, &targets, None, &RayOptions::for_width(64));
+        let sets = frame_rays(
+            &f,
+            &targets,
+            None,
+            &RadialDistortion::NONE,
+            &RayOptions::for_width(64),
+        );
         assert_eq!(sets.len(), 1);
         assert!(sets[0].pixels.contexts.is_empty());
         assert_eq!(sets[0].pixels.len(), 64 * 48);
+    }
+
+    #[test]
+    fn with_distortion_keypoint_rays_follow_the_lens_and_features_are_read_where_observed() {
+        let f = frame();
+        let kc = f.info.k_colour;
+        let lens = RadialDistortion::new(-0.2, 0.0);
+        let kps = [[60.0f32, 44.0]];
+        let targets = KeypointTargets {
+            keypoints: &kps,
+            descriptors: &[1.0, 0.0],
+            depths: &[2.0],
+        };
+        let opts = RayOptions {
+            pixel_stride: 4,
+            context_stride: 8,
+        };
+        let sets = frame_rays(&f, &targets, Some(&Where), &lens, &opts);
+        // The keypoint ray goes through the pinhole pixel of the observed keypoint, which
+        // barrel distortion had pulled towards the centre.
+        let ideal = lens.undistort(&kc, &Point2::new(60.0, 44.0));
+        assert!(ideal.x > 60.0 && ideal.y > 44.0);
+        let kr = &sets[0].keypoints;
+        let (o, d, t) = (kr.origins[0], kr.directions[0], kr.depths[0]);
+        let q = Point3::new(
+            (o[0] + t * d[0]) as f64,
+            (o[1] + t * d[1]) as f64,
+            (o[2] + t * d[2]) as f64,
+        );
+        let seen = kc.project(&(f.info.pose.inverse() * q)).unwrap();
+        assert!((seen - ideal).norm() < 1e-3, "{seen} vs {ideal}");
+        // Its context is read at the observed keypoint.
+        assert_eq!(kr.contexts, vec![60.0, 44.0]);
+        // A context pixel ray reads the context where its point is observed: the distorted
+        // pinhole projection.
+        let ctx = &sets[1].pixels;
+        let (o, d, t) = (ctx.origins[0], ctx.directions[0], ctx.depths[0]);
+        let q = Point3::new(
+            (o[0] + t * d[0]) as f64,
+            (o[1] + t * d[1]) as f64,
+            (o[2] + t * d[2]) as f64,
+        );
+        let pin = kc.project(&(f.info.pose.inverse() * q)).unwrap();
+        let obs = lens.distort(&kc, &pin);
+        assert!((ctx.contexts[0] as f64 - obs.x).abs() < 1e-3);
+        assert!((ctx.contexts[1] as f64 - obs.y).abs() < 1e-3);
+        assert!((obs - pin).norm() > 0.01);
     }
 }

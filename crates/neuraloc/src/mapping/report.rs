@@ -14,6 +14,9 @@ use crate::map_file::{write_atomically, MapFileError, SceneBounds};
 pub struct PhaseTimes {
     /// Scene bounds from the depth images.
     pub bounds_s: f64,
+    /// The colour camera's distortion estimated (frame pairs loaded and matched).
+    #[serde(default)]
+    pub lens_s: f64,
     /// Frames loaded, 2D features (cached or computed), rays and surface points gathered.
     pub features_s: f64,
     /// Training data indexed and the field initialised (or resumed).
@@ -46,6 +49,8 @@ pub struct MappingReport {
     pub threads: usize,
     pub bounds: SceneBounds,
     pub timings_s: PhaseTimes,
+    /// The colour camera's radial distortion: estimated, given or none.
+    pub lens: super::lens::LensReport,
     pub options: MappingOptions,
 }
 
@@ -73,6 +78,7 @@ impl MappingReport {
                 max: [1.0; 3],
             },
             timings_s: PhaseTimes::default(),
+            lens: Default::default(),
             options: opts.clone(),
         }
     }

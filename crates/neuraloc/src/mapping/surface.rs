@@ -11,6 +11,7 @@ use nalgebra::{Point2, Point3};
 use neuraloc_data::FrameInfo;
 
 use super::registered::RegisteredDepth;
+use crate::geometry::RadialDistortion;
 
 /// A keypoint of one frame lifted to 3D.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,17 +23,22 @@ pub struct LiftedKeypoint {
     pub world: Point3<f64>,
 }
 
-/// Keypoints (colour-camera pixels) with a reliable depth, in world coordinates.
+/// Keypoints (observed colour-camera pixels) with a reliable depth, in world coordinates, lifted
+/// along their rays under the camera's `distortion`.
 pub fn lift_keypoints(
     info: &FrameInfo,
     registered: &RegisteredDepth,
     keypoints: &[[f32; 2]],
+    distortion: &RadialDistortion,
     max_relative_step: f32,
 ) -> Vec<LiftedKeypoint> {
     keypoints
         .iter()
         .enumerate()
         .filter_map(|(index, kp)| {
+            // Observed pixel -> the pinhole pixel of its ray (the registered depth is indexed
+            // by pinhole pixels too: it was splatted with the pinhole projection).
+            let kp = &distortion.undistort_keypoint(&info.k_colour, *kp);
             let z = registered.at_keypoint(kp[0], kp[1], max_relative_step)?;
             let p_cam = info
                 .k_colour
