@@ -194,6 +194,15 @@ mod tests {
     use neuraloc_data::{DepthEncoding, FrameInfo, FrameSource, Role};
     use neuraloc_geometry::Intrinsics;
 
+    /// The point at distance `t` along a ray.
+    fn ray_end(o: [f32; 3], d: [f32; 3], t: f32) -> Point3<f64> {
+        Point3::new(
+            (o[0] + t * d[0]) as f64,
+            (o[1] + t * d[1]) as f64,
+            (o[2] + t * d[2]) as f64,
+        )
+    }
+
     /// A feature map whose value encodes where it was read, to check the sampling position.
     struct Where;
     impl ContextSource for Where {
@@ -258,11 +267,7 @@ mod tests {
         assert_eq!(plain.depths[0], 0.0);
         let p = f.world_point(4, 0).unwrap();
         let (o, d, t) = (plain.origins[1], plain.directions[1], plain.depths[1]);
-        let q = Point3::new(
-            (o[0] + t * d[0]) as f64,
-            (o[1] + t * d[1]) as f64,
-            (o[2] + t * d[2]) as f64,
-        );
+        let q = ray_end(o, d, t);
         assert!((p - q).norm() < 1e-5, "{p} vs {q}");
         // Its colour comes from colour pixel 32 + (4 - 32) * 52.5 / 58.5 = 6.87 in x.
         let x = 32.0 + (4.0 - 32.0) * 52.5 / 58.5;
@@ -281,11 +286,7 @@ mod tests {
         let kr = &sets[0].keypoints;
         let pc = f.info.pose * f.info.k_colour.unproject(&Point2::new(10.0, 20.0), 1.5);
         let (o, d, t) = (kr.origins[0], kr.directions[0], kr.depths[0]);
-        let q = Point3::new(
-            (o[0] + t * d[0]) as f64,
-            (o[1] + t * d[1]) as f64,
-            (o[2] + t * d[2]) as f64,
-        );
+        let q = ray_end(o, d, t);
         assert!((pc - q).norm() < 1e-5);
         assert_eq!(kr.descriptors, vec![0.6, 0.8]);
         assert_eq!(kr.contexts, vec![10.0, 20.0]);
@@ -338,11 +339,7 @@ mod tests {
         assert!(ideal.x > 60.0 && ideal.y > 44.0);
         let kr = &sets[0].keypoints;
         let (o, d, t) = (kr.origins[0], kr.directions[0], kr.depths[0]);
-        let q = Point3::new(
-            (o[0] + t * d[0]) as f64,
-            (o[1] + t * d[1]) as f64,
-            (o[2] + t * d[2]) as f64,
-        );
+        let q = ray_end(o, d, t);
         let seen = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         assert!((seen - ideal).norm() < 1e-3, "{seen} vs {ideal}");
         // Its context is read at the observed keypoint.
@@ -351,11 +348,7 @@ mod tests {
         // pinhole projection.
         let ctx = &sets[1].pixels;
         let (o, d, t) = (ctx.origins[0], ctx.directions[0], ctx.depths[0]);
-        let q = Point3::new(
-            (o[0] + t * d[0]) as f64,
-            (o[1] + t * d[1]) as f64,
-            (o[2] + t * d[2]) as f64,
-        );
+        let q = ray_end(o, d, t);
         let pin = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         let obs = lens.distort(&kc, &pin);
         assert!((ctx.contexts[0] as f64 - obs.x).abs() < 1e-3);
