@@ -1,7 +1,7 @@
 //! Evaluation of a localizer on a split: the per-query records and the summary that
 //! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
 //! PNG plots, index.html: [`report`]), and the optional dump of every query's matches
-//! ([`matches`]).
+//! ([`mod@matches`]).
 
 pub mod ablation;
 pub mod matches;
