@@ -22,6 +22,10 @@ pub struct LocalizeArgs {
     /// then have its size).
     #[arg(long, value_name = "FX,FY,CX,CY")]
     pub intrinsics: Option<String>,
+    /// Radial distortion of the query camera (config: localize.query_distortion; default: the
+    /// map's for the mapping camera, none for another camera).
+    #[arg(long, value_name = "K1,K2", allow_hyphen_values = true)]
+    pub distortion: Option<String>,
     /// Print JSON (one array entry per image) with inliers, matches and timings.
     #[arg(long)]
     pub json: bool,
@@ -43,6 +47,17 @@ fn intrinsics_of(s: &str, width: u32, height: u32) -> anyhow::Result<Intrinsics>
 
 pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let mut cfg = super::config::load(args.config.as_deref())?;
+    if let Some(s) = &args.distortion {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--distortion {s:?}: expected two numbers k1,k2"))?;
+        let [k1, k2] = v[..] else {
+            bail!("--distortion {s:?}: expected two numbers k1,k2");
+        };
+        cfg.localize.query_distortion = neuraloc::config::Auto::Value([k1, k2]);
+    }
     let models = super::config::models_dir(&mut cfg, args.models.as_ref())?;
     super::config::validate(&cfg, args.config.as_deref())?;
     let localizer = Localizer::open_with_models(&args.map, &cfg.localize, &models)

@@ -49,6 +49,7 @@ pub const DOCS: &[(&str, &str)] = &[
     ("localize.visibility_rel_tol", "A candidate point is visible from the reference camera when its depth is within this fraction of the rendered depth."),
     ("localize.seed", "Seed of RANSAC's sampling."),
     ("localize.context_scale", "Resolution factor of the query image given to the context network (1 = full)."),
+    ("localize.query_distortion", "Radial distortion [k1, k2] of the query camera. \"auto\": the map's colour distortion for queries with the mapping camera's intrinsics, none (a pinhole camera) for any other camera."),
     ("localize.graph", "The matching graph e_ij = cos(g2D, g3D) + alpha cos(f2D, f3D)."),
     ("localize.graph.alpha", "Weight of the context similarity in the score."),
     ("localize.graph.context_threshold", "Pairs whose context cosine is below this are dropped (the context filter)."),

@@ -140,6 +140,9 @@ pub struct LocalizeConfig {
     /// Resolution factor of the query image given to the context network (1 = full). The
     /// context is smooth at stride 16, so half resolution keeps it and quarters its cost.
     pub context_scale: f32,
+    /// Radial distortion [k1, k2] of the query camera. "auto": the map's (estimated or given
+    /// at mapping) for queries with the mapping camera's intrinsics, none for other cameras.
+    pub query_distortion: crate::config::Auto<[f64; 2]>,
 }
 
 impl Default for LocalizeConfig {
@@ -158,6 +161,7 @@ impl Default for LocalizeConfig {
             visibility_rel_tol: 0.05,
             seed: 0,
             context_scale: 0.5,
+            query_distortion: crate::config::Auto::Auto,
         }
     }
 }
@@ -175,10 +179,16 @@ impl LocalizeConfig {
     /// Checks that the numbers make sense, with a message naming the knob.
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.graph;
-        let checks: [(bool, &str); 9] = [
+        let checks: [(bool, &str); 10] = [
             (
                 self.context_scale > 0.05 && self.context_scale <= 1.0,
                 "context_scale must be in (0.05, 1]",
+            ),
+            (
+                self.query_distortion
+                    .get()
+                    .is_none_or(|d| d.iter().all(|v| v.is_finite())),
+                "query_distortion must be \"auto\" or two finite numbers [k1, k2]",
             ),
             (self.top_k >= 1, "top_k must be at least 1"),
             (self.max_keypoints >= 4, "max_keypoints must be at least 4"),

@@ -379,7 +379,12 @@ pub fn localize_features(
 
     let t = Instant::now();
     // PnP works on pinhole pixels: the keypoints are undistorted first.
-    let lens = map.query_distortion(k);
+    let lens = match cfg.query_distortion.get() {
+        Some([k1, k2]) => RadialDistortion::new(k1, k2),
+        None => map.query_distortion(k),
+    };
+    lens.validate(k)
+        .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
     let pixels: Vec<Point2<f64>> = pairs
         .iter()
         .map(|&(i, _, _)| {

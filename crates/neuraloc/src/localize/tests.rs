@@ -13,7 +13,7 @@ use super::pipeline::{
 };
 use crate::explicit_map::ExplicitMap;
 use crate::geometry::metrics::pose_error;
-use crate::geometry::{Intrinsics, Pose};
+use crate::geometry::{Intrinsics, Pose, RadialDistortion};
 use crate::map_file::{ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, SceneBounds};
 use nalgebra::{Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -545,4 +545,58 @@ fn a_vlad_map_encodes_the_query_with_its_codebook() {
     let (t, _, failures) = run_all(&map, &room, &LocalizeConfig::default());
     assert!(failures <= 1, "t {t:?}");
     assert!(median(t.clone()) < 1.5, "{t:?}");
+}
+
+#[test]
+fn distorted_queries_are_undistorted_with_the_maps_lens_or_the_configured_one() {
+    let room = Room::new(5);
+    let k = intrinsics();
+    let lens = RadialDistortion::new(-0.25, 0.0);
+    // Median translation error (cm, failures infinite) over the queries, observed through
+    // the lens.
+    let median_error = |map: &dyn LocalizationMap, cfg: &LocalizeConfig| -> f64 {
+        let t = query_poses()
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                let mut q = query(&room, pose, 300, 150, 100 + i as u64);
+                for kp in &mut q.keypoints {
+                    let p = lens.distort(&k, &Point2::new(kp[0] as f64, kp[1] as f64));
+                    *kp = [p.x as f32, p.y as f32];
+                }
+                localize_features(map, &q, &k, cfg)
+                    .unwrap()
+                    .pose
+                    .map_or(f64::INFINITY, |est| pose_error(&est, pose).trans_cm)
+            })
+            .collect();
+        median(t)
+    };
+    let cfg = LocalizeConfig::default();
+    let pinhole_map = neural_map(5);
+    let lens_map = neural_map(5).with_colour_distortion(lens);
+    let mut given = cfg.clone();
+    given.query_distortion = crate::config::Auto::Value([lens.k1, lens.k2]);
+
+    let (ignored, from_map, from_config) = (
+        median_error(&pinhole_map, &cfg),
+        median_error(&lens_map, &cfg),
+        median_error(&pinhole_map, &given),
+    );
+    assert!(
+        from_map < 1.5 && from_config < 1.5,
+        "{from_map} {from_config}"
+    );
+    assert!(ignored > 2.0 * from_map, "{ignored} vs {from_map}");
+
+    // The map's lens is the mapping camera's: another camera is taken as a pinhole one.
+    assert_eq!(lens_map.query_distortion(&k), lens);
+    let other = Intrinsics::new(130.0, 130.0, 79.5, 59.5, 160, 120).unwrap();
+    assert!(lens_map.query_distortion(&other).is_none());
+    // A configured lens that folds over inside the image is a configuration error.
+    let mut folding = cfg.clone();
+    folding.query_distortion = crate::config::Auto::Value([-3.0, 0.0]);
+    let q = query(&room, &query_poses()[0], 300, 0, 1);
+    let e = localize_features(&pinhole_map, &q, &k, &folding).unwrap_err();
+    assert!(e.to_string().contains("query_distortion"), "{e}");
 }
