@@ -67,7 +67,12 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     assert_eq!(side.mapping_frames, 8);
     assert_eq!(side.keyframes, 8);
     // The synthetic camera is a pinhole one: no distortion is invented for it.
-    assert_eq!(side.lens.source, "none", "{:?}", side.lens);
+    assert_eq!(
+        side.lens.source,
+        neuraloc::mapping::lens::LensSource::None,
+        "{:?}",
+        side.lens
+    );
     assert_eq!(side.lens.k1, 0.0);
     assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
     assert!(side.timings_s.training_s > 0.0 && side.timings_s.total_s >= side.timings_s.training_s);

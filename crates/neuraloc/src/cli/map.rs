@@ -16,6 +16,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use neuraloc::config::{map_config_path, Auto};
 use neuraloc::features::extractor::LocalModel;
 use neuraloc::mapping::checkpoint_fit::fit_path;
+use neuraloc::mapping::lens::LensSource;
 use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingEvent};
 
 #[derive(Args, Debug)]
@@ -211,8 +212,8 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
         b.finish();
     }
     let lens = &report.lens;
-    match lens.source.as_str() {
-        "estimated" => println!(
+    match lens.source {
+        LensSource::Estimated => println!(
             "colour lens: k1 = {:+.3}, estimated from {} matches in {} frame pairs (median \
              reprojection {:.2} px, {:.2} px as a pinhole camera)",
             lens.k1,
@@ -221,7 +222,7 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
             lens.median_residual_px_fitted,
             lens.median_residual_px_pinhole
         ),
-        "given" => println!(
+        LensSource::Given => println!(
             "colour lens: k1 = {:+.3}, k2 = {:+.3} (given)",
             lens.k1, lens.k2
         ),

@@ -14,6 +14,7 @@
 //! matches clearly better than the pinhole model, so undistorted data stays undistorted.
 
 use super::registered::RegisteredDepth;
+use super::surface::lift_keypoint;
 use crate::data::{Dataset, FrameInfo};
 use crate::geometry::{Intrinsics, Pose, RadialDistortion};
 use nalgebra::Point2;
@@ -62,11 +63,33 @@ impl Default for LensOptions {
     }
 }
 
+/// Where a map's colour distortion came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LensSource {
+    /// Estimated from the mapping frames and applied.
+    Estimated,
+    /// Given in the settings.
+    Given,
+    /// A pinhole camera: given as one, or the estimate was not applied.
+    #[default]
+    None,
+}
+
+impl LensSource {
+    pub fn name(self) -> &'static str {
+        match self {
+            LensSource::Estimated => "estimated",
+            LensSource::Given => "given",
+            LensSource::None => "none",
+        }
+    }
+}
+
 /// What the estimate found, for the mapping report.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct LensReport {
-    /// "estimated", "given" or "none".
-    pub source: String,
+    pub source: LensSource,
     pub k1: f64,
     pub k2: f64,
     /// Frame pairs and matches the estimate used (0 when it was given).
@@ -98,14 +121,15 @@ pub struct LensView {
 impl LensView {
     /// The world point of observed keypoint `i` under distortion `d`.
     fn lift(&self, d: &RadialDistortion, i: usize) -> Option<nalgebra::Point3<f64>> {
-        let ideal = d.undistort_keypoint(&self.k, self.keypoints[i]);
-        let z = self
-            .depth
-            .at_keypoint(ideal[0], ideal[1], self.max_relative_depth_step)?;
-        let p = self
-            .k
-            .unproject(&Point2::new(ideal[0] as f64, ideal[1] as f64), z as f64);
-        Some(self.pose * p)
+        lift_keypoint(
+            &self.k,
+            &self.pose,
+            &self.depth,
+            d,
+            self.keypoints[i],
+            self.max_relative_depth_step,
+        )
+        .map(|(_, world)| world)
     }
 
     /// Where a world point is observed in this frame under distortion `d`.
@@ -116,6 +140,7 @@ impl LensView {
 }
 
 /// Matched keypoints of two views.
+#[derive(Debug, Clone)]
 pub struct LensPair {
     pub a: usize,
     pub b: usize,
@@ -276,10 +301,7 @@ pub fn calibrate(
 ) -> Result<(RadialDistortion, LensReport), super::MappingError> {
     let frames = dataset.mapping();
     let pairs = choose_pairs(frames, opts);
-    let mut report = LensReport {
-        source: "none".into(),
-        ..Default::default()
-    };
+    let mut report = LensReport::default();
     // A camera model must be one per map: mixed intrinsics are left alone.
     let k = match frames.first() {
         Some(f) if frames.iter().all(|g| g.k_colour == f.k_colour) => f.k_colour,
@@ -318,25 +340,16 @@ pub fn calibrate(
     if report.matches < 500 {
         return Ok((RadialDistortion::NONE, report));
     }
-    let pinhole_cost = truncated_cost(&residuals(&views, &matched, &RadialDistortion::NONE), tau);
+    let pinhole = residuals(&views, &matched, &RadialDistortion::NONE);
+    let pinhole_cost = truncated_cost(&pinhole, tau);
     let (k1, cost) = fit_k1(&views, &matched, opts, tau);
     let fitted = RadialDistortion::new(k1, 0.0);
     report.fitted_k1 = k1;
-    report.median_residual_px_pinhole =
-        median(residuals(&views, &matched, &RadialDistortion::NONE));
+    report.median_residual_px_pinhole = median(pinhole);
     report.median_residual_px_fitted = median(residuals(&views, &matched, &fitted));
     // The same fit on each half of the pairs (alternating, so both halves span the scene).
     let half = |parity: usize| -> Vec<LensPair> {
-        matched
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| i % 2 == parity)
-            .map(|(_, p)| LensPair {
-                a: p.a,
-                b: p.b,
-                matches: p.matches.clone(),
-            })
-            .collect()
+        matched.iter().skip(parity).step_by(2).cloned().collect()
     };
     let (k1_even, _) = fit_k1(&views, &half(0), opts, tau);
     let (k1_odd, _) = fit_k1(&views, &half(1), opts, tau);
@@ -345,7 +358,7 @@ pub fn calibrate(
         && k1_odd.signum() == k1.signum()
         && k1_even.abs().min(k1_odd.abs()) >= opts.min_k1;
     if stable && cost <= (1.0 - opts.min_improvement) * pinhole_cost {
-        report.source = "estimated".into();
+        report.source = LensSource::Estimated;
         report.k1 = k1;
         Ok((fitted, report))
     } else {
@@ -356,7 +369,7 @@ pub fn calibrate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+    use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
     use rand::{Rng, SeedableRng};
 
     /// A camera looking at a textured wall (world z = 3 m), rotated by `yaw` about y and
@@ -496,6 +509,5 @@ mod tests {
         }
         // Where the window holds one, the partner is the frame nearest the target rotation.
         assert!(choose_pairs(&frames, &opts).contains(&(0, 3)));
-        let _ = Vector3::<f64>::zeros();
     }
 }

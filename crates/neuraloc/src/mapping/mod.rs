@@ -222,7 +222,11 @@ pub fn build_map(
                 d.validate(&f.k_colour)?;
             }
             let report = lens::LensReport {
-                source: if d.is_none() { "none" } else { "given" }.into(),
+                source: if d.is_none() {
+                    lens::LensSource::None
+                } else {
+                    lens::LensSource::Given
+                },
                 k1: d.k1,
                 k2: d.k2,
                 ..Default::default()
@@ -242,7 +246,7 @@ pub fn build_map(
             )?;
             on_event(MappingEvent::Progress {
                 done: 1,
-                message: format!("k1 {:+.3} ({})", found.1.fitted_k1, found.1.source),
+                message: format!("k1 {:+.3} ({})", found.1.fitted_k1, found.1.source.name()),
             });
             found
         }
@@ -488,17 +492,6 @@ fn gather(
         let f = pipeline.extract(&frame)?;
         retrieval.add(fi, &f.local);
         let registered = RegisteredDepth::from_frame(&frame);
-        let depths: Vec<f32> = f
-            .local
-            .keypoints
-            .iter()
-            .map(|k| {
-                let k = distortion.undistort_keypoint(&frame.info.k_colour, *k);
-                registered
-                    .at_keypoint(k[0], k[1], opts.max_relative_depth_step)
-                    .unwrap_or(0.0)
-            })
-            .collect();
         let lifted = lift_keypoints(
             &frame.info,
             &registered,
@@ -506,6 +499,11 @@ fn gather(
             distortion,
             opts.max_relative_depth_step,
         );
+        // The keypoint rays' depths: the lifted ones' (0 where a keypoint has no depth).
+        let mut depths = vec![0.0f32; f.local.len()];
+        for l in &lifted {
+            depths[l.index] = l.depth;
+        }
         g.keypoints += f.local.len();
         g.lifted += lifted.len();
         for l in &lifted {

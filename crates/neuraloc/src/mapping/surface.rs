@@ -11,7 +11,7 @@ use nalgebra::{Point2, Point3};
 use neuraloc_data::FrameInfo;
 
 use super::registered::RegisteredDepth;
-use crate::geometry::RadialDistortion;
+use crate::geometry::{Intrinsics, Pose, RadialDistortion};
 
 /// A keypoint of one frame lifted to 3D.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,6 +21,23 @@ pub struct LiftedKeypoint {
     /// Depth along the colour camera's axis (metres).
     pub depth: f32,
     pub world: Point3<f64>,
+}
+
+/// One observed keypoint of a colour camera (`k`, `pose`) lifted to the world: its depth at
+/// the pinhole pixel of its ray (the registered depth is indexed by pinhole pixels too: it was
+/// splatted with the pinhole projection) and the point there; `None` without a reliable depth.
+pub fn lift_keypoint(
+    k: &Intrinsics,
+    pose: &Pose,
+    registered: &RegisteredDepth,
+    distortion: &RadialDistortion,
+    keypoint: [f32; 2],
+    max_relative_step: f32,
+) -> Option<(f32, Point3<f64>)> {
+    let ideal = distortion.undistort_keypoint(k, keypoint);
+    let z = registered.at_keypoint(ideal[0], ideal[1], max_relative_step)?;
+    let p_cam = k.unproject(&Point2::new(ideal[0] as f64, ideal[1] as f64), z as f64);
+    Some((z, pose * p_cam))
 }
 
 /// Keypoints (observed colour-camera pixels) with a reliable depth, in world coordinates, lifted
@@ -36,17 +53,18 @@ pub fn lift_keypoints(
         .iter()
         .enumerate()
         .filter_map(|(index, kp)| {
-            // Observed pixel -> the pinhole pixel of its ray (the registered depth is indexed
-            // by pinhole pixels too: it was splatted with the pinhole projection).
-            let kp = &distortion.undistort_keypoint(&info.k_colour, *kp);
-            let z = registered.at_keypoint(kp[0], kp[1], max_relative_step)?;
-            let p_cam = info
-                .k_colour
-                .unproject(&Point2::new(kp[0] as f64, kp[1] as f64), z as f64);
+            let (depth, world) = lift_keypoint(
+                &info.k_colour,
+                &info.pose,
+                registered,
+                distortion,
+                *kp,
+                max_relative_step,
+            )?;
             Some(LiftedKeypoint {
                 index,
-                depth: z,
-                world: info.pose * p_cam,
+                depth,
+                world,
             })
         })
         .collect()
