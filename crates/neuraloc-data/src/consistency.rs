@@ -20,6 +20,9 @@ use nalgebra::{Matrix6, Point2, Point3, Translation3, UnitQuaternion, Vector3, V
 use neuraloc_geometry::{Intrinsics, Pose};
 use rayon::prelude::*;
 use serde::Serialize;
+use std::borrow::Borrow;
+use std::collections::HashMap;
+use std::sync::Arc;
 
 use crate::dataset::Dataset;
 use crate::error::DataError;
@@ -203,10 +206,11 @@ fn source_points(frame: &Frame, stride: usize) -> Vec<Point3<f64>> {
     out
 }
 
-/// Aligns `frame`'s depth to the references' depth by moving `frame`'s pose only.
-pub fn align_frame(
+/// Aligns `frame`'s depth to the references' depth by moving `frame`'s pose only. The
+/// references may be owned or shared (`ReferenceDepth`, `&ReferenceDepth`, `Arc<...>`).
+pub fn align_frame<R: Borrow<ReferenceDepth>>(
     frame: &Frame,
-    references: &[ReferenceDepth],
+    references: &[R],
     cfg: &IcpConfig,
 ) -> Result<Alignment, ConsistencyError> {
     let name = || frame.info.name.clone();
@@ -231,7 +235,7 @@ pub fn align_frame(
         for p in &source {
             let p = correction * p;
             for reference in references {
-                let Some((q, n)) = reference.lookup(&p) else {
+                let Some((q, n)) = reference.borrow().lookup(&p) else {
                     continue;
                 };
                 let d = p.coords - q;
@@ -395,6 +399,13 @@ pub struct ConsistencyReport {
     pub per_frame: Vec<FrameConsistency>,
 }
 
+/// Queries aligned per round. A round loads its queries together and builds the reference
+/// depth they need once, keeping what the next round reuses: neighbouring queries share their
+/// references, so a reference is decoded and given normals about once, not once per query,
+/// while memory stays bounded by one round's frames and references (a reference is 24 bytes
+/// per pixel).
+const QUERIES_PER_ROUND: usize = 16;
+
 /// Aligns every query frame of `dataset` to the `references` mapping frames that overlap it
 /// most. `on_frame` is called once per finished frame (a progress bar). A frame that cannot be
 /// loaded is an error; one that cannot be aligned is counted and says why.
@@ -404,26 +415,52 @@ pub fn check_queries(
     cfg: &IcpConfig,
     on_frame: &(dyn Fn() + Sync),
 ) -> Result<ConsistencyReport, DataError> {
-    let per_frame = dataset
-        .query()
-        .par_iter()
-        .map(|info| {
-            let frame = dataset.load(info)?;
-            let chosen = overlapping_frames(&frame, dataset.mapping(), references.max(1));
-            let refs = chosen
-                .iter()
-                .map(|r| dataset.load(r).map(|f| ReferenceDepth::from_frame(&f)))
-                .collect::<Result<Vec<_>, _>>()?;
-            let result = align_frame(&frame, &refs, cfg);
-            on_frame();
-            Ok(FrameConsistency {
-                name: info.name.clone(),
-                references: chosen.iter().map(|r| r.name.clone()).collect(),
-                error: result.as_ref().err().map(|e| e.to_string()),
-                alignment: result.ok(),
+    let mapping = dataset.mapping();
+    let mut built: HashMap<String, Arc<ReferenceDepth>> = HashMap::new();
+    let mut per_frame = Vec::with_capacity(dataset.query().len());
+    for round in dataset.query().chunks(QUERIES_PER_ROUND) {
+        let frames = round
+            .par_iter()
+            .map(|info| {
+                let frame = dataset.load(info)?;
+                let chosen = overlapping_frames(&frame, mapping, references.max(1));
+                Ok((frame, chosen))
             })
-        })
-        .collect::<Result<Vec<_>, DataError>>()?;
+            .collect::<Result<Vec<_>, DataError>>()?;
+        let mut wanted: Vec<&FrameInfo> = Vec::new();
+        for r in frames.iter().flat_map(|(_, chosen)| chosen) {
+            if !wanted.iter().any(|w| w.name == r.name) {
+                wanted.push(r);
+            }
+        }
+        let new = wanted
+            .par_iter()
+            .filter(|r| !built.contains_key(&r.name))
+            .map(|r| {
+                let depth = ReferenceDepth::from_frame(&dataset.load(r)?);
+                Ok((r.name.clone(), Arc::new(depth)))
+            })
+            .collect::<Result<Vec<_>, DataError>>()?;
+        // Keep only this round's references: the next round's queries are its neighbours.
+        built.retain(|name, _| wanted.iter().any(|w| &w.name == name));
+        built.extend(new);
+        let aligned: Vec<FrameConsistency> = frames
+            .par_iter()
+            .map(|(frame, chosen)| {
+                let refs: Vec<&ReferenceDepth> =
+                    chosen.iter().map(|r| built[&r.name].as_ref()).collect();
+                let result = align_frame(frame, &refs, cfg);
+                on_frame();
+                FrameConsistency {
+                    name: frame.info.name.clone(),
+                    references: chosen.iter().map(|r| r.name.clone()).collect(),
+                    error: result.as_ref().err().map(|e| e.to_string()),
+                    alignment: result.ok(),
+                }
+            })
+            .collect();
+        per_frame.extend(aligned);
+    }
     Ok(summarize_alignments(per_frame))
 }
 

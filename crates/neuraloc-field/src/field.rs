@@ -393,7 +393,8 @@ pub struct RenderOptions {
 }
 
 impl RenderOptions {
-    /// Settings for a field: search step `tr / 2`, 16 fine samples over `+-tr / 2`.
+    /// Settings for a field: search step `tr / 2`, 16 fine samples over `+-tr / 2`, the band
+    /// that semantic training renders keypoint rays in (`TrainConfig::semantic_half_width`).
     pub fn for_field(field: &NeuralField, near: f32, far: f32) -> Self {
         let tr = field.config.truncation;
         RenderOptions {
@@ -1170,6 +1171,88 @@ impl NeuralField {
             }
         }
         Ok(res)
+    }
+
+    /// Descriptor and context rendered in the band `distances[i] +- half_width` of each ray,
+    /// with `samples` evenly spaced samples and the SDF band weights: the forward pass that
+    /// semantic training applies to a keypoint ray, whose band is centred on the measured depth
+    /// (the trainer's samples are stratified; these are their expectation). Localization calls
+    /// it with the known distances of its candidate points, so that a keyframe's own point is
+    /// rendered exactly as it was trained rather than around the field's own surface estimate.
+    /// Returns (`rays x desc_dim`, `rays x ctx_dim`), each empty when the field lacks that head.
+    pub fn render_semantics_at(
+        &self,
+        origins: &[[f32; 3]],
+        directions: &[[f32; 3]],
+        distances: &[f32],
+        samples: usize,
+        half_width: f32,
+    ) -> Result<(Vec<f32>, Vec<f32>), FieldError> {
+        check_len("ray directions", directions.len(), origins.len())?;
+        check_len("ray distances", distances.len(), origins.len())?;
+        if samples == 0 || !(half_width.is_finite() && half_width > 0.0) {
+            return Err(FieldError::BadConfig(format!(
+                "semantic band of {samples} samples, half width {half_width}"
+            )));
+        }
+        for (i, ((o, d), t)) in origins.iter().zip(directions).zip(distances).enumerate() {
+            if o.iter().chain(d).chain([t]).any(|v| !v.is_finite()) {
+                return Err(FieldError::NonFinite(format!("ray {i}")));
+            }
+        }
+        let n = origins.len();
+        let heads = [
+            (self.desc.as_ref(), self.config.desc_dim),
+            (self.ctx.as_ref(), self.config.ctx_dim),
+        ];
+        let mut outs: [Vec<f32>; 2] = [
+            vec![
+                0.0;
+                if heads[0].0.is_some() {
+                    n * heads[0].1
+                } else {
+                    0
+                }
+            ],
+            vec![
+                0.0;
+                if heads[1].0.is_some() {
+                    n * heads[1].1
+                } else {
+                    0
+                }
+            ],
+        ];
+        let mut ws = FieldWorkspace::new();
+        let (mut z, mut points) = (Vec::new(), Vec::new());
+        for c0 in (0..n).step_by(RENDER_CHUNK) {
+            let c1 = (c0 + RENDER_CHUNK).min(n);
+            resize(&mut z, (c1 - c0) * samples);
+            z.par_chunks_mut(samples)
+                .zip(&distances[c0..c1])
+                .for_each(|(zr, &t)| uniform(t - half_width, t + half_width, zr));
+            ray_points(
+                &origins[c0..c1],
+                &directions[c0..c1],
+                &z,
+                samples,
+                &mut points,
+            );
+            self.band_weights(&points, &z, samples, &mut ws)?;
+            resize(
+                &mut ws.sem_enc,
+                points.len() / 3 * self.sem_grid.output_dim(),
+            );
+            self.sem_grid.encode(&points, &mut ws.sem_enc)?;
+            for (hi, ((head, dim), dst)) in heads.iter().zip(outs.iter_mut()).enumerate() {
+                if let Some(head) = head {
+                    let out = Self::semantic_forward(head, hi, samples, &mut ws)?;
+                    dst[c0 * dim..c1 * dim].copy_from_slice(out);
+                }
+            }
+        }
+        let [desc, ctx] = outs;
+        Ok((desc, ctx))
     }
 }
 

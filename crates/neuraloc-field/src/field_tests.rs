@@ -230,3 +230,53 @@ fn render_rays_rejects_bad_input() {
         .render_rays(&[[0.0; 3]], &[[0.0, 0.0, 1.0]], &bad)
         .is_err());
 }
+
+#[test]
+fn semantics_rendered_at_a_distance_are_what_training_renders_there() {
+    let f = random_field(8);
+    let (s, hw) = (8, 0.1);
+    let r = rays(6, 4, s);
+    let n = r.origins.len() - 1;
+    let (o, d) = (&r.origins[..n], &r.dirs[..n]);
+    let at = &r.depths[..n];
+    let (desc, ctx) = f.render_semantics_at(o, d, at, s, hw).unwrap();
+    assert_eq!((desc.len(), ctx.len()), (n * 6, n * 5));
+    // A training batch with the same band: its rendered features are these, so the distillation
+    // loss against them as targets vanishes; a band 30 cm further along does not render them.
+    let loss_against = |centres: &[f32]| {
+        let mut z = vec![0.0; n * s];
+        for (zr, &c) in z.chunks_mut(s).zip(centres) {
+            crate::sampling::uniform(c - hw, c + hw, zr);
+        }
+        let mut ws = FieldWorkspace::new();
+        let mut grads = f.zero_grads();
+        f.semantic_step(
+            &SemanticBatch {
+                origins: o,
+                directions: d,
+                z: &z,
+                samples: s,
+                descriptors: &desc,
+                contexts: &ctx,
+                kl_temperature: None,
+            },
+            &LossWeights::default(),
+            &mut ws,
+            &mut grads,
+        )
+        .unwrap()
+    };
+    let same = loss_against(at);
+    assert!(same.descriptor < 1e-6 && same.context < 1e-6, "{same:?}");
+    let further: Vec<f32> = at.iter().map(|t| t + 0.3).collect();
+    let moved = loss_against(&further);
+    assert!(moved.descriptor > 1e-3 && moved.context > 1e-3, "{moved:?}");
+
+    let e = f
+        .render_semantics_at(o, d, &[f32::NAN; 5], s, hw)
+        .unwrap_err();
+    assert!(e.to_string().contains("ray 0"), "{e}");
+    assert!(f.render_semantics_at(o, d, &at[..2], s, hw).is_err());
+    assert!(f.render_semantics_at(o, d, at, 0, hw).is_err());
+    assert!(f.render_semantics_at(o, d, at, s, 0.0).is_err());
+}

@@ -90,11 +90,13 @@ pub struct RenderedRays {
 pub trait RayRenderer: Send + Sync {
     fn descriptor_dim(&self) -> usize;
     fn context_dim(&self) -> usize;
-    /// Renders unit rays `dirs` from `origin`, sampling distances in `near..far` (metres).
+    /// Renders unit rays `dirs` from `origin`, sampling distances in `near..far` (metres);
+    /// `distances` are those of the points the rays aim at.
     fn render_rays(
         &self,
         origin: [f32; 3],
         dirs: &[[f32; 3]],
+        distances: &[f32],
         near: f32,
         far: f32,
     ) -> Result<RenderedRays, String>;
@@ -194,7 +196,8 @@ pub fn neural_candidates(
     let dmax = sel.iter().map(|s| s.1).fold(0.0, f64::max);
     let far = (dmax * (1.0 + 2.0 * settings.visibility_rel_tol)) as f32 + 0.05;
     let origin = [c.x as f32, c.y as f32, c.z as f32];
-    let r = renderer.render_rays(origin, &dirs, 0.0, far)?;
+    let distances: Vec<f32> = sel.iter().map(|s| s.1 as f32).collect();
+    let r = renderer.render_rays(origin, &dirs, &distances, 0.0, far)?;
     let n = sel.len();
     if r.depth.len() != n || r.desc.len() != n * dd || r.ctx.len() != n * dc {
         return Err(format!(
@@ -297,8 +300,8 @@ mod tests {
     use nalgebra::Isometry3;
 
     /// Renders an exact scene made of a plane z = `wall` (world) and a small box-shaped
-    /// occluder, with descriptors that encode the hit position: enough to test visibility and
-    /// that descriptors come from along the ray.
+    /// occluder, with descriptors that encode the position at the given distance along the ray:
+    /// enough to test visibility and that each ray is rendered at its own point.
     struct Scene {
         wall: f64,
         occluder: (f64, [f64; 2], f64), // (z, centre xy, half size)
@@ -315,11 +318,13 @@ mod tests {
             &self,
             o: [f32; 3],
             dirs: &[[f32; 3]],
+            distances: &[f32],
             _near: f32,
             far: f32,
         ) -> Result<RenderedRays, String> {
+            assert_eq!(distances.len(), dirs.len());
             let mut r = RenderedRays::default();
-            for d in dirs {
+            for (d, &at) in dirs.iter().zip(distances) {
                 let hit = |z: f64| (z - o[2] as f64) / d[2] as f64;
                 let t_wall = hit(self.wall);
                 let t_occ = hit(self.occluder.0);
@@ -332,7 +337,13 @@ mod tests {
                 let t = if in_occ { t_occ } else { t_wall };
                 r.depth
                     .push(if t < far as f64 { t as f32 } else { f32::NAN });
-                let p = [o[0] as f64 + t * d[0] as f64, o[1] as f64 + t * d[1] as f64];
+                // Features where the point is (as the field renders them), depth where the
+                // ray meets the first surface.
+                let at = at as f64;
+                let p = [
+                    o[0] as f64 + at * d[0] as f64,
+                    o[1] as f64 + at * d[1] as f64,
+                ];
                 r.desc.extend_from_slice(&[p[0] as f32, p[1] as f32, 1.0]);
                 r.ctx
                     .extend_from_slice(&[1.0, if in_occ { 1.0 } else { 0.0 }]);
@@ -393,7 +404,7 @@ mod tests {
                 !(p.x.abs() < 0.19 && p.y.abs() < 0.19),
                 "occluded point {p:?} kept"
             );
-            // The rendered descriptor encodes where the ray hit: the point itself.
+            // The rendered descriptor encodes the point the ray was rendered at: its own.
             let d = &c.desc[n * 3..n * 3 + 3];
             let norm = (p.x * p.x + p.y * p.y + 1.0).sqrt();
             assert!((d[0] as f64 - p.x / norm).abs() < 1e-4, "{d:?} vs {p:?}");
@@ -427,6 +438,7 @@ mod tests {
                 &self,
                 _: [f32; 3],
                 _: &[[f32; 3]],
+                _: &[f32],
                 _: f32,
                 _: f32,
             ) -> Result<RenderedRays, String> {

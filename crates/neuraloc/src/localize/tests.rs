@@ -93,6 +93,7 @@ impl RayRenderer for Room {
         &self,
         origin: [f32; 3],
         dirs: &[[f32; 3]],
+        _distances: &[f32],
         _near: f32,
         far: f32,
     ) -> Result<RenderedRays, String> {
