@@ -608,7 +608,8 @@ mod tests {
         let err = align_frame(&empty, &refs, &cfg()).unwrap_err();
         assert!(matches!(err, ConsistencyError::NoDepth { .. }), "{err}");
         assert!(err.to_string().contains(&frame.info.name));
-        let err = align_frame(&frame, &[], &cfg()).unwrap_err();
+        let none: [ReferenceDepth; 0] = [];
+        let err = align_frame(&frame, &none, &cfg()).unwrap_err();
         assert!(matches!(err, ConsistencyError::NoReference { .. }), "{err}");
         // A frame moved 5 m away overlaps nothing.
         let mut far = frame.clone();

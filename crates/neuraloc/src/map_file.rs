@@ -205,6 +205,11 @@ pub struct Keyframe {
     /// The colour camera (where 2D features live).
     pub intrinsics: Intrinsics,
     pub global: Vec<f32>,
+    /// The keyframe's localization correction: the rigid motion, in world coordinates and
+    /// applied on the left, from the pose this map gives the keyframe's own image to its
+    /// recorded pose (`mapping::calibration`). `None`: not measured (explicit maps, keyframes
+    /// that did not localize, maps built before it).
+    pub correction: Option<Pose>,
 }
 
 /// The self-describing part of a map: everything but the bulk arrays.
@@ -543,6 +548,9 @@ struct KeyframeMeta {
     /// `T_world_cam` as [qw, qx, qy, qz, tx, ty, tz].
     pose_wxyz_t: [f64; 7],
     intrinsics: Intrinsics,
+    /// [`Keyframe::correction`], same layout; absent when there is none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    correction_wxyz_t: Option<[f64; 7]>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -590,11 +598,19 @@ impl Container {
                     format!("keyframe {} pose is not finite", kf.name),
                 ));
             }
+            let correction = kf.correction.as_ref().map(pose_to_wxyz_t);
+            if correction.is_some_and(|c| !c.iter().all(|v| v.is_finite())) {
+                return Err(invalid(
+                    path,
+                    format!("keyframe {} correction is not finite", kf.name),
+                ));
+            }
             globals.extend_from_slice(&kf.global);
             metas.push(KeyframeMeta {
                 name: kf.name.clone(),
                 pose_wxyz_t: pose,
                 intrinsics: kf.intrinsics,
+                correction_wxyz_t: correction,
             });
         }
         let mut c = Self {
@@ -946,6 +962,11 @@ impl Container {
                 .colour_distortion
                 .validate(&meta.intrinsics)
                 .map_err(|e| corrupt(path, format!("keyframe {}: {e}", meta.name)))?;
+            let correction = meta
+                .correction_wxyz_t
+                .map(|c| pose_from_quaternion([c[4], c[5], c[6]], [c[0], c[1], c[2], c[3]]))
+                .transpose()
+                .map_err(|e| corrupt(path, format!("keyframe {} correction: {e}", meta.name)))?;
             let global = globals[i * gdim..(i + 1) * gdim]
                 .iter()
                 .map(|h| h.to_f32())
@@ -955,6 +976,7 @@ impl Container {
                 pose,
                 intrinsics: meta.intrinsics,
                 global,
+                correction,
             });
         }
         Ok(out)
@@ -1034,6 +1056,13 @@ pub(crate) mod tests {
                 ),
                 intrinsics: Intrinsics::new(525.0, 525.0, 320.0, 240.0, 640, 480).unwrap(),
                 global: (0..8).map(|j| (i * 8 + j) as f32 / 24.0 - 0.5).collect(),
+                // One keyframe with a correction, the others without (both must round trip).
+                correction: (i == 1).then(|| {
+                    Pose::from_parts(
+                        Translation3::new(0.01, -0.02, 0.005),
+                        UnitQuaternion::from_euler_angles(0.002, -0.001, 0.003),
+                    )
+                }),
             })
             .collect()
     }
@@ -1119,6 +1148,11 @@ pub(crate) mod tests {
             );
             for (x, y) in a.global.iter().zip(&b.global) {
                 assert!((x - y).abs() < 1e-3);
+            }
+            assert_eq!(a.correction.is_some(), b.correction.is_some());
+            if let (Some(ca), Some(cb)) = (a.correction, b.correction) {
+                let d = (ca.to_homogeneous() - cb.to_homogeneous()).abs().max();
+                assert!(d < 1e-12, "{ca} vs {cb}");
             }
         }
         let tol = map.header.bounds.quantization_error() + 1e-12;

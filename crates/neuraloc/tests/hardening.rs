@@ -108,6 +108,7 @@ fn keyframes(n: usize, dim: usize) -> Vec<Keyframe> {
             ),
             intrinsics: Intrinsics::new(100.0, 100.0, 39.5, 29.5, 80, 60).unwrap(),
             global: (0..dim).map(|j| ((i * 7 + j) as f32).sin()).collect(),
+            correction: None,
         })
         .collect()
 }

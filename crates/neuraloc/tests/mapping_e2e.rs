@@ -55,7 +55,10 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
         }
     })
     .unwrap();
-    assert_eq!(phases, ["lens", "features", "training"]);
+    assert_eq!(
+        phases,
+        ["lens", "features", "training", "keyframe corrections"]
+    );
     assert!(
         !checkpoint_path(&out).exists(),
         "a finished run removes its checkpoint"
@@ -66,6 +69,13 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     assert_eq!(side.iterations, 120);
     assert_eq!(side.mapping_frames, 8);
     assert_eq!(side.keyframes, 8);
+    // Every keyframe was localized with its own image; what was kept is in the map.
+    let c = side.keyframe_corrections.clone().unwrap();
+    assert_eq!(c.keyframes, 8);
+    assert_eq!(c.corrected + c.failed + c.refused, 8, "{c:?}");
+    let stored = NeuralMap::load(&out).unwrap();
+    let with = stored.keyframes.iter().filter(|k| k.correction.is_some());
+    assert_eq!(with.count(), c.corrected);
     // The synthetic camera is a pinhole one: no distortion is invented for it.
     assert_eq!(
         side.lens.source,

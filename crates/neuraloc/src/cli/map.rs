@@ -233,6 +233,18 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
         ),
         _ => println!("colour lens: pinhole"),
     }
+    if let Some(c) = &report.keyframe_corrections {
+        println!(
+            "keyframe corrections: {} of {} keyframes (median {:.2} cm / {:.2} deg, 90% within              {:.2} cm; {} self-localizations failed, {} too large to keep)",
+            c.corrected,
+            c.keyframes,
+            c.median_translation_cm,
+            c.median_rotation_deg,
+            c.p90_translation_cm,
+            c.failed,
+            c.refused
+        );
+    }
     let config_file = map_config_path(&args.out);
     super::config::write_effective(&config_file, &cfg, Some(&models))?;
     println!(

@@ -120,6 +120,9 @@ pub struct MappingSettings {
     /// a pinhole camera); [0, 0] is a pinhole camera. Queries taken with the same intrinsics
     /// are undistorted with it.
     pub colour_distortion: Auto<[f64; 2]>,
+    /// Neural maps: after training, localize every keyframe's own image (with the `[localize]`
+    /// settings) and store the correction to its recorded pose, which localization applies.
+    pub keyframe_corrections: bool,
 }
 
 impl Default for MappingSettings {
@@ -137,6 +140,7 @@ impl Default for MappingSettings {
             retrieval: o.retrieval.kind,
             vlad_clusters: o.retrieval.clusters,
             colour_distortion: Auto::Auto,
+            keyframe_corrections: o.keyframe_corrections.is_some(),
         }
     }
 }
@@ -440,6 +444,7 @@ impl Config {
             }
         };
         o.train = self.train.clone();
+        o.keyframe_corrections = m.keyframe_corrections.then(|| self.localize.clone());
         o
     }
 

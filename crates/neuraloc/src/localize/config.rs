@@ -34,15 +34,18 @@ pub enum Variant {
     /// Paper Table IV #3: score and filter as in `Full`, nearest neighbour instead of the
     /// assignment.
     NoGraphMatching,
+    /// `Full` without the keyframes' localization corrections (ours, not the paper's).
+    NoKeyframeCorrection,
 }
 
 impl Variant {
-    pub const ALL: [Variant; 5] = [
+    pub const ALL: [Variant; 6] = [
         Variant::Full,
         Variant::DescriptorsNn,
         Variant::DescriptorsGraph,
         Variant::NoContextFilter,
         Variant::NoGraphMatching,
+        Variant::NoKeyframeCorrection,
     ];
 
     pub fn name(self) -> &'static str {
@@ -52,6 +55,7 @@ impl Variant {
             Variant::DescriptorsGraph => "descriptors_graph",
             Variant::NoContextFilter => "no_context_filter",
             Variant::NoGraphMatching => "no_graph_matching",
+            Variant::NoKeyframeCorrection => "no_keyframe_correction",
         }
     }
 
@@ -63,7 +67,13 @@ impl Variant {
             Variant::DescriptorsGraph => (false, false, Matcher::Assignment),
             Variant::NoContextFilter => (true, false, Matcher::Assignment),
             Variant::NoGraphMatching => (true, true, Matcher::NearestNeighbour),
+            Variant::NoKeyframeCorrection => (true, true, Matcher::Assignment),
         }
+    }
+
+    /// Whether the keyframes' localization corrections are applied.
+    pub fn keyframe_correction(self) -> bool {
+        self != Variant::NoKeyframeCorrection
     }
 }
 
@@ -143,6 +153,9 @@ pub struct LocalizeConfig {
     /// Radial distortion [k1, k2] of the query camera. "auto": the map's (estimated or given
     /// at mapping) for queries with the mapping camera's intrinsics, none for other cameras.
     pub query_distortion: crate::config::Auto<[f64; 2]>,
+    /// Whether the best retrieved keyframe's localization correction (measured at mapping by
+    /// localizing the keyframe's own image, `mapping::calibration`) is applied to the pose.
+    pub keyframe_correction: bool,
 }
 
 impl Default for LocalizeConfig {
@@ -162,6 +175,7 @@ impl Default for LocalizeConfig {
             seed: 0,
             context_scale: 0.5,
             query_distortion: crate::config::Auto::Auto,
+            keyframe_correction: true,
         }
     }
 }
@@ -173,6 +187,7 @@ impl LocalizeConfig {
         self.graph.use_context = ctx;
         self.graph.context_filter = filter;
         self.matcher = matcher;
+        self.keyframe_correction = v.keyframe_correction();
         self
     }
 
@@ -233,8 +248,10 @@ mod tests {
         let c = LocalizeConfig::default().with_variant(Variant::DescriptorsNn);
         assert!(!c.graph.use_context && !c.graph.context_filter);
         assert_eq!(c.matcher, Matcher::NearestNeighbour);
+        let c = c.with_variant(Variant::NoKeyframeCorrection);
+        assert!(c.graph.use_context && c.graph.context_filter && !c.keyframe_correction);
         let c = c.with_variant(Variant::Full);
-        assert!(c.graph.use_context && c.graph.context_filter);
+        assert!(c.graph.use_context && c.graph.context_filter && c.keyframe_correction);
         assert_eq!(c.matcher, Matcher::Assignment);
         let names: std::collections::HashSet<_> = Variant::ALL.iter().map(|v| v.name()).collect();
         assert_eq!(names.len(), Variant::ALL.len());

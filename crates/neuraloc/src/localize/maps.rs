@@ -20,6 +20,7 @@ fn view(k: &Keyframe) -> KeyframeView<'_> {
         t_world_cam: &k.pose,
         intrinsics: &k.intrinsics,
         global: &k.global,
+        correction: k.correction.as_ref(),
     }
 }
 

@@ -59,6 +59,8 @@ pub struct KeyframeView<'a> {
     pub t_world_cam: &'a Pose,
     pub intrinsics: &'a Intrinsics,
     pub global: &'a [f32],
+    /// Its localization correction (see `map_file::Keyframe::correction`).
+    pub correction: Option<&'a Pose>,
 }
 
 /// What localization needs from a map.
@@ -155,6 +157,8 @@ pub struct Localization {
     pub matches: usize,
     pub inliers: usize,
     pub ransac_iterations: usize,
+    /// The retrieved keyframe whose localization correction was applied to the pose.
+    pub corrected_by: Option<usize>,
     /// The matches given to PnP, with their inlier flags.
     pub correspondences: Vec<Correspondence>,
     /// Retrieved keyframes (index, cosine), best first.
@@ -424,6 +428,13 @@ pub fn localize_features(
                 c.inlier = inlier;
             }
             out.pose = Some(p.t_world_cam);
+            // The pose is where this map's descriptors put the query; the best retrieved
+            // keyframe's correction takes it to that keyframe's own recorded frame.
+            let best = out.retrieved[0].0;
+            if let (true, Some(c)) = (cfg.keyframe_correction, map.keyframe(best).correction) {
+                out.pose = Some(c * p.t_world_cam);
+                out.corrected_by = Some(best);
+            }
         }
         RansacOutcome::NoPose { best_inliers, .. } => {
             out.inliers = best_inliers;

@@ -150,6 +150,7 @@ fn keyframes(n: usize) -> Vec<Keyframe> {
                 pose,
                 intrinsics: intrinsics(),
                 global: global_of(&pose),
+                correction: None,
             }
         })
         .collect()
@@ -600,4 +601,140 @@ fn distorted_queries_are_undistorted_with_the_maps_lens_or_the_configured_one() 
     let q = query(&room, &query_poses()[0], 300, 0, 1);
     let e = localize_features(&pinhole_map, &q, &k, &folding).unwrap_err();
     assert!(e.to_string().contains("query_distortion"), "{e}");
+}
+
+/// The room's neural map with keyframes `kfs` (their points are lifted with `kfs`' poses
+/// from `truth`'s, so that recorded poses may differ from where the points were seen).
+fn neural_map_of(kfs: Vec<Keyframe>, truth: &[Keyframe], room_seed: u64) -> NeuralLocalizationMap {
+    let (points, start) = points_per_keyframe(truth);
+    NeuralLocalizationMap::new(
+        kfs,
+        points,
+        start,
+        Box::new(Room::new(room_seed)),
+        CandidateSettings {
+            max_candidates: 2500,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+fn small_motion(t: [f64; 3], r: [f64; 3]) -> Pose {
+    Pose::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_euler_angles(r[0], r[1], r[2]),
+    )
+}
+
+#[test]
+fn the_best_keyframes_correction_is_applied_unless_switched_off() {
+    let room = Room::new(5);
+    let c = small_motion([0.02, -0.01, 0.03], [0.004, -0.002, 0.003]);
+    let mut kfs = keyframes(8);
+    for k in &mut kfs {
+        k.correction = Some(c);
+    }
+    let map = neural_map_of(kfs, &keyframes(8), 5);
+    let on = LocalizeConfig::default();
+    let off = LocalizeConfig::default().with_variant(Variant::NoKeyframeCorrection);
+    for (i, pose) in query_poses().iter().enumerate().take(4) {
+        let q = query(&room, pose, 300, 150, 100 + i as u64);
+        let a = localize_features(&map, &q, &intrinsics(), &on).unwrap();
+        let b = localize_features(&map, &q, &intrinsics(), &off).unwrap();
+        assert_eq!(a.corrected_by, Some(a.retrieved[0].0));
+        assert_eq!(b.corrected_by, None);
+        let want = c * b.pose.unwrap();
+        let d = (a.pose.unwrap().to_homogeneous() - want.to_homogeneous())
+            .abs()
+            .max();
+        assert!(d < 1e-9, "query {i}: {d}");
+    }
+}
+
+/// A featurizer for images whose first pixel's red value names a keyframe of [`keyframes`]:
+/// the room's features as seen from that keyframe's true pose.
+struct KeyframeImages {
+    room: Room,
+    truth: Vec<Keyframe>,
+}
+
+impl QueryFeaturizer for KeyframeImages {
+    fn featurize(
+        &self,
+        image: &image::RgbImage,
+        _: &Intrinsics,
+        _: bool,
+    ) -> Result<QueryFeatures, LocalizeError> {
+        let i = image.get_pixel(0, 0)[0] as usize;
+        Ok(query(
+            &self.room,
+            &self.truth[i].pose,
+            300,
+            100,
+            40 + i as u64,
+        ))
+    }
+}
+
+#[test]
+fn keyframe_corrections_recover_an_offset_of_the_recorded_poses_and_refuse_wrong_ones() {
+    use crate::mapping::calibration::measure_corrections;
+    let truth = keyframes(8);
+    let k = intrinsics();
+    let image = |i: usize| {
+        let mut img = image::RgbImage::new(k.width, k.height);
+        img.put_pixel(0, 0, image::Rgb([i as u8, 0, 0]));
+        Ok(img)
+    };
+    let featurizer = KeyframeImages {
+        room: Room::new(5),
+        truth: truth.clone(),
+    };
+    let cfg = LocalizeConfig::default();
+    let mut done = 0;
+
+    // Exact recorded poses: nothing to correct beyond the localization noise.
+    let exact = neural_map_of(truth.clone(), &truth, 5);
+    let (c, report) =
+        measure_corrections(&exact, &featurizer, &image, &cfg, 0.1, &mut |_| done += 1).unwrap();
+    assert_eq!((done, report.keyframes, report.corrected), (8, 8, 8));
+    assert!(report.median_translation_cm < 0.5, "{report:?}");
+    assert!(c.iter().all(|c| c.is_some()));
+
+    // Recorded poses that the points do not share (moved by `offset` in the world): each
+    // keyframe's correction is that offset, so that corrected poses are the recorded frame's.
+    let offset = small_motion([0.03, 0.0, -0.02], [0.0, 0.01, 0.0]);
+    let recorded: Vec<Keyframe> = truth
+        .iter()
+        .map(|k| Keyframe {
+            pose: offset * k.pose,
+            ..k.clone()
+        })
+        .collect();
+    let moved = neural_map_of(recorded, &truth, 5);
+    let (c, report) =
+        measure_corrections(&moved, &featurizer, &image, &cfg, 0.1, &mut |_| ()).unwrap();
+    assert_eq!(report.corrected, 8, "{report:?}");
+    let misses: Vec<_> = c
+        .iter()
+        .enumerate()
+        .map(|(i, c)| pose_error(&(c.unwrap() * truth[i].pose), &(offset * truth[i].pose)))
+        .collect();
+    // Each keyframe's correction carries its own localization noise (about 0.5 cm here, as
+    // with exact poses); the 3.6 cm offset is what they share.
+    assert!(
+        median(misses.iter().map(|e| e.trans_cm).collect()) < 0.7,
+        "{misses:?}"
+    );
+    assert!(
+        misses.iter().all(|e| e.trans_cm < 1.8 && e.rot_deg < 0.5),
+        "{misses:?}"
+    );
+
+    // An offset beyond the bound is a wrong self-localization, not a bias: refused.
+    let (c, report) =
+        measure_corrections(&moved, &featurizer, &image, &cfg, 0.01, &mut |_| ()).unwrap();
+    assert_eq!((report.corrected, report.refused), (0, 8), "{report:?}");
+    assert!(c.iter().all(|c| c.is_none()));
 }

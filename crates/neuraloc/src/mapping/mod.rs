@@ -7,6 +7,7 @@
 //! `checkpoint_every` iterations; a run that finds one refuses to start over it unless told to
 //! resume (or the checkpoint is deleted), and the map itself is only ever written whole.
 
+pub mod calibration;
 pub mod checkpoint_fit;
 pub mod features;
 pub mod lens;
@@ -66,6 +67,8 @@ pub enum MappingError {
     Bounds(String),
     #[error("colour distortion: {0}")]
     Distortion(#[from] crate::geometry::DistortionError),
+    #[error("keyframe corrections: {0}")]
+    Calibration(String),
 }
 
 /// Settings of a mapping run. Everything scene-dependent is derived from the data.
@@ -110,6 +113,11 @@ pub struct MappingOptions {
     /// (see `lens`); `Some` is given (all zero: a pinhole camera).
     #[serde(default)]
     pub colour_distortion: Option<RadialDistortion>,
+    /// Neural map: after training, localize every keyframe's own image with these settings
+    /// and keep the correction to its recorded pose (see `calibration`); `None`: no
+    /// corrections.
+    #[serde(default)]
+    pub keyframe_corrections: Option<crate::localize::LocalizeConfig>,
 }
 
 impl MappingOptions {
@@ -132,6 +140,7 @@ impl MappingOptions {
             no_kl: false,
             train: Default::default(),
             colour_distortion: None,
+            keyframe_corrections: Some(Default::default()),
         }
     }
 }
@@ -400,23 +409,105 @@ pub fn build_map(
         keyframe_start.push(surface_points.len() as u32);
     }
     report.points_per_keyframe = cap;
-    let map = NeuralMap {
+    let mut map = NeuralMap {
         header,
         field_tensors,
         keyframes: gathered.keyframes,
         surface_points,
         keyframe_start,
     };
+    times.write_s = t.elapsed().as_secs_f64();
+    if let Some(cfg) = &opts.keyframe_corrections {
+        let t = Instant::now();
+        let max_translation = field.config().truncation as f64;
+        let r = correct_keyframes(&mut map, dataset, opts, cfg, max_translation, on_event)?;
+        report.keyframe_corrections = Some(r);
+        times.corrections_s = t.elapsed().as_secs_f64();
+    }
+    let t = Instant::now();
     report.keyframes = map.keyframes.len();
     report.surface_points = map.surface_points.len();
     report.map_bytes = map.save(out)?;
-    times.write_s = t.elapsed().as_secs_f64();
+    times.write_s += t.elapsed().as_secs_f64();
     times.total_s = t_start.elapsed().as_secs_f64();
     report.timings_s = times;
     report.write(&sidecar_path(out))?;
     // The run is complete: its checkpoint is no longer needed.
     let _ = std::fs::remove_file(&ckpt);
     let _ = std::fs::remove_file(&fit_file);
+    Ok(report)
+}
+
+/// Measures the keyframes' localization corrections of `map` (see `calibration`) and stores
+/// them in its keyframes. The map is localized as it will be read back: with its field
+/// tensors rounded to f16, as the file stores them.
+fn correct_keyframes(
+    map: &mut NeuralMap,
+    dataset: &dyn Dataset,
+    opts: &MappingOptions,
+    cfg: &crate::localize::LocalizeConfig,
+    max_translation_m: f64,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<calibration::CorrectionReport, MappingError> {
+    use crate::localize::candidates::CandidateSettings;
+    use crate::localize::{FieldRenderer, ModelFeaturizer, NeuralLocalizationMap};
+    cfg.validate().map_err(MappingError::Calibration)?;
+    let mut as_read = NeuralMap {
+        header: map.header.clone(),
+        field_tensors: map.field_tensors.clone(),
+        keyframes: map.keyframes.clone(),
+        surface_points: map.surface_points.clone(),
+        keyframe_start: map.keyframe_start.clone(),
+    };
+    for t in &mut as_read.field_tensors {
+        t.data
+            .iter_mut()
+            .for_each(|v| *v = half::f16::from_f32(*v).to_f32());
+    }
+    let field = field_of(&as_read, Path::new("(the map being built)"))?;
+    let settings = CandidateSettings {
+        visibility_rel_tol: cfg.visibility_rel_tol,
+        ..CandidateSettings::default()
+    };
+    let loc_map = NeuralLocalizationMap::new(
+        as_read.keyframes,
+        as_read.surface_points,
+        as_read.keyframe_start,
+        Box::new(FieldRenderer { field }),
+        settings,
+    )
+    .map_err(MappingError::Calibration)?
+    .with_vlad(as_read.header.vlad.clone())
+    .with_colour_distortion(as_read.header.colour_distortion);
+    let featurizer = ModelFeaturizer::for_map(
+        &map.header.features,
+        &opts.models_dir,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )
+    .map_err(|e| MappingError::Calibration(format!("query networks: {e}")))?;
+    on_event(MappingEvent::Phase {
+        name: "keyframe corrections",
+        total: map.keyframes.len() as u64,
+    });
+    let names: Vec<String> = map.keyframes.iter().map(|k| k.name.clone()).collect();
+    let image = |i: usize| calibration::keyframe_image(dataset, &names[i]);
+    let (corrections, report) = calibration::measure_corrections(
+        &loc_map,
+        &featurizer,
+        &image,
+        cfg,
+        max_translation_m,
+        &mut |i| {
+            on_event(MappingEvent::Progress {
+                done: i as u64 + 1,
+                message: names[i].clone(),
+            })
+        },
+    )?;
+    for (kf, c) in map.keyframes.iter_mut().zip(corrections) {
+        kf.correction = c;
+    }
     Ok(report)
 }
 
@@ -545,6 +636,7 @@ fn gather(
             pose: info.pose,
             intrinsics: info.k_colour,
             global: f.global,
+            correction: None,
         });
         on_event(MappingEvent::Progress {
             done: fi as u64 + 1,

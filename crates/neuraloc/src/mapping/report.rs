@@ -22,6 +22,9 @@ pub struct PhaseTimes {
     /// Training data indexed and the field initialised (or resumed).
     pub training_data_s: f64,
     pub training_s: f64,
+    /// Keyframes localized with their own images for their corrections.
+    #[serde(default)]
+    pub corrections_s: f64,
     pub write_s: f64,
     pub total_s: f64,
 }
@@ -51,6 +54,9 @@ pub struct MappingReport {
     pub timings_s: PhaseTimes,
     /// The colour camera's radial distortion: estimated, given or none.
     pub lens: super::lens::LensReport,
+    /// Neural map: the keyframes' localization corrections (`None`: not measured).
+    #[serde(default)]
+    pub keyframe_corrections: Option<super::calibration::CorrectionReport>,
     pub options: MappingOptions,
 }
 
@@ -79,6 +85,7 @@ impl MappingReport {
             },
             timings_s: PhaseTimes::default(),
             lens: Default::default(),
+            keyframe_corrections: None,
             options: opts.clone(),
         }
     }

@@ -1,0 +1,162 @@
+//! Keyframe localization corrections: once the field is trained, every keyframe's own colour
+//! image is localized against the finished map exactly as a query would be, and the rigid
+//! motion from that pose to the keyframe's recorded pose is stored with the keyframe
+//! ([`Keyframe::correction`](crate::map_file::Keyframe::correction)). Localization applies the
+//! correction of the best retrieved keyframe to its pose (`localize.keyframe_correction`).
+//!
+//! Why it is needed: the field's descriptors are a consensus of every mapping view, but a
+//! keyframe's points are lifted with that keyframe's recorded pose. Where recorded poses
+//! disagree by a few centimetres (tracker drift, colour and depth not exposed together; the
+//! KinectFusion poses of 7-Scenes do, see `neuraloc_data::consistency`), the descriptor
+//! rendered at a keyframe's point resembles a neighbouring feature, and a query matched
+//! against that keyframe's points lands in the consensus frame rather than in the frame of
+//! the recorded poses around it, which its own pose shares. The offset is a property of the
+//! map near that keyframe, so the keyframe's own image measures it: on redkitchen the
+//! corrections are 0.6 cm (median) and up to 5 cm, and the keyframe's image is localized
+//! about as far from its recorded pose as nearby queries are from theirs, in the same
+//! direction. On exact poses (the synthetic scene) the corrections are at the level of the
+//! localization noise.
+//!
+//! Only mapping data is used: the keyframes' images and recorded poses. A self-localization
+//! that fails, or whose offset is too large to be a consensus offset (beyond the truncation
+//! distance or 5 degrees: a wrong pose, not a bias), leaves the keyframe uncorrected.
+
+use image::RgbImage;
+use neuraloc_data::Dataset;
+use serde::{Deserialize, Serialize};
+
+use super::MappingError;
+use crate::geometry::metrics::nearest_rank;
+use crate::geometry::Pose;
+use crate::localize::{localize_image, LocalizationMap, LocalizeConfig, QueryFeaturizer};
+
+/// Corrections rotating more than this are refused (a wrong self-localization, not a bias).
+const MAX_ROTATION_DEG: f64 = 5.0;
+
+/// What the correction phase measured, for the mapping report.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CorrectionReport {
+    pub keyframes: usize,
+    /// Keyframes that received a correction.
+    pub corrected: usize,
+    /// Self-localizations that failed (no pose).
+    pub failed: usize,
+    /// Self-localizations whose offset was too large to be kept.
+    pub refused: usize,
+    /// Size of the corrections kept.
+    pub median_translation_cm: f64,
+    pub p90_translation_cm: f64,
+    pub max_translation_cm: f64,
+    pub median_rotation_deg: f64,
+}
+
+/// The correction that takes `estimate` (where the map puts the keyframe's image) to
+/// `recorded` (its pose): `recorded = correction * estimate`.
+pub fn correction_of(recorded: &Pose, estimate: &Pose) -> Pose {
+    recorded * estimate.inverse()
+}
+
+/// Translation (metres) and rotation (degrees) of a correction.
+fn size_of(c: &Pose) -> (f64, f64) {
+    (c.translation.vector.norm(), c.rotation.angle().to_degrees())
+}
+
+/// Localizes every keyframe of `map` with its own image (`image(i)`) and returns the
+/// corrections, `None` where there is none, with what was measured. Corrections larger than
+/// `max_translation_m` (or 5 degrees) are refused. `on_done(i)` follows progress.
+pub fn measure_corrections(
+    map: &dyn LocalizationMap,
+    featurizer: &dyn QueryFeaturizer,
+    image: &dyn Fn(usize) -> Result<RgbImage, MappingError>,
+    cfg: &LocalizeConfig,
+    max_translation_m: f64,
+    on_done: &mut dyn FnMut(usize),
+) -> Result<(Vec<Option<Pose>>, CorrectionReport), MappingError> {
+    // The map being measured has no corrections yet; none must be applied while measuring.
+    let cfg = LocalizeConfig {
+        keyframe_correction: false,
+        ..cfg.clone()
+    };
+    let n = map.num_keyframes();
+    let mut report = CorrectionReport {
+        keyframes: n,
+        ..Default::default()
+    };
+    let mut corrections = Vec::with_capacity(n);
+    let (mut moved, mut turned) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let kf = map.keyframe(i);
+        let img = image(i)?;
+        let loc = localize_image(map, featurizer, &img, kf.intrinsics, &cfg).map_err(|e| {
+            MappingError::Calibration(format!("localizing keyframe {}: {e}", kf.name))
+        })?;
+        let correction = match loc.pose {
+            None => {
+                report.failed += 1;
+                None
+            }
+            Some(estimate) => {
+                let c = correction_of(kf.t_world_cam, &estimate);
+                let (t, r) = size_of(&c);
+                if t <= max_translation_m && r <= MAX_ROTATION_DEG {
+                    moved.push(t * 100.0);
+                    turned.push(r);
+                    Some(c)
+                } else {
+                    report.refused += 1;
+                    None
+                }
+            }
+        };
+        corrections.push(correction);
+        on_done(i);
+    }
+    report.corrected = moved.len();
+    moved.sort_by(f64::total_cmp);
+    turned.sort_by(f64::total_cmp);
+    if !moved.is_empty() {
+        report.median_translation_cm = nearest_rank(&moved, 0.5);
+        report.p90_translation_cm = nearest_rank(&moved, 0.9);
+        report.max_translation_cm = moved[moved.len() - 1];
+        report.median_rotation_deg = nearest_rank(&turned, 0.5);
+    }
+    Ok((corrections, report))
+}
+
+/// The colour image of the dataset's mapping frame named `name`.
+pub fn keyframe_image(dataset: &dyn Dataset, name: &str) -> Result<RgbImage, MappingError> {
+    let info = dataset
+        .mapping()
+        .iter()
+        .find(|f| f.name == name)
+        .ok_or_else(|| {
+            MappingError::Calibration(format!("keyframe {name} is not a mapping frame"))
+        })?;
+    Ok(dataset.load(info)?.colour)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn the_correction_takes_the_estimate_to_the_recorded_pose() {
+        let recorded = Pose::from_parts(
+            Translation3::new(0.5, -0.2, 1.0),
+            UnitQuaternion::from_euler_angles(0.1, 0.4, -0.2),
+        );
+        let estimate = Pose::from_parts(
+            Translation3::new(0.53, -0.21, 0.98),
+            UnitQuaternion::from_euler_angles(0.11, 0.39, -0.2),
+        );
+        let c = correction_of(&recorded, &estimate);
+        let back = c * estimate;
+        let d = (back.to_homogeneous() - recorded.to_homogeneous())
+            .abs()
+            .max();
+        assert!(d < 1e-12);
+        let (t, r) = size_of(&correction_of(&recorded, &recorded));
+        assert!(t < 1e-12 && r < 1e-9);
+    }
+}
