@@ -209,7 +209,7 @@ pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
         "keypoints": l.keypoints,
         "candidates": l.candidates,
         "retrieved": retrieved,
-        "corrected_by": l.corrected_by.map(|i| map.keyframe(i).name),
+        "keyframe_correction_wxyz_t": l.correction.map(|c| pose_to_wxyz_t(&c)),
         "stage_ms": l.stage_ms,
         "total_ms": l.total_ms,
     })

@@ -153,8 +153,9 @@ pub struct LocalizeConfig {
     /// Radial distortion [k1, k2] of the query camera. "auto": the map's (estimated or given
     /// at mapping) for queries with the mapping camera's intrinsics, none for other cameras.
     pub query_distortion: crate::config::Auto<[f64; 2]>,
-    /// Whether the best retrieved keyframe's localization correction (measured at mapping by
-    /// localizing the keyframe's own image, `mapping::calibration`) is applied to the pose.
+    /// Whether the retrieved keyframes' localization corrections (measured at mapping by
+    /// localizing each keyframe's own image, `mapping::calibration`), weighted by their share
+    /// of the inliers, are applied to the pose.
     pub keyframe_correction: bool,
 }
 

@@ -157,8 +157,9 @@ pub struct Localization {
     pub matches: usize,
     pub inliers: usize,
     pub ransac_iterations: usize,
-    /// The retrieved keyframe whose localization correction was applied to the pose.
-    pub corrected_by: Option<usize>,
+    /// The keyframe correction applied to the pose: the retrieved keyframes' corrections
+    /// weighted by their share of the inliers (a keyframe without one counts as none).
+    pub correction: Option<Pose>,
     /// The matches given to PnP, with their inlier flags.
     pub correspondences: Vec<Correspondence>,
     /// Retrieved keyframes (index, cosine), best first.
@@ -428,12 +429,24 @@ pub fn localize_features(
                 c.inlier = inlier;
             }
             out.pose = Some(p.t_world_cam);
-            // The pose is where this map's descriptors put the query; the best retrieved
-            // keyframe's correction takes it to that keyframe's own recorded frame.
-            let best = out.retrieved[0].0;
-            if let (true, Some(c)) = (cfg.keyframe_correction, map.keyframe(best).correction) {
-                out.pose = Some(c * p.t_world_cam);
-                out.corrected_by = Some(best);
+            // The pose is where this map's descriptors put the query; the corrections of the
+            // keyframes whose points carry it take it to their recorded frame.
+            if cfg.keyframe_correction {
+                let inliers = out.correspondences.iter().filter(|c| c.inlier);
+                let votes = inlier_votes(&sets, inliers.map(|c| c.point_id));
+                let parts: Vec<(Pose, f64)> = votes
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &v)| v > 0)
+                    .map(|(r, &v)| {
+                        let c = map.keyframe(out.retrieved[r].0).correction.copied();
+                        (c.unwrap_or_else(Pose::identity), v as f64)
+                    })
+                    .collect();
+                if let Some(c) = blend(&parts) {
+                    out.pose = Some(c * p.t_world_cam);
+                    out.correction = Some(c);
+                }
             }
         }
         RansacOutcome::NoPose { best_inliers, .. } => {
@@ -447,6 +460,42 @@ pub fn localize_features(
     Ok(finish(out, start))
 }
 
+/// Inliers per retrieved keyframe (`sets[r]` is the r-th retrieved keyframe's candidates); a
+/// point that several share counts for the first, as in the merged candidates.
+fn inlier_votes(sets: &[Arc<Candidates>], ids: impl Iterator<Item = u32>) -> Vec<usize> {
+    let mut owner: std::collections::HashMap<u32, usize> = std::collections::HashMap::new();
+    for (rank, set) in sets.iter().enumerate() {
+        for &id in &set.ids {
+            owner.entry(id).or_insert(rank);
+        }
+    }
+    let mut votes = vec![0usize; sets.len()];
+    for id in ids {
+        if let Some(&rank) = owner.get(&id) {
+            votes[rank] += 1;
+        }
+    }
+    votes
+}
+
+/// Weighted mean of small rigid motions in the tangent space (rotation vector, translation):
+/// corrections are millimetres to centimetres and tenths of a degree, where it is exact enough.
+fn blend(parts: &[(Pose, f64)]) -> Option<Pose> {
+    let total: f64 = parts.iter().map(|p| p.1).sum();
+    if !(total > 0.0) {
+        return None;
+    }
+    let (mut w, mut t) = (nalgebra::Vector3::zeros(), nalgebra::Vector3::zeros());
+    for (c, weight) in parts {
+        w += c.rotation.scaled_axis() * (weight / total);
+        t += c.translation.vector * (weight / total);
+    }
+    Some(Pose::from_parts(
+        nalgebra::Translation3::from(t),
+        nalgebra::UnitQuaternion::from_scaled_axis(w),
+    ))
+}
+
 /// Image diagonal in pixels (800 for 640x480, the reference of `ransac_threshold_px`).
 fn image_diagonal(k: &Intrinsics) -> f64 {
     (k.width as f64).hypot(k.height as f64)
@@ -455,4 +504,33 @@ fn image_diagonal(k: &Intrinsics) -> f64 {
 fn finish(mut out: Localization, start: Instant) -> Localization {
     out.total_ms = ms_since(start);
     out
+}
+
+#[cfg(test)]
+mod correction_tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
+    #[test]
+    fn inliers_vote_for_the_first_keyframe_holding_their_point_and_corrections_blend() {
+        let set = |ids: &[u32]| {
+            Arc::new(Candidates {
+                ids: ids.to_vec(),
+                ..Default::default()
+            })
+        };
+        let sets = [set(&[1, 2, 3]), set(&[3, 4, 5, 6])];
+        // Point 3 is in both: it counts for the first; 9 is in neither.
+        let votes = inlier_votes(&sets, [1, 3, 4, 5, 6, 9].into_iter());
+        assert_eq!(votes, vec![2, 3]);
+
+        let a = Pose::from_parts(
+            Translation3::new(0.04, 0.0, 0.0),
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.01, 0.0)),
+        );
+        let c = blend(&[(a, 1.0), (Pose::identity(), 3.0)]).unwrap();
+        assert!((c.translation.vector - Vector3::new(0.01, 0.0, 0.0)).norm() < 1e-12);
+        assert!((c.rotation.scaled_axis() - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12);
+        assert!(blend(&[]).is_none());
+    }
 }

@@ -628,7 +628,7 @@ fn small_motion(t: [f64; 3], r: [f64; 3]) -> Pose {
 }
 
 #[test]
-fn the_best_keyframes_correction_is_applied_unless_switched_off() {
+fn the_keyframes_correction_is_applied_unless_switched_off() {
     let room = Room::new(5);
     let c = small_motion([0.02, -0.01, 0.03], [0.004, -0.002, 0.003]);
     let mut kfs = keyframes(8);
@@ -642,8 +642,10 @@ fn the_best_keyframes_correction_is_applied_unless_switched_off() {
         let q = query(&room, pose, 300, 150, 100 + i as u64);
         let a = localize_features(&map, &q, &intrinsics(), &on).unwrap();
         let b = localize_features(&map, &q, &intrinsics(), &off).unwrap();
-        assert_eq!(a.corrected_by, Some(a.retrieved[0].0));
-        assert_eq!(b.corrected_by, None);
+        // Every keyframe has the same correction, so any inlier-weighted blend is it.
+        let applied = a.correction.unwrap();
+        assert!((applied.to_homogeneous() - c.to_homogeneous()).abs().max() < 1e-12);
+        assert_eq!(b.correction, None);
         let want = c * b.pose.unwrap();
         let d = (a.pose.unwrap().to_homogeneous() - want.to_homogeneous())
             .abs()

@@ -2,20 +2,21 @@
 //! image is localized against the finished map exactly as a query would be, and the rigid
 //! motion from that pose to the keyframe's recorded pose is stored with the keyframe
 //! ([`Keyframe::correction`](crate::map_file::Keyframe::correction)). Localization applies the
-//! correction of the best retrieved keyframe to its pose (`localize.keyframe_correction`).
+//! retrieved keyframes' corrections, weighted by how many of the pose's inliers are their
+//! points (`localize.keyframe_correction`).
 //!
 //! Why it is needed: the field's descriptors are a consensus of every mapping view, but a
 //! keyframe's points are lifted with that keyframe's recorded pose. Where recorded poses
 //! disagree by a few centimetres (tracker drift, colour and depth not exposed together; the
 //! KinectFusion poses of 7-Scenes do, see `neuraloc_data::consistency`), the descriptor
-//! rendered at a keyframe's point resembles a neighbouring feature, and a query matched
+//! rendered at a keyframe's point resembles a neighbouring feature's, and a query matched
 //! against that keyframe's points lands in the consensus frame rather than in the frame of
 //! the recorded poses around it, which its own pose shares. The offset is a property of the
-//! map near that keyframe, so the keyframe's own image measures it: on redkitchen the
-//! corrections are 0.6 cm (median) and up to 5 cm, and the keyframe's image is localized
-//! about as far from its recorded pose as nearby queries are from theirs, in the same
-//! direction. On exact poses (the synthetic scene) the corrections are at the level of the
-//! localization noise.
+//! map near the keyframe, so the keyframe's own image measures it. On the redkitchen
+//! development map the corrections are 0.8 cm (median, 90 % within 2.7 cm) and applying them
+//! takes the queries' median error from 2.23 to 1.98 cm; the explicit baseline, whose
+//! descriptors are each keyframe's own, does not need them. On exact poses (the synthetic
+//! room of the tests) they stay at the level of the localization noise.
 //!
 //! Only mapping data is used: the keyframes' images and recorded poses. A self-localization
 //! that fails, or whose offset is too large to be a consensus offset (beyond the truncation
