@@ -482,7 +482,7 @@ fn inlier_votes(sets: &[Arc<Candidates>], ids: impl Iterator<Item = u32>) -> Vec
 /// corrections are millimetres to centimetres and tenths of a degree, where it is exact enough.
 fn blend(parts: &[(Pose, f64)]) -> Option<Pose> {
     let total: f64 = parts.iter().map(|p| p.1).sum();
-    if !(total > 0.0) {
+    if total <= 0.0 || total.is_nan() {
         return None;
     }
     let (mut w, mut t) = (nalgebra::Vector3::zeros(), nalgebra::Vector3::zeros());
