@@ -235,7 +235,8 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
     }
     if let Some(c) = &report.keyframe_corrections {
         println!(
-            "keyframe corrections: {} of {} keyframes (median {:.2} cm / {:.2} deg, 90% within              {:.2} cm; {} self-localizations failed, {} too large to keep)",
+            "keyframe corrections: {} of {} keyframes (median {:.2} cm / {:.2} deg, 90 % within \
+             {:.2} cm; {} self-localizations failed, {} too large to keep)",
             c.corrected,
             c.keyframes,
             c.median_translation_cm,
