@@ -10,7 +10,7 @@ use serde_json::{json, Value};
 use crate::config::Config;
 use crate::geometry::pose::pose_to_wxyz_t;
 use crate::geometry::Intrinsics;
-use crate::localize::candidates::CandidateSettings;
+use crate::localize::maps::preload_candidates;
 use crate::localize::{
     localize_image, open_map, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
     ModelFeaturizer, OpenedMap, QueryFeaturizer,
@@ -33,6 +33,8 @@ pub enum LocalizerError {
     Config(String),
     #[error("loading the query networks: {0}")]
     Networks(#[from] LocalizeError),
+    #[error("{path}: preloading the candidates: {detail}")]
+    Preload { path: PathBuf, detail: String },
 }
 
 /// A loaded map with its query networks, ready to localize images. `Send + Sync`: one
@@ -59,13 +61,7 @@ impl Localizer {
         models_dir: &Path,
     ) -> Result<Self, LocalizerError> {
         config.validate().map_err(LocalizerError::Config)?;
-        let opened = open_map(
-            map_path,
-            CandidateSettings {
-                visibility_rel_tol: config.visibility_rel_tol,
-                ..Default::default()
-            },
-        )?;
+        let opened = open_map(map_path, config.candidate_settings())?;
         if opened.map.num_keyframes() == 0 {
             return Err(LocalizerError::NoKeyframes {
                 path: map_path.to_path_buf(),
@@ -77,6 +73,12 @@ impl Localizer {
             config.max_keypoints,
             config.context_scale,
         )?;
+        if config.preload_candidates {
+            preload_candidates(opened.map.as_ref()).map_err(|detail| LocalizerError::Preload {
+                path: map_path.to_path_buf(),
+                detail,
+            })?;
+        }
         Ok(Self::from_parts(
             opened,
             Box::new(featurizer),

@@ -8,13 +8,15 @@
 //!
 //! Each query is localized once untimed before the timed pass, so the per-keyframe candidate
 //! caches are filled as in a long-running service; the first pass's median is reported as
-//! `cold_total_ms_median`. The image is decoded before the clock starts.
+//! `cold_total_ms_median`. The image is decoded before the clock starts. Also reported: the
+//! memory the candidate cache holds afterwards, and how long `localize.preload_candidates`
+//! takes on a freshly opened map.
 
 use anyhow::{bail, Context};
 use clap::Args;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
-use neuraloc::localize::candidates::CandidateSettings;
+use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer};
 use neuraloc::mapping::{build_map, MappingOptions};
 use serde_json::{json, Map, Value};
@@ -117,14 +119,8 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         };
 
     let cfg = LocalizeConfig::default();
-    let opened = open_map(
-        &map_path,
-        CandidateSettings {
-            visibility_rel_tol: cfg.visibility_rel_tol,
-            ..Default::default()
-        },
-    )
-    .with_context(|| format!("cannot open the map {}", map_path.display()))?;
+    let opened = open_map(&map_path, cfg.candidate_settings())
+        .with_context(|| format!("cannot open the map {}", map_path.display()))?;
     let featurizer = ModelFeaturizer::for_map(
         &opened.header.features,
         &models,
@@ -184,6 +180,19 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     out.insert("total_ms_median".into(), json!(m));
     out.insert("total_ms_p95".into(), json!(p));
     out.insert("cold_total_ms_median".into(), json!(median_p95(cold).0));
+    let (held, bytes) = opened.map.cached_candidates();
+    out.insert("candidate_cache_keyframes".into(), json!(held));
+    out.insert(
+        "candidate_cache_mib".into(),
+        json!(bytes as f64 / (1u64 << 20) as f64),
+    );
+    // What `localize.preload_candidates` costs at start, on a freshly opened map.
+    let fresh = open_map(&map_path, cfg.candidate_settings())
+        .with_context(|| format!("cannot open the map {}", map_path.display()))?;
+    let start = std::time::Instant::now();
+    let preloaded = preload_candidates(fresh.map.as_ref()).map_err(anyhow::Error::msg)?;
+    out.insert("preload_keyframes".into(), json!(preloaded));
+    out.insert("preload_s".into(), json!(start.elapsed().as_secs_f64()));
     let v = Value::Object(out);
     if args.json {
         println!("{v}");

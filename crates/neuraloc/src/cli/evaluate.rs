@@ -10,7 +10,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use neuraloc::evaluate::matches::MatchDump;
 use neuraloc::evaluate::{run_queries, write_report, Results, RunEvent};
-use neuraloc::localize::candidates::CandidateSettings;
+use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
 use std::path::{Path, PathBuf};
 
@@ -55,11 +55,13 @@ pub struct EvaluateArgs {
 }
 
 fn open(path: &Path, cfg: &LocalizeConfig) -> anyhow::Result<OpenedMap> {
-    let settings = CandidateSettings {
-        visibility_rel_tol: cfg.visibility_rel_tol,
-        ..Default::default()
-    };
-    open_map(path, settings).with_context(|| format!("cannot open the map {}", path.display()))
+    let opened = open_map(path, cfg.candidate_settings())
+        .with_context(|| format!("cannot open the map {}", path.display()))?;
+    if cfg.preload_candidates {
+        preload_candidates(opened.map.as_ref())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
+    Ok(opened)
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -52,6 +52,8 @@ pub const DOCS: &[(&str, &str)] = &[
     ("localize.context_scale", "Resolution factor of the query image given to the context network (1 = full)."),
     ("localize.query_distortion", "Radial distortion [k1, k2] of the query camera. \"auto\": the map's colour distortion for queries with the mapping camera's intrinsics, none (a pinhole camera) for any other camera."),
     ("localize.keyframe_correction", "Whether the retrieved keyframes' localization corrections (measured at mapping, mapping.keyframe_corrections), weighted by their share of the inliers, are applied to the pose."),
+    ("localize.candidate_cache_mib", "Memory budget of the rendered candidates kept per keyframe, in MiB; the least recently used keyframes are dropped beyond it (about 1.3 kB per candidate point)."),
+    ("localize.preload_candidates", "Render the keyframes' candidates when the map is opened (as many as the budget holds): a flat latency for a longer start."),
     ("localize.graph", "The matching graph e_ij = cos(g2D, g3D) + alpha cos(f2D, f3D)."),
     ("localize.graph.alpha", "Weight of the context similarity in the score."),
     ("localize.graph.context_threshold", "Pairs whose context cosine is below this are dropped (the context filter)."),

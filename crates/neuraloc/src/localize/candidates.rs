@@ -42,6 +42,14 @@ impl Candidates {
         self.points.is_empty()
     }
 
+    /// Memory the candidates hold on the heap (what the cache budget counts).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.ids.len() * size_of::<u32>()
+            + self.points.len() * size_of::<Point3<f64>>()
+            + (self.desc.len() + self.ctx.len()) * size_of::<f32>()
+    }
+
     /// The union of several keyframes' candidates, each map point once (first occurrence).
     pub fn merge(sets: &[Arc<Candidates>]) -> Candidates {
         let Some(first) = sets.first() else {
@@ -110,6 +118,8 @@ pub struct CandidateSettings {
     pub max_candidates: usize,
     /// A point is visible when `|rendered depth - distance| <= visibility_rel_tol * distance`.
     pub visibility_rel_tol: f64,
+    /// Memory budget of the per-keyframe candidate cache (see [`CandidateCache`]).
+    pub cache_bytes: usize,
 }
 
 impl Default for CandidateSettings {
@@ -117,6 +127,7 @@ impl Default for CandidateSettings {
         Self {
             max_candidates: 4096,
             visibility_rel_tol: 0.05,
+            cache_bytes: DEFAULT_CACHE_BYTES,
         }
     }
 }
@@ -258,39 +269,110 @@ pub fn explicit_candidates(
     out
 }
 
-/// Per-keyframe cache of candidates, filled on first use. Concurrent queries may compute the
-/// same keyframe twice; the first result stored wins (the results are identical).
-#[derive(Default)]
+/// Default memory budget of a [`CandidateCache`]: room for a few hundred keyframes of a
+/// room-sized map (a keyframe's candidates take about 1.3 kB per point, a few MB in all).
+pub const DEFAULT_CACHE_BYTES: usize = 512 << 20;
+
+/// Per-keyframe cache of candidates, filled on first use, within a memory budget: when a new
+/// keyframe's candidates do not fit, the least recently used keyframes are dropped (and
+/// rendered again if they are needed again). Without the bound a long-running service on a
+/// large map would end up holding every keyframe's rendered descriptors and context. The
+/// newest entry is always kept, so a budget smaller than one keyframe degrades to no reuse,
+/// not to failure. Concurrent queries may compute the same keyframe twice; the first result
+/// stored wins (the results are identical).
 pub struct CandidateCache {
-    slots: Mutex<HashMap<usize, Arc<Candidates>>>,
+    budget_bytes: usize,
+    state: Mutex<CacheState>,
+}
+
+#[derive(Default)]
+struct CacheState {
+    slots: HashMap<usize, CacheSlot>,
+    bytes: usize,
+    /// Advances on every hit and insertion; a slot's `last_used` is the clock at its last use.
+    clock: u64,
+}
+
+struct CacheSlot {
+    candidates: Arc<Candidates>,
+    bytes: usize,
+    last_used: u64,
+}
+
+impl Default for CandidateCache {
+    fn default() -> Self {
+        Self::with_budget(DEFAULT_CACHE_BYTES)
+    }
 }
 
 impl CandidateCache {
+    /// An empty cache that holds at most `budget_bytes` of candidates (and always the newest).
+    pub fn with_budget(budget_bytes: usize) -> Self {
+        Self {
+            budget_bytes,
+            state: Mutex::default(),
+        }
+    }
+
     pub fn get_or_compute(
         &self,
         keyframe: usize,
         compute: impl FnOnce() -> Result<Candidates, String>,
     ) -> Result<Arc<Candidates>, String> {
-        if let Some(c) = self.slots.lock().expect("cache lock").get(&keyframe) {
-            return Ok(c.clone());
+        {
+            let mut st = self.state.lock().expect("cache lock");
+            st.clock += 1;
+            let now = st.clock;
+            if let Some(slot) = st.slots.get_mut(&keyframe) {
+                slot.last_used = now;
+                return Ok(slot.candidates.clone());
+            }
         }
         // Computed outside the lock so that other keyframes are not blocked meanwhile.
         let c = Arc::new(compute()?);
-        Ok(self
-            .slots
-            .lock()
-            .expect("cache lock")
-            .entry(keyframe)
-            .or_insert(c)
-            .clone())
+        let mut st = self.state.lock().expect("cache lock");
+        st.clock += 1;
+        let now = st.clock;
+        if let Some(slot) = st.slots.get_mut(&keyframe) {
+            slot.last_used = now;
+            return Ok(slot.candidates.clone());
+        }
+        let bytes = c.heap_bytes();
+        st.bytes += bytes;
+        st.slots.insert(
+            keyframe,
+            CacheSlot {
+                candidates: c.clone(),
+                bytes,
+                last_used: now,
+            },
+        );
+        while st.bytes > self.budget_bytes && st.slots.len() > 1 {
+            let oldest = st
+                .slots
+                .iter()
+                .filter(|(k, _)| **k != keyframe)
+                .min_by_key(|(_, slot)| slot.last_used)
+                .map(|(k, _)| *k)
+                .expect("more than one slot");
+            let dropped = st.slots.remove(&oldest).expect("slot present");
+            st.bytes -= dropped.bytes;
+        }
+        Ok(c)
     }
 
+    /// Keyframes whose candidates are held.
     pub fn len(&self) -> usize {
-        self.slots.lock().expect("cache lock").len()
+        self.state.lock().expect("cache lock").slots.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Memory held by the cached candidates.
+    pub fn bytes(&self) -> usize {
+        self.state.lock().expect("cache lock").bytes
     }
 }
 
@@ -488,5 +570,54 @@ mod tests {
         assert_eq!((calls, cache.len()), (1, 1));
         assert!(cache.get_or_compute(8, || Err("boom".into())).is_err());
         assert_eq!(cache.len(), 1);
+    }
+
+    /// Candidates of `n` points with 2-d descriptors and no context.
+    fn sized(n: usize) -> Candidates {
+        Candidates {
+            ids: (0..n as u32).collect(),
+            points: vec![Point3::origin(); n],
+            desc: vec![0.0; 2 * n],
+            desc_dim: 2,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_cache_keeps_to_its_budget_by_dropping_the_least_recently_used() {
+        let one = sized(10).heap_bytes();
+        assert_eq!(one, 10 * (4 + 24 + 8));
+        let cache = CandidateCache::with_budget(2 * one);
+        let computed = std::cell::Cell::new(0);
+        let get = |k: usize| {
+            cache
+                .get_or_compute(k, || {
+                    computed.set(computed.get() + 1);
+                    Ok(sized(10))
+                })
+                .unwrap()
+        };
+        get(0);
+        get(1);
+        get(0); // 1 is now the least recently used
+        get(2);
+        assert_eq!(
+            (cache.len(), cache.bytes(), computed.get()),
+            (2, 2 * one, 3)
+        );
+        get(0); // still held
+        assert_eq!(computed.get(), 3);
+        get(1); // dropped, rendered again; drops 2
+        assert_eq!(computed.get(), 4);
+        get(2);
+        assert_eq!((computed.get(), cache.len()), (5, 2));
+
+        // A budget below one keyframe keeps the newest only.
+        let tiny = CandidateCache::with_budget(one / 2);
+        for k in 0..3 {
+            let c = tiny.get_or_compute(k, || Ok(sized(10))).unwrap();
+            assert_eq!(c.len(), 10);
+        }
+        assert_eq!((tiny.len(), tiny.bytes()), (1, one));
     }
 }

@@ -157,6 +157,14 @@ pub struct LocalizeConfig {
     /// localizing each keyframe's own image, `mapping::calibration`), weighted by their share
     /// of the inliers, are applied to the pose.
     pub keyframe_correction: bool,
+    /// Memory budget of the rendered candidates kept per keyframe, in MiB; beyond it the least
+    /// recently used keyframes are dropped and rendered again when needed. A keyframe takes
+    /// about 1.3 kB per candidate point (64-d descriptor and 256-d context in f32).
+    pub candidate_cache_mib: f64,
+    /// Render the keyframes' candidates when the map is opened (as many as the budget holds),
+    /// so that the first query near each keyframe is as fast as the next: a service's
+    /// latency stays flat at the cost of a longer start.
+    pub preload_candidates: bool,
 }
 
 impl Default for LocalizeConfig {
@@ -177,6 +185,8 @@ impl Default for LocalizeConfig {
             context_scale: 0.5,
             query_distortion: crate::config::Auto::Auto,
             keyframe_correction: true,
+            candidate_cache_mib: 512.0,
+            preload_candidates: false,
         }
     }
 }
@@ -192,10 +202,23 @@ impl LocalizeConfig {
         self
     }
 
+    /// The candidate-selection settings these knobs give.
+    pub fn candidate_settings(&self) -> super::candidates::CandidateSettings {
+        super::candidates::CandidateSettings {
+            visibility_rel_tol: self.visibility_rel_tol,
+            cache_bytes: (self.candidate_cache_mib * (1u64 << 20) as f64) as usize,
+            ..Default::default()
+        }
+    }
+
     /// Checks that the numbers make sense, with a message naming the knob.
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.graph;
-        let checks: [(bool, &str); 10] = [
+        let checks: [(bool, &str); 11] = [
+            (
+                self.candidate_cache_mib.is_finite() && self.candidate_cache_mib >= 0.0,
+                "candidate_cache_mib must be a finite number of MiB, 0 or more",
+            ),
             (
                 self.context_scale > 0.05 && self.context_scale <= 1.0,
                 "context_scale must be in (0.05, 1]",

@@ -37,6 +37,12 @@ impl ExplicitLocalizationMap {
             cache: CandidateCache::default(),
         }
     }
+
+    /// The same map with a candidate cache of this memory budget.
+    pub fn with_cache_budget(mut self, bytes: usize) -> Self {
+        self.cache = CandidateCache::with_budget(bytes);
+        self
+    }
 }
 
 impl LocalizationMap for ExplicitLocalizationMap {
@@ -54,6 +60,9 @@ impl LocalizationMap for ExplicitLocalizationMap {
     }
     fn context_dim(&self) -> usize {
         0
+    }
+    fn cached_candidates(&self) -> (usize, usize) {
+        (self.cache.len(), self.cache.bytes())
     }
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String> {
         let kf = self
@@ -116,7 +125,7 @@ impl NeuralLocalizationMap {
             settings,
             vlad: None,
             colour_distortion: RadialDistortion::NONE,
-            cache: CandidateCache::default(),
+            cache: CandidateCache::with_budget(settings.cache_bytes),
         })
     }
 
@@ -130,11 +139,6 @@ impl NeuralLocalizationMap {
     pub fn with_vlad(mut self, vlad: Option<Vlad>) -> Self {
         self.vlad = vlad;
         self
-    }
-
-    /// Keyframes whose candidates are in memory.
-    pub fn cached_keyframes(&self) -> usize {
-        self.cache.len()
     }
 }
 
@@ -153,6 +157,9 @@ impl LocalizationMap for NeuralLocalizationMap {
     }
     fn context_dim(&self) -> usize {
         self.renderer.context_dim()
+    }
+    fn cached_candidates(&self) -> (usize, usize) {
+        (self.cache.len(), self.cache.bytes())
     }
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String> {
         let kf = self
@@ -179,4 +186,19 @@ impl LocalizationMap for NeuralLocalizationMap {
     fn colour_distortion(&self) -> RadialDistortion {
         self.colour_distortion
     }
+}
+
+/// Renders the candidates of the map's keyframes in order until the cache budget is full (or
+/// every keyframe is held), so that no query pays for the first visit of its place; returns
+/// how many keyframes were rendered. Stops at the first keyframe whose candidates pushed
+/// another one out: rendering on would only replace what was preloaded.
+pub fn preload_candidates(map: &dyn LocalizationMap) -> Result<usize, String> {
+    for i in 0..map.num_keyframes() {
+        map.candidates(i)
+            .map_err(|e| format!("keyframe {}: {e}", map.keyframe(i).name))?;
+        if map.cached_candidates().0 < i + 1 {
+            return Ok(i + 1);
+        }
+    }
+    Ok(map.num_keyframes())
 }

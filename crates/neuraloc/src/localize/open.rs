@@ -87,7 +87,10 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
         })?
         .len();
     let map: Box<dyn LocalizationMap> = match header.kind {
-        MapKind::Explicit => Box::new(ExplicitLocalizationMap::new(ExplicitMap::load(path)?)),
+        MapKind::Explicit => Box::new(
+            ExplicitLocalizationMap::new(ExplicitMap::load(path)?)
+                .with_cache_budget(settings.cache_bytes),
+        ),
         MapKind::Neural => {
             let m = NeuralMap::load(path)?;
             let field = field_of(&m, path)?;

@@ -75,6 +75,10 @@ pub trait LocalizationMap: Send + Sync {
     fn context_dim(&self) -> usize;
     /// Candidate points of keyframe `i`, computed on first use and cached.
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String>;
+    /// Keyframes whose candidates the cache holds, and the memory they take (bytes).
+    fn cached_candidates(&self) -> (usize, usize) {
+        (0, 0)
+    }
     /// The VLAD codebook when the keyframes store VLAD descriptors (then the query's is
     /// encoded from its local descriptors); `None`: they store what the featurizer computes.
     fn vlad(&self) -> Option<&Vlad> {

@@ -6,7 +6,7 @@
 
 use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
 use super::config::{LocalizeConfig, Variant};
-use super::maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
+use super::maps::{preload_candidates, ExplicitLocalizationMap, NeuralLocalizationMap};
 use super::pipeline::{
     localize_features, localize_image, LocalizationMap, LocalizeError, QueryFeatures,
     QueryFeaturizer,
@@ -233,6 +233,10 @@ fn points_per_keyframe(kfs: &[Keyframe]) -> (Vec<Point3<f64>>, Vec<u32>) {
 }
 
 fn neural_map(room_seed: u64) -> NeuralLocalizationMap {
+    neural_map_with_cache(room_seed, CandidateSettings::default().cache_bytes)
+}
+
+fn neural_map_with_cache(room_seed: u64, cache_bytes: usize) -> NeuralLocalizationMap {
     let kfs = keyframes(8);
     let (points, start) = points_per_keyframe(&kfs);
     NeuralLocalizationMap::new(
@@ -242,6 +246,7 @@ fn neural_map(room_seed: u64) -> NeuralLocalizationMap {
         Box::new(Room::new(room_seed)),
         CandidateSettings {
             max_candidates: 2500,
+            cache_bytes,
             ..Default::default()
         },
     )
@@ -378,7 +383,32 @@ fn neural_map_localizes_every_query_in_the_synthetic_room() {
         "median r {} deg: {r:?}",
         median(r.clone())
     );
-    assert!(map.cached_keyframes() >= 1);
+    assert!(map.cached_candidates().0 >= 1);
+}
+
+#[test]
+fn a_bounded_candidate_cache_changes_no_pose_and_preloading_fills_it() {
+    let room = Room::new(5);
+    let cfg = LocalizeConfig::default();
+    // One byte: every keyframe is rendered again each time it is needed.
+    let uncached = neural_map_with_cache(5, 1);
+    let full = neural_map(5);
+    assert_eq!(run_all(&uncached, &room, &cfg), run_all(&full, &room, &cfg));
+    assert_eq!(uncached.cached_candidates().0, 1);
+
+    let all = neural_map(5);
+    assert_eq!(preload_candidates(&all), Ok(8));
+    let (held, bytes) = all.cached_candidates();
+    assert_eq!(held, 8);
+    // Room for about two and a half keyframes: preloading stops at the first eviction.
+    let room_for = neural_map_with_cache(5, bytes * 5 / 16);
+    let rendered = preload_candidates(&room_for).unwrap();
+    let (held, held_bytes) = room_for.cached_candidates();
+    assert!(
+        (2..=5).contains(&rendered) && (1..rendered).contains(&held),
+        "{rendered} {held}"
+    );
+    assert!(held_bytes <= bytes * 5 / 16);
 }
 
 #[test]

@@ -449,7 +449,6 @@ fn correct_keyframes(
     max_translation_m: f64,
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<calibration::CorrectionReport, MappingError> {
-    use crate::localize::candidates::CandidateSettings;
     use crate::localize::{FieldRenderer, ModelFeaturizer, NeuralLocalizationMap};
     cfg.validate().map_err(MappingError::Calibration)?;
     let mut as_read = NeuralMap {
@@ -465,10 +464,7 @@ fn correct_keyframes(
             .for_each(|v| *v = half::f16::from_f32(*v).to_f32());
     }
     let field = field_of(&as_read, Path::new("(the map being built)"))?;
-    let settings = CandidateSettings {
-        visibility_rel_tol: cfg.visibility_rel_tol,
-        ..CandidateSettings::default()
-    };
+    let settings = cfg.candidate_settings();
     let loc_map = NeuralLocalizationMap::new(
         as_read.keyframes,
         as_read.surface_points,
