@@ -3,7 +3,10 @@
 //! the measured depth, and the descriptor and context features rendered along the colour
 //! camera's rays through the query's keypoints against the 2D ones (cosine). These are the
 //! quantities localization relies on: candidate visibility uses rendered depth, and matching
-//! compares rendered descriptors with 2D ones.
+//! compares rendered descriptors with 2D ones. The features are rendered in the band around
+//! each keypoint's measured distance, as localization renders a candidate around its point's
+//! own distance (and training a keypoint ray around its depth), so that a depth error of the
+//! field does not show up twice; keypoints without a reliable depth are left out.
 
 use nalgebra::Point2;
 use neuraloc_data::{DataError, Dataset, Frame};
@@ -14,6 +17,8 @@ use serde::Serialize;
 use crate::geometry::metrics::nearest_rank;
 use crate::geometry::RadialDistortion;
 use crate::localize::{LocalizeError, QueryFeaturizer};
+use crate::mapping::registered::RegisteredDepth;
+use crate::mapping::surface::lift_keypoint;
 
 /// What is sampled per frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -23,6 +28,9 @@ pub struct FieldCheckOptions {
     /// The colour camera's distortion (the map's): keypoint rays go through the undistorted
     /// keypoints.
     pub colour_distortion: RadialDistortion,
+    /// A keypoint's depth is taken only where neighbouring depth pixels differ by less than
+    /// this fraction (mapping's `max_relative_depth_step`: not across an occlusion edge).
+    pub max_relative_depth_step: f32,
 }
 
 impl Default for FieldCheckOptions {
@@ -30,6 +38,7 @@ impl Default for FieldCheckOptions {
         Self {
             depth_stride: 8,
             colour_distortion: RadialDistortion::NONE,
+            max_relative_depth_step: 0.05,
         }
     }
 }
@@ -62,7 +71,7 @@ pub struct FrameFieldCheck {
     pub depth_hits: usize,
     /// Median |rendered - measured| z-depth over the hits, metres (NaN without hits).
     pub depth_median_error_m: f64,
-    /// Keypoints whose colour ray found a surface.
+    /// Keypoints with a reliable measured depth (where the features are rendered).
     pub keypoints: usize,
     pub descriptor_cosine_mean: f64,
     /// NaN when the map has no context branch.
@@ -210,47 +219,60 @@ fn check_frame(
             frame: info.name.clone(),
             source,
         })?;
-    let kc = info.k_colour;
-    let centre = info.pose.translation.vector.cast::<f32>();
-    let kp_dirs: Vec<[f32; 3]> = features
-        .keypoints
-        .iter()
-        .map(|p| {
-            let ideal = opts.colour_distortion.undistort_keypoint(&kc, *p);
-            let d_cam = kc.ray_direction(&Point2::new(ideal[0] as f64, ideal[1] as f64));
-            let d = (info.pose.rotation * d_cam.normalize()).cast::<f32>();
-            [d.x, d.y, d.z]
-        })
-        .collect();
-    let sem_opts = RenderOptions {
-        colour: false,
-        descriptor: features.desc_dim > 0,
-        context: features.ctx_dim > 0 && field.config().ctx_dim > 0,
-        ..base
-    };
-    let kp_origins = vec![[centre.x, centre.y, centre.z]; kp_dirs.len()];
-    let sem = field
-        .render_rays(&kp_origins, &kp_dirs, &sem_opts)
+    let registered = RegisteredDepth::from_frame(frame);
+    let centre = info.pose.translation.vector;
+    let (mut kp_dirs, mut kp_distances, mut kp_index) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, kp) in features.keypoints.iter().enumerate() {
+        let Some((_, world)) = lift_keypoint(
+            &info.k_colour,
+            &info.pose,
+            &registered,
+            &opts.colour_distortion,
+            *kp,
+            opts.max_relative_depth_step,
+        ) else {
+            continue;
+        };
+        let ray = world.coords - centre;
+        let distance = ray.norm();
+        let d = (ray / distance).cast::<f32>();
+        kp_dirs.push([d.x, d.y, d.z]);
+        kp_distances.push(distance as f32);
+        kp_index.push(i);
+    }
+    let render_desc = features.desc_dim > 0;
+    let render_ctx = features.ctx_dim > 0 && field.config().ctx_dim > 0;
+    let c = centre.cast::<f32>();
+    let kp_origins = vec![[c.x, c.y, c.z]; kp_dirs.len()];
+    let (sem_desc, sem_ctx) = field
+        .render_semantics_at(
+            &kp_origins,
+            &kp_dirs,
+            &kp_distances,
+            base.fine_samples,
+            base.fine_half_width,
+        )
         .map_err(render_err)?;
     let dd = features.desc_dim;
     let cd = features.ctx_dim;
-    let hits: Vec<usize> = (0..kp_dirs.len()).filter(|&i| sem.hit[i]).collect();
-    // Cosine between the 2D and the rendered rows of the rays that hit, for one feature.
-    let hit_cosines = |rendered: bool, two_d: &[f32], three_d: &[f32], dim: usize| -> Vec<f64> {
+    // Cosine between each lifted keypoint's 2D row and its rendered row, for one feature.
+    let cosines = |rendered: bool, two_d: &[f32], three_d: &[f32], dim: usize| -> Vec<f64> {
         if !rendered {
             return Vec::new();
         }
-        hits.par_iter()
-            .map(|&i| {
+        kp_index
+            .par_iter()
+            .enumerate()
+            .map(|(row, &i)| {
                 cosine(
                     &two_d[i * dim..(i + 1) * dim],
-                    &three_d[i * dim..(i + 1) * dim],
+                    &three_d[row * dim..(row + 1) * dim],
                 )
             })
             .collect()
     };
-    let desc_cos = hit_cosines(sem_opts.descriptor, &features.desc, &sem.descriptor, dd);
-    let ctx_cos = hit_cosines(sem_opts.context, &features.ctx, &sem.context, cd);
+    let desc_cos = cosines(render_desc, &features.desc, &sem_desc, dd);
+    let ctx_cos = cosines(render_ctx, &features.ctx, &sem_ctx, cd);
     let summary = FrameFieldCheck {
         name: info.name.clone(),
         depth_rays: dirs.len(),
@@ -259,7 +281,7 @@ fn check_frame(
             depth_abs_errors.sort_by(f64::total_cmp);
             nearest_rank(&depth_abs_errors, 0.5)
         },
-        keypoints: hits.len(),
+        keypoints: kp_index.len(),
         descriptor_cosine_mean: mean(&desc_cos),
         context_cosine_mean: mean(&ctx_cos),
     };

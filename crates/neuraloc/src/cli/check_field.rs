@@ -73,6 +73,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     let opts = FieldCheckOptions {
         depth_stride: args.depth_stride.max(1),
         colour_distortion: map.header.colour_distortion,
+        ..Default::default()
     };
     let report = check_field(&field, &featurizer, &dataset, &opts, &tick)
         .with_context(|| format!("checking {} on {}", args.map.display(), args.dir.display()))?;
