@@ -293,6 +293,17 @@ struct CacheState {
     clock: u64,
 }
 
+impl CacheState {
+    /// Advances the clock; the keyframe's candidates, marked as just used, if held.
+    fn touch(&mut self, keyframe: usize) -> Option<Arc<Candidates>> {
+        self.clock += 1;
+        let now = self.clock;
+        let slot = self.slots.get_mut(&keyframe)?;
+        slot.last_used = now;
+        Some(slot.candidates.clone())
+    }
+}
+
 struct CacheSlot {
     candidates: Arc<Candidates>,
     bytes: usize,
@@ -319,24 +330,16 @@ impl CandidateCache {
         keyframe: usize,
         compute: impl FnOnce() -> Result<Candidates, String>,
     ) -> Result<Arc<Candidates>, String> {
-        {
-            let mut st = self.state.lock().expect("cache lock");
-            st.clock += 1;
-            let now = st.clock;
-            if let Some(slot) = st.slots.get_mut(&keyframe) {
-                slot.last_used = now;
-                return Ok(slot.candidates.clone());
-            }
+        if let Some(c) = self.state.lock().expect("cache lock").touch(keyframe) {
+            return Ok(c);
         }
         // Computed outside the lock so that other keyframes are not blocked meanwhile.
         let c = Arc::new(compute()?);
         let mut st = self.state.lock().expect("cache lock");
-        st.clock += 1;
-        let now = st.clock;
-        if let Some(slot) = st.slots.get_mut(&keyframe) {
-            slot.last_used = now;
-            return Ok(slot.candidates.clone());
+        if let Some(first) = st.touch(keyframe) {
+            return Ok(first);
         }
+        let now = st.clock;
         let bytes = c.heap_bytes();
         st.bytes += bytes;
         st.slots.insert(

@@ -238,7 +238,18 @@ fn neural_map(room_seed: u64) -> NeuralLocalizationMap {
 
 fn neural_map_with_cache(room_seed: u64, cache_bytes: usize) -> NeuralLocalizationMap {
     let kfs = keyframes(8);
-    let (points, start) = points_per_keyframe(&kfs);
+    room_map(kfs.clone(), &kfs, room_seed, cache_bytes)
+}
+
+/// The room's neural map with keyframes `kfs` (their points are lifted with `kfs`' poses
+/// from `truth`'s, so that recorded poses may differ from where the points were seen).
+fn room_map(
+    kfs: Vec<Keyframe>,
+    truth: &[Keyframe],
+    room_seed: u64,
+    cache_bytes: usize,
+) -> NeuralLocalizationMap {
+    let (points, start) = points_per_keyframe(truth);
     NeuralLocalizationMap::new(
         kfs,
         points,
@@ -633,21 +644,14 @@ fn distorted_queries_are_undistorted_with_the_maps_lens_or_the_configured_one() 
     assert!(e.to_string().contains("query_distortion"), "{e}");
 }
 
-/// The room's neural map with keyframes `kfs` (their points are lifted with `kfs`' poses
-/// from `truth`'s, so that recorded poses may differ from where the points were seen).
+/// [`room_map`] with the default cache.
 fn neural_map_of(kfs: Vec<Keyframe>, truth: &[Keyframe], room_seed: u64) -> NeuralLocalizationMap {
-    let (points, start) = points_per_keyframe(truth);
-    NeuralLocalizationMap::new(
+    room_map(
         kfs,
-        points,
-        start,
-        Box::new(Room::new(room_seed)),
-        CandidateSettings {
-            max_candidates: 2500,
-            ..Default::default()
-        },
+        truth,
+        room_seed,
+        CandidateSettings::default().cache_bytes,
     )
-    .unwrap()
 }
 
 fn small_motion(t: [f64; 3], r: [f64; 3]) -> Pose {
