@@ -91,6 +91,11 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         },
         map: opened.map,
         featurizer: Box::new(featurizer),
+        effective_config: serde_json::to_value(neuraloc::config::Config {
+            localize: cfg.clone(),
+            ..Default::default()
+        })
+        .unwrap(),
         config: cfg,
     };
     let max_body = 2 << 20;
@@ -116,6 +121,10 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         scene.mapping().len()
     );
     assert_eq!(info["points"].as_u64().unwrap() as usize, points);
+    let (st, config) = http(addr, "GET /config HTTP/1.1", b"");
+    assert_eq!(st, 200, "{config}");
+    assert_eq!(config["localize"]["top_k"], 3, "{config}");
+    assert_eq!(health["candidate_cache"]["keyframes"], 0, "{health}");
 
     // Concurrent clients, each localizing a query frame; three ways to give the intrinsics.
     let queries: Vec<_> = scene.query().to_vec();
@@ -274,6 +283,11 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
     let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
     assert_eq!(st, 200, "{health}");
     assert!(health["served"].as_u64().unwrap() as usize >= answers.len() + bad.len());
+    assert!(
+        health["candidate_cache"]["keyframes"].as_u64().unwrap() >= 1
+            && health["candidate_cache"]["mib"].as_f64().unwrap() > 0.0,
+        "{health}"
+    );
 
     slow_clients(addr, 4);
     server.stop();

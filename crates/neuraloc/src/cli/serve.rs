@@ -4,7 +4,7 @@
 
 use anyhow::Context;
 use clap::Args;
-use neuraloc::config::Auto;
+use neuraloc::config::{Auto, Provenance};
 use neuraloc::serve::{MapSummary, Server, Service};
 use neuraloc::Localizer;
 use std::path::PathBuf;
@@ -64,6 +64,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let localizer = Localizer::open_with_models(&args.map, &cfg.localize, &models)
         .with_context(|| format!("cannot open the map {}", args.map.display()))?;
     let (opened, featurizer, config) = localizer.into_parts();
+    let mut effective = cfg.clone();
+    effective.provenance = Some(Provenance::of_this_run(
+        Some(&models),
+        cfg.mapping.seed,
+        cfg.localize.seed,
+    ));
+    let effective_config =
+        serde_json::to_value(&effective).context("cannot encode the effective configuration")?;
     let points =
         neuraloc::serve::handler::count_points(&opened.path, &opened.header).unwrap_or_default();
     let service = Service {
@@ -76,10 +84,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         map: opened.map,
         featurizer,
         config,
+        effective_config,
     };
     let server = Server::start(service, &cfg.serve.addr, cfg.serve.options())?;
     eprintln!(
-        "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map)",
+        "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map, GET /config)",
         args.map.display(),
         server.addr()
     );

@@ -34,6 +34,9 @@ pub struct Service {
     pub featurizer: Box<dyn QueryFeaturizer>,
     pub config: LocalizeConfig,
     pub summary: MapSummary,
+    /// What `GET /config` answers: the service's effective configuration (every section, with
+    /// its provenance), so that a client can reproduce its answers offline.
+    pub effective_config: Value,
 }
 
 /// The service plus the counters the workers share.
@@ -105,12 +108,14 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
     let path = url_path(&head.target).to_string();
     let unread = head.content_length > 0;
     let allowed = match path.as_str() {
-        "/health" | "/map" => "GET",
+        "/health" | "/map" | "/config" => "GET",
         "/localize" => "POST",
         _ => {
             let r = Rejection::new(
                 404,
-                format!("no such endpoint {path:?}: POST /localize, GET /health, GET /map"),
+                format!(
+                    "no such endpoint {path:?}: POST /localize, GET /health, GET /map, GET /config"
+                ),
             );
             return Some((reject(r), unread));
         }
@@ -118,6 +123,7 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
     let answer = match (path.as_str(), head.method.as_str()) {
         ("/health", "GET") => (200, health(shared)),
         ("/map", "GET") => (200, map_info(&shared.service)),
+        ("/config", "GET") => (200, shared.service.effective_config.clone()),
         ("/localize", "POST") => {
             let body = match conn.read_body(&mut head, shared.opts.max_body_bytes) {
                 Ok(b) => b,
@@ -139,7 +145,12 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
 }
 
 fn health(shared: &Shared) -> Value {
+    let (cached, bytes) = shared.service.map.cached_candidates();
     json!({
+        "candidate_cache": {
+            "keyframes": cached,
+            "mib": bytes as f64 / (1u64 << 20) as f64,
+        },
         "status": "ok",
         "in_flight": shared.in_flight.load(Ordering::Relaxed),
         "served": shared.served.load(Ordering::Relaxed),
