@@ -61,14 +61,19 @@ pub fn models_dir(cfg: &mut Config, flag: Option<&PathBuf>) -> anyhow::Result<Pa
     )
 }
 
-/// Writes the run's effective config, with its provenance, to `path`.
-pub fn write_effective(path: &Path, cfg: &Config, models: Option<&Path>) -> anyhow::Result<()> {
+/// The run's effective config with its provenance (command line, version, weights, seeds).
+pub fn with_provenance(cfg: &Config, models: Option<&Path>) -> Config {
     let mut cfg = cfg.clone();
     cfg.provenance = Some(Provenance::of_this_run(
         models,
         cfg.mapping.seed,
         cfg.localize.seed,
     ));
-    write_config(path, &cfg)?;
+    cfg
+}
+
+/// Writes the run's effective config, with its provenance, to `path`.
+pub fn write_effective(path: &Path, cfg: &Config, models: Option<&Path>) -> anyhow::Result<()> {
+    write_config(path, &with_provenance(cfg, models))?;
     Ok(())
 }

@@ -4,7 +4,7 @@
 
 use anyhow::Context;
 use clap::Args;
-use neuraloc::config::{Auto, Provenance};
+use neuraloc::config::Auto;
 use neuraloc::serve::{MapSummary, Server, Service};
 use neuraloc::Localizer;
 use std::path::PathBuf;
@@ -64,12 +64,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let localizer = Localizer::open_with_models(&args.map, &cfg.localize, &models)
         .with_context(|| format!("cannot open the map {}", args.map.display()))?;
     let (opened, featurizer, config) = localizer.into_parts();
-    let mut effective = cfg.clone();
-    effective.provenance = Some(Provenance::of_this_run(
-        Some(&models),
-        cfg.mapping.seed,
-        cfg.localize.seed,
-    ));
+    let effective = super::config::with_provenance(&cfg, Some(&models));
     let effective_config =
         serde_json::to_value(&effective).context("cannot encode the effective configuration")?;
     let points =

@@ -185,7 +185,7 @@ impl Default for LocalizeConfig {
             context_scale: 0.5,
             query_distortion: crate::config::Auto::Auto,
             keyframe_correction: true,
-            candidate_cache_mib: 512.0,
+            candidate_cache_mib: (super::candidates::DEFAULT_CACHE_BYTES >> 20) as f64,
             preload_candidates: false,
         }
     }
