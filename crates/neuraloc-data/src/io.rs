@@ -2,13 +2,13 @@
 //! against their intrinsics, 4x4 pose text files, and atomic writes (temporary file + rename, so
 //! that a crash never leaves a partial output file).
 
-use std::io::Write;
 use std::path::Path;
 
 use image::{DynamicImage, ImageReader, RgbImage};
 use nalgebra::Matrix4;
 use neuraloc_geometry::pose::pose_from_matrix;
 use neuraloc_geometry::{Intrinsics, Pose};
+use neuraloc_util::fs::write_atomically;
 
 use crate::error::{DataError, Result};
 use crate::frame::DepthEncoding;
@@ -130,31 +130,9 @@ pub fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
+/// Writes `bytes` to `path` atomically (see [`neuraloc_util::fs::write_atomically`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| DataError::config(path, "not a file path"))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(DataError::io(path, e));
-    }
-    Ok(())
+    write_atomically(path, bytes).map_err(|e| DataError::io(path, e))
 }
 
 /// Encodes an image as PNG in memory (8-bit RGB or 16-bit grey) and writes it atomically.

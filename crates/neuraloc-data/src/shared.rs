@@ -65,10 +65,40 @@ pub fn require_shared(relative: &str) -> Option<PathBuf> {
 
 #[cfg(test)]
 mod tests {
+    use std::path::Path;
+
+    /// Under CI, or where a `shared/` folder stands beside this checkout, the lookup must find
+    /// the shared folder, and it must hold the datasets and the model weights. Only on a machine
+    /// without one (and not under CI) is the test skipped.
     #[test]
     fn finds_the_shared_folder_here() {
-        if let Some(dir) = super::shared_dir() {
-            assert!(dir.join("README.md").is_file());
+        let checkout = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .nth(2)
+            .expect("the crate sits at crates/NAME of the checkout");
+        let beside = checkout.parent().map(|p| p.join("shared"));
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+        let expected = ci || beside.as_ref().is_some_and(|d| d.is_dir());
+        let Some(dir) = super::shared_dir() else {
+            assert!(
+                !expected,
+                "the shared folder was not found (CI={ci}, beside the checkout: {beside:?}; \
+                 set NEURALOC_SHARED)"
+            );
+            eprintln!("skipped: shared/ not found (set NEURALOC_SHARED to run this test)");
+            return;
+        };
+        for entry in ["README.md", "models", "data"] {
+            assert!(dir.join(entry).exists(), "{} has no {entry}", dir.display());
+        }
+        if std::env::var_os("NEURALOC_SHARED").is_none() {
+            if let Some(beside) = beside.filter(|d| d.is_dir()) {
+                assert_eq!(
+                    dir.canonicalize().unwrap(),
+                    beside.canonicalize().unwrap(),
+                    "found a shared folder other than the one beside the checkout"
+                );
+            }
         }
     }
 }

@@ -4,25 +4,14 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{pose, pose_text, write, write_colour, write_depth};
+use common::{write, write_colour, write_depth, write_seven_scenes_frame};
 use neuraloc_data::{open, DataError, Dataset, Format};
 
 /// A flat 7-Scenes folder of three good frames.
 fn flat(tmp: &Path) -> PathBuf {
     let root = tmp.join("flat");
     for i in 0..3 {
-        write_colour(&root.join(format!("frame-{i:06}.color.png")), 640, 480);
-        write_depth(
-            &root.join(format!("frame-{i:06}.depth.png")),
-            640,
-            480,
-            1000,
-            0,
-        );
-        write(
-            &root.join(format!("frame-{i:06}.pose.txt")),
-            &pose_text(&pose(i)),
-        );
+        write_seven_scenes_frame(&root, i, "png", 1000, 0);
     }
     root
 }

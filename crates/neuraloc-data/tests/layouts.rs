@@ -5,22 +5,15 @@ mod common;
 
 use std::path::Path;
 
-use common::{assert_pose_eq, pose, pose_line, pose_text, write, write_colour, write_depth};
+use common::{
+    assert_pose_eq, pose, pose_line, pose_text, write, write_colour, write_depth,
+    write_seven_scenes_frame,
+};
 use neuraloc_data::{detect, open, Dataset, Format, Role};
 
+/// A 7-Scenes frame whose depth is 1.5 m, with the invalid value 65535 at pixel (0, 0).
 fn seven_scenes_frame(dir: &Path, i: usize, ext: &str) {
-    write_colour(&dir.join(format!("frame-{i:06}.color.{ext}")), 640, 480);
-    write_depth(
-        &dir.join(format!("frame-{i:06}.depth.png")),
-        640,
-        480,
-        1500,
-        65535,
-    );
-    write(
-        &dir.join(format!("frame-{i:06}.pose.txt")),
-        &pose_text(&pose(i)),
-    );
+    write_seven_scenes_frame(dir, i, ext, 1500, 65535);
 }
 
 #[test]

@@ -14,10 +14,11 @@ use std::path::Path;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 
-use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::gemm_conv::{max_pool, resize_bilinear, source_taps, Activation, Conv2d, FeatureMap};
 use crate::image_input::{alike_input, RgbImage};
 use crate::keypoints::{l2_normalize_rows, simple_nms, top_k, DenseMap, Interp};
+use crate::local::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
+use crate::matmul::matmul_transposed;
 use crate::weights::{WeightTensor, Weights, WeightsError};
 
 const BN_EPS: f32 = 1e-5;
@@ -320,33 +321,8 @@ impl AlikeNet {
             });
         // Descriptors at the pixels: D = G Wd^T, then per-pixel normalisation.
         let mut d = vec![0.0f32; 4 * n * DIM];
-        if n > 0 {
-            // SAFETY: d is 4n x DIM, g is 4n x DIM, head's first DIM rows are DIM x DIM; all
-            // row-major, Wd read transposed through its strides.
-            unsafe {
-                gemm::gemm(
-                    4 * n,
-                    DIM,
-                    DIM,
-                    d.as_mut_ptr(),
-                    1,
-                    DIM as isize,
-                    false,
-                    g.as_ptr(),
-                    1,
-                    DIM as isize,
-                    self.head.as_ptr(),
-                    DIM as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::Rayon(0),
-                );
-            }
-        }
+        // head's first DIM rows are Wd (DIM x DIM).
+        matmul_transposed(&mut d, &g, &self.head, 4 * n, DIM, DIM);
         l2_normalize_rows(&mut d, DIM);
         let mut res = vec![0.0f32; n * DIM];
         res.par_chunks_mut(DIM).enumerate().for_each(|(i, row)| {

@@ -18,9 +18,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use half::f16;
 use sha2::{Digest, Sha256};
 
-use crate::extractor::{DenseDescriptors, LocalFeatures};
 use crate::image_input::{RgbImage, RgbPixels};
 use crate::keypoints::DenseMap;
+use crate::local::{DenseDescriptors, LocalFeatures};
 
 const MAGIC: &[u8; 8] = b"NLFEAT\0\x01";
 const VERSION: u32 = 1;

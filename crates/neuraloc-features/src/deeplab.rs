@@ -251,13 +251,6 @@ pub struct Segmentation {
     pub labels: Vec<u8>,
 }
 
-/// Time spent in each step of one forward pass (for the benchmark).
-#[derive(Debug, Clone)]
-pub struct StepTiming {
-    pub name: String,
-    pub seconds: f64,
-}
-
 impl ContextEncoder {
     /// From the models folder (`GRAPH_FILE` and `WEIGHTS_FILE` inside it).
     pub fn load(models_dir: &Path) -> Result<Self, DeeplabError> {
@@ -310,13 +303,13 @@ impl ContextEncoder {
 
     /// The context map of an image.
     pub fn encode(&self, image: &RgbImage) -> Result<ContextMap, DeeplabError> {
-        let slots = self.run(image, self.context_step, None)?;
+        let slots = self.run(image, self.context_step)?;
         Ok(self.context_from(image, slots))
     }
 
     /// The context map and the raw logits (`classes` channels at the same stride, HWC).
     pub fn encode_with_logits(&self, image: &RgbImage) -> Result<(ContextMap, Hwc), DeeplabError> {
-        let mut slots = self.run(image, self.logits_step, None)?;
+        let mut slots = self.run(image, self.logits_step)?;
         let logits = slots[self.steps[self.logits_step].output()]
             .take()
             .expect("logits computed");
@@ -328,13 +321,6 @@ impl ContextEncoder {
     pub fn segment(&self, image: &RgbImage) -> Result<Segmentation, DeeplabError> {
         let (_, logits) = self.encode_with_logits(image)?;
         Ok(upsample_argmax(&logits, image.width(), image.height()))
-    }
-
-    /// One forward pass up to the logits, timing every step (for the benchmark).
-    pub fn profile(&self, image: &RgbImage) -> Result<Vec<StepTiming>, DeeplabError> {
-        let mut timings = Vec::with_capacity(self.steps.len() + 1);
-        self.run(image, self.logits_step, Some(&mut timings))?;
-        Ok(timings)
     }
 
     fn context_from(&self, image: &RgbImage, mut slots: Vec<Option<Hwc>>) -> ContextMap {
@@ -350,20 +336,8 @@ impl ContextEncoder {
 
     /// Runs the steps `0..=last`; a slot is dropped after its last reader, except the outputs
     /// of the context and logits steps.
-    fn run(
-        &self,
-        image: &RgbImage,
-        last: usize,
-        mut timings: Option<&mut Vec<StepTiming>>,
-    ) -> Result<Vec<Option<Hwc>>, DeeplabError> {
-        let t0 = std::time::Instant::now();
+    fn run(&self, image: &RgbImage, last: usize) -> Result<Vec<Option<Hwc>>, DeeplabError> {
         let input = self.prepare_input(image)?;
-        if let Some(t) = timings.as_deref_mut() {
-            t.push(StepTiming {
-                name: "input".into(),
-                seconds: t0.elapsed().as_secs_f64(),
-            });
-        }
         let mut last_use = vec![0usize; self.n_slots];
         for (i, s) in self.steps[..=last].iter().enumerate() {
             for slot in s.inputs() {
@@ -382,7 +356,6 @@ impl ContextEncoder {
                 .expect("the plan defines every slot before use")
         }
         for (i, step) in self.steps[..=last].iter().enumerate() {
-            let t = std::time::Instant::now();
             let out = match step {
                 Step::Conv {
                     name,
@@ -435,12 +408,6 @@ impl ContextEncoder {
                     slots[slot] = None;
                 }
             }
-            if let Some(tv) = timings.as_deref_mut() {
-                tv.push(StepTiming {
-                    name: step_name(step),
-                    seconds: t.elapsed().as_secs_f64(),
-                });
-            }
         }
         Ok(slots)
     }
@@ -479,16 +446,6 @@ impl ContextEncoder {
 /// The network side for an image side: the next `16 k + 1` (see the module doc).
 pub fn network_side(side: usize) -> usize {
     STRIDE * (side.max(2) - 1).div_ceil(STRIDE) + 1
-}
-
-fn step_name(step: &Step) -> String {
-    match step {
-        Step::Conv { name, .. } => name.clone(),
-        Step::Add { .. } => "add".into(),
-        Step::GlobalAverage { .. } => "average_pool".into(),
-        Step::ResizeLike { .. } => "resize_bilinear".into(),
-        Step::Concat { .. } => "concatenation".into(),
-    }
 }
 
 impl ContextMap {

@@ -1,76 +1,16 @@
-//! The common face of the keypoint extractors: `LocalFeatures` (keypoints in colour-image
-//! pixels, scores, L2-normalised descriptors, the dense descriptor map) and the
-//! `LocalFeatureExtractor` trait that XFeat and ALIKE-N implement, with a loader by model kind.
+//! Choosing a local feature network by kind (`LocalModel`, the name the config and the map
+//! record) and loading it from the models folder as a boxed `LocalFeatureExtractor`. This
+//! module names the concrete models; they depend only on [`crate::local`], whose types are
+//! re-exported here for the callers that load an extractor and use its output.
 
 use std::path::Path;
 
-use crate::image_input::RgbImage;
-use crate::keypoints::{DenseMap, Interp};
+use crate::alike::Alike;
+pub use crate::local::{
+    mutual_nearest_neighbours, DenseDescriptors, LocalFeatureExtractor, LocalFeatures,
+};
 use crate::weights::WeightsError;
-
-/// A dense, per-pixel L2-normalised descriptor map, pixel-major (h x w x dim). Map pixel
-/// `(i, j)` is centred on colour-image pixel `((j + 0.5) * stride_x - 0.5, (i + 0.5) *
-/// stride_y - 0.5)`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DenseDescriptors {
-    pub map: DenseMap,
-    pub stride_x: f32,
-    pub stride_y: f32,
-}
-
-impl DenseDescriptors {
-    pub fn dim(&self) -> usize {
-        self.map.c
-    }
-
-    /// The bilinearly interpolated, re-normalised descriptor at colour-image pixel `(x, y)`.
-    pub fn sample(&self, x: f32, y: f32, out: &mut [f32]) {
-        let u = ((x + 0.5) / self.stride_x - 0.5).clamp(0.0, self.map.w as f32 - 1.0);
-        let v = ((y + 0.5) / self.stride_y - 0.5).clamp(0.0, self.map.h as f32 - 1.0);
-        self.map.sample(u, v, Interp::Bilinear, out);
-        crate::keypoints::l2_normalize_rows(out, out.len());
-    }
-}
-
-/// Sparse keypoints with descriptors for one colour image.
-#[derive(Clone, Debug, PartialEq)]
-pub struct LocalFeatures {
-    /// The extractor that produced them (`LocalFeatureExtractor::key`).
-    pub model: String,
-    pub image_width: u32,
-    pub image_height: u32,
-    /// `(x, y)` in colour-image pixels (pixel centres at integers), best score first.
-    pub keypoints: Vec<[f32; 2]>,
-    pub scores: Vec<f32>,
-    /// Descriptor length.
-    pub dim: usize,
-    /// `keypoints.len() x dim`, contiguous, each row of unit length.
-    pub descriptors: Vec<f32>,
-    pub dense: DenseDescriptors,
-}
-
-impl LocalFeatures {
-    pub fn len(&self) -> usize {
-        self.keypoints.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.keypoints.is_empty()
-    }
-
-    pub fn descriptor(&self, i: usize) -> &[f32] {
-        &self.descriptors[i * self.dim..(i + 1) * self.dim]
-    }
-}
-
-/// A keypoint + descriptor network with its inference settings.
-pub trait LocalFeatureExtractor: Send + Sync {
-    /// Identifies model and settings (part of the feature cache key), e.g. `xfeat-k4096`.
-    fn key(&self) -> String;
-    fn descriptor_dim(&self) -> usize;
-    /// Features of `image` (whose size `RgbImage` has already checked).
-    fn extract(&self, image: &RgbImage) -> LocalFeatures;
-}
+use crate::xfeat::XFeat;
 
 /// Which local feature network to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -107,107 +47,18 @@ pub fn load_extractor(
     let path = models_dir.join(model.weight_file());
     Ok(match model {
         LocalModel::Xfeat => {
-            let mut x = crate::xfeat::XFeat::load(&path)?;
+            let mut x = XFeat::load(&path)?;
             if top_k > 0 {
                 x.top_k = top_k;
             }
             Box::new(x)
         }
         LocalModel::AlikeN => {
-            let mut a = crate::alike::Alike::load(&path)?;
+            let mut a = Alike::load(&path)?;
             if top_k > 0 {
                 a.top_k = top_k;
             }
             Box::new(a)
         }
     })
-}
-
-/// Mutual nearest neighbours between two descriptor sets (`n x dim`, unit rows) by cosine
-/// similarity: pairs `(i, j)` where each is the other's best match.
-pub fn mutual_nearest_neighbours(a: &[f32], b: &[f32], dim: usize) -> Vec<(usize, usize)> {
-    use rayon::prelude::*;
-    let (na, nb) = (a.len() / dim, b.len() / dim);
-    if na == 0 || nb == 0 {
-        return Vec::new();
-    }
-    let mut sim = vec![0.0f32; na * nb];
-    // SAFETY: sim is na x nb row-major; a is na x dim and b is nb x dim row-major, read as
-    // b^T through its strides.
-    unsafe {
-        gemm::gemm(
-            na,
-            nb,
-            dim,
-            sim.as_mut_ptr(),
-            1,
-            nb as isize,
-            false,
-            a.as_ptr(),
-            1,
-            dim as isize,
-            b.as_ptr(),
-            dim as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::Rayon(0),
-        );
-    }
-    let best_ab: Vec<usize> = sim
-        .par_chunks(nb)
-        .map(|row| argmax(row.iter().copied()))
-        .collect();
-    let best_ba: Vec<usize> = (0..nb)
-        .into_par_iter()
-        .map(|j| argmax((0..na).map(|i| sim[i * nb + j])))
-        .collect();
-    best_ab
-        .iter()
-        .enumerate()
-        .filter(|&(i, &j)| best_ba[j] == i)
-        .map(|(i, &j)| (i, j))
-        .collect()
-}
-
-fn argmax(it: impl Iterator<Item = f32>) -> usize {
-    let mut best = (0, f32::NEG_INFINITY);
-    for (i, v) in it.enumerate() {
-        if v > best.1 {
-            best = (i, v);
-        }
-    }
-    best.0
-}
-
-impl LocalFeatures {
-    /// The keypoints (`n x 2`), scores (`n`) and descriptors (`n x dim`) as a safetensors file
-    /// image, with the model and image size in the metadata.
-    pub fn to_safetensors(&self) -> Vec<u8> {
-        use safetensors::tensor::TensorView;
-        use safetensors::Dtype;
-        let n = self.keypoints.len();
-        let kp: &[u8] = bytemuck::cast_slice(&self.keypoints);
-        let sc: &[u8] = bytemuck::cast_slice(&self.scores);
-        let de: &[u8] = bytemuck::cast_slice(&self.descriptors);
-        let views = [
-            ("keypoints", TensorView::new(Dtype::F32, vec![n, 2], kp)),
-            ("scores", TensorView::new(Dtype::F32, vec![n], sc)),
-            (
-                "descriptors",
-                TensorView::new(Dtype::F32, vec![n, self.dim], de),
-            ),
-        ]
-        .map(|(k, v)| (k, v.expect("tensor sizes follow from n and dim")));
-        let meta: std::collections::HashMap<String, String> = [
-            ("model".to_string(), self.model.clone()),
-            ("image_width".to_string(), self.image_width.to_string()),
-            ("image_height".to_string(), self.image_height.to_string()),
-        ]
-        .into();
-        safetensors::tensor::serialize(views, &Some(meta)).expect("serialising in memory")
-    }
 }

@@ -7,8 +7,6 @@
 //!   k-means (k-means++ seeding, Lloyd iterations) on the mapping frames' descriptors:
 //!   residuals to the nearest centre summed per centre, each block L2-normalised
 //!   (intra-normalisation), signed square root, then the whole vector L2-normalised.
-//! - [`concat()`]: weighted concatenation of L2-normalised parts, so that the cosine of two
-//!   concatenations is the weighted mean of the parts' cosines.
 //!
 //! Every descriptor is L2-normalised, so similarity is a dot product.
 
@@ -18,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::conv::Hwc;
 
-/// Default GeM exponent.
+/// The GeM exponent of the keyframes' and the queries' global descriptors (see the module doc).
 pub const GEM_P: f32 = 3.0;
 
 /// Why a global descriptor cannot be computed.
@@ -79,19 +77,6 @@ pub fn gem(map: &Hwc, p: f32) -> Result<Vec<f32>, GlobalError> {
     Ok(g)
 }
 
-/// Weighted concatenation of descriptors (each re-normalised), L2-normalised as a whole.
-pub fn concat(parts: &[(&[f32], f32)]) -> Vec<f32> {
-    let mut out = Vec::with_capacity(parts.iter().map(|(p, _)| p.len()).sum());
-    for (p, w) in parts {
-        let mut v = p.to_vec();
-        l2_normalise(&mut v);
-        let s = w.max(0.0).sqrt();
-        out.extend(v.iter().map(|x| x * s));
-    }
-    l2_normalise(&mut out);
-    out
-}
-
 /// A VLAD codebook.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Vlad {
@@ -129,7 +114,7 @@ impl Vlad {
         dim: usize,
         opts: KMeansOptions,
     ) -> Result<Self, GlobalError> {
-        check(descriptors, dim)?;
+        check_descriptors(descriptors, dim)?;
         if opts.k == 0 {
             return Err(GlobalError::Parameter("k must be positive".into()));
         }
@@ -228,7 +213,7 @@ impl Vlad {
 
     /// From a stored codebook (`k x dim`, row-major).
     pub fn from_centres(centres: Vec<f32>, dim: usize) -> Result<Self, GlobalError> {
-        check(&centres, dim)?;
+        check_descriptors(&centres, dim)?;
         let k = centres.len() / dim;
         if k == 0 {
             return Err(GlobalError::Parameter("empty codebook".into()));
@@ -261,7 +246,7 @@ impl Vlad {
                 found: descriptors.len(),
             });
         }
-        check(descriptors, self.dim)?;
+        check_descriptors(descriptors, self.dim)?;
         let (k, dim) = (self.k, self.dim);
         let mut v = vec![0.0f32; k * dim];
         for x in descriptors.chunks_exact(dim) {
@@ -282,7 +267,8 @@ impl Vlad {
     }
 }
 
-fn check(data: &[f32], dim: usize) -> Result<(), GlobalError> {
+/// A descriptor buffer must be whole rows of `dim` values, all finite.
+fn check_descriptors(data: &[f32], dim: usize) -> Result<(), GlobalError> {
     if dim == 0 || !data.len().is_multiple_of(dim) {
         return Err(GlobalError::Ragged {
             len: data.len(),
@@ -386,16 +372,5 @@ mod tests {
         assert!(g3[0] > g3[1]);
         assert!((dot(&g3, &g3) - 1.0).abs() < 1e-6);
         assert!(gem(&map, 0.5).is_err());
-    }
-
-    #[test]
-    fn concat_weights_cosines() {
-        let a1 = [1.0, 0.0];
-        let a2 = [0.0, 1.0];
-        let b1 = [1.0, 0.0];
-        let b2 = [1.0, 0.0];
-        let x = concat(&[(&a1, 0.75), (&a2, 0.25)]);
-        let y = concat(&[(&b1, 0.75), (&b2, 0.25)]);
-        assert!((dot(&x, &y) - 0.75).abs() < 1e-6);
     }
 }

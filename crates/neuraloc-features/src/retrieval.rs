@@ -1,116 +1,12 @@
-//! Retrieval of reference (mapping) frames for a query by global descriptor, and the
-//! geometric ground truth that retrieval is judged against: the share of a query's measured
-//! surface that a mapping frame sees (query depth back-projected with the depth intrinsics and
-//! pose, reprojected into the mapping frame's depth camera, kept where the mapping frame's own
-//! depth agrees, i.e. not occluded and inside its view).
+//! The geometric ground truth that retrieval (of reference frames for a query, by global
+//! descriptor) is judged against: the share of a query's measured surface that a reference
+//! frame sees (query depth back-projected with the depth intrinsics and pose, reprojected into
+//! the reference frame's depth camera, kept where the reference frame's own depth agrees, i.e.
+//! not occluded and inside its view), and the score of top-1 retrievals against it.
 
 use nalgebra::Point3;
 use neuraloc_data::{back_project_world, FrameInfo};
 use rayon::prelude::*;
-
-use crate::global::dot;
-
-/// Which global descriptor drives retrieval.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GlobalKind {
-    /// GeM-pooled DeepLab context features (256-d).
-    ContextGem,
-    /// VLAD over the local (XFeat) descriptors.
-    LocalVlad,
-    /// Both, concatenated.
-    Concat,
-}
-
-/// The default, chosen by measurement (`examples/retrieval_eval.rs`, redkitchen dev split,
-/// all 500 queries x 100 mapping frames): every descriptor's top-1 shares >= 10 % of the query's
-/// surface for all queries, but VLAD over XFeat finds the frame with the most overlap for 55.6 %
-/// of queries (GeM context: 29.6 %, concatenation: 53.2 %) and reaches 0.951 of the best
-/// overlap on average (GeM: 0.876, concatenation: 0.944).
-pub const DEFAULT_KIND: GlobalKind = GlobalKind::LocalVlad;
-
-/// A set of L2-normalised global descriptors (one per mapping frame) to search.
-#[derive(Debug, Clone)]
-pub struct RetrievalIndex {
-    dim: usize,
-    /// `n x dim`, row-major.
-    data: Vec<f32>,
-}
-
-/// Why an index cannot be built or queried.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum RetrievalError {
-    #[error("descriptor {index} has {found} values, expected {expected}")]
-    Dimension {
-        index: usize,
-        expected: usize,
-        found: usize,
-    },
-    #[error("descriptor {index} contains NaN or infinite values")]
-    NonFinite { index: usize },
-    #[error("empty index")]
-    Empty,
-}
-
-impl RetrievalIndex {
-    pub fn new<D: AsRef<[f32]>>(descriptors: &[D]) -> Result<Self, RetrievalError> {
-        let first = descriptors.first().ok_or(RetrievalError::Empty)?;
-        let dim = first.as_ref().len();
-        if dim == 0 {
-            return Err(RetrievalError::Empty);
-        }
-        let mut data = Vec::with_capacity(dim * descriptors.len());
-        for (i, d) in descriptors.iter().enumerate() {
-            let d = d.as_ref();
-            if d.len() != dim {
-                return Err(RetrievalError::Dimension {
-                    index: i,
-                    expected: dim,
-                    found: d.len(),
-                });
-            }
-            if d.iter().any(|x| !x.is_finite()) {
-                return Err(RetrievalError::NonFinite { index: i });
-            }
-            data.extend_from_slice(d);
-        }
-        Ok(Self { dim, data })
-    }
-
-    pub fn len(&self) -> usize {
-        self.data.len() / self.dim
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.data.is_empty()
-    }
-
-    pub fn dim(&self) -> usize {
-        self.dim
-    }
-
-    /// The `k` most similar entries (index, cosine), best first; ties keep index order.
-    pub fn top_k(&self, query: &[f32], k: usize) -> Result<Vec<(usize, f32)>, RetrievalError> {
-        if query.len() != self.dim {
-            return Err(RetrievalError::Dimension {
-                index: usize::MAX,
-                expected: self.dim,
-                found: query.len(),
-            });
-        }
-        if query.iter().any(|x| !x.is_finite()) {
-            return Err(RetrievalError::NonFinite { index: usize::MAX });
-        }
-        let mut scored: Vec<(usize, f32)> = self
-            .data
-            .chunks_exact(self.dim)
-            .map(|d| dot(d, query))
-            .enumerate()
-            .collect();
-        scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        scored.truncate(k);
-        Ok(scored)
-    }
-}
 
 /// Settings of the surface-overlap ground truth.
 #[derive(Debug, Clone, Copy)]
@@ -252,17 +148,6 @@ pub fn score_retrieval(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn top_k_orders_by_cosine() {
-        let idx = RetrievalIndex::new(&[vec![1.0, 0.0], vec![0.6, 0.8], vec![0.0, 1.0]]).unwrap();
-        let r = idx.top_k(&[0.8, 0.6], 2).unwrap();
-        assert_eq!(r[0].0, 1);
-        assert_eq!(r[1].0, 0);
-        assert!(idx.top_k(&[1.0], 1).is_err());
-        assert!(RetrievalIndex::new(&[vec![1.0, 0.0], vec![1.0]]).is_err());
-        assert!(RetrievalIndex::new::<Vec<f32>>(&[]).is_err());
-    }
 
     #[test]
     fn score_counts_shared_and_best() {

@@ -11,10 +11,10 @@ use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 
 use crate::conv::{BorderedActivation, BorderedConv, BorderedMap};
-use crate::extractor::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::gemm_conv::FeatureMap;
 use crate::image_input::{xfeat_input, RgbImage};
 use crate::keypoints::DenseMap;
+use crate::local::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::weights::{WeightTensor, Weights, WeightsError};
 mod ops;
 
@@ -202,28 +202,26 @@ impl XFeatNet {
             .expect("random XFeat weights have the expected shapes")
     }
 
+    /// Runs layer `name` on `x` (adding `post_add` after its activation), into a pooled buffer.
     fn run(
         &self,
         name: &'static str,
         x: &BorderedMap,
         post_add: Option<&BorderedMap>,
-        prof: &mut Profile,
     ) -> BorderedMap {
-        prof.time(name, || {
-            let layer = &self.layers[name];
-            let (h, w) = layer.output_size(x.h, x.w);
-            let buf = self.pool.take((h + 2) * (w + 2) * layer.out_storage());
-            layer
-                .forward_with_buffer(x, post_add, buf)
-                .expect("XFeat's layers are chained with matching shapes")
-        })
+        let layer = &self.layers[name];
+        let (h, w) = layer.output_size(x.h, x.w);
+        let buf = self.pool.take((h + 2) * (w + 2) * layer.out_storage());
+        layer
+            .forward_with_buffer(x, post_add, buf)
+            .expect("XFeat's layers are chained with matching shapes")
     }
 
     /// The layers in order; each intermediate map goes back to the pool.
-    fn run_seq(&self, names: &[&'static str], x: &BorderedMap, prof: &mut Profile) -> BorderedMap {
-        let mut y = self.run(names[0], x, None, prof);
+    fn run_seq(&self, names: &[&'static str], x: &BorderedMap) -> BorderedMap {
+        let mut y = self.run(names[0], x, None);
         for n in &names[1..] {
-            let next = self.run(n, &y, None, prof);
+            let next = self.run(n, &y, None);
             self.pool.give(std::mem::replace(&mut y, next));
         }
         y
@@ -232,18 +230,13 @@ impl XFeatNet {
     /// Runs the network on a grey image (1 x H x W, any affine intensity scale: the instance
     /// norm removes it). H and W must be multiples of 32.
     pub fn forward(&self, grey: &FeatureMap) -> XFeatOutput {
-        self.forward_profiled(grey, &mut Profile::off())
-    }
-
-    /// `forward`, recording the wall time of every stage into `prof`.
-    pub fn forward_profiled(&self, grey: &FeatureMap, prof: &mut Profile) -> XFeatOutput {
-        let out = self.forward_bordered(grey, prof);
+        let out = self.forward_bordered(grey);
         let (h, w) = (out.feats.h, out.feats.w);
-        let chw = prof.time("to_chw", || XFeatOutput {
+        let chw = XFeatOutput {
             feats: FeatureMap::from_vec(64, h, w, out.feats.to_chw(64)),
             keypoint_logits: FeatureMap::from_vec(65, h, w, out.logits.to_chw(65)),
             heatmap: FeatureMap::from_vec(1, h, w, out.heatmap.to_chw(1)),
-        });
+        };
         self.recycle(out);
         chw
     }
@@ -254,7 +247,7 @@ impl XFeatNet {
         self.pool.give(out.heatmap);
     }
 
-    fn forward_bordered(&self, grey: &FeatureMap, prof: &mut Profile) -> BorderedOutput {
+    fn forward_bordered(&self, grey: &FeatureMap) -> BorderedOutput {
         assert!(
             grey.c == 1
                 && grey.h.is_multiple_of(32)
@@ -264,46 +257,36 @@ impl XFeatNet {
             "XFeat input must be 1 x H x W with H, W multiples of 32"
         );
         let (h, w) = (grey.h, grey.w);
-        let x = prof.time("instance_norm", || {
-            let buf = self.pool.take((h + 2) * (w + 2));
-            ops::instance_norm(&grey.data, h, w, buf)
-        });
-        let (pooled, unfolded) = prof.time("pool_unshuffle", || {
-            let pooled = ops::avg_pool(&x, 4, self.pool.take((h / 4 + 2) * (w / 4 + 2)));
-            let buf = self.pool.take((h / 8 + 2) * (w / 8 + 2) * 64);
-            (pooled, ops::pixel_unshuffle(&x, 8, buf))
-        });
-        let skip = self.run("skip1.1", &pooled, None, prof);
-        let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2"], &x, prof);
+        let x = ops::instance_norm(&grey.data, h, w, self.pool.take((h + 2) * (w + 2)));
+        let pooled = ops::avg_pool(&x, 4, self.pool.take((h / 4 + 2) * (w / 4 + 2)));
+        let buf = self.pool.take((h / 8 + 2) * (w / 8 + 2) * 64);
+        let unfolded = ops::pixel_unshuffle(&x, 8, buf);
+        let skip = self.run("skip1.1", &pooled, None);
+        let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2"], &x);
         // x2 = block2(block1(x) + skip1(x)): the skip is added after block1.3's ReLU.
-        let x1b = self.run("block1.3", &x1, Some(&skip), prof);
+        let x1b = self.run("block1.3", &x1, Some(&skip));
         for m in [x, pooled, skip, x1] {
             self.pool.give(m);
         }
-        let x2 = self.run_seq(&["block2.0", "block2.1"], &x1b, prof);
+        let x2 = self.run_seq(&["block2.0", "block2.1"], &x1b);
         self.pool.give(x1b);
-        let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2, prof);
+        let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2);
         self.pool.give(x2);
-        let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3, prof);
-        let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4, prof);
-        let fused = prof.time("fusion_resize_add", || {
-            let mut fused = x3;
-            ops::add_upsampled(&mut fused, &x4);
-            ops::add_upsampled(&mut fused, &x5);
-            fused
-        });
+        let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3);
+        let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4);
+        let mut fused = x3;
+        ops::add_upsampled(&mut fused, &x4);
+        ops::add_upsampled(&mut fused, &x5);
         self.pool.give(x4);
         self.pool.give(x5);
         let feats = self.run_seq(
             &["block_fusion.0", "block_fusion.1", "block_fusion.2"],
             &fused,
-            prof,
         );
         self.pool.give(fused);
         let heatmap = self.run_seq(
             &["heatmap_head.0", "heatmap_head.1", "heatmap_head.2"],
             &feats,
-            prof,
         );
         let logits = self.run_seq(
             &[
@@ -313,7 +296,6 @@ impl XFeatNet {
                 "keypoint_head.3",
             ],
             &unfolded,
-            prof,
         );
         self.pool.give(unfolded);
         BorderedOutput {
@@ -340,67 +322,6 @@ fn dense_from_bordered(m: &BorderedMap, c: usize) -> DenseMap {
         w: m.w,
         data,
     }
-}
-
-/// Wall and CPU time per named stage of a forward pass (or nothing, when off).
-#[derive(Debug, Default)]
-pub struct Profile {
-    on: bool,
-    /// The stages in execution order.
-    pub stages: Vec<Stage>,
-}
-
-/// One timed stage: wall seconds, and CPU seconds of the whole process (all threads) over it.
-#[derive(Clone, Copy, Debug)]
-pub struct Stage {
-    pub name: &'static str,
-    pub wall_s: f64,
-    pub cpu_s: f64,
-}
-
-impl Profile {
-    pub fn off() -> Self {
-        Self::default()
-    }
-
-    pub fn on() -> Self {
-        Self {
-            on: true,
-            stages: Vec::new(),
-        }
-    }
-
-    /// Runs `f`, recording its wall and CPU time under `name` when on.
-    pub fn time<T>(&mut self, name: &'static str, f: impl FnOnce() -> T) -> T {
-        if !self.on {
-            return f();
-        }
-        let (t, c) = (std::time::Instant::now(), process_cpu_seconds());
-        let v = f();
-        self.stages.push(Stage {
-            name,
-            wall_s: t.elapsed().as_secs_f64(),
-            cpu_s: process_cpu_seconds() - c,
-        });
-        v
-    }
-}
-
-/// CPU time (user + system, all threads) of this process, in seconds; 0 where unknown. On a
-/// machine shared with other jobs wall time says little, CPU time says what the work costs.
-pub fn process_cpu_seconds() -> f64 {
-    #[cfg(unix)]
-    {
-        let mut ts = libc::timespec {
-            tv_sec: 0,
-            tv_nsec: 0,
-        };
-        // SAFETY: clock_gettime writes one timespec through a valid pointer.
-        if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) } == 0 {
-            return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
-        }
-    }
-    0.0
 }
 
 /// XFeat sparse inference as `detectAndCompute` of the reference implementation.
@@ -537,32 +458,17 @@ impl LocalFeatureExtractor for XFeat {
     }
 
     fn extract(&self, image: &RgbImage) -> LocalFeatures {
-        self.extract_profiled(image, &mut Profile::off())
-    }
-}
-
-impl XFeat {
-    /// `extract`, recording the wall time of the input conversion, every network stage and
-    /// the detection into `prof`.
-    pub fn extract_profiled(&self, image: &RgbImage, prof: &mut Profile) -> LocalFeatures {
-        let (x, sx, sy) = prof.time("input", || xfeat_input(image));
-        let out = self.net.forward_bordered(&x, prof);
+        let (x, sx, sy) = xfeat_input(image);
+        let out = self.net.forward_bordered(&x);
         let (hf, wf) = (out.feats.h, out.feats.w);
-        let kp_prob = prof.time("keypoint_softmax", || {
+        let kp_prob =
             crate::keypoints::heatmap_from_pixel_logits(&out.logits.data, hf, wf, |cx, cy| {
                 out.logits.offset(cx, cy)
-            })
-        });
-        let (reliability, dense) = prof.time("dense_maps", || {
-            (
-                dense_from_bordered(&out.heatmap, 1),
-                dense_from_bordered(&out.feats, 64),
-            )
-        });
+            });
+        let reliability = dense_from_bordered(&out.heatmap, 1);
+        let dense = dense_from_bordered(&out.feats, 64);
         self.net.recycle(out);
-        let mut f = prof.time("detect", || {
-            self.detect_maps(kp_prob, &reliability, dense, x.w, x.h, sx, sy)
-        });
+        let mut f = self.detect_maps(kp_prob, &reliability, dense, x.w, x.h, sx, sy);
         f.image_width = image.width;
         f.image_height = image.height;
         f

@@ -8,8 +8,8 @@ use std::path::Path;
 use nalgebra::{Matrix4, Point3};
 use neuraloc_data::shared::require_shared;
 use neuraloc_features::alike::{Alike, AlikeNet};
-use neuraloc_features::extractor::{mutual_nearest_neighbours, LocalFeatureExtractor};
 use neuraloc_features::image_input::RgbImage;
+use neuraloc_features::local::{mutual_nearest_neighbours, LocalFeatureExtractor};
 use neuraloc_features::xfeat::{XFeat, XFeatNet};
 
 const DEPTH_F: f64 = 585.0;
@@ -100,7 +100,9 @@ fn match_accuracy(ex: &dyn LocalFeatureExtractor, a: &Frame, b: &Frame, tol: f64
     (good as f64 / total.max(1) as f64, total)
 }
 
-fn check(
+/// On two frame pairs, the trained extractor's matches must be accurate within 5 px at the
+/// pair's bound and the randomly initialised one's must not.
+fn assert_trained_passes_and_random_fails(
     name: &str,
     trained: &dyn LocalFeatureExtractor,
     random: &dyn LocalFeatureExtractor,
@@ -137,8 +139,8 @@ fn xfeat_matches_reproject_through_depth() {
     // An untrained keypoint head is near-uniform over its 65 cells (p ~ 1/65, under the 0.05
     // threshold): admit all NMS maxima so that the control is judged on its matches.
     random.detection_threshold = 0.0;
-    // Measured 91.3 % and 82.9 % (the brief's independent implementation: 90.8 %, 83.8 %).
-    check("XFeat", &trained, &random, [0.85, 0.78]);
+    // Measured 91.3 % and 82.9 % (an independent implementation: 90.8 %, 83.8 %).
+    assert_trained_passes_and_random_fails("XFeat", &trained, &random, [0.85, 0.78]);
 }
 
 #[test]
@@ -151,5 +153,5 @@ fn alike_matches_reproject_through_depth() {
     let mut random = Alike::new(AlikeNet::random(7));
     random.top_k = 2048;
     // Measured 89.9 % and 94.5 % (random weights: 74.6 % and 53.1 %).
-    check("ALIKE-N", &trained, &random, [0.85, 0.88]);
+    assert_trained_passes_and_random_fails("ALIKE-N", &trained, &random, [0.85, 0.88]);
 }

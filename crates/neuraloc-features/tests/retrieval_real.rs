@@ -3,20 +3,31 @@
 //! DeepLab context map; VLAD over XFeat descriptors with a codebook learnt on the 20 mapping
 //! frames, as mapping does it) must see the query's surface, and must beat picking a mapping
 //! frame at random by a wide margin (so the test fails for a descriptor that carries no
-//! information about place). The full split's figures come from `examples/retrieval_eval.rs`.
+//! information about place). On a whole split, `neuraloc evaluate` reports the same scores for
+//! the retrieval a map was built with.
 
 use neuraloc_data::shared::require_shared;
 use neuraloc_data::Dataset;
 use neuraloc_features::deeplab::ContextEncoder;
 use neuraloc_features::extractor::{load_extractor, LocalModel};
-use neuraloc_features::global::{gem, KMeansOptions, Vlad, GEM_P};
+use neuraloc_features::global::{dot, gem, KMeansOptions, Vlad, GEM_P};
 use neuraloc_features::image_input::RgbImage;
-use neuraloc_features::retrieval::{
-    overlap_matrix, score_retrieval, OverlapOptions, RetrievalIndex,
-};
+use neuraloc_features::retrieval::{overlap_matrix, score_retrieval, OverlapOptions};
 
 /// A descriptor's name, mapping-frame descriptors and query descriptors.
-type Kind<'a> = (&'a str, Vec<Vec<f32>>, Vec<Vec<f32>>);
+type DescriptorSets<'a> = (&'a str, Vec<Vec<f32>>, Vec<Vec<f32>>);
+
+/// The reference whose descriptor has the largest cosine with `query` (the first on ties).
+fn top1(refs: &[Vec<f32>], query: &[f32]) -> usize {
+    let mut best = (0, f32::NEG_INFINITY);
+    for (i, r) in refs.iter().enumerate() {
+        let s = dot(r, query);
+        if s > best.1 {
+            best = (i, s);
+        }
+    }
+    best.0
+}
 
 #[test]
 fn gem_context_and_vlad_retrieve_overlapping_frames() {
@@ -73,7 +84,7 @@ fn gem_context_and_vlad_retrieve_overlapping_frames() {
     )
     .unwrap();
     let encode = |d: &[f32]| vlad.encode(d).unwrap();
-    let kinds: [Kind<'_>; 2] = [
+    let kinds: [DescriptorSets<'_>; 2] = [
         (
             "gem-context",
             mapping.iter().map(|m| m.1.clone()).collect(),
@@ -86,8 +97,7 @@ fn gem_context_and_vlad_retrieve_overlapping_frames() {
         ),
     ];
     for (name, refs, qs) in &kinds {
-        let index = RetrievalIndex::new(refs).unwrap();
-        let top: Vec<usize> = qs.iter().map(|q| index.top_k(q, 1).unwrap()[0].0).collect();
+        let top: Vec<usize> = qs.iter().map(|q| top1(refs, q)).collect();
         let s = score_retrieval(&top, &overlap, 0.1);
         eprintln!(
             "{name}, subset: top-1 shares >= 10% of the surface for {:.2} of queries, best {:.2}, relative overlap {:.2} (random {:.2})",

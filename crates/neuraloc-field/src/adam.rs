@@ -467,32 +467,3 @@ mod tests {
         .is_err());
     }
 }
-
-#[cfg(test)]
-mod speed_probe {
-    #[test]
-    #[ignore]
-    fn adam_speed_probe() {
-        let n = 2_900_000;
-        let mut p = vec![0.1f32; n];
-        let g = crate::gradcheck::test_weights(n, 1);
-        let mut opt = super::Adam::new(n, super::AdamConfig::default()).unwrap();
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        pool.install(|| {
-            for _ in 0..3 {
-                opt.step(&mut p, &g, 1e-3).unwrap();
-            }
-            let t = std::time::Instant::now();
-            for _ in 0..20 {
-                opt.step(&mut p, &g, 1e-3).unwrap();
-            }
-            println!(
-                "adam step {:.2} ms (1 thread)",
-                t.elapsed().as_secs_f64() * 1e3 / 20.0
-            );
-        });
-    }
-}

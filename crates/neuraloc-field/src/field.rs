@@ -5,9 +5,11 @@
 //! Each semantic MLP is held as a trunk (encoding -> hidden, ReLU) run on every sample and a
 //! linear head (hidden -> output) run once per ray on the rendered hidden activation: the
 //! normalised weights sum to one, so this equals rendering the head's output per sample at a
-//! fraction of the cost (DESIGN.md, "where the time goes"). The semantic branch is evaluated
-//! only on samples in a band around the surface, and its losses do not move the geometry
-//! (the weights are taken as constants there), so descriptors cannot bend the SDF.
+//! fraction of the cost. The semantic branch is evaluated only on samples in a band around the
+//! surface, and its losses do not move the geometry (the weights are taken as constants there),
+//! so descriptors cannot bend the SDF. The descriptor and the context head share all of this
+//! code; they differ in their dimensions and in that only descriptors enter the similarity
+//! alignment.
 //!
 //! `sigma` is the SDF in truncation units; [`NeuralField::sdf`] returns metres.
 
@@ -112,8 +114,10 @@ impl FieldConfig {
                 return Err(FieldError::BadConfig(format!("{name} = 0")));
             }
         }
-        if (self.desc_dim > 0 && self.desc_hidden == 0)
-            || (self.ctx_dim > 0 && self.ctx_hidden == 0)
+        if self
+            .semantic_heads()
+            .iter()
+            .any(|&(dim, hidden)| dim > 0 && hidden == 0)
         {
             return Err(FieldError::BadConfig(
                 "a semantic head with 0 hidden units".into(),
@@ -121,7 +125,29 @@ impl FieldConfig {
         }
         Ok(())
     }
+
+    /// `(output dimension, hidden width)` of the semantic heads in the order of
+    /// [`DESCRIPTOR`] and [`CONTEXT`]; an output dimension of 0 means no such head.
+    fn semantic_heads(&self) -> [(usize, usize); 2] {
+        [
+            (self.desc_dim, self.desc_hidden),
+            (self.ctx_dim, self.ctx_hidden),
+        ]
+    }
+
+    /// Output dimension of semantic head `h` (0: the field has none).
+    fn head_dim(&self, h: usize) -> usize {
+        self.semantic_heads()[h].0
+    }
 }
+
+/// Index of the descriptor head among the semantic heads (and of its workspaces).
+const DESCRIPTOR: usize = 0;
+/// Index of the context head.
+const CONTEXT: usize = 1;
+/// The first parameter block of the semantic heads in [`TENSOR_NAMES`]: head `h` has blocks
+/// `HEAD_BLOCKS + 2h` (trunk) and `HEAD_BLOCKS + 2h + 1` (head).
+const HEAD_BLOCKS: usize = 4;
 
 /// One semantic MLP split at its last layer (see the module doc).
 #[derive(Clone, Debug)]
@@ -134,8 +160,13 @@ impl SemanticHead {
     fn new(input: usize, hidden: usize, output: usize, seed: u64) -> Result<Self, MlpError> {
         Ok(SemanticHead {
             trunk: Mlp::new(trunk_config(input, hidden), seed)?,
-            head: Mlp::new(MlpConfig::relu(&[hidden, output]), seed ^ 0x5eed)?,
+            head: Mlp::new(head_config(hidden, output), seed ^ 0x5eed)?,
         })
+    }
+
+    /// The trunk's and the head's parameters (the head's two blocks).
+    fn params(&self) -> [&[f32]; 2] {
+        [self.trunk.params(), self.head.params()]
     }
 }
 
@@ -145,6 +176,10 @@ fn trunk_config(input: usize, hidden: usize) -> MlpConfig {
         hidden_activation: Activation::Relu,
         output_activation: Activation::Relu,
     }
+}
+
+fn head_config(hidden: usize, output: usize) -> MlpConfig {
+    MlpConfig::relu(&[hidden, output])
 }
 
 fn geo_config(c: &FieldConfig, input: usize) -> MlpConfig {
@@ -179,8 +214,8 @@ pub struct NeuralField {
     geo_mlp: Mlp,
     colour_mlp: Mlp,
     sem_grid: HashGrid,
-    desc: Option<SemanticHead>,
-    ctx: Option<SemanticHead>,
+    /// The descriptor and the context head ([`DESCRIPTOR`], [`CONTEXT`]), absent at dimension 0.
+    heads: [Option<SemanticHead>; 2],
 }
 
 /// Gradients of every parameter block, in the order of [`TENSOR_NAMES`] (absent heads empty).
@@ -307,7 +342,7 @@ pub struct FieldWorkspace {
     d_w: Vec<f32>,
     sem_enc: Vec<f32>,
     d_sem_enc: Vec<f32>,
-    d_tmp: Vec<f32>,
+    d_trunk_input: Vec<f32>,
     rendered: Vec<f32>,
     d_rendered: Vec<f32>,
     d_hidden: Vec<f32>,
@@ -442,20 +477,19 @@ impl NeuralField {
         )?;
         let colour_mlp = Mlp::new(colour_config(&config), seed.wrapping_add(3))?;
         let e = sem_grid.output_dim();
-        let desc = (config.desc_dim > 0)
-            .then(|| SemanticHead::new(e, config.desc_hidden, config.desc_dim, seed + 4))
-            .transpose()?;
-        let ctx = (config.ctx_dim > 0)
-            .then(|| SemanticHead::new(e, config.ctx_hidden, config.ctx_dim, seed + 5))
-            .transpose()?;
+        let mut heads = [None, None];
+        for (h, (dim, hidden)) in config.semantic_heads().into_iter().enumerate() {
+            if dim > 0 {
+                heads[h] = Some(SemanticHead::new(e, hidden, dim, seed + 4 + h as u64)?);
+            }
+        }
         Ok(NeuralField {
             config,
             geo_grid,
             geo_mlp,
             colour_mlp,
             sem_grid,
-            desc,
-            ctx,
+            heads,
         })
     }
 
@@ -485,36 +519,22 @@ impl NeuralField {
         let colour_mlp = Mlp::from_params(colour_config(&config), take(2)?)?;
         let sem_grid = HashGrid::from_params(config.sem_grid.clone(), bounds, take(3)?)?;
         let e = sem_grid.output_dim();
-        let desc = if config.desc_dim > 0 {
-            Some(SemanticHead {
-                trunk: Mlp::from_params(trunk_config(e, config.desc_hidden), take(4)?)?,
-                head: Mlp::from_params(
-                    MlpConfig::relu(&[config.desc_hidden, config.desc_dim]),
-                    take(5)?,
-                )?,
-            })
-        } else {
-            None
-        };
-        let ctx = if config.ctx_dim > 0 {
-            Some(SemanticHead {
-                trunk: Mlp::from_params(trunk_config(e, config.ctx_hidden), take(6)?)?,
-                head: Mlp::from_params(
-                    MlpConfig::relu(&[config.ctx_hidden, config.ctx_dim]),
-                    take(7)?,
-                )?,
-            })
-        } else {
-            None
-        };
+        let mut heads = [None, None];
+        for (h, (dim, hidden)) in config.semantic_heads().into_iter().enumerate() {
+            if dim > 0 {
+                let first = HEAD_BLOCKS + 2 * h;
+                let trunk = Mlp::from_params(trunk_config(e, hidden), take(first)?)?;
+                let head = Mlp::from_params(head_config(hidden, dim), take(first + 1)?)?;
+                heads[h] = Some(SemanticHead { trunk, head });
+            }
+        }
         Ok(NeuralField {
             config,
             geo_grid,
             geo_mlp,
             colour_mlp,
             sem_grid,
-            desc,
-            ctx,
+            heads,
         })
     }
 
@@ -542,17 +562,19 @@ impl NeuralField {
 
     /// Every parameter block in the order of [`TENSOR_NAMES`] (absent heads empty).
     pub fn blocks(&self) -> Vec<&[f32]> {
-        let e: &[f32] = &[];
-        vec![
+        let mut v = vec![
             self.geo_grid.params(),
             self.geo_mlp.params(),
             self.colour_mlp.params(),
             self.sem_grid.params(),
-            self.desc.as_ref().map_or(e, |h| h.trunk.params()),
-            self.desc.as_ref().map_or(e, |h| h.head.params()),
-            self.ctx.as_ref().map_or(e, |h| h.trunk.params()),
-            self.ctx.as_ref().map_or(e, |h| h.head.params()),
-        ]
+        ];
+        for h in &self.heads {
+            v.extend(
+                h.as_ref()
+                    .map_or([&[] as &[f32], &[]], SemanticHead::params),
+            );
+        }
+        v
     }
 
     /// Mutable parameter blocks in the order of [`TENSOR_NAMES`] (absent heads empty).
@@ -563,7 +585,7 @@ impl NeuralField {
             self.colour_mlp.params_mut(),
             self.sem_grid.params_mut(),
         ];
-        for h in [&mut self.desc, &mut self.ctx] {
+        for h in &mut self.heads {
             match h {
                 Some(h) => {
                     v.push(h.trunk.params_mut());
@@ -926,15 +948,15 @@ impl NeuralField {
                     }
                 }
             });
-        resize_for_overwrite(&mut ws.d_tmp, ws.sem_enc.len());
+        resize_for_overwrite(&mut ws.d_trunk_input, ws.sem_enc.len());
         head.trunk.backward(
             &ws.sem_enc,
             &ws.d_hidden,
             &mut ws.trunk_ws[hi],
             g_trunk,
-            Some(&mut ws.d_tmp),
+            Some(&mut ws.d_trunk_input),
         )?;
-        for (a, b) in ws.d_sem_enc.iter_mut().zip(&ws.d_tmp) {
+        for (a, b) in ws.d_sem_enc.iter_mut().zip(&ws.d_trunk_input) {
             *a += b;
         }
         Ok(())
@@ -954,24 +976,19 @@ impl NeuralField {
         let s = batch.samples;
         check_len("semantic batch directions", batch.directions.len(), r)?;
         check_len("semantic batch samples", batch.z.len(), r * s)?;
-        let use_desc = !batch.descriptors.is_empty() && self.desc.is_some();
-        let use_ctx = !batch.contexts.is_empty() && self.ctx.is_some();
-        if use_desc {
-            check_len(
-                "target descriptors",
-                batch.descriptors.len(),
-                r * self.config.desc_dim,
-            )?;
-        }
-        if use_ctx {
-            check_len(
-                "target contexts",
-                batch.contexts.len(),
-                r * self.config.ctx_dim,
-            )?;
+        let targets = [batch.descriptors, batch.contexts];
+        let used: [bool; 2] =
+            std::array::from_fn(|h| !targets[h].is_empty() && self.heads[h].is_some());
+        for (h, what) in ["target descriptors", "target contexts"]
+            .into_iter()
+            .enumerate()
+        {
+            if used[h] {
+                check_len(what, targets[h].len(), r * self.config.head_dim(h))?;
+            }
         }
         let mut out = SemanticTerms::default();
-        if r == 0 || s == 0 || !(use_desc || use_ctx) {
+        if r == 0 || s == 0 || !used.contains(&true) {
             return Ok(out);
         }
         let mut points = std::mem::take(&mut ws.points);
@@ -984,46 +1001,33 @@ impl NeuralField {
         resize(&mut ws.d_sem_enc, ws.sem_enc.len());
         ws.times.sem_encode += lap(&mut clock);
         let inv_r = 1.0 / r as f32;
-        let (_, rest) = grads.blocks.split_at_mut(4);
-        let (g_desc, g_ctx) = rest.split_at_mut(2);
-        if use_desc {
-            let head = self.desc.as_ref().expect("checked");
-            let dim = self.config.desc_dim;
-            let pred = Self::semantic_forward(head, 0, s, ws)?.to_vec();
-            resize(&mut ws.d_out, r * dim);
-            let targets = batch.descriptors;
-            let mut total = 0.0;
-            for ((p, t), d) in pred
-                .chunks_exact(dim)
-                .zip(targets.chunks_exact(dim))
-                .zip(ws.d_out.chunks_exact_mut(dim))
-            {
-                total += cosine_distance(p, t, lw.distill * inv_r, d);
-            }
-            out.descriptor = total * inv_r;
-            if let Some(t) = batch.kl_temperature {
-                out.kl = similarity_kl(&pred, targets, dim, t, lw.kl, &mut ws.d_out);
-            }
-            let (a, b) = g_desc.split_at_mut(1);
-            Self::semantic_backward(head, 0, s, ws, &mut a[0], &mut b[0])?;
-        }
-        if use_ctx {
-            let head = self.ctx.as_ref().expect("checked");
-            let dim = self.config.ctx_dim;
-            let pred = Self::semantic_forward(head, 1, s, ws)?.to_vec();
+        let mut distill = [0.0f32; 2];
+        for (h, g) in grads.blocks[HEAD_BLOCKS..].chunks_exact_mut(2).enumerate() {
+            let (true, Some(head)) = (used[h], &self.heads[h]) else {
+                continue;
+            };
+            let dim = self.config.head_dim(h);
+            let pred = Self::semantic_forward(head, h, s, ws)?.to_vec();
             resize(&mut ws.d_out, r * dim);
             let mut total = 0.0;
             for ((p, t), d) in pred
                 .chunks_exact(dim)
-                .zip(batch.contexts.chunks_exact(dim))
+                .zip(targets[h].chunks_exact(dim))
                 .zip(ws.d_out.chunks_exact_mut(dim))
             {
                 total += cosine_distance(p, t, lw.distill * inv_r, d);
             }
-            out.context = total * inv_r;
-            let (a, b) = g_ctx.split_at_mut(1);
-            Self::semantic_backward(head, 1, s, ws, &mut a[0], &mut b[0])?;
+            distill[h] = total * inv_r;
+            // The similarity alignment compares the descriptors of the batch's keypoints.
+            if h == DESCRIPTOR {
+                if let Some(t) = batch.kl_temperature {
+                    out.kl = similarity_kl(&pred, targets[h], dim, t, lw.kl, &mut ws.d_out);
+                }
+            }
+            let (g_trunk, g_head) = g.split_at_mut(1);
+            Self::semantic_backward(head, h, s, ws, &mut g_trunk[0], &mut g_head[0])?;
         }
+        [out.descriptor, out.context] = distill;
         out.total = lw.distill * (out.descriptor + out.context) + lw.kl * out.kl;
         ws.times.sem_mlps += lap(&mut clock);
         self.sem_grid
@@ -1031,6 +1035,30 @@ impl NeuralField {
         ws.times.sem_grid_backward += lap(&mut clock);
         ws.points = points;
         Ok(out)
+    }
+
+    /// The semantic grid's encoding of `points` into `ws.sem_enc`, for the heads' forward.
+    fn semantic_encode(&self, points: &[f32], ws: &mut FieldWorkspace) -> Result<(), FieldError> {
+        resize(
+            &mut ws.sem_enc,
+            points.len() / 3 * self.sem_grid.output_dim(),
+        );
+        self.sem_grid.encode(points, &mut ws.sem_enc)?;
+        Ok(())
+    }
+
+    /// Zeroed outputs of the semantic heads for `n` rays (`n x dim` where `wanted`, else empty).
+    fn head_outputs(&self, n: usize, wanted: [bool; 2]) -> [Vec<f32>; 2] {
+        std::array::from_fn(|h| {
+            vec![
+                0.0;
+                if wanted[h] {
+                    n * self.config.head_dim(h)
+                } else {
+                    0
+                }
+            ]
+        })
     }
 
     /// Renders rays for inference: searches the first surface with geometry-only samples every
@@ -1064,28 +1092,17 @@ impl NeuralField {
         let n_rays = origins.len();
         let coarse = (((opts.far - opts.near) / opts.coarse_step).ceil() as usize).max(2);
         let k = opts.fine_samples;
-        let want_desc = opts.descriptor && self.desc.is_some();
-        let want_ctx = opts.context && self.ctx.is_some();
+        let want = [
+            opts.descriptor && self.heads[DESCRIPTOR].is_some(),
+            opts.context && self.heads[CONTEXT].is_some(),
+        ];
+        let [descriptor, context] = self.head_outputs(n_rays, want);
         let mut res = RenderedRays {
             hit: vec![false; n_rays],
             depth: vec![0.0; n_rays],
             colour: vec![[0.0; 3]; n_rays],
-            descriptor: vec![
-                0.0;
-                if want_desc {
-                    n_rays * self.config.desc_dim
-                } else {
-                    0
-                }
-            ],
-            context: vec![
-                0.0;
-                if want_ctx {
-                    n_rays * self.config.ctx_dim
-                } else {
-                    0
-                }
-            ],
+            descriptor,
+            context,
         };
         let mut ws = FieldWorkspace::new();
         let mut z = Vec::new();
@@ -1138,31 +1155,16 @@ impl NeuralField {
                     );
                 }
             }
-            if want_desc || want_ctx {
-                resize(
-                    &mut ws.sem_enc,
-                    points.len() / 3 * self.sem_grid.output_dim(),
-                );
-                self.sem_grid.encode(&points, &mut ws.sem_enc)?;
+            if want.contains(&true) {
+                self.semantic_encode(&points, &mut ws)?;
             }
-            for (hi, want, head, dim, dst) in [
-                (
-                    0,
-                    want_desc,
-                    &self.desc,
-                    self.config.desc_dim,
-                    &mut res.descriptor,
-                ),
-                (
-                    1,
-                    want_ctx,
-                    &self.ctx,
-                    self.config.ctx_dim,
-                    &mut res.context,
-                ),
-            ] {
-                if let (true, Some(head)) = (want, head) {
-                    let out = Self::semantic_forward(head, hi, k, &mut ws)?;
+            for (h, dst) in [&mut res.descriptor, &mut res.context]
+                .into_iter()
+                .enumerate()
+            {
+                if let (true, Some(head)) = (want[h], &self.heads[h]) {
+                    let dim = self.config.head_dim(h);
+                    let out = Self::semantic_forward(head, h, k, &mut ws)?;
                     for (j, &i) in hits.iter().enumerate() {
                         dst[(c0 + i) * dim..(c0 + i + 1) * dim]
                             .copy_from_slice(&out[j * dim..(j + 1) * dim]);
@@ -1201,28 +1203,7 @@ impl NeuralField {
             }
         }
         let n = origins.len();
-        let heads = [
-            (self.desc.as_ref(), self.config.desc_dim),
-            (self.ctx.as_ref(), self.config.ctx_dim),
-        ];
-        let mut outs: [Vec<f32>; 2] = [
-            vec![
-                0.0;
-                if heads[0].0.is_some() {
-                    n * heads[0].1
-                } else {
-                    0
-                }
-            ],
-            vec![
-                0.0;
-                if heads[1].0.is_some() {
-                    n * heads[1].1
-                } else {
-                    0
-                }
-            ],
-        ];
+        let mut outs = self.head_outputs(n, self.heads.each_ref().map(Option::is_some));
         let mut ws = FieldWorkspace::new();
         let (mut z, mut points) = (Vec::new(), Vec::new());
         for c0 in (0..n).step_by(RENDER_CHUNK) {
@@ -1239,14 +1220,11 @@ impl NeuralField {
                 &mut points,
             );
             self.band_weights(&points, &z, samples, &mut ws)?;
-            resize(
-                &mut ws.sem_enc,
-                points.len() / 3 * self.sem_grid.output_dim(),
-            );
-            self.sem_grid.encode(&points, &mut ws.sem_enc)?;
-            for (hi, ((head, dim), dst)) in heads.iter().zip(outs.iter_mut()).enumerate() {
+            self.semantic_encode(&points, &mut ws)?;
+            for (h, (head, dst)) in self.heads.iter().zip(outs.iter_mut()).enumerate() {
                 if let Some(head) = head {
-                    let out = Self::semantic_forward(head, hi, samples, &mut ws)?;
+                    let dim = self.config.head_dim(h);
+                    let out = Self::semantic_forward(head, h, samples, &mut ws)?;
                     dst[c0 * dim..c1 * dim].copy_from_slice(out);
                 }
             }

@@ -1,7 +1,8 @@
 //! Central finite-difference gradient checks for the hand-written backward passes, shared by
-//! every test of the crate. The loss is evaluated in `f64` from `f32` kernels, so the step has
-//! to be large enough for f32 rounding to vanish against it (`1e-3` relative is typical) and
-//! the tolerance must be set per test: the checker reports, the test decides.
+//! every test of the crate, and the inputs those tests (and the kernel benchmarks) share. The
+//! loss is evaluated in `f64` from `f32` kernels, so the step has to be large enough for f32
+//! rounding to vanish against it (`1e-3` relative is typical) and the tolerance must be set per
+//! test: the checker reports, the test decides.
 
 /// The outcome of a check: the worst disagreement and where it happened.
 #[derive(Clone, Debug, PartialEq)]
@@ -104,6 +105,16 @@ pub fn test_weights(n: usize, seed: u64) -> Vec<f32> {
             ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         })
         .collect()
+}
+
+/// Runs `f` on a rayon pool of `threads` threads: for checking that a kernel's results do not
+/// depend on the thread count, and for single-thread timings.
+pub fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a rayon thread pool")
+        .install(f)
 }
 
 /// `sum_i w_i y_i` in f64.

@@ -2,9 +2,10 @@
 //! rendering, the geometry and semantic losses, Adam and the trainer. Every forward pass has a
 //! hand-written backward pass (no autograd framework: see the README for the measurements that
 //! decided this). The field knows nothing of images or datasets: it sees rays, targets, weights.
+//! [`box_room`] is the analytic scene its tests and the kernel benchmarks train on.
 
 pub mod adam;
-pub mod bench;
+pub mod box_room;
 #[cfg(target_arch = "x86_64")]
 mod gemm_avx512;
 pub mod gemm_util;
@@ -16,7 +17,6 @@ pub mod mlp;
 pub mod field;
 pub mod losses;
 pub mod mesh;
-pub mod profile;
 pub mod render;
 pub mod sampling;
 pub mod trainer;

@@ -14,15 +14,24 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-/// The weights of the loss terms (paper: 0.5, 1.0, 5000, 10; 1.0 and 0.01).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// Weights of the loss terms (the paper's values).
+///
+/// Paper: 0.5, 1.0, 5000, 10; 1.0 and 0.01. The field docs are the descriptions that
+/// `neuraloc config print` shows for `[train.loss]`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(default, deny_unknown_fields)]
 pub struct LossWeights {
+    /// Colour loss weight.
     pub colour: f32,
+    /// Depth loss weight.
     pub depth: f32,
+    /// SDF loss weight (inside the truncation band).
     pub sdf: f32,
+    /// Free-space loss weight (in front of the truncation band).
     pub free_space: f32,
-    /// `lambda_dis`, applied to both the descriptor and the context distillation.
+    /// Descriptor and context distillation weight (lambda_dis).
     pub distill: f32,
+    /// KL loss weight aligning the 2D-3D similarity distributions.
     pub kl: f32,
 }
 

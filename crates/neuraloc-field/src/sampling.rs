@@ -122,33 +122,13 @@ mod tests {
 
     #[test]
     fn sampling_is_seeded() {
-        let mut a = vec![0.0; 24];
-        let mut b = vec![0.0; 24];
-        sample_training_ray(
-            &cfg(),
-            0.2,
-            5.0,
-            1.5,
-            &mut ChaCha8Rng::seed_from_u64(9),
-            &mut a,
-        );
-        sample_training_ray(
-            &cfg(),
-            0.2,
-            5.0,
-            1.5,
-            &mut ChaCha8Rng::seed_from_u64(9),
-            &mut b,
-        );
-        assert_eq!(a, b);
-        sample_training_ray(
-            &cfg(),
-            0.2,
-            5.0,
-            1.5,
-            &mut ChaCha8Rng::seed_from_u64(10),
-            &mut b,
-        );
-        assert_ne!(a, b);
+        let draw = |seed: u64| {
+            let mut z = vec![0.0; 24];
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            sample_training_ray(&cfg(), 0.2, 5.0, 1.5, &mut rng, &mut z);
+            z
+        };
+        assert_eq!(draw(9), draw(9));
+        assert_ne!(draw(9), draw(10));
     }
 }

@@ -14,6 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use neuraloc_util::fs::write_atomically;
 use rand::seq::index::sample as sample_indices;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -426,24 +427,60 @@ impl BatchBuffers {
         self.descriptors.clear();
         self.contexts.clear();
     }
+
+    /// Appends ray `i` of `rays` for a semantic step: its geometry, its descriptor when
+    /// `desc_dim > 0`, and its context when the set carries contexts.
+    fn push_semantic_ray(&mut self, rays: &RaySet, i: usize, desc_dim: usize, ctx_dim: usize) {
+        self.origins.push(rays.origins[i]);
+        self.directions.push(rays.directions[i]);
+        self.depths.push(rays.depths[i]);
+        if desc_dim > 0 {
+            self.descriptors
+                .extend_from_slice(&rays.descriptors[i * desc_dim..(i + 1) * desc_dim]);
+        }
+        if !rays.contexts.is_empty() {
+            self.contexts
+                .extend_from_slice(&rays.contexts[i * ctx_dim..(i + 1) * ctx_dim]);
+        }
+    }
 }
 
-/// Stratified band samples around each ray's measured depth into `z` (`rays x s`).
-fn band_samples(
-    depths: &[f32],
-    s: usize,
-    hw: f32,
-    seed: u64,
+/// One semantic step of `field` on the rays gathered in `b`: stratified samples in the band
+/// around each ray's measured depth (ray `i` draws from random stream `stream + i` of iteration
+/// `it`), then the step, which ADDS its gradient into `grads`.
+#[allow(clippy::too_many_arguments)]
+fn semantic_band_step(
+    field: &NeuralField,
+    cfg: &TrainConfig,
     it: u64,
     stream: u64,
-    z: &mut Vec<f32>,
-) {
-    z.clear();
-    z.resize(depths.len() * s, 0.0);
-    z.par_chunks_mut(s).enumerate().for_each(|(i, zr)| {
+    kl_temperature: Option<f32>,
+    b: &mut BatchBuffers,
+    ws: &mut FieldWorkspace,
+    grads: &mut FieldGrads,
+) -> Result<SemanticTerms, FieldError> {
+    let (s, hw, seed) = (cfg.semantic_samples, cfg.semantic_half_width, cfg.seed);
+    let depths = &b.depths;
+    b.z.clear();
+    b.z.resize(depths.len() * s, 0.0);
+    b.z.par_chunks_mut(s).enumerate().for_each(|(i, zr)| {
         let mut rng = stream_rng(seed, it, stream + i as u64);
         stratified(depths[i] - hw, depths[i] + hw, &mut rng, zr);
     });
+    field.semantic_step(
+        &SemanticBatch {
+            origins: &b.origins,
+            directions: &b.directions,
+            z: &b.z,
+            samples: s,
+            descriptors: &b.descriptors,
+            contexts: &b.contexts,
+            kl_temperature,
+        },
+        &cfg.loss,
+        ws,
+        grads,
+    )
 }
 
 /// Where the time of the iterations so far went, seconds.
@@ -635,39 +672,16 @@ impl Trainer {
             chosen.sort_unstable();
             let b = &mut self.sem;
             b.clear();
-            let (dd, cd) = (data.desc_dim, data.ctx_dim);
             for &i in &chosen {
-                b.origins.push(kp.origins[i]);
-                b.directions.push(kp.directions[i]);
-                b.depths.push(kp.depths[i]);
-                b.descriptors
-                    .extend_from_slice(&kp.descriptors[i * dd..(i + 1) * dd]);
-                if !kp.contexts.is_empty() {
-                    b.contexts
-                        .extend_from_slice(&kp.contexts[i * cd..(i + 1) * cd]);
-                }
+                b.push_semantic_ray(kp, i, data.desc_dim, data.ctx_dim);
             }
-            let ss = cfg.semantic_samples;
-            band_samples(
-                &b.depths,
-                ss,
-                cfg.semantic_half_width,
-                seed,
+            keypoints = semantic_band_step(
+                &self.field,
+                cfg,
                 it,
                 2_000_000,
-                &mut b.z,
-            );
-            keypoints = self.field.semantic_step(
-                &SemanticBatch {
-                    origins: &b.origins,
-                    directions: &b.directions,
-                    z: &b.z,
-                    samples: ss,
-                    descriptors: &b.descriptors,
-                    contexts: &b.contexts,
-                    kl_temperature: Some(cfg.kl_temperature),
-                },
-                &cfg.loss,
+                Some(cfg.kl_temperature),
+                b,
                 &mut self.ws,
                 &mut self.grads,
             )?;
@@ -679,37 +693,18 @@ impl Trainer {
         if nc > 0 && data.ctx_dim > 0 {
             let b = &mut self.sem;
             b.clear();
-            let cd = data.ctx_dim;
             for &k in &ctx_candidates[..nc] {
                 let (f, i) = picks[k];
-                let p = &data.frames[f].pixels;
-                b.origins.push(p.origins[i]);
-                b.directions.push(p.directions[i]);
-                b.depths.push(p.depths[i]);
-                b.contexts
-                    .extend_from_slice(&p.contexts[i * cd..(i + 1) * cd]);
+                // Pixel rays train the context only, whatever else they carry.
+                b.push_semantic_ray(&data.frames[f].pixels, i, 0, data.ctx_dim);
             }
-            let ss = cfg.semantic_samples;
-            band_samples(
-                &b.depths,
-                ss,
-                cfg.semantic_half_width,
-                seed,
+            context = semantic_band_step(
+                &self.field,
+                cfg,
                 it,
                 3_000_000,
-                &mut b.z,
-            );
-            context = self.field.semantic_step(
-                &SemanticBatch {
-                    origins: &b.origins,
-                    directions: &b.directions,
-                    z: &b.z,
-                    samples: ss,
-                    descriptors: &[],
-                    contexts: &b.contexts,
-                    kl_temperature: None,
-                },
-                &cfg.loss,
+                None,
+                b,
                 &mut self.ws,
                 &mut self.grads,
             )?;
@@ -836,31 +831,6 @@ fn checksum(bytes: &[u8]) -> u64 {
     h
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so
-/// `path` is either the old file or the complete new one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
-
 fn push_f32s(out: &mut Vec<u8>, v: &[f32]) {
     out.reserve(v.len() * 4);
     for x in v {
@@ -900,7 +870,7 @@ impl Trainer {
         }
         let sum = checksum(&out);
         out.extend_from_slice(&sum.to_le_bytes());
-        write_atomic(path, &out).map_err(|source| TrainError::Io {
+        write_atomically(path, &out).map_err(|source| TrainError::Io {
             path: path.into(),
             source,
         })

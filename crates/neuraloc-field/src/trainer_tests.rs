@@ -5,38 +5,24 @@
 use std::sync::OnceLock;
 
 use super::*;
+use crate::box_room::{BoxRoom, Sphere};
 use crate::field::RenderOptions;
 use crate::hash_grid::HashGridConfig;
 
-const ROOM: [f32; 3] = [1.5, 1.1, 1.5];
-const SPHERE_C: [f32; 3] = [0.25, 0.1, 0.35];
-const SPHERE_R: f32 = 0.45;
+/// The scene: a 3 x 2.2 x 3 m room with a sphere standing off its centre.
+const ROOM: BoxRoom = BoxRoom {
+    min: [-1.5, -1.1, -1.5],
+    max: [1.5, 1.1, 1.5],
+    sphere: Some(SPHERE),
+};
+const SPHERE: Sphere = Sphere {
+    centre: [0.25, 0.1, 0.35],
+    radius: 0.45,
+};
 const DESC: usize = 8;
 const CTX: usize = 4;
 const W: usize = 24;
 const H: usize = 18;
-
-/// Distance to the first surface along a unit ray from inside the room.
-fn cast(o: [f32; 3], d: [f32; 3]) -> f32 {
-    let mut t = f32::INFINITY;
-    for a in 0..3 {
-        if d[a].abs() > 1e-9 {
-            let bound = if d[a] > 0.0 { ROOM[a] } else { -ROOM[a] };
-            t = t.min((bound - o[a]) / d[a]);
-        }
-    }
-    let oc = [o[0] - SPHERE_C[0], o[1] - SPHERE_C[1], o[2] - SPHERE_C[2]];
-    let b = oc[0] * d[0] + oc[1] * d[1] + oc[2] * d[2];
-    let c = oc[0] * oc[0] + oc[1] * oc[1] + oc[2] * oc[2] - SPHERE_R * SPHERE_R;
-    let disc = b * b - c;
-    if disc > 0.0 {
-        let ts = -b - disc.sqrt();
-        if ts > 0.0 {
-            t = t.min(ts);
-        }
-    }
-    t
-}
 
 fn colour_at(p: [f32; 3]) -> [f32; 3] {
     [
@@ -83,9 +69,9 @@ fn camera_rays(yaw: f32) -> Vec<[f32; 3]> {
 fn camera(i: usize, n: usize) -> ([f32; 3], f32) {
     let a = i as f32 / n as f32 * std::f32::consts::TAU;
     let centre = [
-        SPHERE_C[0] - 1.0 * a.sin(),
+        SPHERE.centre[0] - 1.0 * a.sin(),
         -0.1 + 0.1 * (3.0 * a).sin(),
-        SPHERE_C[2] - 1.0 * a.cos(),
+        SPHERE.centre[2] - 1.0 * a.cos(),
     ];
     (centre, a + 0.15 * (2.0 * a).sin())
 }
@@ -95,7 +81,7 @@ fn frame(i: usize, n: usize) -> FrameRays {
     let dirs = camera_rays(yaw);
     let mut fr = FrameRays::default();
     for (k, d) in dirs.iter().enumerate() {
-        let t = cast(o, *d);
+        let t = ROOM.cast(o, *d);
         let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
         fr.pixels.origins.push(o);
         fr.pixels.directions.push(*d);
@@ -116,11 +102,7 @@ fn frame(i: usize, n: usize) -> FrameRays {
 }
 
 fn bounds() -> Aabb {
-    Aabb::new(
-        [-ROOM[0] - 0.1, -ROOM[1] - 0.1, -ROOM[2] - 0.1],
-        [ROOM[0] + 0.1, ROOM[1] + 0.1, ROOM[2] + 0.1],
-    )
-    .unwrap()
+    ROOM.bounds(0.1).unwrap()
 }
 
 const N_TRAIN: usize = 16;
@@ -188,7 +170,7 @@ fn held_out() -> Views {
         // Half-way between training cameras.
         let (c, yaw) = camera(2 * (5 * i + 2) + 1, 2 * N_TRAIN);
         for dir in camera_rays(yaw) {
-            let depth = cast(c, dir);
+            let depth = ROOM.cast(c, dir);
             let p = [
                 c[0] + depth * dir[0],
                 c[1] + depth * dir[1],
@@ -402,18 +384,6 @@ fn bad_training_data_is_refused() {
     assert!(e.contains("feature dimensions"), "{e}");
 }
 
-/// Signed distance of the analytic scene (positive in the free space of the room).
-fn scene_sdf(p: [f32; 3]) -> f32 {
-    let room = (0..3)
-        .map(|a| ROOM[a] - p[a].abs())
-        .fold(f32::INFINITY, f32::min);
-    let d = ((p[0] - SPHERE_C[0]).powi(2)
-        + (p[1] - SPHERE_C[1]).powi(2)
-        + (p[2] - SPHERE_C[2]).powi(2))
-    .sqrt();
-    room.min(d - SPHERE_R)
-}
-
 #[test]
 fn mesh_lies_on_the_surface_and_writes_a_valid_ply() {
     let (field, _) = trained();
@@ -430,7 +400,7 @@ fn mesh_lies_on_the_surface_and_writes_a_valid_ply() {
     let near = mesh
         .vertices
         .iter()
-        .filter(|v| scene_sdf(**v).abs() < 0.02)
+        .filter(|v| ROOM.sdf(**v).abs() < 0.02)
         .count();
     assert!(
         near as f32 > 0.6 * mesh.vertices.len() as f32,
@@ -441,13 +411,7 @@ fn mesh_lies_on_the_surface_and_writes_a_valid_ply() {
     let on_sphere = mesh
         .vertices
         .iter()
-        .filter(|v| {
-            let d = ((v[0] - SPHERE_C[0]).powi(2)
-                + (v[1] - SPHERE_C[1]).powi(2)
-                + (v[2] - SPHERE_C[2]).powi(2))
-            .sqrt();
-            (d - SPHERE_R).abs() < 0.02
-        })
+        .filter(|v| SPHERE.sdf(**v).abs() < 0.02)
         .count();
     assert!(on_sphere > 200, "{on_sphere} vertices on the sphere");
     let bytes = std::fs::read(&path).unwrap();

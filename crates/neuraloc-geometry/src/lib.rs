@@ -1,12 +1,12 @@
-//! Geometry for neuraloc: rigid transforms and their validation, pinhole cameras, pose metrics,
-//! and (in the modules added by the geometry issue) absolute-pose solvers and assignment.
+//! Geometry for neuraloc: rigid transforms and their validation, pinhole cameras and radial
+//! distortion, absolute-pose solvers (P3P, EPnP, LO-RANSAC with Levenberg-Marquardt
+//! refinement), maximum-weight assignment, pose metrics, and seeded synthetic problems.
 //!
 //! Conventions (see the README): poses are camera-to-world, OpenCV axes (x right, y down,
 //! z forward); a transform is named `T_<to>_<from>`; metres and radians inside, centimetres and
 //! degrees only in reports.
 
 pub mod assignment;
-pub mod bench;
 pub mod camera;
 pub mod distortion;
 pub mod epnp;

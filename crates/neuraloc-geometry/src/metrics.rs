@@ -51,20 +51,25 @@ pub fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
     sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
-/// Median with `None` standing for +infinity; `None` when the median itself is infinite or there
-/// are no values. For an even count the mean of the two middle values is used.
-pub fn median_with_failures(values: &[Option<f64>]) -> Option<f64> {
+/// Median of `values`; NaN when there are none. For an even count the mean of the two middle
+/// values is used.
+pub fn median(mut values: Vec<f64>) -> f64 {
     if values.is_empty() {
-        return None;
+        return f64::NAN;
     }
-    let mut sorted: Vec<f64> = values.iter().map(|v| v.unwrap_or(f64::INFINITY)).collect();
-    sorted.sort_by(|a, b| a.total_cmp(b));
-    let n = sorted.len();
-    let m = if n % 2 == 1 {
-        sorted[n / 2]
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
     } else {
-        0.5 * (sorted[n / 2 - 1] + sorted[n / 2])
-    };
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// [`median`] with `None` standing for +infinity; `None` when the median itself is infinite or
+/// there are no values.
+pub fn median_with_failures(values: &[Option<f64>]) -> Option<f64> {
+    let m = median(values.iter().map(|v| v.unwrap_or(f64::INFINITY)).collect());
     m.is_finite().then_some(m)
 }
 
@@ -190,6 +195,9 @@ mod tests {
 
     #[test]
     fn even_median_and_empty() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(median(Vec::new()).is_nan());
         assert_eq!(median_with_failures(&[Some(1.0), Some(3.0)]), Some(2.0));
         assert_eq!(median_with_failures(&[]), None);
         assert_eq!(summarize(&[]).recall_5cm_5deg, 0.0);

@@ -123,69 +123,69 @@ pub(crate) fn residual_jacobian(
     Some((r, [ju, jv]))
 }
 
-/// Robust cost of a pose over `subset` (points behind the camera are skipped).
-pub fn robust_cost(
-    pose: &CamFromWorld,
-    normalised: &[[f64; 2]],
-    world: &[Vector3<f64>],
-    subset: &[usize],
+/// What a refinement fits: the correspondences in `subset` (normalised observations matched to
+/// world points), the focal lengths that turn normalised residuals into pixels, and the loss.
+struct Residuals<'a> {
+    normalised: &'a [[f64; 2]],
+    world: &'a [Vector3<f64>],
+    subset: &'a [usize],
     fx: f64,
     fy: f64,
     loss: RobustLoss,
-) -> f64 {
-    let mut cost = 0.0;
-    for &i in subset {
-        let p = pose.r * world[i] + pose.t;
-        if !(p.z > 1e-12) {
-            continue;
-        }
-        let du = fx * (p.x / p.z - normalised[i][0]);
-        let dv = fy * (p.y / p.z - normalised[i][1]);
-        cost += loss.rho(du * du + dv * dv);
-    }
-    cost
 }
 
-/// Gauss-Newton normal equations `J^T W J` and `J^T W r` (IRLS weights from the loss),
-/// accumulated as an upper triangle in plain arrays: this loop is the refinement's cost.
-fn normal_equations(
-    pose: &CamFromWorld,
-    normalised: &[[f64; 2]],
-    world: &[Vector3<f64>],
-    subset: &[usize],
-    fx: f64,
-    fy: f64,
-    loss: RobustLoss,
-) -> (Matrix6<f64>, Vector6<f64>) {
-    let mut h = [0.0f64; 21];
-    let mut g = [0.0f64; 6];
-    for &i in subset {
-        let Some((r, j)) = residual_jacobian(pose, &world[i], normalised[i], fx, fy) else {
-            continue;
-        };
-        let w = loss.weight(r[0] * r[0] + r[1] * r[1]);
-        for (row, res) in j.iter().zip(r) {
-            let mut k = 0;
-            for a in 0..6 {
-                let wa = w * row[a];
-                g[a] += wa * res;
-                for rb in &row[a..] {
-                    h[k] += wa * rb;
-                    k += 1;
+impl Residuals<'_> {
+    /// Robust cost of a pose (points behind the camera are skipped).
+    fn cost(&self, pose: &CamFromWorld) -> f64 {
+        let (fx, fy) = (self.fx, self.fy);
+        let mut cost = 0.0;
+        for &i in self.subset {
+            let p = pose.r * self.world[i] + pose.t;
+            if !(p.z > 1e-12) {
+                continue;
+            }
+            let du = fx * (p.x / p.z - self.normalised[i][0]);
+            let dv = fy * (p.y / p.z - self.normalised[i][1]);
+            cost += self.loss.rho(du * du + dv * dv);
+        }
+        cost
+    }
+
+    /// Gauss-Newton normal equations `J^T W J` and `J^T W r` (IRLS weights from the loss),
+    /// accumulated as an upper triangle in plain arrays: this loop is the refinement's cost.
+    fn normal_equations(&self, pose: &CamFromWorld) -> (Matrix6<f64>, Vector6<f64>) {
+        let mut h = [0.0f64; 21];
+        let mut g = [0.0f64; 6];
+        for &i in self.subset {
+            let Some((r, j)) =
+                residual_jacobian(pose, &self.world[i], self.normalised[i], self.fx, self.fy)
+            else {
+                continue;
+            };
+            let w = self.loss.weight(r[0] * r[0] + r[1] * r[1]);
+            for (row, res) in j.iter().zip(r) {
+                let mut k = 0;
+                for a in 0..6 {
+                    let wa = w * row[a];
+                    g[a] += wa * res;
+                    for rb in &row[a..] {
+                        h[k] += wa * rb;
+                        k += 1;
+                    }
                 }
             }
         }
-    }
-    let mut hm = Matrix6::zeros();
-    let mut k = 0;
-    for a in 0..6 {
-        for b in a..6 {
-            hm[(a, b)] = h[k];
-            hm[(b, a)] = h[k];
-            k += 1;
+        let mut hm = Matrix6::zeros();
+        let mut k = 0;
+        for a in 0..6 {
+            for b in a..6 {
+                hm[(a, b)] = h[k];
+                hm[(b, a)] = h[k];
+                k += 1;
+            }
         }
+        (hm, Vector6::from_column_slice(&g))
     }
-    (hm, Vector6::from_column_slice(&g))
 }
 
 /// Levenberg-Marquardt refinement of `T_cam_world` on the correspondences in `subset`.
@@ -198,14 +198,21 @@ pub fn refine_pose(
     fy: f64,
     config: &RefineConfig,
 ) -> Refined {
-    let loss = config.loss;
+    let residuals = Residuals {
+        normalised,
+        world,
+        subset,
+        fx,
+        fy,
+        loss: config.loss,
+    };
     let mut pose = *initial;
-    let mut cost = robust_cost(&pose, normalised, world, subset, fx, fy, loss);
+    let mut cost = residuals.cost(&pose);
     let mut lambda = 1e-4;
     let mut iterations = 0;
     while iterations < config.max_iterations {
         iterations += 1;
-        let (h, g) = normal_equations(&pose, normalised, world, subset, fx, fy, loss);
+        let (h, g) = residuals.normal_equations(&pose);
         if g.amax() < config.gradient_tolerance {
             break;
         }
@@ -224,7 +231,7 @@ pub fn refine_pose(
             let omega = Vector3::new(step[0], step[1], step[2]);
             let v = Vector3::new(step[3], step[4], step[5]);
             let candidate = pose.left_update(&omega, &v);
-            let new_cost = robust_cost(&candidate, normalised, world, subset, fx, fy, loss);
+            let new_cost = residuals.cost(&candidate);
             if new_cost.is_finite() && new_cost <= cost {
                 accepted = Some((candidate, new_cost, step.amax()));
                 lambda = (lambda * 0.1).max(1e-12);

@@ -26,10 +26,10 @@
 //! // A small synthetic room, mapped as the explicit baseline (no training, so it is quick).
 //! let dir = tempfile::tempdir()?;
 //! let scene = SyntheticScene::new(SynthConfig::small(5).with_frames(16, 1))?;
-//! let mut options = config.mapping_options(models, dir.path().join("cache"));
-//! options.explicit = true;
+//! let mut job = config.mapping_job(models, dir.path().join("cache"));
+//! job.explicit = true;
 //! let map = dir.path().join("room.nlmap");
-//! build_map(&scene, "synthetic", "official", &options, &map, &mut |_| {})?;
+//! build_map(&scene, "synthetic", "official", &job, &map, &mut |_| {})?;
 //!
 //! // Open it once, then localize any number of images (from any number of threads).
 //! let localizer = Localizer::open(&map, &config)?;
@@ -55,13 +55,13 @@ pub use neuraloc_field as field;
 pub use neuraloc_geometry as geometry;
 
 pub mod config;
+pub mod config_value;
 pub mod evaluate;
 pub mod localize;
 pub mod localizer;
 
-pub mod explicit_map;
-pub mod field_check;
-pub mod map_file;
+pub mod check_field;
+pub mod map;
 pub mod mapping;
 pub mod serve;
 

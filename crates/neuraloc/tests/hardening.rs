@@ -12,11 +12,11 @@ use neuraloc::data::formats::CameraConfig;
 use neuraloc::data::io::read_pose_file;
 use neuraloc::data::split::{read_name_list, read_split_file};
 use neuraloc::data::Format;
-use neuraloc::explicit_map::ExplicitMap;
+use neuraloc::map::ExplicitMap;
 use neuraloc::geometry::{Intrinsics, Pose};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::open_map;
-use neuraloc::map_file::{
+use neuraloc::map::{
     read_header, ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, NeuralMap, SceneBounds,
     Tensor,
 };
@@ -126,7 +126,7 @@ fn header(kind: MapKind) -> MapHeader {
             global: e("gem", 4),
         },
         SceneBounds::new([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]).unwrap(),
-        serde_json::json!({"seed": 1}),
+        neuraloc::map::MapHyper::default(),
     )
 }
 

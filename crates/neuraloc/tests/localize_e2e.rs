@@ -12,11 +12,11 @@ use neuraloc::evaluate::retrieval::retrieval_quality;
 use neuraloc::evaluate::{run_queries, EvalError, Results, RunEvent};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer, Variant};
-use neuraloc::mapping::{build_map, MappingOptions};
+use neuraloc::mapping::{build_map, MappingJob};
 use std::path::Path;
 
 fn explicit_map(scene: &SyntheticScene, models: &Path, dir: &Path) -> std::path::PathBuf {
-    let mut opts = MappingOptions::new(models.to_path_buf(), dir.join("cache"));
+    let mut opts = MappingJob::new(models.to_path_buf(), dir.join("cache"));
     opts.explicit = true;
     let out = dir.join("synth_explicit.nlmap");
     build_map(scene, "synthetic", "official", &opts, &out, &mut |_| {}).expect("mapping");

@@ -5,12 +5,12 @@
 use nalgebra::Point2;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
-use neuraloc::explicit_map::ExplicitMap;
+use neuraloc::map::ExplicitMap;
 use neuraloc::field::field::RenderOptions;
-use neuraloc::map_file::NeuralMap;
+use neuraloc::map::NeuralMap;
 use neuraloc::mapping::report::MappingReport;
 use neuraloc::mapping::{
-    build_map, checkpoint_path, field_of, sidecar_path, MappingError, MappingOptions,
+    build_map, checkpoint_path, sidecar_path, MappingError, MappingJob,
 };
 
 /// Files under `dir`, recursively.
@@ -44,10 +44,10 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     let scene = SyntheticScene::new(SynthConfig::small(7).with_frames(8, 2)).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("room.nlmap");
-    let mut opts = MappingOptions::new(models, dir.path().join("cache"));
-    opts.iterations = Some(120);
-    opts.top_k = 256;
-    opts.checkpoint_every = 60;
+    let mut opts = MappingJob::new(models, dir.path().join("cache"));
+    opts.mapping.iterations = neuraloc::config::Auto::Value(120);
+    opts.features.mapping_keypoints = 256;
+    opts.mapping.checkpoint_every = 60;
     let mut phases = Vec::new();
     let report = build_map(&scene, "synthetic", "official", &opts, &out, &mut |e| {
         if let neuraloc::mapping::MappingEvent::Phase { name, .. } = e {
@@ -107,7 +107,7 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
         let n = kf.global.iter().map(|x| x * x).sum::<f32>().sqrt();
         assert!((n - 1.0).abs() < 1e-2, "keyframe {} norm {n}", kf.name);
     }
-    let field = field_of(&map, &out).unwrap();
+    let field = map.field(&out).unwrap();
     let info = &scene.mapping()[3];
     eprintln!("phase timings: {:?}", side.timings_s);
     let truth = scene.load(info).unwrap();

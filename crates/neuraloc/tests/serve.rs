@@ -12,9 +12,9 @@ use neuraloc::data::shared::require_shared;
 use neuraloc::data::{Dataset, SynthConfig, SyntheticScene};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer};
-use neuraloc::mapping::{build_map, MappingOptions};
+use neuraloc::mapping::{build_map, MappingJob};
 use neuraloc::serve::handler::count_points;
-use neuraloc::serve::{MapSummary, ServeOptions, Server, Service};
+use neuraloc::serve::{MapSummary, ServeLimits, Server, Service};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
@@ -59,7 +59,7 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
     };
     let scene = SyntheticScene::new(SynthConfig::small(5).with_frames(16, 4)).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let mut mopts = MappingOptions::new(models.clone(), dir.path().join("cache"));
+    let mut mopts = MappingJob::new(models.clone(), dir.path().join("cache"));
     mopts.explicit = true;
     let map_path = dir.path().join("synth.nlmap");
     build_map(
@@ -99,7 +99,7 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         config: cfg,
     };
     let max_body = 2 << 20;
-    let opts = ServeOptions {
+    let opts = ServeLimits {
         threads: 4,
         max_body_bytes: max_body,
         time_limit: Duration::from_secs(60),

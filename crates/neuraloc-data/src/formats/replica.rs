@@ -16,7 +16,9 @@ use std::path::Path;
 
 use neuraloc_geometry::Intrinsics;
 
-use super::{index_after, read_trajectory_lines, sorted_files, Cameras, Candidate, Listing};
+use super::{
+    index_after, read_trajectory_lines, sorted_files, Cameras, Candidate, Listing, PoseSource,
+};
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
 use crate::frame::Role;
@@ -41,6 +43,26 @@ fn semantic_nerf_cameras() -> Cameras {
     Cameras::registered(k, 1000.0, vec![0])
 }
 
+/// The pose of frame `index` (colour file `file`): pose `index` (from 0) of `poses`, read from
+/// the trajectory file `traj`.
+fn pose_of_frame(
+    poses: &[PoseSource],
+    traj: &Path,
+    index: usize,
+    file: &str,
+) -> Result<PoseSource> {
+    poses.get(index).cloned().ok_or_else(|| {
+        DataError::config(
+            traj,
+            format!(
+                "has {} poses, but frame {file} needs line {}",
+                poses.len(),
+                index + 1
+            ),
+        )
+    })
+}
+
 fn sequence_candidates(
     dir: &Path,
     sequence: &str,
@@ -57,16 +79,7 @@ fn sequence_candidates(
     frames
         .into_iter()
         .map(|(index, file)| {
-            let pose = poses.get(index).cloned().ok_or_else(|| {
-                DataError::config(
-                    &traj,
-                    format!(
-                        "has {} poses, but frame {file} needs line {}",
-                        poses.len(),
-                        index + 1
-                    ),
-                )
-            })?;
+            let pose = pose_of_frame(&poses, &traj, index, &file)?;
             Ok(Candidate {
                 name: if sequence.is_empty() {
                     format!("rgb_{index}")
@@ -123,16 +136,7 @@ pub(crate) fn list_nice_slam(dir: &Path) -> Result<Listing> {
         let Some(index) = index_after(&file, "frame") else {
             continue;
         };
-        let pose = poses.get(index).cloned().ok_or_else(|| {
-            DataError::config(
-                &traj,
-                format!(
-                    "has {} poses, but frame {file} needs line {}",
-                    poses.len(),
-                    index + 1
-                ),
-            )
-        })?;
+        let pose = pose_of_frame(&poses, &traj, index, &file)?;
         let digits = &file["frame".len()..file.rfind('.').unwrap_or(file.len())];
         candidates.push(Candidate {
             name: format!("frame{digits}"),

@@ -72,6 +72,34 @@ pub fn write_depth(path: &Path, w: u32, h: u32, raw: u16, corner: u16) {
     DynamicImage::ImageLuma16(img).save(path).unwrap();
 }
 
+/// Frame `i` in the 7-Scenes layout in `dir`: `frame-{i:06}.color.{colour_ext}` (640x480),
+/// a depth PNG of `depth_raw` with `depth_corner` at pixel (0, 0) (see [`write_depth`]) and the
+/// pose file of [`pose`]`(i)`.
+pub fn write_seven_scenes_frame(
+    dir: &Path,
+    i: usize,
+    colour_ext: &str,
+    depth_raw: u16,
+    depth_corner: u16,
+) {
+    write_colour(
+        &dir.join(format!("frame-{i:06}.color.{colour_ext}")),
+        640,
+        480,
+    );
+    write_depth(
+        &dir.join(format!("frame-{i:06}.depth.png")),
+        640,
+        480,
+        depth_raw,
+        depth_corner,
+    );
+    write(
+        &dir.join(format!("frame-{i:06}.pose.txt")),
+        &pose_text(&pose(i)),
+    );
+}
+
 /// A distinct rigid pose per index.
 pub fn pose(i: usize) -> Pose {
     let f = i as f64;

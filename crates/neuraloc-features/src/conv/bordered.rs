@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 
 use super::simd::{isa, Isa};
-use super::ConvError;
+use super::{check_channels, check_input_channels, check_length, ConvError};
 
 /// The instruction set the tiles are compiled for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -133,7 +133,7 @@ pub enum BorderedActivation {
 
 /// Which registers one tile uses: a block of output channels and the pixels per tile.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Kind {
+enum TileShape {
     /// 64 channels in 4 wide vectors, 6 pixels (AVX-512: 24 accumulators of 32 registers).
     W4,
     /// 16 channels in 1 wide vector, 8 pixels.
@@ -150,14 +150,14 @@ enum Kind {
     N1,
 }
 
-impl Kind {
+impl TileShape {
     fn channels(self) -> usize {
         match self {
-            Kind::W4 => 64,
-            Kind::W1 | Kind::M2 => 16,
-            Kind::M3 | Kind::M3x8 => 24,
-            Kind::M1 => 8,
-            Kind::N1 => 4,
+            TileShape::W4 => 64,
+            TileShape::W1 | TileShape::M2 => 16,
+            TileShape::M3 | TileShape::M3x8 => 24,
+            TileShape::M1 => 8,
+            TileShape::N1 => 4,
         }
     }
 }
@@ -173,34 +173,34 @@ fn storage_channels(c: usize) -> usize {
 }
 
 /// The blocks `(first channel, kind)` covering `c` (a storage channel count) for an ISA.
-fn plan(c: usize, isa: TileIsa) -> Vec<(usize, Kind)> {
+fn plan(c: usize, isa: TileIsa) -> Vec<(usize, TileShape)> {
     let wide = isa == TileIsa::Avx512;
     let mut out = Vec::new();
     let mut co = 0;
-    let mut push = |kind: Kind, co: &mut usize| {
+    let mut push = |kind: TileShape, co: &mut usize| {
         out.push((*co, kind));
         *co += kind.channels();
     };
     if c - co == 24 {
-        push(if wide { Kind::M3x8 } else { Kind::M3 }, &mut co);
+        push(if wide { TileShape::M3x8 } else { TileShape::M3 }, &mut co);
     }
     if wide {
         while c - co >= 64 {
-            push(Kind::W4, &mut co);
+            push(TileShape::W4, &mut co);
         }
         while c - co >= 16 {
-            push(Kind::W1, &mut co);
+            push(TileShape::W1, &mut co);
         }
     } else {
         while c - co >= 16 {
-            push(Kind::M2, &mut co);
+            push(TileShape::M2, &mut co);
         }
     }
     if c - co >= 8 {
-        push(Kind::M1, &mut co);
+        push(TileShape::M1, &mut co);
     }
     if c - co >= 4 {
-        push(Kind::N1, &mut co);
+        push(TileShape::N1, &mut co);
     }
     debug_assert_eq!(co, c);
     out
@@ -241,27 +241,14 @@ impl BorderedConv {
                  or 2 (got k {k}, pad {pad}, stride {stride})"
             )));
         }
-        if cin == 0 || cout == 0 {
-            return Err(ConvError::Parameters("zero channels".into()));
-        }
-        let check = |what, expected, found| {
-            if expected == found {
-                Ok(())
-            } else {
-                Err(ConvError::WeightLength {
-                    what,
-                    expected,
-                    found,
-                })
-            }
-        };
-        check(
+        check_channels(&[cin, cout])?;
+        check_length(
             "conv weight [Cout, Cin, k, k]",
             cout * cin * k * k,
             weight_oihw.len(),
         )?;
-        check("epilogue scale [Cout]", cout, scale.len())?;
-        check("epilogue shift [Cout]", cout, shift.len())?;
+        check_length("epilogue scale [Cout]", cout, scale.len())?;
+        check_length("epilogue shift [Cout]", cout, shift.len())?;
         let cs = storage_channels(cout);
         let mut weight = vec![0.0f32; k * k * cin * cs];
         for o in 0..cout {
@@ -325,12 +312,7 @@ impl BorderedConv {
         post_add: Option<&BorderedMap>,
         buf: Vec<f32>,
     ) -> Result<BorderedMap, ConvError> {
-        if input.c != self.cin {
-            return Err(ConvError::InputChannels {
-                expected: self.cin,
-                found: input.c,
-            });
-        }
+        check_input_channels(self.cin, input.c)?;
         if input.h == 0 || input.w == 0 {
             return Err(ConvError::EmptyOutput {
                 in_h: input.h,
@@ -575,7 +557,7 @@ struct Row<'a> {
     bias: &'a [f32],
     /// Whether the residual is added before the activation (MobileNetV2) or after (XFeat).
     residual_first: bool,
-    plan: &'a [(usize, Kind)],
+    plan: &'a [(usize, TileShape)],
     taps: &'a [usize],
     input: *const f32,
     out: *mut f32,
@@ -627,13 +609,13 @@ unsafe fn run_row_dispatch(isa: TileIsa, row: &Row<'_>) {
 unsafe fn run_row<W: lanes::Simd, M: lanes::Simd, N: lanes::Simd>(r: &Row<'_>) {
     for &(co, kind) in r.plan {
         match kind {
-            Kind::W4 => row_block::<W, 4, 6>(r, co),
-            Kind::W1 => row_block::<W, 1, 8>(r, co),
-            Kind::M2 => row_block::<M, 2, 6>(r, co),
-            Kind::M3 => row_block::<M, 3, 4>(r, co),
-            Kind::M3x8 => row_block::<M, 3, 8>(r, co),
-            Kind::M1 => row_block::<M, 1, 8>(r, co),
-            Kind::N1 => row_block::<N, 1, 8>(r, co),
+            TileShape::W4 => row_block::<W, 4, 6>(r, co),
+            TileShape::W1 => row_block::<W, 1, 8>(r, co),
+            TileShape::M2 => row_block::<M, 2, 6>(r, co),
+            TileShape::M3 => row_block::<M, 3, 4>(r, co),
+            TileShape::M3x8 => row_block::<M, 3, 8>(r, co),
+            TileShape::M1 => row_block::<M, 1, 8>(r, co),
+            TileShape::N1 => row_block::<N, 1, 8>(r, co),
         }
     }
 }

@@ -13,9 +13,14 @@
 
 use rayon::prelude::*;
 
-use super::pointwise::{epilogue, matmul_rows, Epilogue};
+use crate::matmul::matmul_rows;
+
+use super::pointwise::{epilogue, Epilogue};
 use super::simd::{dispatch, madd};
-use super::{rows_per_task, Activation, ConvError, Geometry, Hwc, Padding, Window};
+use super::{
+    bias_or_zeros, check_channels, check_input_channels, check_length, rows_per_task, Activation,
+    ConvError, Geometry, Hwc, Padding, Window,
+};
 
 /// A dense 2D convolution layer.
 #[derive(Debug, Clone)]
@@ -43,37 +48,16 @@ impl DenseConv {
         padding: Padding,
         activation: Activation,
     ) -> Result<Self, ConvError> {
+        let window = Window::new(kernel, stride, dilation, padding)?;
         let (kh, kw) = kernel;
-        let window = Window {
-            kh,
-            kw,
-            stride,
-            dilation,
-            padding,
-        };
-        window.validate()?;
-        if cin == 0 || cout == 0 {
-            return Err(ConvError::Parameters("zero channels".into()));
-        }
+        check_channels(&[cin, cout])?;
         let k = kh * kw * cin;
-        if weight_oihw.len() != cout * k {
-            return Err(ConvError::WeightLength {
-                what: "conv weight [Cout, Cin, kh, kw]",
-                expected: cout * k,
-                found: weight_oihw.len(),
-            });
-        }
-        let bias = match bias {
-            Some(b) if b.len() != cout => {
-                return Err(ConvError::WeightLength {
-                    what: "conv bias [Cout]",
-                    expected: cout,
-                    found: b.len(),
-                })
-            }
-            Some(b) => b.to_vec(),
-            None => vec![0.0; cout],
-        };
+        check_length(
+            "conv weight [Cout, Cin, kh, kw]",
+            cout * k,
+            weight_oihw.len(),
+        )?;
+        let bias = bias_or_zeros("conv bias [Cout]", bias, cout)?;
         let mut weight_t = vec![0.0; k * cout];
         for o in 0..cout {
             for c in 0..cin {
@@ -106,17 +90,11 @@ impl DenseConv {
 
     /// Output (height, width) for an input of the given size.
     pub fn output_size(&self, in_h: usize, in_w: usize) -> Result<(usize, usize), ConvError> {
-        let g = self.window.geometry(in_h, in_w)?;
-        Ok((g.y.output, g.x.output))
+        self.window.output_size(in_h, in_w)
     }
 
     pub fn forward(&self, input: &Hwc) -> Result<Hwc, ConvError> {
-        if input.channels != self.cin {
-            return Err(ConvError::InputChannels {
-                expected: self.cin,
-                found: input.channels,
-            });
-        }
+        check_input_channels(self.cin, input.channels)?;
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
         let mut out = Hwc::zeros(oh, ow, self.cout);

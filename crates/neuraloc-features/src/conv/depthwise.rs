@@ -6,7 +6,10 @@
 use rayon::prelude::*;
 
 use super::simd::{dispatch, madd};
-use super::{rows_per_task, Activation, ConvError, Geometry, Hwc, Padding, Window};
+use super::{
+    bias_or_zeros, check_channels, check_input_channels, check_length, rows_per_task, Activation,
+    ConvError, Geometry, Hwc, Padding, Window,
+};
 
 /// Largest supported kernel side; keeps the per-pixel tap list on the stack.
 const MAX_K: usize = 15;
@@ -35,42 +38,21 @@ impl DepthwiseConv {
         padding: Padding,
         activation: Activation,
     ) -> Result<Self, ConvError> {
+        let window = Window::new(kernel, stride, dilation, padding)?;
         let (kh, kw) = kernel;
-        let window = Window {
-            kh,
-            kw,
-            stride,
-            dilation,
-            padding,
-        };
-        window.validate()?;
         if kh > MAX_K || kw > MAX_K {
             return Err(ConvError::Parameters(format!(
                 "depthwise kernel {kh}x{kw} is larger than {MAX_K}x{MAX_K}"
             )));
         }
-        if channels == 0 {
-            return Err(ConvError::Parameters("zero channels".into()));
-        }
+        check_channels(&[channels])?;
         let taps = kh * kw;
-        if weight_c1hw.len() != channels * taps {
-            return Err(ConvError::WeightLength {
-                what: "depthwise weight [C, 1, kh, kw]",
-                expected: channels * taps,
-                found: weight_c1hw.len(),
-            });
-        }
-        let bias = match bias {
-            Some(b) if b.len() != channels => {
-                return Err(ConvError::WeightLength {
-                    what: "depthwise bias [C]",
-                    expected: channels,
-                    found: b.len(),
-                })
-            }
-            Some(b) => b.to_vec(),
-            None => vec![0.0; channels],
-        };
+        check_length(
+            "depthwise weight [C, 1, kh, kw]",
+            channels * taps,
+            weight_c1hw.len(),
+        )?;
+        let bias = bias_or_zeros("depthwise bias [C]", bias, channels)?;
         let mut weights = vec![0.0; channels * taps];
         for c in 0..channels {
             for t in 0..taps {
@@ -92,17 +74,11 @@ impl DepthwiseConv {
 
     /// Output (height, width) for an input of the given size.
     pub fn output_size(&self, in_h: usize, in_w: usize) -> Result<(usize, usize), ConvError> {
-        let g = self.window.geometry(in_h, in_w)?;
-        Ok((g.y.output, g.x.output))
+        self.window.output_size(in_h, in_w)
     }
 
     pub fn forward(&self, input: &Hwc) -> Result<Hwc, ConvError> {
-        if input.channels != self.channels {
-            return Err(ConvError::InputChannels {
-                expected: self.channels,
-                found: input.channels,
-            });
-        }
+        check_input_channels(self.channels, input.channels)?;
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
         let mut out = Hwc::zeros(oh, ow, self.channels);

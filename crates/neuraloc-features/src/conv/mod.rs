@@ -58,6 +58,53 @@ pub enum ConvError {
     },
 }
 
+/// The parameter check every layer constructor makes: no channel count is zero.
+pub(crate) fn check_channels(counts: &[usize]) -> Result<(), ConvError> {
+    if counts.contains(&0) {
+        return Err(ConvError::Parameters("zero channels".into()));
+    }
+    Ok(())
+}
+
+/// A weight buffer (named by `what`, with its layout) must hold `expected` values.
+pub(crate) fn check_length(
+    what: &'static str,
+    expected: usize,
+    found: usize,
+) -> Result<(), ConvError> {
+    if found != expected {
+        return Err(ConvError::WeightLength {
+            what,
+            expected,
+            found,
+        });
+    }
+    Ok(())
+}
+
+/// A layer's bias: the given one, checked to hold `n` values, or `n` zeros when there is none.
+pub(crate) fn bias_or_zeros(
+    what: &'static str,
+    bias: Option<&[f32]>,
+    n: usize,
+) -> Result<Vec<f32>, ConvError> {
+    match bias {
+        Some(b) => {
+            check_length(what, n, b.len())?;
+            Ok(b.to_vec())
+        }
+        None => Ok(vec![0.0; n]),
+    }
+}
+
+/// An input must have the channel count the layer was built for.
+pub(crate) fn check_input_channels(expected: usize, found: usize) -> Result<(), ConvError> {
+    if found != expected {
+        return Err(ConvError::InputChannels { expected, found });
+    }
+    Ok(())
+}
+
 /// A batch-1 feature map in HWC layout (see the module doc).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Hwc {
@@ -217,6 +264,7 @@ pub(crate) struct Geometry {
     pub x: AxisGeometry,
 }
 
+/// The sliding window of a convolution: kernel size, stride, dilation and padding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct Window {
     pub kh: usize,
@@ -227,17 +275,35 @@ pub(crate) struct Window {
 }
 
 impl Window {
-    pub fn validate(&self) -> Result<(), ConvError> {
-        if self.kh == 0 || self.kw == 0 {
+    /// A window of `kernel` = `(kh, kw)`; kernel sides, strides and dilations must be non-zero.
+    pub fn new(
+        kernel: (usize, usize),
+        stride: (usize, usize),
+        dilation: (usize, usize),
+        padding: Padding,
+    ) -> Result<Self, ConvError> {
+        let (kh, kw) = kernel;
+        if kh == 0 || kw == 0 {
             return Err(ConvError::Parameters("kernel size must be non-zero".into()));
         }
-        if self.stride.0 == 0 || self.stride.1 == 0 || self.dilation.0 == 0 || self.dilation.1 == 0
-        {
+        if stride.0 == 0 || stride.1 == 0 || dilation.0 == 0 || dilation.1 == 0 {
             return Err(ConvError::Parameters(
                 "stride and dilation must be non-zero".into(),
             ));
         }
-        Ok(())
+        Ok(Self {
+            kh,
+            kw,
+            stride,
+            dilation,
+            padding,
+        })
+    }
+
+    /// Output (height, width) for an input of the given size.
+    pub fn output_size(&self, in_h: usize, in_w: usize) -> Result<(usize, usize), ConvError> {
+        let g = self.geometry(in_h, in_w)?;
+        Ok((g.y.output, g.x.output))
     }
 
     pub fn geometry(&self, in_h: usize, in_w: usize) -> Result<Geometry, ConvError> {

@@ -11,8 +11,13 @@
 
 use rayon::prelude::*;
 
+use crate::matmul::matmul_rows;
+
 use super::simd::{bias_act_rows, dispatch, madd};
-use super::{rows_per_task, Activation, ConvError, Hwc};
+use super::{
+    bias_or_zeros, check_channels, check_input_channels, check_length, rows_per_task, Activation,
+    ConvError, Hwc,
+};
 
 /// A 1x1 convolution layer (groups = 1).
 #[derive(Debug, Clone)]
@@ -34,27 +39,13 @@ impl PointwiseConv {
         bias: Option<&[f32]>,
         activation: Activation,
     ) -> Result<Self, ConvError> {
-        if cin == 0 || cout == 0 {
-            return Err(ConvError::Parameters("zero channels".into()));
-        }
-        if weight_oi11.len() != cin * cout {
-            return Err(ConvError::WeightLength {
-                what: "1x1 weight [Cout, Cin, 1, 1]",
-                expected: cin * cout,
-                found: weight_oi11.len(),
-            });
-        }
-        let bias = match bias {
-            Some(b) if b.len() != cout => {
-                return Err(ConvError::WeightLength {
-                    what: "1x1 bias [Cout]",
-                    expected: cout,
-                    found: b.len(),
-                })
-            }
-            Some(b) => b.to_vec(),
-            None => vec![0.0; cout],
-        };
+        check_channels(&[cin, cout])?;
+        check_length(
+            "1x1 weight [Cout, Cin, 1, 1]",
+            cin * cout,
+            weight_oi11.len(),
+        )?;
+        let bias = bias_or_zeros("1x1 bias [Cout]", bias, cout)?;
         let mut weight_t = vec![0.0; cin * cout];
         for o in 0..cout {
             for i in 0..cin {
@@ -89,12 +80,7 @@ impl PointwiseConv {
     /// `act(conv(input) + residual)`: the residual (same shape as the output) is added before
     /// the activation, as in MobileNetV2's linear bottlenecks (where the activation is none).
     pub fn forward_residual(&self, input: &Hwc, residual: Option<&Hwc>) -> Result<Hwc, ConvError> {
-        if input.channels != self.cin {
-            return Err(ConvError::InputChannels {
-                expected: self.cin,
-                found: input.channels,
-            });
-        }
+        check_input_channels(self.cin, input.channels)?;
         let (h, w) = (input.height, input.width);
         if let Some(r) = residual {
             if r.shape() != (h, w, self.cout) {
@@ -146,7 +132,7 @@ impl PointwiseConv {
                 return;
             }
             if self.cin <= DIRECT_MAX_CIN {
-                let args = Direct {
+                let args = DirectRows {
                     layer: self,
                     out: o,
                     input: i,
@@ -154,7 +140,7 @@ impl PointwiseConv {
                     lo,
                     hi,
                 };
-                dispatch!(direct_rows, Direct<'_>, args);
+                dispatch!(direct_rows, DirectRows<'_>, args);
                 return;
             }
             matmul_rows(
@@ -181,7 +167,7 @@ impl PointwiseConv {
 /// Input channel count up to which the direct kernel is used.
 const DIRECT_MAX_CIN: usize = 32;
 
-struct Direct<'a> {
+struct DirectRows<'a> {
     layer: &'a PointwiseConv,
     out: &'a mut [f32],
     input: &'a [f32],
@@ -191,7 +177,7 @@ struct Direct<'a> {
 }
 
 #[inline(always)]
-fn direct_rows<const FMA: bool>(a: Direct<'_>) {
+fn direct_rows<const FMA: bool>(a: DirectRows<'_>) {
     let l = a.layer;
     let (cin, cout) = (l.cin, l.cout);
     for (p, (out_px, x)) in a
@@ -267,37 +253,4 @@ pub(crate) struct Epilogue<'a> {
 #[inline(always)]
 pub(crate) fn epilogue<const FMA: bool>(a: Epilogue<'_>) {
     bias_act_rows::<FMA>(a.out, a.bias, a.residual, a.lo, a.hi);
-}
-
-/// `out[m x n] = lhs[m x k] * rhs[k x n]`, all row-major and contiguous, on this thread.
-pub(crate) fn matmul_rows(out: &mut [f32], lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize) {
-    assert!(out.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
-    if m == 0 {
-        return;
-    }
-    // SAFETY: the three buffers were checked to hold the m x n, m x k and k x n matrices at the
-    // strides given (row-major, contiguous); `out` does not alias the inputs (&mut).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
 }

@@ -4,7 +4,7 @@
 //!
 //! Written by hand rather than with an autograd framework: the forward is a gather and the
 //! backward a scatter-add, neither of which a tensor library does without materialising the
-//! `n x L x 8` indices (see the crate README for the measurements).
+//! `n x L x 8` indices (the repository README gives the measurements).
 //!
 //! Conventions, which a map reader must reproduce exactly:
 //! - Cells are cubes (see [`LevelLayout`]): the coarsest level has `base_resolution` cells

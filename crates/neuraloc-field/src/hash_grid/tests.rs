@@ -2,7 +2,7 @@
 //! finite-difference checks of both gradients, thread-count independence, bad input.
 
 use super::*;
-use crate::gradcheck::{check_gradient, test_weights, weighted_sum};
+use crate::gradcheck::{check_gradient, on_threads, test_weights, weighted_sum};
 
 fn room() -> Aabb {
     Aabb::new([-1.0, -0.5, 0.2], [1.2, 0.7, 1.0]).unwrap()
@@ -204,11 +204,7 @@ fn backward_does_not_depend_on_the_thread_count() {
     let pts = points_in(g.bounds(), n, 16, 0.0);
     let w = test_weights(n * g.output_dim(), 17);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        on_threads(threads, || {
             let mut grad = vec![0f32; g.num_params()];
             let mut dp = vec![0f32; n * 3];
             g.backward(&pts, &w, Some(&mut grad), Some(&mut dp))

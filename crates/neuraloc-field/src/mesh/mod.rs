@@ -9,8 +9,7 @@
 //! Ambiguous faces are resolved from the face's own four values, so neighbouring cubes agree and
 //! the surface is watertight. Colours come from the colour MLP at the vertices.
 //!
-//! Written by hand: no Rust marching-cubes crate is available offline here, and the table and
-//! the two-pass march are short.
+//! Written by hand, without a meshing dependency: the table and the two-pass march are short.
 
 mod march;
 mod table;
@@ -19,8 +18,9 @@ mod tests;
 
 use std::path::Path;
 
+use neuraloc_util::fs::write_atomically;
+
 use crate::field::{FieldError, NeuralField};
-use crate::trainer::write_atomic;
 
 pub use march::{march, Lattice};
 
@@ -133,7 +133,7 @@ pub fn ply_bytes(mesh: &Mesh) -> Vec<u8> {
 /// (through a temporary file and a rename: never a partial file).
 pub fn write_ply(field: &NeuralField, voxel: f32, path: &Path) -> Result<Mesh, MeshError> {
     let mesh = extract(field, voxel)?;
-    write_atomic(path, &ply_bytes(&mesh)).map_err(|source| MeshError::Io {
+    write_atomically(path, &ply_bytes(&mesh)).map_err(|source| MeshError::Io {
         path: path.into(),
         source,
     })?;

@@ -3,7 +3,7 @@
 //! reuse, bad input.
 
 use super::*;
-use crate::gradcheck::{check_gradient, test_weights, weighted_sum};
+use crate::gradcheck::{check_gradient, on_threads, test_weights, weighted_sum};
 
 fn naive_forward(mlp: &Mlp, x: &[f32]) -> Vec<f64> {
     let d_in = mlp.input_dim();
@@ -202,11 +202,7 @@ fn results_do_not_depend_on_the_thread_count() {
     let x = test_weights(n * 32, 13);
     let w = test_weights(n * 16, 14);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        on_threads(threads, || {
             let mut ws = MlpWorkspace::new();
             let y = mlp.forward(&x, &mut ws).unwrap().to_vec();
             let mut grad = vec![0f32; mlp.num_params()];

@@ -6,8 +6,8 @@
 //! in which every row and every column appears at most once, maximising the sum of the scores.
 //! Rows may stay unmatched, so a pair with a score <= 0 never helps and is never returned.
 //!
-//! Why our own: `lsap` (crates.io, scipy's JV) is dense only (57 ms at 1000 x 1000 on this
-//! machine, as measured in the issue) and solves the plain assignment problem, without the
+//! Why our own: `lsap` (crates.io, scipy's JV) is dense only (57 ms at 1000 x 1000 on the
+//! development machine) and solves the plain assignment problem, without the
 //! minimum score or optional rows; the sparse case (a few candidates per keypoint) wants a
 //! solver whose cost follows the number of candidates, not rows x columns.
 

@@ -23,15 +23,17 @@ fn every_key_is_documented_and_no_description_is_stale() {
     let (mut leaves, mut sections) = (Vec::new(), Vec::new());
     leaf_paths(&t, "", &mut leaves, &mut sections);
     assert!(leaves.len() > 40, "{leaves:?}");
+    let docs = describe();
     let undocumented: Vec<_> = leaves
         .iter()
         .chain(&sections)
-        .filter(|p| render::doc(p).is_none())
+        .filter(|p| docs.get(*p).is_none_or(|d| d.len() < 10))
         .collect();
     assert!(undocumented.is_empty(), "no description: {undocumented:?}");
-    let stale: Vec<_> = DOCS
-        .iter()
-        .filter(|(p, _)| !leaves.contains(&p.to_string()) && !sections.contains(&p.to_string()))
+    // Every description belongs to a key of the file (the schema and the TOML agree).
+    let stale: Vec<_> = docs
+        .keys()
+        .filter(|p| !leaves.contains(p) && !sections.contains(p))
         .collect();
     assert!(stale.is_empty(), "described but not a key: {stale:?}");
 }
@@ -89,9 +91,9 @@ fn partial_files_take_defaults_and_unknown_keys_or_bad_values_name_the_key() {
     assert_eq!(c.mapping.seed, 0);
     assert_eq!(c.localize.top_k, 5);
     assert_eq!(c.localize.graph.alpha, 0.25);
-    assert_eq!(c.features.extractor, LocalModel::AlikeN);
+    assert_eq!(c.features.extractor, neuraloc_features::extractor::LocalModel::AlikeN);
     assert_eq!(c.models_dir(), Some(PathBuf::from("/w/models")));
-    assert_eq!(c.serve, ServeSettings::default());
+    assert_eq!(c.serve, ServeConfig::default());
 
     let bad = |text: &str| Config::parse(text, p).unwrap_err().to_string();
     for (text, words) in [
@@ -134,48 +136,33 @@ fn partial_files_take_defaults_and_unknown_keys_or_bad_values_name_the_key() {
 }
 
 #[test]
-fn mapping_options_and_serve_options_follow_the_config() {
+fn the_mapping_job_and_the_service_limits_follow_the_config() {
     let mut c = Config::default();
-    let d = c.mapping_options("m".into(), "c".into());
-    let o = MappingOptions::new("m".into(), "c".into());
-    assert_eq!(
-        (
-            d.iterations,
-            d.seed,
-            d.points_per_keyframe,
-            d.checkpoint_every,
-            d.rays
-        ),
-        (
-            o.iterations,
-            o.seed,
-            o.points_per_keyframe,
-            o.checkpoint_every,
-            o.rays
-        )
-    );
+    let d = c.mapping_job("m".into(), "c".into());
+    assert_eq!(d, MappingJob::new("m".into(), "c".into()));
+    assert_eq!(d.mapping.rays(640), crate::mapping::rays::RayOptions::for_width(640));
     c.mapping.ray_pixel_stride = Auto::Value(3);
     c.mapping.iterations = Auto::Value(7);
     c.train.rays_per_batch = Auto::Value(99);
     c.train.loss.kl = 0.5;
-    c.mapping.retrieval = crate::mapping::features::RetrievalKind::Gem;
+    c.mapping.retrieval = crate::map::RetrievalKind::Gem;
     c.mapping.vlad_clusters = 32;
-    let d = c.mapping_options("m".into(), "c".into());
+    c.localize.top_k = 5;
+    let d = c.mapping_job("m".into(), "c".into());
+    let r = d.mapping.retrieval_options();
+    assert_eq!((r.kind, r.clusters), (crate::map::RetrievalKind::Gem, 32));
     assert_eq!(
-        (d.retrieval.kind, d.retrieval.clusters),
-        (crate::mapping::features::RetrievalKind::Gem, 32)
-    );
-    assert_eq!(
-        d.rays,
-        Some(RayOptions {
+        d.mapping.rays(640),
+        crate::mapping::rays::RayOptions {
             pixel_stride: 3,
             context_stride: 6
-        })
+        }
     );
-    assert_eq!(d.iterations, Some(7));
+    assert_eq!(d.mapping.iterations, Auto::Value(7));
     assert_eq!(d.train.rays_per_batch, Auto::Value(99));
+    assert_eq!((d.train.loss.kl, d.localize.top_k), (0.5, 5));
     // The lens: estimated by default, or given.
-    assert_eq!(d.colour_distortion, None);
+    assert_eq!(d.mapping.given_colour_distortion(), None);
     let given = Config::parse(
         "[mapping]\ncolour_distortion = [-0.05, 0.01]\n",
         Path::new("lens.toml"),
@@ -183,8 +170,9 @@ fn mapping_options_and_serve_options_follow_the_config() {
     .unwrap();
     assert_eq!(
         given
-            .mapping_options("m".into(), "c".into())
-            .colour_distortion,
+            .mapping_job("m".into(), "c".into())
+            .mapping
+            .given_colour_distortion(),
         Some(crate::geometry::RadialDistortion::new(-0.05, 0.01))
     );
     let e = Config::parse(
@@ -199,7 +187,7 @@ fn mapping_options_and_serve_options_follow_the_config() {
     );
     c.serve.threads = Auto::Value(3);
     c.serve.read_timeout_s = 1.5;
-    let s = c.serve.options();
+    let s = c.serve.limits();
     assert_eq!((s.threads, s.max_in_flight), (3, 6));
     assert_eq!(s.read_timeout, std::time::Duration::from_millis(1500));
 }

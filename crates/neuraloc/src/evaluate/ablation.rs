@@ -4,15 +4,15 @@
 //! [`NO_KL_ROW`]; the row of the map trained with L_kl is the method itself (`neural/full`).
 //! The map's own header says how it was trained, so a map given in the wrong role is refused.
 
-use crate::map_file::{MapHeader, MapKind};
+use crate::map::{MapHeader, MapKind};
 use std::path::Path;
 
 /// The table row of the map trained without L_kl (full pipeline).
 pub const NO_KL_ROW: &str = "neural/full_without_alignment_loss";
 
-/// The weight of L_kl a neural map was trained with (`hyper.train.loss.kl`), when recorded.
+/// The weight of L_kl a neural map was trained with, when its header records its training.
 pub fn kl_weight(header: &MapHeader) -> Option<f64> {
-    header.hyper.get("train")?.get("loss")?.get("kl")?.as_f64()
+    header.hyper.kl_weight().map(f64::from)
 }
 
 /// Checks that `header` is a neural map trained without L_kl.
@@ -41,12 +41,12 @@ pub fn check_no_kl_map(header: &MapHeader, path: &Path) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::map_file::tests::features;
-    use crate::map_file::SceneBounds;
+    use crate::map::tests::features;
+    use crate::map::SceneBounds;
 
     fn header(kind: MapKind, hyper: serde_json::Value) -> MapHeader {
         let b = SceneBounds::new([0.0; 3], [1.0; 3]).unwrap();
-        MapHeader::new(kind, features(), b, hyper)
+        MapHeader::new(kind, features(), b, serde_json::from_value(hyper).unwrap())
     }
 
     #[test]

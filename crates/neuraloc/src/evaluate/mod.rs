@@ -7,6 +7,7 @@ pub mod ablation;
 pub mod matches;
 pub mod plot;
 pub mod report;
+pub mod record;
 pub mod results;
 pub mod retrieval;
 pub mod run;

@@ -5,10 +5,13 @@
 //! JSON has no infinity, so a median that is infinite (more than half the queries failed) is
 //! written as `null`, and a failed query's errors are `null` too.
 
-use crate::geometry::metrics::{pose_error, summarize, PoseErrorMetric, SceneSummary};
-use crate::geometry::pose::pose_to_wxyz_t;
-use crate::geometry::Pose;
+use crate::geometry::metrics::{summarize, PoseErrorMetric, SceneSummary};
 use serde::{Deserialize, Serialize};
+
+pub use super::record::QueryRecord;
+use super::retrieval::{retrieval_quality, RetrievalQuality};
+use crate::data::Dataset;
+use crate::localize::LocalizationMap;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -27,83 +30,6 @@ pub enum ResultsError {
         path: PathBuf,
         source: serde_json::Error,
     },
-}
-
-/// What happened to one query.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct QueryRecord {
-    /// Frame name (file stem of the query image).
-    pub name: String,
-    /// Whether a pose was returned.
-    pub success: bool,
-    /// Why no pose was returned (`None` on success).
-    pub failure: Option<String>,
-    /// Translation error in cm (`None` on failure: infinite).
-    pub t_cm: Option<f64>,
-    /// Rotation error in degrees (`None` on failure: infinite).
-    pub r_deg: Option<f64>,
-    /// Estimated camera-to-world pose as qw qx qy qz tx ty tz.
-    pub estimate: Option<[f64; 7]>,
-    /// Ground-truth camera-to-world pose as qw qx qy qz tx ty tz.
-    pub truth: [f64; 7],
-    /// PnP inliers.
-    pub inliers: usize,
-    /// 2D-3D matches given to PnP.
-    pub matches: usize,
-    /// Retrieved reference keyframes (indices into the map's keyframes), best first.
-    pub retrieved: Vec<usize>,
-    /// Wall time of the whole localization, ms.
-    pub total_ms: f64,
-    /// Milliseconds per stage (features, retrieval, candidates, graph, assignment, pnp).
-    pub stage_ms: BTreeMap<String, f64>,
-}
-
-impl QueryRecord {
-    /// A record from an estimate (or a failure with its reason) and the ground truth; the
-    /// errors are computed here so that every producer measures them the same way.
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        name: impl Into<String>,
-        estimate: Result<Pose, String>,
-        truth: &Pose,
-        inliers: usize,
-        matches: usize,
-        retrieved: Vec<usize>,
-        total_ms: f64,
-        stage_ms: BTreeMap<String, f64>,
-    ) -> Self {
-        let (success, failure, err, est) = match estimate {
-            Ok(p) => (
-                true,
-                None,
-                Some(pose_error(&p, truth)),
-                Some(pose_to_wxyz_t(&p)),
-            ),
-            Err(why) => (false, Some(why), None, None),
-        };
-        Self {
-            name: name.into(),
-            success,
-            failure,
-            t_cm: err.map(|e| e.trans_cm),
-            r_deg: err.map(|e| e.rot_deg),
-            estimate: est,
-            truth: pose_to_wxyz_t(truth),
-            inliers,
-            matches,
-            retrieved,
-            total_ms,
-            stage_ms,
-        }
-    }
-
-    /// The error, `None` when the query failed.
-    pub fn error(&self) -> Option<PoseErrorMetric> {
-        match (self.t_cm, self.r_deg) {
-            (Some(trans_cm), Some(rot_deg)) => Some(PoseErrorMetric { rot_deg, trans_cm }),
-            _ => None,
-        }
-    }
 }
 
 /// The contents of `results.json` for one variant (the main method or one ablation).
@@ -137,7 +63,7 @@ pub struct Results {
     pub stage_ms_median: BTreeMap<String, f64>,
     /// Retrieval judged by surface overlap (when the dataset has the map's frames and depth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub retrieval: Option<super::retrieval::RetrievalQuality>,
+    pub retrieval: Option<RetrievalQuality>,
     pub records: Vec<QueryRecord>,
     /// Further variants evaluated in the same run (ablations, the baseline map), each with its
     /// own records; empty inside those variants.
@@ -249,18 +175,31 @@ pub fn percentile(values: &[f64], q: f64) -> f64 {
     crate::geometry::metrics::nearest_rank(&v, q)
 }
 
-/// Writes `bytes` to `path` through a temporary file beside it, so that a crash or a full disk
-/// never leaves a partial file under the final name (the map file's writer, with an I/O error).
+/// Writes `bytes` to `path` atomically (see [`neuraloc_util::fs`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    crate::map_file::write_atomically(path, bytes).map_err(|e| match e {
-        crate::map_file::MapFileError::Io { source, .. } => source,
-        other => std::io::Error::new(std::io::ErrorKind::InvalidInput, other.to_string()),
-    })
+    neuraloc_util::fs::write_atomically(path, bytes)
+}
+
+/// Scores the retrievals of `results[0]` (every variant of one run retrieves the same
+/// keyframes: they share the query features) and attaches the score to each of them.
+pub fn attach_retrieval_quality(
+    results: &mut [Results],
+    map: &dyn LocalizationMap,
+    dataset: &dyn Dataset,
+) {
+    let Some(first) = results.first() else {
+        return;
+    };
+    let q = retrieval_quality(dataset, map, &first.records);
+    for r in results.iter_mut() {
+        r.retrieval = q.clone();
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Pose;
     use nalgebra::{Isometry3, Vector3};
 
     fn record(name: &str, truth: &Pose, offset_cm: Option<f64>, ms: f64) -> QueryRecord {

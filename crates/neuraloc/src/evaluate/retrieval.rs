@@ -8,7 +8,7 @@
 //! It needs the mapping frames of the map in the dataset (matched by keyframe name) and depth
 //! for the queries; without them there is no score (`None`), not an error.
 
-use super::results::{QueryRecord, Results};
+use super::record::QueryRecord;
 use crate::data::{Dataset, FrameInfo};
 use crate::localize::LocalizationMap;
 use neuraloc_features::retrieval::{score_retrieval, OverlapOptions, QuerySurface};
@@ -94,20 +94,4 @@ pub fn retrieval_quality(
         top1_relative_overlap: s.mean_relative_overlap,
         any_retrieved_shares_surface: any as f64 / rows.len() as f64,
     })
-}
-
-/// Scores the retrievals of `results[0]` (every variant of one run retrieves the same
-/// keyframes: they share the query features) and attaches the score to each of them.
-pub fn attach_retrieval_quality(
-    results: &mut [Results],
-    map: &dyn LocalizationMap,
-    dataset: &dyn Dataset,
-) {
-    let Some(first) = results.first() else {
-        return;
-    };
-    let q = retrieval_quality(dataset, map, &first.records);
-    for r in results.iter_mut() {
-        r.retrieval = q.clone();
-    }
 }

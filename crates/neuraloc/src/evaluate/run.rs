@@ -6,7 +6,7 @@
 //! Queries run one after another: each stage is itself parallel, and the per-query timings
 //! then measure what one query costs on the machine.
 
-use super::results::QueryRecord;
+use super::record::QueryRecord;
 use crate::data::{Dataset, FrameInfo};
 use crate::localize::{
     localize_features, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
@@ -49,7 +49,8 @@ pub fn run_queries(
     limit: Option<usize>,
     on_event: &mut dyn FnMut(RunEvent),
 ) -> Result<Vec<Vec<QueryRecord>>, EvalError> {
-    cfg.validate().map_err(LocalizeError::Config)?;
+    cfg.validate()
+        .map_err(|e| LocalizeError::Config(e.in_section("localize").to_string()))?;
     let queries = dataset.query();
     let n = limit.map_or(queries.len(), |l| l.min(queries.len()));
     if n == 0 {

@@ -6,10 +6,13 @@
 //! no numeric values for alpha, the filter threshold or the RANSAC threshold; the values below
 //! are ours and say why.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::config_value::{first_failure, Auto, InvalidValue};
+
 /// How 2D keypoints are paired with candidate 3D points.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Matcher {
     /// Maximum-weight bipartite matching on the sparse graph (the paper's Hungarian step).
@@ -77,41 +80,42 @@ impl Variant {
     }
 }
 
-/// The matching graph's settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The matching graph e_ij = cos(g2D, g3D) + alpha cos(f2D, f3D).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct GraphConfig {
-    /// Weight of the context similarity in e_ij. Below 1 because the context feature is smooth
-    /// (stride 16): it separates regions, not neighbouring keypoints, so it should reorder
-    /// candidates only where descriptors are close.
+    /// Weight of the context similarity in the score.
     pub alpha: f32,
-    /// Pairs whose context cosine is below this are dropped (the paper's match candidate
-    /// filter). DeepLab context cosines between unrelated regions sit well below 0.5, within one
-    /// object above 0.8.
+    /// Pairs whose context cosine is below this are dropped (the context filter).
     pub context_threshold: f32,
     /// Whether the context term is in the score.
     pub use_context: bool,
     /// Whether the context filter is applied.
     pub context_filter: bool,
-    /// Candidates kept per keypoint, by descriptor similarity, before the context term is
-    /// added. The dense m x n context product would dominate the query time (256-d against
-    /// 64-d descriptors); a pair outside a keypoint's descriptor top list cannot win once the
-    /// context term (at most `alpha`) is added unless descriptors are nearly tied, and ties
-    /// are inside the list.
+    /// Candidates kept per keypoint by descriptor similarity before the context term is added.
     pub shortlist: usize,
-    /// Edges kept per keypoint in the sparse graph given to the assignment.
+    /// Edges kept per keypoint in the sparse graph of the assignment.
     pub edges_per_keypoint: usize,
-    /// Edges with a score at or below this are not in the graph.
+    /// Edges scoring at or below this are left out of the graph.
     pub min_score: f32,
 }
 
 impl Default for GraphConfig {
     fn default() -> Self {
         Self {
+            // Below 1 because the context feature is smooth (DeepLab at stride 16): it
+            // separates regions, not neighbouring keypoints, so it should reorder candidates
+            // only where descriptors are close.
             alpha: 0.5,
+            // DeepLab context cosines between unrelated regions sit well below 0.5, within one
+            // object above 0.8.
             context_threshold: 0.5,
             use_context: true,
             context_filter: true,
+            // The dense m x n context product would dominate the query time (256-d against
+            // 64-d descriptors); a pair outside a keypoint's descriptor top list cannot win
+            // once the context term (at most `alpha`) is added unless descriptors are nearly
+            // tied, and ties are inside the list.
             shortlist: 16,
             edges_per_keypoint: 5,
             min_score: 0.0,
@@ -119,72 +123,81 @@ impl Default for GraphConfig {
     }
 }
 
-/// Everything `localize` needs besides the map and the image.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Localizing a query (`localize`, `evaluate`, `serve`, the library's Localizer).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct LocalizeConfig {
-    /// Reference keyframes retrieved by the global descriptor, their candidates merged. The
-    /// paper uses one reference image found by NetVLAD; our global descriptors (VLAD over the
-    /// local descriptors, or GeM of the context map) rank the right keyframe first less often
-    /// (VLAD: for about half of the redkitchen queries), and merging three costs little
-    /// (candidates are cached): on the synthetic end-to-end test one reference localized 2 of 8
-    /// queries, three localized all.
+    /// Reference keyframes retrieved by the global descriptor; their candidates are merged.
     pub top_k: usize,
     /// Query keypoints kept (highest scores first).
     pub max_keypoints: usize,
+    /// The matching graph e_ij = cos(g2D, g3D) + alpha cos(f2D, f3D).
     pub graph: GraphConfig,
+    /// "assignment" (maximum-weight matching) or "nearest_neighbour".
     pub matcher: Matcher,
-    /// RANSAC inlier threshold on the reprojection error, in pixels of a 640x480 image; scaled
-    /// with the query's image diagonal (a fixed pixel count would be far looser, in angle, on
-    /// a small image and let random matches form a consensus).
+    /// RANSAC inlier threshold on the reprojection error, in pixels of a 640x480 image (scaled
+    /// with the query's diagonal).
     pub ransac_threshold_px: f64,
+    /// RANSAC stops once it is this sure to have drawn an all-inlier sample.
     pub ransac_confidence: f64,
+    /// Upper bound of RANSAC iterations.
     pub ransac_max_iterations: usize,
     /// Fewer inliers than this is a failure, not a pose.
     pub min_inliers: usize,
-    /// A candidate 3D point is visible from the reference camera when its depth is within
-    /// `visibility_rel_tol * depth` of the depth rendered there (occlusion test).
+    /// A candidate point is visible from the reference camera when its depth is within this
+    /// fraction of the rendered depth.
     pub visibility_rel_tol: f64,
-    /// Seed of every random choice (RANSAC sampling).
+    /// Seed of RANSAC's sampling.
     pub seed: u64,
-    /// Resolution factor of the query image given to the context network (1 = full). The
-    /// context is smooth at stride 16, so half resolution keeps it and quarters its cost.
+    /// Resolution factor of the query image given to the context network (1 = full).
     pub context_scale: f32,
-    /// Radial distortion [k1, k2] of the query camera. "auto": the map's (estimated or given
-    /// at mapping) for queries with the mapping camera's intrinsics, none for other cameras.
-    pub query_distortion: crate::config::Auto<[f64; 2]>,
-    /// Whether the retrieved keyframes' localization corrections (measured at mapping by
-    /// localizing each keyframe's own image, `mapping::calibration`), weighted by their share
-    /// of the inliers, are applied to the pose.
+    /// Radial distortion [k1, k2] of the query camera. "auto": the map's colour distortion for
+    /// queries with the mapping camera's intrinsics, none (a pinhole camera) for any other
+    /// camera.
+    pub query_distortion: Auto<[f64; 2]>,
+    /// Whether the retrieved keyframes' localization corrections (measured at mapping,
+    /// mapping.keyframe_corrections), weighted by their share of the inliers, are applied to
+    /// the pose.
     pub keyframe_correction: bool,
-    /// Memory budget of the rendered candidates kept per keyframe, in MiB; beyond it the least
-    /// recently used keyframes are dropped and rendered again when needed. A keyframe takes
-    /// about 1.3 kB per candidate point (64-d descriptor and 256-d context in f32).
+    /// Memory budget of the rendered candidates kept per keyframe, in MiB; the least recently
+    /// used keyframes are dropped beyond it (about 1.3 kB per candidate point).
     pub candidate_cache_mib: f64,
-    /// Render the keyframes' candidates when the map is opened (as many as the budget holds),
-    /// so that the first query near each keyframe is as fast as the next: a service's
-    /// latency stays flat at the cost of a longer start.
+    /// Render the keyframes' candidates when the map is opened (as many as the budget holds):
+    /// a flat latency for a longer start.
     pub preload_candidates: bool,
 }
 
 impl Default for LocalizeConfig {
     fn default() -> Self {
         Self {
+            // The paper uses one reference image found by NetVLAD; our global descriptors
+            // (VLAD over the local descriptors, or GeM of the context map) rank the right
+            // keyframe first less often (VLAD: for about half of the redkitchen queries), and
+            // merging three costs little (candidates are cached): on the synthetic end-to-end
+            // test one reference localized 2 of 8 queries, three localized all.
             top_k: 3,
             max_keypoints: 2048,
             graph: GraphConfig::default(),
             matcher: Matcher::Assignment,
             // Rendered descriptors put matches within a few pixels; 6 px at 640x480 keeps the
-            // good ones under viewpoint change and the final robust refinement tightens the pose.
+            // good ones under viewpoint change and the final robust refinement tightens the
+            // pose. Scaled with the image diagonal: a fixed pixel count would be far looser,
+            // in angle, on a small image and let random matches form a consensus.
             ransac_threshold_px: 6.0,
             ransac_confidence: 0.9999,
             ransac_max_iterations: 10_000,
             min_inliers: 12,
+            // The occlusion test: a candidate is visible from the reference camera when its
+            // depth is within 5 % of the depth rendered there.
             visibility_rel_tol: 0.05,
             seed: 0,
+            // The context is smooth at stride 16, so half resolution keeps it and quarters its
+            // cost.
             context_scale: 0.5,
-            query_distortion: crate::config::Auto::Auto,
+            query_distortion: Auto::Auto,
             keyframe_correction: true,
+            // A keyframe takes about 1.3 kB per candidate point (64-d descriptor and 256-d
+            // context in f32).
             candidate_cache_mib: (super::candidates::DEFAULT_CACHE_BYTES >> 20) as f64,
             preload_candidates: false,
         }
@@ -211,55 +224,65 @@ impl LocalizeConfig {
         }
     }
 
-    /// Checks that the numbers make sense, with a message naming the knob.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks every value; the error names the key within `[localize]`.
+    pub fn validate(&self) -> Result<(), InvalidValue> {
         let g = &self.graph;
-        let checks: [(bool, &str); 11] = [
+        first_failure(&[
             (
                 self.candidate_cache_mib.is_finite() && self.candidate_cache_mib >= 0.0,
-                "candidate_cache_mib must be a finite number of MiB, 0 or more",
+                "candidate_cache_mib",
+                "must be a finite number of MiB, 0 or more",
             ),
             (
                 self.context_scale > 0.05 && self.context_scale <= 1.0,
-                "context_scale must be in (0.05, 1]",
+                "context_scale",
+                "must be in (0.05, 1]",
             ),
             (
                 self.query_distortion
                     .get()
                     .is_none_or(|d| d.iter().all(|v| v.is_finite())),
-                "query_distortion must be \"auto\" or two finite numbers [k1, k2]",
+                "query_distortion",
+                "must be \"auto\" or two finite numbers [k1, k2]",
             ),
-            (self.top_k >= 1, "top_k must be at least 1"),
-            (self.max_keypoints >= 4, "max_keypoints must be at least 4"),
+            (self.top_k >= 1, "top_k", "must be at least 1"),
+            (self.max_keypoints >= 4, "max_keypoints", "must be at least 4"),
             (
                 g.alpha.is_finite() && g.alpha >= 0.0,
-                "graph.alpha must be finite and >= 0",
+                "graph.alpha",
+                "must be finite and >= 0",
             ),
             (
                 g.context_threshold.is_finite() && (-1.0..=1.0).contains(&g.context_threshold),
-                "graph.context_threshold must be a cosine in [-1, 1]",
+                "graph.context_threshold",
+                "must be a cosine in [-1, 1]",
             ),
             (
                 g.shortlist >= 1 && g.edges_per_keypoint >= 1,
+                "graph.shortlist",
                 "graph.shortlist and graph.edges_per_keypoint must be at least 1",
             ),
             (
                 self.ransac_threshold_px.is_finite() && self.ransac_threshold_px > 0.0,
-                "ransac_threshold_px must be positive",
+                "ransac_threshold_px",
+                "must be positive",
             ),
             (
                 self.ransac_confidence > 0.0 && self.ransac_confidence < 1.0,
-                "ransac_confidence must be in (0, 1)",
+                "ransac_confidence",
+                "must be in (0, 1)",
             ),
             (
-                self.min_inliers >= 4 && self.visibility_rel_tol > 0.0,
-                "min_inliers must be at least 4 and visibility_rel_tol positive",
+                self.min_inliers >= 4,
+                "min_inliers",
+                "must be at least 4",
             ),
-        ];
-        match checks.iter().find(|(ok, _)| !ok) {
-            Some((_, msg)) => Err((*msg).to_string()),
-            None => Ok(()),
-        }
+            (
+                self.visibility_rel_tol > 0.0,
+                "visibility_rel_tol",
+                "must be positive",
+            ),
+        ])
     }
 }
 
@@ -286,7 +309,7 @@ mod tests {
         assert!(LocalizeConfig::default().validate().is_ok());
         let mut c = LocalizeConfig::default();
         c.graph.alpha = f32::NAN;
-        assert!(c.validate().unwrap_err().contains("alpha"));
+        assert_eq!(c.validate().unwrap_err().key, "graph.alpha");
         let c: LocalizeConfig = toml::from_str("top_k = 5\n[graph]\nalpha = 0.25\n").unwrap();
         assert_eq!(c.top_k, 5);
         assert_eq!(c.graph.alpha, 0.25);

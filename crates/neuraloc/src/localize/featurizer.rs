@@ -12,8 +12,8 @@
 
 use super::pipeline::{LocalizeError, QueryFeatures, QueryFeaturizer};
 use crate::geometry::Intrinsics;
-use crate::map_file::FeatureInfo;
-use crate::mapping::features::{RetrievalKind, CONTEXT_NAME, GEM_P};
+use crate::map::FeatureInfo;
+use crate::map::{RetrievalKind, CONTEXT_NAME, GEM_P};
 use neuraloc_features::deeplab::ContextEncoder;
 use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalModel};
 use neuraloc_features::global::gem;

@@ -7,9 +7,9 @@ use super::candidates::{
     RayRenderer,
 };
 use super::pipeline::{KeyframeView, LocalizationMap};
-use crate::explicit_map::ExplicitMap;
+use crate::map::ExplicitMap;
 use crate::geometry::RadialDistortion;
-use crate::map_file::{check_keyframe_start, keyframe_slice, Keyframe};
+use crate::map::{check_keyframe_start, keyframe_slice, Keyframe};
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;
 use std::sync::Arc;
@@ -95,7 +95,7 @@ impl LocalizationMap for ExplicitLocalizationMap {
 pub struct NeuralLocalizationMap {
     pub keyframes: Vec<Keyframe>,
     /// Surface points grouped by keyframe: keyframe `i` owns
-    /// `surface[keyframe_start[i]..keyframe_start[i + 1]]` (see `map_file::NeuralMap`).
+    /// `surface[keyframe_start[i]..keyframe_start[i + 1]]` (see `map::NeuralMap`).
     surface: Vec<Point3<f64>>,
     keyframe_start: Vec<u32>,
     pub renderer: Box<dyn RayRenderer>,

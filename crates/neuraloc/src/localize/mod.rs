@@ -9,6 +9,7 @@ pub mod graph;
 pub mod maps;
 pub mod open;
 pub mod pipeline;
+pub mod wire;
 #[cfg(test)]
 mod tests;
 

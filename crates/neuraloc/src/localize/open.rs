@@ -6,9 +6,8 @@
 use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
 use super::maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
 use super::pipeline::LocalizationMap;
-use crate::explicit_map::ExplicitMap;
-use crate::map_file::{read_header, MapFileError, MapHeader, MapKind, NeuralMap};
-use crate::mapping::field_of;
+use crate::map::ExplicitMap;
+use crate::map::{read_header, MapFileError, MapHeader, MapKind, NeuralMap};
 use neuraloc_field::field::{FieldError, NeuralField, RenderOptions};
 use std::path::{Path, PathBuf};
 
@@ -93,7 +92,7 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
         ),
         MapKind::Neural => {
             let m = NeuralMap::load(path)?;
-            let field = field_of(&m, path)?;
+            let field = m.field(path)?;
             let map = NeuralLocalizationMap::new(
                 m.keyframes,
                 m.surface_points,

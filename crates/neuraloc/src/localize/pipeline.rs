@@ -59,7 +59,7 @@ pub struct KeyframeView<'a> {
     pub t_world_cam: &'a Pose,
     pub intrinsics: &'a Intrinsics,
     pub global: &'a [f32],
-    /// Its localization correction (see `map_file::Keyframe::correction`).
+    /// Its localization correction (see `map::Keyframe::correction`).
     pub correction: Option<&'a Pose>,
 }
 
@@ -260,7 +260,8 @@ pub fn localize_features(
     cfg: &LocalizeConfig,
 ) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
-    cfg.validate().map_err(LocalizeError::Config)?;
+    cfg.validate()
+        .map_err(|e| LocalizeError::Config(e.in_section("localize").to_string()))?;
     k.validate()
         .map_err(|e| LocalizeError::Intrinsics(e.to_string()))?;
     let mut out = Localization::default();

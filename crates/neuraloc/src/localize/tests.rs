@@ -11,10 +11,10 @@ use super::pipeline::{
     localize_features, localize_image, LocalizationMap, LocalizeError, QueryFeatures,
     QueryFeaturizer,
 };
-use crate::explicit_map::ExplicitMap;
+use crate::map::ExplicitMap;
 use crate::geometry::metrics::pose_error;
 use crate::geometry::{Intrinsics, Pose, RadialDistortion};
-use crate::map_file::{ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, SceneBounds};
+use crate::map::{ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, SceneBounds};
 use nalgebra::{Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -287,7 +287,7 @@ fn explicit_map(room: &Room) -> ExplicitLocalizationMap {
             MapKind::Explicit,
             features_info(),
             bounds(),
-            serde_json::json!({}),
+            crate::map::MapHyper::default(),
         ),
         keyframes: kfs,
         points,
@@ -619,7 +619,7 @@ fn distorted_queries_are_undistorted_with_the_maps_lens_or_the_configured_one() 
     let pinhole_map = neural_map(5);
     let lens_map = neural_map(5).with_colour_distortion(lens);
     let mut given = cfg.clone();
-    given.query_distortion = crate::config::Auto::Value([lens.k1, lens.k2]);
+    given.query_distortion = crate::config_value::Auto::Value([lens.k1, lens.k2]);
 
     let (ignored, from_map, from_config) = (
         median_error(&pinhole_map, &cfg),
@@ -638,7 +638,7 @@ fn distorted_queries_are_undistorted_with_the_maps_lens_or_the_configured_one() 
     assert!(lens_map.query_distortion(&other).is_none());
     // A configured lens that folds over inside the image is a configuration error.
     let mut folding = cfg.clone();
-    folding.query_distortion = crate::config::Auto::Value([-3.0, 0.0]);
+    folding.query_distortion = crate::config_value::Auto::Value([-3.0, 0.0]);
     let q = query(&room, &query_poses()[0], 300, 0, 1);
     let e = localize_features(&pinhole_map, &q, &k, &folding).unwrap_err();
     assert!(e.to_string().contains("query_distortion"), "{e}");
@@ -715,7 +715,7 @@ impl QueryFeaturizer for KeyframeImages {
 
 #[test]
 fn keyframe_corrections_recover_an_offset_of_the_recorded_poses_and_refuse_wrong_ones() {
-    use crate::mapping::calibration::measure_corrections;
+    use crate::mapping::keyframe_corrections::measure_corrections;
     let truth = keyframes(8);
     let k = intrinsics();
     let image = |i: usize| {

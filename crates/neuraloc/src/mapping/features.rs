@@ -3,7 +3,7 @@
 //! descriptors for retrieval ([`RetrievalBuilder`]).
 //!
 //! Retrieval uses VLAD over the local descriptors by default (measured the better reference
-//! finder, see `neuraloc_features::retrieval::DEFAULT_KIND`): the codebook is learnt by seeded
+//! finder on the redkitchen dev split): the codebook is learnt by seeded
 //! k-means on a seeded sample of the mapping frames' descriptors once every frame has been seen,
 //! then every keyframe is encoded with it, and the codebook is stored in the map so that a
 //! query is encoded the same way. GeM of the context map stays selectable
@@ -13,7 +13,7 @@ use neuraloc_data::Frame;
 use neuraloc_features::cache::{content_hash, CacheError, FeatureCache};
 use neuraloc_features::conv::Hwc;
 use neuraloc_features::deeplab::{ContextEncoder, DeeplabError, STRIDE};
-use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalFeatures};
+use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalFeatures, LocalModel};
 use neuraloc_features::global::{gem, KMeansOptions, Vlad};
 use neuraloc_features::image_input::{check_image, RgbImage};
 use neuraloc_features::keypoints::{DenseMap, Interp};
@@ -22,21 +22,14 @@ use half::f16;
 use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+use crate::config_value::Auto;
 
 use super::rays::ContextSource;
-use super::MappingOptions;
-use crate::map_file::{ExtractorInfo, FeatureInfo, Keyframe};
-
-/// The GeM exponent of the global descriptor.
-pub const GEM_P: f32 = 3.0;
-/// The name the map header gives the global descriptor.
-pub const GLOBAL_NAME: &str = "gem3-deeplab-context";
-/// The name the map header gives VLAD keyframe descriptors (over the local descriptors named
-/// in `features.local`, with the codebook stored in the map).
-pub const VLAD_NAME: &str = "vlad-local-descriptors";
-/// The name the map header gives the context features.
-pub const CONTEXT_NAME: &str = "deeplabv3-mnv2-pascal-concat-projection";
+use crate::map::{ExtractorInfo, FeatureInfo, Keyframe, RetrievalKind, CONTEXT_NAME, GEM_P};
 
 /// Why the features of a frame could not be had.
 #[derive(Debug, thiserror::Error)]
@@ -53,43 +46,70 @@ pub enum FeatureError {
     Codebook(String),
 }
 
-/// Which global descriptor the keyframes store (and queries are retrieved with).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RetrievalKind {
-    /// VLAD over the local descriptors, codebook learnt on the mapping frames.
-    #[default]
-    Vlad,
-    /// GeM (p = 3) of the DeepLab context map.
-    Gem,
+/// The `[features]` section: the 2D feature networks, their weights and the feature cache.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeatureConfig {
+    /// Local features of mapping: "xfeat" or "alike-n" (queries use what the map was built
+    /// with).
+    #[schemars(with = "String")]
+    pub extractor: LocalModel,
+    /// Keypoints kept per mapping frame; 0: the extractor's own default.
+    pub mapping_keypoints: usize,
+    /// Folder of the network weights; "auto": NEURALOC_MODELS, else shared/models beside the
+    /// checkout.
+    pub models_dir: Auto<PathBuf>,
+    /// Folder of the per-frame feature cache; "auto": NEURALOC_CACHE, else
+    /// ~/.cache/neuraloc/features.
+    pub cache_dir: Auto<PathBuf>,
 }
 
-impl RetrievalKind {
-    pub fn parse(s: &str) -> Option<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "vlad" => Some(Self::Vlad),
-            "gem" => Some(Self::Gem),
-            _ => None,
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        Self {
+            extractor: LocalModel::Xfeat,
+            mapping_keypoints: 0,
+            models_dir: Auto::Auto,
+            cache_dir: Auto::Auto,
+        }
+    }
+}
+
+impl FeatureConfig {
+    /// The weights folder: the configured one, else `NEURALOC_MODELS` or `shared/models`.
+    pub fn models_dir(&self) -> Option<PathBuf> {
+        match &self.models_dir {
+            Auto::Value(p) => Some(p.clone()),
+            Auto::Auto => neuraloc_data::shared::models_dir(),
         }
     }
 
-    /// The kind a map header's global descriptor name stands for.
-    pub fn of(info: &FeatureInfo) -> Option<Self> {
-        match info.global.name.as_str() {
-            VLAD_NAME => Some(Self::Vlad),
-            GLOBAL_NAME => Some(Self::Gem),
-            _ => None,
+    /// The feature cache folder: the configured one, else `NEURALOC_CACHE` or
+    /// `~/.cache/neuraloc/features`.
+    pub fn cache_dir(&self) -> PathBuf {
+        match &self.cache_dir {
+            Auto::Value(p) => p.clone(),
+            Auto::Auto => default_cache_dir(),
         }
     }
 }
 
-/// Settings of the keyframes' global descriptors.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+/// The default feature cache folder.
+pub fn default_cache_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("NEURALOC_CACHE") {
+        return PathBuf::from(dir);
+    }
+    let home = std::env::var_os("HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| ".".into());
+    home.join(".cache").join("neuraloc").join("features")
+}
+
+/// How the keyframes' global descriptors are computed.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RetrievalOptions {
     pub kind: RetrievalKind,
-    /// VLAD codebook size. 64 centres of 64-d XFeat descriptors give 4096-d keyframe
-    /// descriptors (8 KB each in f16): the size `retrieval_eval` measured.
+    /// VLAD codebook size (`mapping.vlad_clusters`).
     pub clusters: usize,
     pub kmeans_iterations: usize,
     /// Descriptors (a seeded sample spread evenly over the frames) the codebook is learnt on.
@@ -99,11 +119,11 @@ pub struct RetrievalOptions {
     pub keypoints: usize,
 }
 
-impl Default for RetrievalOptions {
-    fn default() -> Self {
+impl RetrievalOptions {
+    pub fn new(kind: RetrievalKind, clusters: usize) -> Self {
         Self {
-            kind: RetrievalKind::Vlad,
-            clusters: 64,
+            kind,
+            clusters,
             kmeans_iterations: 20,
             kmeans_samples: 100_000,
             keypoints: 2048,
@@ -201,7 +221,7 @@ impl RetrievalBuilder {
                 .map_err(|e| FeatureError::Codebook(format!("keyframe {}: {e}", kf.name)))?;
         }
         features.global = ExtractorInfo {
-            name: VLAD_NAME.into(),
+            name: RetrievalKind::Vlad.global_name().into(),
             dim: vlad.output_dim(),
         };
         Ok(Some(vlad))
@@ -245,14 +265,20 @@ pub struct FeaturePipeline {
 }
 
 impl FeaturePipeline {
-    pub fn load(opts: &MappingOptions) -> Result<Self, FeatureError> {
-        let local = load_extractor(opts.local_model, &opts.models_dir, opts.top_k)
+    /// The networks of `features`, with weights from `models_dir` and the cache in
+    /// `cache_dir` (both resolved by the caller).
+    pub fn load(
+        features: &FeatureConfig,
+        models_dir: &Path,
+        cache_dir: &Path,
+    ) -> Result<Self, FeatureError> {
+        let local = load_extractor(features.extractor, models_dir, features.mapping_keypoints)
             .map_err(|e| FeatureError::Weights(e.to_string()))?;
-        let context = ContextEncoder::load(&opts.models_dir)?;
+        let context = ContextEncoder::load(models_dir)?;
         Ok(Self {
             local,
             context,
-            cache: FeatureCache::new(&opts.cache_dir),
+            cache: FeatureCache::new(cache_dir),
         })
     }
 
@@ -269,7 +295,7 @@ impl FeaturePipeline {
                 dim: c,
             },
             global: ExtractorInfo {
-                name: GLOBAL_NAME.into(),
+                name: RetrievalKind::Gem.global_name().into(),
                 dim: c,
             },
         }

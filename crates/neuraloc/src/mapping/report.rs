@@ -6,8 +6,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::MappingOptions;
-use crate::map_file::{write_atomically, MapFileError, SceneBounds};
+use super::MappingJob;
+use crate::map::{MapFileError, SceneBounds};
 
 /// Seconds per phase.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -56,15 +56,16 @@ pub struct MappingReport {
     pub lens: super::lens::LensReport,
     /// Neural map: the keyframes' localization corrections (`None`: not measured).
     #[serde(default)]
-    pub keyframe_corrections: Option<super::calibration::CorrectionReport>,
-    pub options: MappingOptions,
+    pub keyframe_corrections: Option<super::keyframe_corrections::CorrectionReport>,
+    /// The run's settings.
+    pub options: MappingJob,
 }
 
 impl MappingReport {
-    pub fn new(dataset: &str, split: &str, map: &Path, opts: &MappingOptions) -> Self {
+    pub fn new(dataset: &str, split: &str, map: &Path, job: &MappingJob) -> Self {
         Self {
             map: map.display().to_string(),
-            kind: if opts.explicit { "explicit" } else { "neural" }.into(),
+            kind: if job.explicit { "explicit" } else { "neural" }.into(),
             dataset: dataset.into(),
             split: split.into(),
             mapping_frames: 0,
@@ -86,7 +87,7 @@ impl MappingReport {
             timings_s: PhaseTimes::default(),
             lens: Default::default(),
             keyframe_corrections: None,
-            options: opts.clone(),
+            options: job.clone(),
         }
     }
 
@@ -97,7 +98,10 @@ impl MappingReport {
             detail: e.to_string(),
         })?;
         text.push(b'\n');
-        write_atomically(path, &text)
+        neuraloc_util::fs::write_atomically(path, &text).map_err(|source| MapFileError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 
     /// Reads a sidecar.

@@ -5,12 +5,12 @@
 
 use super::http::{Conn, Head, ReadFailure};
 use super::request::{decode_image, image_and_intrinsics, query_pairs, url_path, Rejection};
-use super::ServeOptions;
+use super::ServeLimits;
 use crate::localize::{
     localize_image, Localization, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer,
 };
-use crate::localizer::localization_json;
-use crate::map_file::MapHeader;
+use crate::localize::wire::localization_json;
+use crate::map::MapHeader;
 use serde_json::{json, Value};
 use std::net::TcpStream;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -42,14 +42,14 @@ pub struct Service {
 /// The service plus the counters the workers share.
 pub(super) struct Shared {
     service: Arc<Service>,
-    opts: ServeOptions,
+    opts: ServeLimits,
     in_flight: Arc<AtomicUsize>,
     served: AtomicU64,
     started: Instant,
 }
 
 impl Shared {
-    pub(super) fn new(service: Service, opts: ServeOptions) -> Self {
+    pub(super) fn new(service: Service, opts: ServeLimits) -> Self {
         Self {
             service: Arc::new(service),
             opts,
@@ -267,8 +267,8 @@ fn answer(s: &Service, l: &Localization, decode_ms: f64, start: Instant) -> Valu
 pub fn count_points(
     path: &std::path::Path,
     _header: &MapHeader,
-) -> Result<usize, crate::map_file::MapFileError> {
-    let c = crate::map_file::Container::read(path)?;
+) -> Result<usize, crate::map::MapFileError> {
+    let c = crate::map::Container::read(path)?;
     Ok(c.sections
         .iter()
         .find(|s| s.info.name == "points.q16" || s.info.name == "points.xyz")

@@ -23,9 +23,12 @@
 //! CPU work in the pipeline, so a thread per worker costs nothing measurable. The wire format is
 //! in [`http`] (why it is not a server crate: see there).
 
+mod config;
 pub mod handler;
 pub mod http;
 pub mod request;
+
+pub use config::{ServeConfig, ServeLimits};
 
 pub use handler::{MapSummary, Service};
 pub use request::Rejection;
@@ -36,40 +39,6 @@ use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
-
-/// Limits and pool size of the HTTP service.
-#[derive(Debug, Clone)]
-pub struct ServeOptions {
-    /// HTTP worker threads (requests read and answered concurrently).
-    pub threads: usize,
-    /// Largest accepted request body.
-    pub max_body_bytes: usize,
-    /// Longest a localization may take before the client gets a 503.
-    pub time_limit: Duration,
-    /// Localizations running at once (including timed-out ones still finishing) beyond which a
-    /// new one is refused with a 503.
-    pub max_in_flight: usize,
-    /// Longest silence of a client while it sends its request (then a 408).
-    pub read_timeout: Duration,
-    /// Longest a client may take to send its whole request, head and body (then a 408).
-    pub request_read_limit: Duration,
-}
-
-impl Default for ServeOptions {
-    fn default() -> Self {
-        let threads = std::thread::available_parallelism()
-            .map_or(2, |n| n.get())
-            .clamp(2, 16);
-        Self {
-            threads,
-            max_body_bytes: 32 << 20,
-            time_limit: Duration::from_secs(30),
-            max_in_flight: 2 * threads,
-            read_timeout: Duration::from_secs(10),
-            request_read_limit: Duration::from_secs(60),
-        }
-    }
-}
 
 /// Why the service could not start.
 #[derive(Debug, thiserror::Error)]
@@ -115,7 +84,7 @@ fn worker_loop(queue: &Mutex<Receiver<TcpStream>>, shared: &handler::Shared) {
 impl Server {
     /// Listens on `addr` (port 0: an ephemeral port) and serves `service` from `opts.threads`
     /// worker threads until [`Server::stop`].
-    pub fn start(service: Service, addr: &str, opts: ServeOptions) -> Result<Self, ServeError> {
+    pub fn start(service: Service, addr: &str, opts: ServeLimits) -> Result<Self, ServeError> {
         let limits_ok = [opts.read_timeout, opts.request_read_limit]
             .iter()
             .all(|d| !d.is_zero());

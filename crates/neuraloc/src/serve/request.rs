@@ -8,7 +8,7 @@
 //! streaming machinery (and async runtimes) the service does not use.
 
 use crate::geometry::Intrinsics;
-use crate::localizer::{parse_intrinsics, parse_number};
+use crate::localize::wire::{parse_intrinsics, parse_number};
 use image::{ImageFormat, ImageReader, Limits};
 use std::io::Cursor;
 

@@ -1,0 +1,233 @@
+//! `neuraloc evaluate scene.nlmap DIR --split S --out OUT [--ablations] [--baseline B.nlmap]`:
+//! localizes every query frame of the split, with a progress bar, and writes OUT/results.json,
+//! results.md, trajectory.png, error_cdf.png and index.html. `--ablations` adds the paper's
+//! ablation variants as rows (one feature pass for all of them); `--baseline` adds the explicit
+//! baseline map, localized with the same extractor and PnP. The effective config, with its
+//! provenance, goes to OUT/config.toml.
+
+use anyhow::{bail, Context};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use neuraloc::evaluate::matches::MatchDump;
+use neuraloc::evaluate::{run_queries, write_report, Results, RunEvent};
+use neuraloc::localize::maps::preload_candidates;
+use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct EvaluateArgs {
+    /// The map to evaluate.
+    pub map: PathBuf,
+    /// The dataset folder.
+    pub dir: PathBuf,
+    /// Which frames are queries: official, blocks, blocks-quick, redkitchen-dev,
+    /// redkitchen-dev-quick, or a split file.
+    #[arg(long, default_value = "official")]
+    pub split: String,
+    /// Output folder for the report.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also run the ablation variants, one table row each.
+    #[arg(long)]
+    pub ablations: bool,
+    /// An explicit baseline map to evaluate beside it (`neuraloc map --explicit`).
+    #[arg(long)]
+    pub baseline: Option<PathBuf>,
+    /// A neural map of the same data trained without L_kl (`neuraloc map --no-kl`): adds
+    /// the paper's ablation (c) baseline row (full method on that map).
+    #[arg(long)]
+    pub ablation_map_no_kl: Option<PathBuf>,
+    /// Settings (TOML; `[localize]` and `[features]` are used here; see `neuraloc config
+    /// print`). Flags given here win over the file.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Only the first N queries (for a quick look).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Model weights folder (config: features.models_dir; default NEURALOC_MODELS or
+    /// shared/models).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Also write every query's 2D-3D matches (pixel, map point, score, inlier flag) with its
+    /// intrinsics, truth and estimate to OUT/matches/<variant>.jsonl.
+    #[arg(long)]
+    pub dump_matches: bool,
+}
+
+fn open(path: &Path, cfg: &LocalizeConfig) -> anyhow::Result<OpenedMap> {
+    let opened = open_map(path, cfg.candidate_settings())
+        .with_context(|| format!("cannot open the map {}", path.display()))?;
+    if cfg.preload_candidates {
+        preload_candidates(opened.map.as_ref())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
+    Ok(opened)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn evaluate_one(
+    opened: &OpenedMap,
+    dataset: &dyn neuraloc::data::Dataset,
+    cfg: &LocalizeConfig,
+    variants: &[Variant],
+    names: &[String],
+    split: &str,
+    models: &Path,
+    limit: Option<usize>,
+    dump_dir: Option<&Path>,
+) -> anyhow::Result<Vec<Results>> {
+    let featurizer = ModelFeaturizer::for_map(
+        &opened.header.features,
+        models,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )?;
+    let total = limit.map_or(dataset.query().len(), |l| l.min(dataset.query().len()));
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} queries, ETA {eta} {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(format!("{} map", opened.map.kind()));
+    let mut dump = dump_dir
+        .map(|d| MatchDump::create(d, names))
+        .transpose()
+        .context("starting the match dump")?;
+    let mut dump_error = None;
+    let records = run_queries(
+        opened.map.as_ref(),
+        &featurizer,
+        dataset,
+        cfg,
+        variants,
+        limit,
+        &mut |event| match event {
+            RunEvent::QueryDone { done, query } => {
+                bar.set_position(done as u64);
+                bar.set_message(query.name.clone());
+            }
+            RunEvent::Localized {
+                variant,
+                query,
+                localization,
+            } => {
+                if let (Some(d), None) = (dump.as_mut(), &dump_error) {
+                    dump_error = d.record(variant, query, localization).err();
+                }
+            }
+        },
+    )?;
+    bar.finish_and_clear();
+    if let Some(e) = dump_error {
+        return Err(anyhow::Error::from(e).context("writing the match dump"));
+    }
+    if let Some(d) = dump {
+        for p in d.finish().context("finishing the match dump")? {
+            eprintln!("matches: {}", p.display());
+        }
+    }
+    let map_name = opened.path.display().to_string();
+    records
+        .into_iter()
+        .zip(names)
+        .map(|(recs, name)| {
+            Results::from_records(
+                name.clone(),
+                map_name.clone(),
+                split,
+                opened.bytes,
+                opened.mapping_seconds,
+                recs,
+            )
+            .map_err(anyhow::Error::from)
+        })
+        .collect()
+}
+
+pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
+    let mut config = crate::config::load(args.config.as_deref())?;
+    let models = crate::config::models_dir(&mut config, args.models.as_ref())?;
+    crate::config::validate(&config, args.config.as_deref())?;
+    let cfg = config.localize.clone();
+    let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
+        .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
+    for w in &dataset.warnings {
+        eprintln!("warning: {w}");
+    }
+    if neuraloc::data::Dataset::query(&dataset).is_empty() {
+        bail!(
+            "{}: split {:?} has no query frames: nothing to evaluate",
+            args.dir.display(),
+            args.split
+        );
+    }
+    let opened = open(&args.map, &cfg)?;
+    let dump_dir = args.dump_matches.then(|| args.out.join("matches"));
+    let variants: Vec<Variant> = if args.ablations {
+        Variant::ALL.to_vec()
+    } else {
+        vec![Variant::Full]
+    };
+    let kind = opened.map.kind();
+    let names: Vec<String> = variants
+        .iter()
+        .map(|v| format!("{kind}/{}", v.name()))
+        .collect();
+    let mut all = evaluate_one(
+        &opened,
+        &dataset,
+        &cfg,
+        &variants,
+        &names,
+        &args.split,
+        &models,
+        args.limit,
+        dump_dir.as_deref(),
+    )?;
+    neuraloc::evaluate::results::attach_retrieval_quality(
+        &mut all,
+        opened.map.as_ref(),
+        &dataset,
+    );
+    drop(opened);
+    if let Some(b) = &args.baseline {
+        let base = open(b, &cfg)?;
+        let name = format!("{}/baseline", base.map.kind());
+        all.extend(evaluate_one(
+            &base,
+            &dataset,
+            &cfg,
+            &[Variant::Full],
+            &[name],
+            &args.split,
+            &models,
+            args.limit,
+            dump_dir.as_deref(),
+        )?);
+    }
+    if let Some(p) = &args.ablation_map_no_kl {
+        let m = open(p, &cfg)?;
+        neuraloc::evaluate::ablation::check_no_kl_map(&m.header, p).map_err(anyhow::Error::msg)?;
+        all.extend(evaluate_one(
+            &m,
+            &dataset,
+            &cfg,
+            &[Variant::Full],
+            &[neuraloc::evaluate::ablation::NO_KL_ROW.to_string()],
+            &args.split,
+            &models,
+            args.limit,
+            dump_dir.as_deref(),
+        )?);
+    }
+    let mut main = all.remove(0);
+    main.variants = all;
+    write_report(&main, &args.out)
+        .with_context(|| format!("writing the report to {}", args.out.display()))?;
+    crate::config::write_effective(&args.out.join("config.toml"), &config, Some(&models))?;
+    print!("{}", neuraloc::evaluate::report::markdown(&main));
+    eprintln!("report: {}", args.out.join("index.html").display());
+    Ok(())
+}

@@ -1,0 +1,262 @@
+//! `neuraloc map DIR --split S --out scene.nlmap [--explicit] [--config FILE]`: builds the
+//! neural map (or the explicit baseline) of a dataset's mapping frames, with a progress bar
+//! per phase, and writes `scene.nlmap.json` (the report) and `scene.nlmap.config.toml` (the
+//! effective config with its provenance) beside it.
+//!
+//! A crash or Ctrl-C leaves no map file, only the training checkpoint (`<out>.ckpt`, with its
+//! fingerprint `<out>.ckpt.fit.json`). The next run over the same dataset and settings resumes
+//! from it and says so; `--restart` discards it; a checkpoint of other data or settings is an
+//! error that says what differs. Temporary files of a killed run are removed by the next one.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use neuraloc::config::{map_config_path, Auto};
+use neuraloc::features::extractor::LocalModel;
+use neuraloc::mapping::checkpoint_fingerprint::fingerprint_path;
+use neuraloc::mapping::lens::LensSource;
+use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingEvent};
+
+#[derive(Args, Debug)]
+pub struct MapArgs {
+    /// The dataset folder (format detected from its layout).
+    pub dir: PathBuf,
+    /// Which frames map: official, blocks, blocks-quick, redkitchen-dev, all, or a split file.
+    #[arg(long, default_value = "official")]
+    pub split: String,
+    /// The map file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Build the explicit baseline (one f32 descriptor per mapping keypoint) instead.
+    #[arg(long)]
+    pub explicit: bool,
+    /// Settings (TOML; see `neuraloc config print`). Flags given here win over the file.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Local features: xfeat or alike-n (default: the config's features.extractor).
+    #[arg(long)]
+    pub features: Option<String>,
+    /// Keypoints per frame, 0: the extractor's default (config: features.mapping_keypoints).
+    #[arg(long)]
+    pub top_k: Option<usize>,
+    /// Training iterations (config: mapping.iterations; default the trainer's, 10,000).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Seed of mapping (config: mapping.seed, default 0).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Model weights folder (config: features.models_dir; default NEURALOC_MODELS or
+    /// shared/models).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Feature cache folder (config: features.cache_dir; default NEURALOC_CACHE or
+    /// ~/.cache/neuraloc/features).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Resume an interrupted run from its checkpoint (the default; kept for scripts).
+    #[arg(long, conflicts_with = "restart")]
+    pub resume: bool,
+    /// Discard the checkpoint of an interrupted run and start over.
+    #[arg(long)]
+    pub restart: bool,
+    /// Keyframe descriptors for retrieval: vlad or gem (overrides `mapping.retrieval`).
+    #[arg(long)]
+    pub retrieval: Option<String>,
+    /// Train without the alignment loss L_kl (the baseline of the ablation (c) row of
+    /// `evaluate --ablation-map-no-kl`).
+    #[arg(long)]
+    pub no_kl: bool,
+}
+
+/// Removes the temporary files that a killed run left beside `out` (`.<name>.<pid>.partial`,
+/// `.<name>.ckpt.tmp-<pid>`), unless their process still runs.
+fn remove_stale_temp_files(out: &Path) {
+    let Some(name) = out.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return;
+    };
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    // Without /proc there is no telling whether the writer still runs: leave the files.
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    let prefix = format!(".{name}.");
+    for e in entries.flatten() {
+        let f = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = f.strip_prefix(&prefix) else {
+            continue;
+        };
+        let pid = if let Some(r) = rest.strip_suffix(".partial") {
+            r.rsplit('.').next()
+        } else {
+            rest.rsplit_once(".tmp-").map(|(_, p)| p)
+        };
+        let Some(pid) = pid.and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let p = e.path();
+            if std::fs::remove_file(&p).is_ok() {
+                eprintln!("removed {} (left by an interrupted run)", p.display());
+            }
+        }
+    }
+}
+
+pub fn run(args: MapArgs) -> anyhow::Result<()> {
+    let mut cfg = crate::config::load(args.config.as_deref())?;
+    if let Some(f) = &args.features {
+        cfg.features.extractor = LocalModel::parse(f)
+            .with_context(|| format!("unknown --features {f:?} (xfeat or alike-n)"))?;
+    }
+    if let Some(k) = args.top_k {
+        cfg.features.mapping_keypoints = k;
+    }
+    if let Some(n) = args.iterations {
+        cfg.mapping.iterations = Auto::Value(n);
+    }
+    if let Some(s) = args.seed {
+        cfg.mapping.seed = s;
+    }
+    if let Some(c) = &args.cache {
+        cfg.features.cache_dir = Auto::Value(c.clone());
+    }
+    let models = crate::config::models_dir(&mut cfg, args.models.as_ref())?;
+    crate::config::validate(&cfg, args.config.as_deref())?;
+
+    let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
+        .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
+    for w in &dataset.warnings {
+        eprintln!("warning: {w}");
+    }
+    remove_stale_temp_files(&args.out);
+    let ckpt = checkpoint_path(&args.out);
+    if args.restart {
+        for p in [ckpt.clone(), fingerprint_path(&args.out)] {
+            if p.exists() {
+                std::fs::remove_file(&p)
+                    .with_context(|| format!("cannot remove {}", p.display()))?;
+                eprintln!("--restart: removed {}", p.display());
+            }
+        }
+    }
+    let mut job = cfg.mapping_job(models.clone(), cfg.cache_dir());
+    job.explicit = args.explicit;
+    if let Some(r) = &args.retrieval {
+        job.mapping.retrieval = neuraloc::map::RetrievalKind::parse(r)
+            .with_context(|| format!("unknown --retrieval {r:?} (vlad or gem)"))?;
+    }
+    job.no_kl |= args.no_kl;
+    // A checkpoint that fits this run is resumed; one that does not is an error below.
+    job.resume = true;
+
+    let mut bar: Option<ProgressBar> = None;
+    let style = ProgressStyle::with_template(
+        "{prefix:>9} [{elapsed_precise}] {bar:30} {pos}/{len} ETA {eta} {msg}",
+    )
+    .expect("static template");
+    let mut on_event = |e: MappingEvent| match e {
+        MappingEvent::Phase { name, total } => {
+            if let Some(b) = bar.take() {
+                b.finish();
+            }
+            let b = ProgressBar::new(total).with_style(style.clone());
+            b.set_prefix(name);
+            bar = Some(b);
+        }
+        MappingEvent::Progress { done, message } => {
+            if let Some(b) = &bar {
+                b.set_position(done);
+                b.set_message(message);
+            }
+        }
+        MappingEvent::Resumed {
+            iteration,
+            checkpoint,
+        } => eprintln!(
+            "resuming at iteration {iteration} from {} (pass --restart to start over)",
+            checkpoint.display()
+        ),
+    };
+    let result = build_map(
+        &dataset,
+        &args.dir.display().to_string(),
+        &args.split,
+        &job,
+        &args.out,
+        &mut on_event,
+    );
+    let report = match result {
+        Ok(r) => r,
+        Err(e @ MappingError::CheckpointMismatch { .. }) => {
+            return Err(anyhow::Error::new(e).context(format!(
+                "mapping {} failed: the leftover checkpoint is not this run's; pass --restart \
+                 to discard it",
+                args.dir.display()
+            )))
+        }
+        Err(e) => {
+            return Err(
+                anyhow::Error::new(e).context(format!("mapping {} failed", args.dir.display()))
+            )
+        }
+    };
+    if let Some(b) = bar.take() {
+        b.finish();
+    }
+    let lens = &report.lens;
+    match lens.source {
+        LensSource::Estimated => println!(
+            "colour lens: k1 = {:+.3}, estimated from {} matches in {} frame pairs (median \
+             reprojection {:.2} px, {:.2} px as a pinhole camera)",
+            lens.k1,
+            lens.matches,
+            lens.pairs,
+            lens.median_residual_px_fitted,
+            lens.median_residual_px_pinhole
+        ),
+        LensSource::Given => println!(
+            "colour lens: k1 = {:+.3}, k2 = {:+.3} (given)",
+            lens.k1, lens.k2
+        ),
+        _ if lens.pairs > 0 => println!(
+            "colour lens: pinhole (the fitted k1 {:+.3} did not explain {} matches clearly \
+             better)",
+            lens.fitted_k1, lens.matches
+        ),
+        _ => println!("colour lens: pinhole"),
+    }
+    if let Some(c) = &report.keyframe_corrections {
+        println!(
+            "keyframe corrections: {} of {} keyframes (median {:.2} cm / {:.2} deg, 90 % within \
+             {:.2} cm; {} self-localizations failed, {} too large to keep)",
+            c.corrected,
+            c.keyframes,
+            c.median_translation_cm,
+            c.median_rotation_deg,
+            c.p90_translation_cm,
+            c.failed,
+            c.refused
+        );
+    }
+    let config_file = map_config_path(&args.out);
+    crate::config::write_effective(&config_file, &cfg, Some(&models))?;
+    println!(
+        "wrote {} ({:.2} MB, {} keyframes, {} surface points) in {:.1} s; report {}, config {}",
+        args.out.display(),
+        report.map_bytes as f64 / 1e6,
+        report.keyframes,
+        report.surface_points,
+        report.timings_s.total_s,
+        sidecar_path(&args.out).display(),
+        config_file.display()
+    );
+    Ok(())
+}

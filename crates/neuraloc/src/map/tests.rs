@@ -1,0 +1,390 @@
+//! The map file's tests: round trips of both kinds, and refusal of truncated, corrupted,
+//! foreign and other-version files (each error naming the file). `features()` and
+//! `keyframes()` are fixtures for the other modules' tests too.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use super::container::Container;
+use super::*;
+use neuraloc_features::global::Vlad;
+use nalgebra::Point3;
+use neuraloc_geometry::{Intrinsics, Pose, RadialDistortion};
+use nalgebra::{Translation3, UnitQuaternion};
+
+pub(crate) fn features() -> FeatureInfo {
+    FeatureInfo {
+        local: ExtractorInfo {
+            name: "xfeat".into(),
+            dim: 64,
+        },
+        context: ExtractorInfo {
+            name: "deeplabv3_mnv2_pascal".into(),
+            dim: 256,
+        },
+        global: ExtractorInfo {
+            name: "gem".into(),
+            dim: 8,
+        },
+    }
+}
+
+pub(crate) fn keyframes() -> Vec<Keyframe> {
+    (0..3)
+        .map(|i| Keyframe {
+            name: format!("frame-{i:06}"),
+            pose: Pose::from_parts(
+                Translation3::new(0.1 * i as f64, -0.2, 1.5),
+                UnitQuaternion::from_euler_angles(0.1, 0.2 * i as f64, -0.3),
+            ),
+            intrinsics: Intrinsics::new(525.0, 525.0, 320.0, 240.0, 640, 480).unwrap(),
+            global: (0..8).map(|j| (i * 8 + j) as f32 / 24.0 - 0.5).collect(),
+            // One keyframe with a correction, the others without (both must round trip).
+            correction: (i == 1).then(|| {
+                Pose::from_parts(
+                    Translation3::new(0.01, -0.02, 0.005),
+                    UnitQuaternion::from_euler_angles(0.002, -0.001, 0.003),
+                )
+            }),
+        })
+        .collect()
+}
+
+fn sample_map() -> NeuralMap {
+    let bounds = SceneBounds::new([-1.0, -0.5, 0.0], [2.0, 1.5, 3.0]).unwrap();
+    let header = MapHeader::new(
+        MapKind::Neural,
+        features(),
+        bounds,
+        MapHyper::default(),
+    );
+    let grid: Vec<f32> = (0..2 * 16 * 2)
+        .map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-4)
+        .collect();
+    let w: Vec<f32> = (0..32 * 4).map(|i| (i as f32 * 0.731).sin()).collect();
+    NeuralMap {
+        header,
+        field_tensors: vec![
+            Tensor::new("geo.grid", vec![2, 16, 2], grid),
+            Tensor::new("geo.mlp.w0", vec![32, 4], w),
+        ],
+        keyframes: keyframes(),
+        surface_points: (0..50)
+            .map(|i| {
+                let t = i as f64 / 49.0;
+                Point3::new(-1.0 + 3.0 * t, 1.5 - 2.0 * t * t, 3.0 * (1.0 - t))
+            })
+            .collect(),
+        // The middle keyframe observed nothing.
+        keyframe_start: vec![0, 20, 20, 50],
+    }
+}
+
+#[test]
+fn keyframe_point_offsets_must_partition_the_points() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.nlmap");
+    for bad in [
+        vec![0, 20, 50],
+        vec![1, 20, 20, 50],
+        vec![0, 30, 20, 50],
+        vec![0, 20, 20, 49],
+    ] {
+        let mut map = sample_map();
+        map.keyframe_start = bad.clone();
+        let err = map.save(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("bad.nlmap") && err.contains("offsets"),
+            "{bad:?}: {err}"
+        );
+        assert!(!path.exists(), "no file is written");
+    }
+}
+
+#[test]
+fn round_trip_within_f16() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("scene.nlmap");
+    let map = sample_map();
+    let bytes = map.save(&path).unwrap();
+    assert_eq!(bytes, fs::metadata(&path).unwrap().len());
+    let back = NeuralMap::load(&path).unwrap();
+    assert_eq!(back.header, map.header);
+    assert_eq!(back.field_tensors.len(), map.field_tensors.len());
+    for (a, b) in map.field_tensors.iter().zip(&back.field_tensors) {
+        assert_eq!(a.name, b.name);
+        assert_eq!(a.shape, b.shape);
+        for (x, y) in a.data.iter().zip(&b.data) {
+            // f16 keeps 11 significant bits; tiny values are subnormal with a fixed step.
+            assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-7, "{x} vs {y}");
+        }
+    }
+    assert_eq!(back.keyframes.len(), 3);
+    for (a, b) in map.keyframes.iter().zip(&back.keyframes) {
+        assert_eq!(a.name, b.name);
+        assert_eq!(a.intrinsics, b.intrinsics);
+        assert!(
+            (a.pose.to_homogeneous() - b.pose.to_homogeneous())
+                .abs()
+                .max()
+                < 1e-12
+        );
+        for (x, y) in a.global.iter().zip(&b.global) {
+            assert!((x - y).abs() < 1e-3);
+        }
+        assert_eq!(a.correction.is_some(), b.correction.is_some());
+        if let (Some(ca), Some(cb)) = (a.correction, b.correction) {
+            let d = (ca.to_homogeneous() - cb.to_homogeneous()).abs().max();
+            assert!(d < 1e-12, "{ca} vs {cb}");
+        }
+    }
+    let tol = map.header.bounds.quantization_error() + 1e-12;
+    assert_eq!(back.surface_points.len(), 50);
+    for (a, b) in map.surface_points.iter().zip(&back.surface_points) {
+        assert!((a - b).norm() <= tol, "{a} vs {b}");
+    }
+    assert_eq!(back.keyframe_start, map.keyframe_start);
+    assert_eq!(back.keyframe_points(0).len(), 20);
+    assert!(back.keyframe_points(1).is_empty());
+    assert_eq!(back.keyframe_points(2).len(), 30);
+    assert!(back.keyframe_points(3).is_empty(), "out of range");
+    // No temporary file is left beside the map.
+    let names: Vec<_> = fs::read_dir(dir.path()).unwrap().collect();
+    assert_eq!(names.len(), 1);
+    assert_eq!(read_header(&path).unwrap().kind, MapKind::Neural);
+}
+
+fn written() -> (tempfile::TempDir, PathBuf, Vec<u8>) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("scene.nlmap");
+    sample_map().save(&path).unwrap();
+    let bytes = fs::read(&path).unwrap();
+    (dir, path, bytes)
+}
+
+fn assert_names_file(err: &MapFileError, path: &Path) {
+    let msg = err.to_string();
+    assert!(msg.contains(&path.display().to_string()), "{msg}");
+}
+
+#[test]
+fn refuses_truncated_files() {
+    let (_dir, path, bytes) = written();
+    for cut in [3, 10, 40, bytes.len() / 2, bytes.len() - 1] {
+        fs::write(&path, &bytes[..cut]).unwrap();
+        let err = NeuralMap::load(&path).unwrap_err();
+        assert!(
+            matches!(err, MapFileError::Truncated { .. }),
+            "cut {cut}: {err}"
+        );
+        assert_names_file(&err, &path);
+    }
+}
+
+#[test]
+fn refuses_bit_flips_anywhere() {
+    let (_dir, path, bytes) = written();
+    // Flip one bit in the header, the payload and the checksum (not the magic/version:
+    // those have their own errors, tested below).
+    for pos in [25, bytes.len() / 2, bytes.len() - 40, bytes.len() - 1] {
+        let mut b = bytes.clone();
+        b[pos] ^= 0x10;
+        fs::write(&path, &b).unwrap();
+        let err = NeuralMap::load(&path).unwrap_err();
+        assert!(
+            matches!(err, MapFileError::Checksum { .. }),
+            "pos {pos}: {err}"
+        );
+        assert_names_file(&err, &path);
+    }
+}
+
+#[test]
+fn refuses_other_versions_foreign_files_and_wrong_kinds() {
+    let (dir, path, bytes) = written();
+    let mut b = bytes.clone();
+    b[8..12].copy_from_slice(&(FORMAT_VERSION + 1).to_le_bytes());
+    fs::write(&path, &b).unwrap();
+    let err = NeuralMap::load(&path).unwrap_err();
+    assert!(
+        matches!(err, MapFileError::Version { found, .. } if found == FORMAT_VERSION + 1),
+        "{err}"
+    );
+    assert!(err.to_string().contains("version"));
+    assert_names_file(&err, &path);
+
+    let foreign = dir.path().join("image.png");
+    fs::write(
+        &foreign,
+        b"\x89PNG\r\n\x1a\n0000000000000000000000000000000000000000",
+    )
+    .unwrap();
+    let err = NeuralMap::load(&foreign).unwrap_err();
+    assert!(matches!(err, MapFileError::NotAMap { .. }), "{err}");
+    assert_names_file(&err, &foreign);
+    fs::write(&foreign, b"").unwrap();
+    assert!(matches!(
+        NeuralMap::load(&foreign).unwrap_err(),
+        MapFileError::NotAMap { .. }
+    ));
+
+    let missing = dir.path().join("missing.nlmap");
+    let err = NeuralMap::load(&missing).unwrap_err();
+    assert!(matches!(err, MapFileError::Io { .. }));
+    assert_names_file(&err, &missing);
+
+    // A well-formed container of the other kind.
+    let header = MapHeader::new(
+        MapKind::Explicit,
+        features(),
+        SceneBounds::new([0.0; 3], [1.0; 3]).unwrap(),
+        MapHyper::default(),
+    );
+    let other = dir.path().join("explicit.nlmap");
+    Container::new(&other, &header, &keyframes())
+        .unwrap()
+        .write(&other)
+        .unwrap();
+    let err = NeuralMap::load(&other).unwrap_err();
+    assert!(matches!(err, MapFileError::WrongKind { .. }), "{err}");
+}
+
+#[test]
+fn refuses_unstorable_values_and_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.nlmap");
+    let mut map = sample_map();
+    map.field_tensors[0].data[3] = f32::NAN;
+    assert!(matches!(
+        map.save(&path).unwrap_err(),
+        MapFileError::Invalid { .. }
+    ));
+    let mut map = sample_map();
+    map.field_tensors[1].data[0] = 1e6; // beyond f16
+    assert!(map.save(&path).is_err());
+    let mut map = sample_map();
+    map.field_tensors[1].shape = vec![3, 3];
+    assert!(map.save(&path).is_err());
+    let mut map = sample_map();
+    map.keyframes[1].global.pop();
+    assert!(map.save(&path).is_err());
+    assert!(fs::read_dir(dir.path()).unwrap().next().is_none());
+}
+
+#[test]
+fn vlad_codebook_round_trips_and_must_fit_the_descriptors() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("vlad.nlmap");
+    let mut map = sample_map();
+    // 2 centres of the 64-d local descriptors would give 128-d keyframe descriptors; the
+    // sample keyframes have 8-d ones, so a map saying 4 x 2 fits only with 2-d locals.
+    map.header.features.local.dim = 2;
+    let centres: Vec<f32> = (0..8).map(|i| i as f32 * 0.25 - 1.0).collect();
+    map.header.vlad = Some(Vlad::from_centres(centres.clone(), 2).unwrap());
+    map.save(&path).unwrap();
+    let back = NeuralMap::load(&path).unwrap();
+    assert_eq!(back.header.vlad.as_ref().unwrap().centres(), &centres[..]);
+    assert_eq!(read_header(&path).unwrap().vlad, map.header.vlad);
+    assert_eq!(back.field_tensors.len(), map.field_tensors.len());
+
+    // A codebook that does not produce the keyframes' dimension is refused on write.
+    map.header.vlad = Some(Vlad::from_centres(centres[..6].to_vec(), 2).unwrap());
+    let bad = dir.path().join("bad.nlmap");
+    let e = map.save(&bad).unwrap_err();
+    assert!(e.to_string().contains("VLAD"), "{e}");
+    assert!(!bad.exists());
+}
+
+#[test]
+fn colour_distortion_round_trips_and_a_folding_one_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lens.nlmap");
+    let mut map = sample_map();
+    assert!(map.header.colour_distortion.is_none());
+    map.header.colour_distortion = RadialDistortion::new(-0.065, 0.01);
+    map.save(&path).unwrap();
+    let back = NeuralMap::load(&path).unwrap();
+    assert_eq!(back.header.colour_distortion, map.header.colour_distortion);
+    // Without one, the header says nothing (maps from before it existed read as pinhole).
+    let plain = dir.path().join("plain.nlmap");
+    sample_map().save(&plain).unwrap();
+    assert!(read_header(&plain).unwrap().colour_distortion.is_none());
+    // A model with no inverse inside the keyframes' images cannot be used.
+    map.header.colour_distortion = RadialDistortion::new(-3.0, 0.0);
+    let bad = dir.path().join("folding.nlmap");
+    let e = map
+        .save(&bad)
+        .and_then(|_| NeuralMap::load(&bad).map(|_| 0))
+        .unwrap_err();
+    assert!(e.to_string().contains("folds over"), "{e}");
+}
+
+#[test]
+fn bounds_are_validated_and_quantize_in_range() {
+    assert!(SceneBounds::new([0.0; 3], [1.0, 0.0, 1.0]).is_err());
+    assert!(SceneBounds::new([0.0; 3], [1.0, f64::NAN, 1.0]).is_err());
+    assert!(SceneBounds::new([0.0; 3], [1.0, 5000.0, 1.0]).is_err());
+    let b = SceneBounds::new([-1.0; 3], [1.0; 3]).unwrap();
+    assert_eq!(b.quantize(&Point3::new(-5.0, 0.0, 5.0)), [0, 32768, 65535]);
+    let p = Point3::new(0.123, -0.456, 0.789);
+    assert!((b.dequantize(b.quantize(&p)) - p).norm() <= b.quantization_error());
+}
+
+// The explicit baseline map.
+fn explicit_sample() -> ExplicitMap {
+    let n = 20;
+    let header = MapHeader::new(
+        MapKind::Explicit,
+        features(),
+        SceneBounds::new([-1.0; 3], [1.0; 3]).unwrap(),
+        MapHyper::default(),
+    );
+    ExplicitMap {
+        header,
+        keyframes: keyframes(),
+        points: (0..n)
+            .map(|i| Point3::new(i as f32 * 0.01, -0.5, 0.25))
+            .collect(),
+        descriptors: (0..n * 64)
+            .map(|i| (i as f32 * 0.37).cos() * 0.125)
+            .collect(),
+        point_keyframe: (0..n as u32).map(|i| i % 3).collect(),
+    }
+}
+
+#[test]
+fn round_trip_is_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("explicit.nlmap");
+    let map = explicit_sample();
+    let bytes = map.save(&path).unwrap();
+    // f32 descriptors dominate: 20 x 64 x 4 bytes.
+    assert!(bytes > 20 * 64 * 4);
+    let back = ExplicitMap::load(&path).unwrap();
+    assert_eq!(back.header, map.header);
+    assert_eq!(back.points, map.points);
+    assert_eq!(back.descriptors, map.descriptors);
+    assert_eq!(back.point_keyframe, map.point_keyframe);
+    assert_eq!(back.descriptor(3), map.descriptor(3));
+    assert_eq!(back.keyframes.len(), 3);
+    // The neural loader refuses it by kind, with the file name.
+    let err = NeuralMap::load(&path).unwrap_err();
+    assert!(matches!(err, MapFileError::WrongKind { .. }), "{err}");
+    assert!(err.to_string().contains("explicit.nlmap"));
+}
+
+#[test]
+fn refuses_inconsistent_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.nlmap");
+    let mut map = explicit_sample();
+    map.point_keyframe[0] = 7;
+    assert!(map.save(&path).is_err());
+    let mut map = explicit_sample();
+    map.descriptors.pop();
+    assert!(map.save(&path).is_err());
+    let mut map = explicit_sample();
+    map.descriptors[5] = f32::INFINITY;
+    assert!(map.save(&path).is_err());
+    assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+}

@@ -1,0 +1,151 @@
+//! The feature pass of mapping: every mapping frame is loaded once, its 2D features taken
+//! from the cache (or computed), its depth registered into the colour camera, its keypoints
+//! lifted to 3D, its training rays built (neural map) or its lifted keypoints kept with their
+//! descriptors (explicit map), and its keyframe recorded with its global descriptor.
+
+use nalgebra::Point3;
+use neuraloc_data::Dataset;
+use neuraloc_geometry::RadialDistortion;
+
+use super::features::{FeaturePipeline, RetrievalBuilder};
+use super::rays::{frame_rays, KeypointTargets};
+use super::registered::RegisteredDepth;
+use super::surface::{lift_keypoints, LiftedKeypoint};
+use super::{MappingError, MappingEvent, MappingJob};
+use crate::map::{FeatureInfo, Keyframe};
+
+/// Everything the feature pass gathers from the mapping frames.
+pub(super) struct FeaturePass {
+    pub rays: Vec<neuraloc_field::trainer::FrameRays>,
+    pub keyframes: Vec<Keyframe>,
+    /// Neural map, per mapping frame: its keypoints with depth, the pixels of all its
+    /// keypoints, and the colour image size (the surface points are chosen from them once the
+    /// budget is known).
+    pub frame_keypoints: Vec<FrameKeypoints>,
+    /// Explicit map: every lifted keypoint's position, descriptor and keyframe.
+    pub explicit_points: Vec<Point3<f32>>,
+    pub explicit_desc: Vec<f32>,
+    pub explicit_kf: Vec<u32>,
+    /// Keypoints extracted, and of them lifted with depth, over all frames.
+    pub keypoints: usize,
+    pub lifted: usize,
+    pub features: FeatureInfo,
+    /// The codebook of VLAD keyframe descriptors.
+    pub vlad: Option<neuraloc_features::global::Vlad>,
+}
+
+/// One mapping frame's lifted keypoints, kept until the point budget is known.
+pub(super) struct FrameKeypoints {
+    pub lifted: Vec<LiftedKeypoint>,
+    /// Every keypoint's observed pixel (lifted or not).
+    pub pixels: Vec<[f32; 2]>,
+    /// The colour image's size.
+    pub width: u32,
+    pub height: u32,
+}
+
+
+/// The feature pass: for every mapping frame, features (cached), registered depth, rays,
+/// lifted keypoints and its keyframe.
+pub(super) fn feature_pass(
+    dataset: &dyn Dataset,
+    job: &MappingJob,
+    pipeline: &FeaturePipeline,
+    distortion: &RadialDistortion,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<FeaturePass, MappingError> {
+    let frames = dataset.mapping();
+    let features = pipeline.info();
+    on_event(MappingEvent::Phase {
+        name: "features",
+        total: frames.len() as u64,
+    });
+    let mut g = FeaturePass {
+        rays: Vec::new(),
+        keyframes: Vec::with_capacity(frames.len()),
+        frame_keypoints: Vec::with_capacity(frames.len()),
+        explicit_points: Vec::new(),
+        explicit_desc: Vec::new(),
+        explicit_kf: Vec::new(),
+        keypoints: 0,
+        lifted: 0,
+        features,
+        vlad: None,
+    };
+    let mut retrieval = RetrievalBuilder::new(job.mapping.retrieval_options(), job.mapping.seed, frames.len());
+    for (fi, info) in frames.iter().enumerate() {
+        let frame = dataset.load(info)?;
+        if !frame.depth.iter().any(|z| z.is_finite() && *z > 0.0) {
+            return Err(MappingError::NoDepth {
+                frame: info.name.clone(),
+            });
+        }
+        let f = pipeline.extract(&frame)?;
+        retrieval.add(fi, &f.local);
+        let registered = RegisteredDepth::from_frame(&frame);
+        let lifted = lift_keypoints(
+            &frame.info,
+            &registered,
+            &f.local.keypoints,
+            distortion,
+            job.mapping.max_relative_depth_step,
+        );
+        // The keypoint rays' depths: the lifted ones' (0 where a keypoint has no depth).
+        let mut depths = vec![0.0f32; f.local.len()];
+        for l in &lifted {
+            depths[l.index] = l.depth;
+        }
+        g.keypoints += f.local.len();
+        g.lifted += lifted.len();
+        for l in &lifted {
+            if job.explicit {
+                g.explicit_points.push(l.world.cast::<f32>());
+                g.explicit_desc
+                    .extend_from_slice(f.local.descriptor(l.index));
+                g.explicit_kf.push(fi as u32);
+            }
+        }
+        if !job.explicit {
+            let rays = job.mapping.rays(frame.info.k_depth.width);
+            let targets = KeypointTargets {
+                keypoints: &f.local.keypoints,
+                descriptors: &f.local.descriptors,
+                depths: &depths,
+            };
+            g.rays.extend(frame_rays(
+                &frame,
+                &targets,
+                Some(&f.context),
+                distortion,
+                &rays,
+            ));
+        }
+        let n_lifted = lifted.len();
+        if !job.explicit {
+            g.frame_keypoints.push(FrameKeypoints {
+                lifted,
+                pixels: f.local.keypoints.clone(),
+                width: frame.info.k_colour.width,
+                height: frame.info.k_colour.height,
+            });
+        }
+        g.keyframes.push(Keyframe {
+            name: info.name.clone(),
+            pose: info.pose,
+            intrinsics: info.k_colour,
+            global: f.global,
+            correction: None,
+        });
+        on_event(MappingEvent::Progress {
+            done: fi as u64 + 1,
+            message: format!(
+                "{}: {} keypoints, {} with depth",
+                info.name,
+                f.local.len(),
+                n_lifted
+            ),
+        });
+    }
+    g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?;
+    Ok(g)
+}
