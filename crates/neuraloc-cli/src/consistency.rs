@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use crate::dataset::DatasetSource;
+use crate::dataset_source::DatasetSource;
 use crate::report_output::{emit_report, query_progress};
 use anyhow::Context;
 use clap::Args;

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
 use neuraloc_data::synth::default_intrinsics;
-use neuraloc_data::{
-    open, summarize, DiskDataset, Format, StatsOptions, SynthConfig, SyntheticScene,
-};
+use neuraloc_data::{summarize, StatsOptions, SynthConfig, SyntheticScene};
+
+use crate::dataset_source::DatasetSource;
 
 #[derive(Subcommand)]
 pub enum DatasetCommand {
@@ -19,33 +19,6 @@ pub enum DatasetCommand {
     /// How far each query's ground-truth pose is from where its depth says it is, relative to
     /// the mapping frames' depth (point-to-plane ICP): the ground truth's drift.
     Consistency(crate::consistency::ConsistencyArgs),
-}
-
-/// A dataset folder with its format and split: what the dataset subcommands read.
-#[derive(Args)]
-pub struct DatasetSource {
-    /// The dataset folder.
-    pub dir: PathBuf,
-    /// The format (7scenes, 7scenes-flat, 12scenes, replica-semnerf, replica-niceslam, tum,
-    /// own); detected from the files when not given.
-    #[arg(long)]
-    pub format: Option<String>,
-    /// The split: official (default), all, blocks, blocks-quick, redkitchen-dev,
-    /// redkitchen-dev-quick, or the path of a split file (`mapping NAME` / `query NAME` lines).
-    #[arg(long)]
-    pub split: Option<String>,
-}
-
-impl DatasetSource {
-    /// Opens the folder with the given (or detected) format and split.
-    pub fn open(&self) -> anyhow::Result<DiskDataset> {
-        let format = self
-            .format
-            .as_deref()
-            .map(str::parse::<Format>)
-            .transpose()?;
-        Ok(open(&self.dir, format, self.split.as_deref())?)
-    }
 }
 
 #[derive(Args)]

@@ -8,6 +8,7 @@ mod check_field;
 mod config;
 mod consistency;
 mod dataset;
+mod dataset_source;
 mod demo;
 mod evaluate;
 mod features;

@@ -1,7 +1,8 @@
-//! neuraloc: 6-DoF visual localization in a neural implicit map. This crate holds the map file,
-//! the mapping and localization pipelines, evaluation, the configuration, the HTTP service and
-//! the command-line tool; the stages themselves live in `neuraloc-geometry`, `neuraloc-data`,
-//! `neuraloc-features` and `neuraloc-field`.
+//! neuraloc: 6-DoF visual localization in a neural implicit map. This crate is the library: the
+//! map file ([`map`]), the mapping and localization pipelines, evaluation, the configuration
+//! and the HTTP service; the stages' building blocks live in `neuraloc-geometry`,
+//! `neuraloc-data`, `neuraloc-features` and `neuraloc-field`, and the `neuraloc` command-line
+//! tool in `neuraloc-cli` (see ARCHITECTURE.md for the layout).
 //!
 //! # Library use
 //! Build a map with [`mapping::build_map`] (or `neuraloc map`), open it with a [`Localizer`]
@@ -22,17 +23,18 @@
 //! };
 //! let mut config = Config::default();
 //! config.features.models_dir = Auto::Value(models.clone());
+//! let models = config.models_dir().expect("configured above");
 //!
 //! // A small synthetic room, mapped as the explicit baseline (no training, so it is quick).
 //! let dir = tempfile::tempdir()?;
 //! let scene = SyntheticScene::new(SynthConfig::small(5).with_frames(16, 1))?;
-//! let mut job = config.mapping_job(models, dir.path().join("cache"));
+//! let mut job = config.mapping_job(models.clone(), dir.path().join("cache"));
 //! job.explicit = true;
 //! let map = dir.path().join("room.nlmap");
 //! build_map(&scene, "synthetic", "official", &job, &map, &mut |_| {})?;
 //!
 //! // Open it once, then localize any number of images (from any number of threads).
-//! let localizer = Localizer::open(&map, &config)?;
+//! let localizer = Localizer::open(&map, &config.localize, &models)?;
 //! let query = &scene.query()[0];
 //! let image = scene.load_colour(query)?;
 //! let result = localizer.localize(&image, &query.k_colour)?;

@@ -8,7 +8,7 @@ use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
 use super::config::{LocalizeConfig, Variant};
 use super::maps::{preload_candidates, ExplicitLocalizationMap, NeuralLocalizationMap};
 use super::pipeline::{
-    localize_features, localize_image, LocalizationMap, LocalizeError, QueryFeatures,
+    localize_features, localize_image, Localization, LocalizationMap, LocalizeError, QueryFeatures,
     QueryFeaturizer,
 };
 use crate::map::ExplicitMap;
@@ -423,19 +423,72 @@ fn a_bounded_candidate_cache_changes_no_pose_and_preloading_fills_it() {
 }
 
 #[test]
-fn explicit_map_localizes_with_the_same_pipeline_and_ablations_run() {
+fn explicit_map_localizes_with_the_same_pipeline() {
     let room = Room::new(5);
     let map = explicit_map(&room);
     let (t, _, failures) = run_all(&map, &room, &LocalizeConfig::default());
     assert_eq!(failures, 0, "t {t:?}");
     assert!(median(t) < 1.5);
-    // Every variant runs on the neural map and gives a result per query.
+}
+
+#[test]
+fn each_ablation_variant_switches_off_what_it_names() {
+    let room = Room::new(5);
     let neural = neural_map(5);
-    for v in Variant::ALL {
+    // Every variant's localizations of the same queries.
+    let run = |v: Variant| -> Vec<Localization> {
         let cfg = LocalizeConfig::default().with_variant(v);
-        let (t, _, _) = run_all(&neural, &room, &cfg);
-        assert_eq!(t.len(), 10, "{v:?}");
+        query_poses()
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| {
+                let q = query(&room, pose, 300, 150, 100 + i as u64);
+                localize_features(&neural, &q, &intrinsics(), &cfg).unwrap()
+            })
+            .collect()
+    };
+    let all: Vec<(Variant, Vec<Localization>)> =
+        Variant::ALL.iter().map(|&v| (v, run(v))).collect();
+    let of = |v: Variant| &all.iter().find(|(w, _)| *w == v).unwrap().1;
+    let total = |v: Variant, f: fn(&Localization) -> usize| of(v).iter().map(f).sum::<usize>();
+    let max_score = |v: Variant| {
+        of(v)
+            .iter()
+            .flat_map(|l| l.correspondences.iter().map(|c| c.score))
+            .fold(f32::MIN, f32::max)
+    };
+    let one_to_one = |v: Variant| {
+        of(v).iter().all(|l| {
+            let ids: std::collections::HashSet<_> =
+                l.correspondences.iter().map(|c| c.point_id).collect();
+            ids.len() == l.correspondences.len()
+        })
+    };
+    assert!(of(Variant::Full).iter().all(|l| l.pose.is_some()));
+    // The context term: without it a score is a descriptor cosine alone, at most 1; with it
+    // the best matches score above 1 (cos g + alpha cos f).
+    assert!(max_score(Variant::Full) > 1.0, "{}", max_score(Variant::Full));
+    for v in [Variant::DescriptorsNn, Variant::DescriptorsGraph] {
+        assert!(max_score(v) <= 1.0 + 1e-5, "{v:?}: {}", max_score(v));
     }
+    // The context filter only removes edges.
+    let edges = |l: &Localization| l.edges;
+    assert!(total(Variant::NoContextFilter, edges) >= total(Variant::Full, edges));
+    // The assignment is one-to-one and keeps at most as many matches as nearest neighbours.
+    let matches = |l: &Localization| l.matches;
+    for v in [Variant::Full, Variant::DescriptorsGraph, Variant::NoContextFilter] {
+        assert!(one_to_one(v), "{v:?}");
+    }
+    assert!(total(Variant::NoGraphMatching, matches) >= total(Variant::Full, matches));
+    assert!(total(Variant::DescriptorsNn, matches) >= total(Variant::DescriptorsGraph, matches));
+    // No keyframe correction: none is applied, and the matches are those of the method.
+    assert!(of(Variant::NoKeyframeCorrection)
+        .iter()
+        .all(|l| l.correction.is_none()));
+    assert_eq!(
+        total(Variant::NoKeyframeCorrection, matches),
+        total(Variant::Full, matches)
+    );
 }
 
 #[test]
