@@ -2,7 +2,7 @@
 //! The .nlmap readers: header, neural map, and `open_map` (which dispatches on the header).
 use libfuzzer_sys::fuzz_target;
 use neuraloc::localize::{candidates::CandidateSettings, open_map};
-use neuraloc::map_file::{read_header, NeuralMap};
+use neuraloc::map::{read_header, NeuralMap};
 
 fuzz_target!(|data: &[u8]| {
     neuraloc_fuzz::with_file("m.nlmap", &[], &[], data, |_, f| {
