@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use neuraloc::data::{open, Dataset};
 use neuraloc::check_field::{check_field, FieldCheckOptions, FieldCheckReport};
+use neuraloc::data::{open, Dataset};
 use neuraloc::localize::featurizer::ModelFeaturizer;
 use neuraloc::map::{read_header, MapKind, NeuralMap};
 

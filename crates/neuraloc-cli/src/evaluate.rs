@@ -186,11 +186,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         args.limit,
         dump_dir.as_deref(),
     )?;
-    neuraloc::evaluate::results::attach_retrieval_quality(
-        &mut all,
-        opened.map.as_ref(),
-        &dataset,
-    );
+    neuraloc::evaluate::results::attach_retrieval_quality(&mut all, opened.map.as_ref(), &dataset);
     drop(opened);
     if let Some(b) = &args.baseline {
         let base = open(b, &cfg)?;

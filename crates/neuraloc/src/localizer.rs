@@ -7,11 +7,11 @@ use serde_json::Value;
 
 use crate::geometry::Intrinsics;
 use crate::localize::maps::preload_candidates;
+use crate::localize::wire::localization_json;
 use crate::localize::{
     localize_image, open_map, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
     ModelFeaturizer, OpenedMap, QueryFeaturizer,
 };
-use crate::localize::wire::localization_json;
 use crate::map::{MapFileError, MapHeader};
 
 /// Why a [`Localizer`] could not be made.

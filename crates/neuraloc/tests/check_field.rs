@@ -2,9 +2,9 @@
 //! to within centimetres and descriptors that agree with XFeat's; a field with the same shape
 //! and untrained weights does neither (the check has teeth).
 
+use neuraloc::check_field::{check_field, FieldCheckOptions};
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::field::field::NeuralField;
-use neuraloc::check_field::{check_field, FieldCheckOptions};
 use neuraloc::localize::ModelFeaturizer;
 use neuraloc::map::NeuralMap;
 use neuraloc::mapping::{build_map, MappingJob};

@@ -12,10 +12,10 @@ use neuraloc::data::formats::CameraConfig;
 use neuraloc::data::io::read_pose_file;
 use neuraloc::data::split::{read_name_list, read_split_file};
 use neuraloc::data::Format;
-use neuraloc::map::ExplicitMap;
 use neuraloc::geometry::{Intrinsics, Pose};
 use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::open_map;
+use neuraloc::map::ExplicitMap;
 use neuraloc::map::{
     read_header, ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, NeuralMap, SceneBounds,
     Tensor,

@@ -5,13 +5,11 @@
 use nalgebra::Point2;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
-use neuraloc::map::ExplicitMap;
 use neuraloc::field::field::RenderOptions;
+use neuraloc::map::ExplicitMap;
 use neuraloc::map::NeuralMap;
 use neuraloc::mapping::report::MappingReport;
-use neuraloc::mapping::{
-    build_map, checkpoint_path, sidecar_path, MappingError, MappingJob,
-};
+use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingJob};
 
 /// Files under `dir`, recursively.
 fn count_files(dir: &std::path::Path) -> usize {

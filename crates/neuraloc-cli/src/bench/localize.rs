@@ -14,11 +14,11 @@
 
 use anyhow::{bail, Context};
 use clap::Args;
+use neuraloc::config_value::Auto;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
 use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer};
-use neuraloc::config_value::Auto;
 use neuraloc::mapping::{build_map, MappingJob};
 use serde_json::{json, Map, Value};
 use std::path::PathBuf;

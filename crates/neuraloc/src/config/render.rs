@@ -48,7 +48,10 @@ fn walk(root: &Value, schema: &Value, path: &str, out: &mut BTreeMap<String, Str
             .or_else(|| resolve(root, prop).get("description"))
             .and_then(Value::as_str);
         if let Some(text) = text {
-            out.insert(p.clone(), text.split_whitespace().collect::<Vec<_>>().join(" "));
+            out.insert(
+                p.clone(),
+                text.split_whitespace().collect::<Vec<_>>().join(" "),
+            );
         }
         walk(root, prop, &p, out);
     }
@@ -105,7 +108,10 @@ fn table(
     };
     for (k, v) in t.iter().filter(|(_, v)| !v.is_table()) {
         let p = join(k);
-        let mut text = docs.get(&p).map_or("(no description)", String::as_str).to_string();
+        let mut text = docs
+            .get(&p)
+            .map_or("(no description)", String::as_str)
+            .to_string();
         if let Some(d) = lookup(defaults, k) {
             text.push_str(&format!(" Default: {}.", format_value(d)));
         }

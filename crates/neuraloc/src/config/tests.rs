@@ -91,7 +91,10 @@ fn partial_files_take_defaults_and_unknown_keys_or_bad_values_name_the_key() {
     assert_eq!(c.mapping.seed, 0);
     assert_eq!(c.localize.top_k, 5);
     assert_eq!(c.localize.graph.alpha, 0.25);
-    assert_eq!(c.features.extractor, neuraloc_features::extractor::LocalModel::AlikeN);
+    assert_eq!(
+        c.features.extractor,
+        neuraloc_features::extractor::LocalModel::AlikeN
+    );
     assert_eq!(c.models_dir(), Some(PathBuf::from("/w/models")));
     assert_eq!(c.serve, ServeConfig::default());
 
@@ -140,7 +143,10 @@ fn the_mapping_job_and_the_service_limits_follow_the_config() {
     let mut c = Config::default();
     let d = c.mapping_job("m".into(), "c".into());
     assert_eq!(d, MappingJob::new("m".into(), "c".into()));
-    assert_eq!(d.mapping.rays(640), crate::mapping::rays::RayOptions::for_width(640));
+    assert_eq!(
+        d.mapping.rays(640),
+        crate::mapping::rays::RayOptions::for_width(640)
+    );
     c.mapping.ray_pixel_stride = Auto::Value(3);
     c.mapping.iterations = Auto::Value(7);
     c.train.rays_per_batch = Auto::Value(99);

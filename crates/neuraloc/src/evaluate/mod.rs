@@ -6,8 +6,8 @@
 pub mod ablation;
 pub mod matches;
 pub mod plot;
-pub mod report;
 pub mod record;
+pub mod report;
 pub mod results;
 pub mod retrieval;
 pub mod run;

@@ -246,7 +246,11 @@ impl LocalizeConfig {
                 "must be \"auto\" or two finite numbers [k1, k2]",
             ),
             (self.top_k >= 1, "top_k", "must be at least 1"),
-            (self.max_keypoints >= 4, "max_keypoints", "must be at least 4"),
+            (
+                self.max_keypoints >= 4,
+                "max_keypoints",
+                "must be at least 4",
+            ),
             (
                 g.alpha.is_finite() && g.alpha >= 0.0,
                 "graph.alpha",
@@ -272,11 +276,7 @@ impl LocalizeConfig {
                 "ransac_confidence",
                 "must be in (0, 1)",
             ),
-            (
-                self.min_inliers >= 4,
-                "min_inliers",
-                "must be at least 4",
-            ),
+            (self.min_inliers >= 4, "min_inliers", "must be at least 4"),
             (
                 self.visibility_rel_tol > 0.0,
                 "visibility_rel_tol",

@@ -7,8 +7,8 @@ use super::candidates::{
     RayRenderer,
 };
 use super::pipeline::{KeyframeView, LocalizationMap};
-use crate::map::ExplicitMap;
 use crate::geometry::RadialDistortion;
+use crate::map::ExplicitMap;
 use crate::map::{check_keyframe_start, keyframe_slice, Keyframe};
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;

@@ -9,9 +9,9 @@ pub mod graph;
 pub mod maps;
 pub mod open;
 pub mod pipeline;
-pub mod wire;
 #[cfg(test)]
 mod tests;
+pub mod wire;
 
 pub use config::{GraphConfig, LocalizeConfig, Matcher, Variant};
 pub use featurizer::ModelFeaturizer;

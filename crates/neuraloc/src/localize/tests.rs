@@ -11,9 +11,9 @@ use super::pipeline::{
     localize_features, localize_image, Localization, LocalizationMap, LocalizeError, QueryFeatures,
     QueryFeaturizer,
 };
-use crate::map::ExplicitMap;
 use crate::geometry::metrics::pose_error;
 use crate::geometry::{Intrinsics, Pose, RadialDistortion};
+use crate::map::ExplicitMap;
 use crate::map::{ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, SceneBounds};
 use nalgebra::{Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -467,7 +467,11 @@ fn each_ablation_variant_switches_off_what_it_names() {
     assert!(of(Variant::Full).iter().all(|l| l.pose.is_some()));
     // The context term: without it a score is a descriptor cosine alone, at most 1; with it
     // the best matches score above 1 (cos g + alpha cos f).
-    assert!(max_score(Variant::Full) > 1.0, "{}", max_score(Variant::Full));
+    assert!(
+        max_score(Variant::Full) > 1.0,
+        "{}",
+        max_score(Variant::Full)
+    );
     for v in [Variant::DescriptorsNn, Variant::DescriptorsGraph] {
         assert!(max_score(v) <= 1.0 + 1e-5, "{v:?}: {}", max_score(v));
     }
@@ -476,7 +480,11 @@ fn each_ablation_variant_switches_off_what_it_names() {
     assert!(total(Variant::NoContextFilter, edges) >= total(Variant::Full, edges));
     // The assignment is one-to-one and keeps at most as many matches as nearest neighbours.
     let matches = |l: &Localization| l.matches;
-    for v in [Variant::Full, Variant::DescriptorsGraph, Variant::NoContextFilter] {
+    for v in [
+        Variant::Full,
+        Variant::DescriptorsGraph,
+        Variant::NoContextFilter,
+    ] {
         assert!(one_to_one(v), "{v:?}");
     }
     assert!(total(Variant::NoGraphMatching, matches) >= total(Variant::Full, matches));

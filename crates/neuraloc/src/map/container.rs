@@ -7,8 +7,8 @@ use std::fs;
 use std::path::Path;
 
 use half::f16;
-use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t};
 use neuraloc_features::global::Vlad;
+use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t};
 use neuraloc_geometry::Intrinsics;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -29,7 +29,6 @@ const PREAMBLE: usize = 8 + 4 + 8;
 const CHECKSUM_LEN: usize = 32;
 /// A header larger than this is not something we wrote (keyframe metadata is ~300 bytes each).
 const MAX_HEADER_BYTES: u64 = 256 << 20;
-
 
 /// Reads only the header of a map file (any kind), after the full verification.
 pub fn read_header(path: &Path) -> Result<MapHeader, MapFileError> {

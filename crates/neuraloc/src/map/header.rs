@@ -139,12 +139,7 @@ pub struct MapHeader {
 }
 
 impl MapHeader {
-    pub fn new(
-        kind: MapKind,
-        features: FeatureInfo,
-        bounds: SceneBounds,
-        hyper: MapHyper,
-    ) -> Self {
+    pub fn new(kind: MapKind, features: FeatureInfo, bounds: SceneBounds, hyper: MapHyper) -> Self {
         Self {
             kind,
             created_by: format!("neuraloc {}", env!("CARGO_PKG_VERSION")),

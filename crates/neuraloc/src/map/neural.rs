@@ -62,9 +62,12 @@ impl NeuralMap {
     /// The field, assembled from the tensors as the header's [`MapHyper`](super::MapHyper)
     /// describes it, ready to render; `path` names the map in errors.
     pub fn field(&self, path: &Path) -> Result<NeuralField, MapFileError> {
-        let config = self.header.hyper.field.clone().ok_or_else(|| {
-            corrupt(path, "field configuration: the header records no field")
-        })?;
+        let config = self
+            .header
+            .hyper
+            .field
+            .clone()
+            .ok_or_else(|| corrupt(path, "field configuration: the header records no field"))?;
         let bounds = self
             .header
             .hyper

@@ -7,10 +7,10 @@ use std::path::{Path, PathBuf};
 
 use super::container::Container;
 use super::*;
-use neuraloc_features::global::Vlad;
 use nalgebra::Point3;
-use neuraloc_geometry::{Intrinsics, Pose, RadialDistortion};
 use nalgebra::{Translation3, UnitQuaternion};
+use neuraloc_features::global::Vlad;
+use neuraloc_geometry::{Intrinsics, Pose, RadialDistortion};
 
 pub(crate) fn features() -> FeatureInfo {
     FeatureInfo {
@@ -52,12 +52,7 @@ pub(crate) fn keyframes() -> Vec<Keyframe> {
 
 fn sample_map() -> NeuralMap {
     let bounds = SceneBounds::new([-1.0, -0.5, 0.0], [2.0, 1.5, 3.0]).unwrap();
-    let header = MapHeader::new(
-        MapKind::Neural,
-        features(),
-        bounds,
-        MapHyper::default(),
-    );
+    let header = MapHeader::new(MapKind::Neural, features(), bounds, MapHyper::default());
     let grid: Vec<f32> = (0..2 * 16 * 2)
         .map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-4)
         .collect();

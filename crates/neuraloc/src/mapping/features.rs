@@ -13,7 +13,9 @@ use neuraloc_data::Frame;
 use neuraloc_features::cache::{content_hash, CacheError, FeatureCache};
 use neuraloc_features::conv::Hwc;
 use neuraloc_features::deeplab::{ContextEncoder, DeeplabError, STRIDE};
-use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalFeatures, LocalModel};
+use neuraloc_features::extractor::{
+    load_extractor, LocalFeatureExtractor, LocalFeatures, LocalModel,
+};
 use neuraloc_features::global::{gem, KMeansOptions, Vlad};
 use neuraloc_features::image_input::{check_image, RgbImage};
 use neuraloc_features::keypoints::{DenseMap, Interp};

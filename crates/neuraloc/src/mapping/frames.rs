@@ -44,7 +44,6 @@ pub(super) struct FrameKeypoints {
     pub height: u32,
 }
 
-
 /// The feature pass: for every mapping frame, features (cached), registered depth, rays,
 /// lifted keypoints and its keyframe.
 pub(super) fn feature_pass(
@@ -72,7 +71,11 @@ pub(super) fn feature_pass(
         features,
         vlad: None,
     };
-    let mut retrieval = RetrievalBuilder::new(job.mapping.retrieval_options(), job.mapping.seed, frames.len());
+    let mut retrieval = RetrievalBuilder::new(
+        job.mapping.retrieval_options(),
+        job.mapping.seed,
+        frames.len(),
+    );
     for (fi, info) in frames.iter().enumerate() {
         let frame = dataset.load(info)?;
         if !frame.depth.iter().any(|z| z.is_finite() && *z > 0.0) {

@@ -73,8 +73,8 @@ pub(super) fn build(
         trainer
     } else {
         fingerprint.write(&fingerprint_file)?;
-        let field =
-            NeuralField::new(field_config.clone(), scene.aabb, job.mapping.seed).map_err(TrainError::from)?;
+        let field = NeuralField::new(field_config.clone(), scene.aabb, job.mapping.seed)
+            .map_err(TrainError::from)?;
         Trainer::new(field, train)?
     };
     times.training_data_s = t.elapsed().as_secs_f64();

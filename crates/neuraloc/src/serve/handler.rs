@@ -6,10 +6,10 @@
 use super::http::{Conn, Head, ReadFailure};
 use super::request::{decode_image, image_and_intrinsics, query_pairs, url_path, Rejection};
 use super::ServeLimits;
+use crate::localize::wire::localization_json;
 use crate::localize::{
     localize_image, Localization, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer,
 };
-use crate::localize::wire::localization_json;
 use crate::map::MapHeader;
 use serde_json::{json, Value};
 use std::net::TcpStream;
