@@ -128,7 +128,7 @@ pub struct MapHeader {
     /// trainer's settings and the mapping settings (what reproduces the map).
     pub hyper: MapHyper,
     /// The VLAD codebook when the keyframe descriptors are VLAD vectors (stored as the binary
-    /// section [`VLAD_SECTION`], not in the JSON).
+    /// section [`VLAD_SECTION`](super::VLAD_SECTION), not in the JSON).
     #[serde(skip)]
     pub vlad: Option<Vlad>,
     /// Radial distortion of the mapping frames' colour camera (estimated at mapping or

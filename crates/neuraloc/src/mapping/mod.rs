@@ -2,11 +2,12 @@
 //! cache) -> training rays -> trained field -> surface points -> keyframes -> `.nlmap` file and
 //! its JSON sidecar (`<map>.json`: timings per phase, iterations, final losses, map bytes).
 //!
-//! The same feature pass ([`frames`]) also builds the explicit baseline map
-//! ([`MappingJob::explicit`], [`explicit`]), which skips training; the neural map is trained,
-//! given surface points and keyframe corrections in [`neural`]. Training writes a checkpoint beside the map every
-//! `checkpoint_every` iterations; a run that finds one refuses to start over it unless told to
-//! resume (or the checkpoint is deleted), and the map itself is only ever written whole.
+//! The same feature pass (the private `frames` module) also builds the explicit baseline map
+//! ([`MappingJob::explicit`], the `explicit` module), which skips training; the neural map is
+//! trained, given surface points and keyframe corrections in the `neural` module. Training
+//! writes a checkpoint beside the map every `checkpoint_every` iterations; a run that finds one
+//! refuses to start over it unless told to resume (or the checkpoint is deleted), and the map
+//! itself is only ever written whole.
 
 pub mod checkpoint_fingerprint;
 mod config;
