@@ -10,10 +10,9 @@
 //! map `h x w x c f16` (both pixel-major). The context map is stored as its producer lays it
 //! out (DeepLab: cell `(i, j)` centred on pixel `(16 j, 16 i)`, see `crate::deeplab`).
 
+use neuraloc_util::fs::write_atomically;
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use half::f16;
 use sha2::{Digest, Sha256};
@@ -199,8 +198,6 @@ pub struct FeatureCache {
     dir: PathBuf,
 }
 
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
 impl FeatureCache {
     pub fn new(dir: impl Into<PathBuf>) -> Self {
         Self { dir: dir.into() }
@@ -252,21 +249,10 @@ impl FeatureCache {
         let dir = path.parent().expect("entry has a parent");
         fs::create_dir_all(dir).map_err(io_err(dir))?;
         let bytes = encode(features, context, hash);
-        let tmp = dir.join(format!(
-            ".tmp-{}-{}",
-            std::process::id(),
-            TMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        let written = (|| {
-            let mut f = fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-            fs::rename(&tmp, &path)
-        })();
-        if let Err(e) = written {
-            let _ = fs::remove_file(&tmp);
-            return Err(CacheError::Io { path, source: e });
-        }
+        write_atomically(&path, &bytes).map_err(|source| CacheError::Io {
+            path: path.clone(),
+            source,
+        })?;
         open_entry(&path, &features.model, hash)
     }
 

@@ -4,10 +4,15 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// The temporary file beside `path` that [`write_atomically`] writes before the rename: hidden,
-/// and named after the process so that two writers of one path do not share it.
-pub fn partial_path(path: &Path) -> std::io::Result<PathBuf> {
+/// Distinguishes the temporary files of concurrent writes within one process.
+static WRITE_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// A fresh temporary file name beside `path` for one [`write_atomically`] call: hidden, and
+/// named after the process and the call so that two writers of one path (two processes, or two
+/// threads storing the same cache entry) never share it.
+fn partial_path(path: &Path) -> std::io::Result<PathBuf> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -19,9 +24,10 @@ pub fn partial_path(path: &Path) -> std::io::Result<PathBuf> {
         )
     })?;
     Ok(dir.join(format!(
-        ".{}.{}.partial",
+        ".{}.{}-{}.partial",
         name.to_string_lossy(),
-        std::process::id()
+        std::process::id(),
+        WRITE_COUNTER.fetch_add(1, Ordering::Relaxed)
     )))
 }
 
@@ -70,7 +76,29 @@ mod tests {
         std::fs::write(blocked.join("x"), b"x").unwrap();
         assert!(write_atomically(&blocked, b"new").is_err());
         assert_eq!(std::fs::read(&path).unwrap(), b"old");
-        assert!(!partial_path(&blocked).unwrap().exists());
+        let mut names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        names.sort();
+        assert_eq!(names, vec!["out.bin", "sub"]);
         assert!(write_atomically(Path::new("/"), b"x").is_err());
+    }
+
+    #[test]
+    fn concurrent_writers_of_one_path_do_not_share_a_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("entry.bin");
+        let payloads: Vec<Vec<u8>> = (0..8u8).map(|i| vec![i; 64 * 1024]).collect();
+        std::thread::scope(|s| {
+            for p in &payloads {
+                let path = &path;
+                s.spawn(move || write_atomically(path, p).unwrap());
+            }
+        });
+        // Whichever write landed last, the file is one writer's bytes, whole.
+        let got = std::fs::read(&path).unwrap();
+        assert!(payloads.contains(&got));
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 }

@@ -108,13 +108,14 @@ fn synthetic_scene_end_to_end_and_bad_input() {
     .unwrap();
     eprintln!(
         "synthetic end to end: {} queries, {} failures, median {:?} cm / {:?} deg",
-        r.queries, r.failures, r.median_t_cm, r.median_r_deg
+        r.summary.queries, r.summary.failures, r.summary.median_t_cm, r.summary.median_r_deg
     );
-    assert_eq!(r.queries, 8);
+    assert_eq!(r.summary.queries, 8);
     let t = r
+        .summary
         .median_t_cm
         .expect("more than half of the queries localized");
-    let rot = r.median_r_deg.unwrap();
+    let rot = r.summary.median_r_deg.unwrap();
     assert!(t < 5.0 && rot < 2.0, "median {t} cm / {rot} deg");
 
     // Retrieval is by VLAD with the map's codebook, and finds keyframes that see the query's

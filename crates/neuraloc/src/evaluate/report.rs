@@ -69,7 +69,7 @@ pub fn markdown(results: &Results) -> String {
     let variants = results.all_variants();
     let rows: Vec<(String, _)> = variants
         .iter()
-        .map(|r| (r.variant.clone(), r.summary()))
+        .map(|r| (r.variant.clone(), r.summary.clone()))
         .collect();
     let mut md = format!(
         "# Localization results: split `{}`\n\nMap: `{}`. Medians count failed queries as infinite (`inf`).\n\n",
@@ -265,14 +265,14 @@ pub fn html(results: &Results) -> String {
             "<tr><td><span style=\"color:{}\">&#9632;</span> {}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.1}</td><td>{:.1}</td></tr>\n",
             plot::css(PALETTE[k % PALETTE.len()]),
             escape(&r.variant),
-            r.queries,
-            r.failures,
-            fmt(r.median_t_cm, 2),
-            fmt(r.median_r_deg, 3),
-            pct(r.recall_1cm_1deg),
-            pct(r.recall_2cm_2deg),
-            pct(r.recall_5cm_5deg),
-            pct(r.recall_10cm_5deg),
+            r.summary.queries,
+            r.summary.failures,
+            fmt(r.summary.median_t_cm, 2),
+            fmt(r.summary.median_r_deg, 3),
+            pct(r.summary.recall_1cm_1deg),
+            pct(r.summary.recall_2cm_2deg),
+            pct(r.summary.recall_5cm_5deg),
+            pct(r.summary.recall_10cm_5deg),
             r.map_bytes as f64 / 1e6,
             r.localize_ms_median,
             r.localize_ms_p95,

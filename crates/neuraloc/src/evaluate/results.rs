@@ -41,16 +41,10 @@ pub struct Results {
     pub map: String,
     /// The split evaluated.
     pub split: String,
-    pub queries: usize,
-    pub failures: usize,
-    /// `null` when infinite.
-    pub median_t_cm: Option<f64>,
-    /// `null` when infinite.
-    pub median_r_deg: Option<f64>,
-    pub recall_1cm_1deg: f64,
-    pub recall_2cm_2deg: f64,
-    pub recall_5cm_5deg: f64,
-    pub recall_10cm_5deg: f64,
+    /// Query count, failures, median errors and recalls (flattened: the same JSON keys as
+    /// the metrics module's summary, `null` medians when infinite).
+    #[serde(flatten)]
+    pub summary: SceneSummary,
     /// Size of the map file in bytes.
     pub map_bytes: u64,
     /// Mapping time from the map's sidecar (`null` when the sidecar does not say).
@@ -86,7 +80,6 @@ impl Results {
             return Err(ResultsError::Empty);
         }
         let errors: Vec<Option<PoseErrorMetric>> = records.iter().map(|r| r.error()).collect();
-        let s = summarize(&errors);
         let times: Vec<f64> = records.iter().map(|r| r.total_ms).collect();
         let mut stage_names: Vec<&String> =
             records.iter().flat_map(|r| r.stage_ms.keys()).collect();
@@ -106,14 +99,7 @@ impl Results {
             variant: variant.into(),
             map: map.into(),
             split: split.into(),
-            queries: s.queries,
-            failures: s.failures,
-            median_t_cm: s.median_t_cm,
-            median_r_deg: s.median_r_deg,
-            recall_1cm_1deg: s.recall_1cm_1deg,
-            recall_2cm_2deg: s.recall_2cm_2deg,
-            recall_5cm_5deg: s.recall_5cm_5deg,
-            recall_10cm_5deg: s.recall_10cm_5deg,
+            summary: summarize(&errors),
             map_bytes,
             mapping_seconds,
             localize_ms_median: percentile(&times, 0.5),
@@ -123,20 +109,6 @@ impl Results {
             records,
             variants: Vec::new(),
         })
-    }
-
-    /// The summary in the form the metrics module tabulates.
-    pub fn summary(&self) -> SceneSummary {
-        SceneSummary {
-            queries: self.queries,
-            failures: self.failures,
-            median_t_cm: self.median_t_cm,
-            median_r_deg: self.median_r_deg,
-            recall_1cm_1deg: self.recall_1cm_1deg,
-            recall_2cm_2deg: self.recall_2cm_2deg,
-            recall_5cm_5deg: self.recall_5cm_5deg,
-            recall_10cm_5deg: self.recall_10cm_5deg,
-        }
     }
 
     /// This variant followed by the nested ones: the rows of the report's table.
@@ -226,12 +198,12 @@ mod tests {
             record("d", &truth, None, 40.0),
         ];
         let r = Results::from_records("full", "m.nlmap", "dev", 1234, Some(5.0), records).unwrap();
-        assert_eq!(r.queries, 4);
-        assert_eq!(r.failures, 2);
+        assert_eq!(r.summary.queries, 4);
+        assert_eq!(r.summary.failures, 2);
         // Two of four are infinite: the even median averages 3.0 and inf.
-        assert_eq!(r.median_t_cm, None);
-        assert!((r.recall_1cm_1deg - 0.25).abs() < 1e-12);
-        assert!((r.recall_5cm_5deg - 0.5).abs() < 1e-12);
+        assert_eq!(r.summary.median_t_cm, None);
+        assert!((r.summary.recall_1cm_1deg - 0.25).abs() < 1e-12);
+        assert!((r.summary.recall_5cm_5deg - 0.5).abs() < 1e-12);
         assert_eq!(r.localize_ms_median, 20.0);
         assert_eq!(r.localize_ms_p95, 40.0);
         assert_eq!(r.stage_ms_median["pnp"], 10.0);
