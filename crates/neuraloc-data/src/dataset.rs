@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::{DataError, Result};
 use crate::frame::{Frame, FrameInfo, FrameSource};
 use crate::io;
+use crate::pose_source::PoseProvenance;
+use neuraloc_geometry::Pose;
 
 /// The dataset layouts neuraloc reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -110,6 +112,11 @@ pub trait Dataset: Send + Sync {
         all.sort_by(|a, b| (&a.sequence, a.index).cmp(&(&b.sequence, b.index)));
         all
     }
+    /// Where the frames' poses come from (the dataset's own unless a pose source replaced them).
+    fn pose_provenance(&self) -> PoseProvenance {
+        let first = self.mapping().iter().chain(self.query()).next();
+        PoseProvenance::dataset(&first.map_or_else(Pose::identity, |f| f.t_colour_depth))
+    }
     /// Finds a frame by name among mapping and query frames.
     fn frame(&self, name: &str) -> Option<&FrameInfo> {
         self.mapping()
@@ -127,6 +134,8 @@ pub struct DiskDataset {
     pub mapping: Vec<FrameInfo>,
     pub query: Vec<FrameInfo>,
     pub warnings: Vec<String>,
+    /// Where the poses come from ([`crate::pose_source::apply_pose_source`] sets it).
+    pub poses: PoseProvenance,
 }
 
 impl DiskDataset {
@@ -173,5 +182,8 @@ impl Dataset for DiskDataset {
     }
     fn warnings(&self) -> &[String] {
         &self.warnings
+    }
+    fn pose_provenance(&self) -> PoseProvenance {
+        self.poses.clone()
     }
 }

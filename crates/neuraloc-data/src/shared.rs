@@ -34,6 +34,18 @@ pub fn models_dir() -> Option<PathBuf> {
         .filter(|d| d.is_dir())
 }
 
+/// The pseudo ground-truth folder (`sfm/`, `dslam/` inside), if it can be found: the
+/// `NEURALOC_PGT` environment variable, then `<shared>/data/pgt`.
+pub fn pgt_dir() -> Option<PathBuf> {
+    if let Some(dir) = std::env::var_os("NEURALOC_PGT") {
+        let dir = PathBuf::from(dir);
+        return dir.is_dir().then_some(dir);
+    }
+    shared_dir()
+        .map(|s| s.join("data").join("pgt"))
+        .filter(|d| d.is_dir())
+}
+
 fn find_beside_ancestor(start: &Path, name: &str) -> Option<PathBuf> {
     start.ancestors().find_map(|a| {
         let candidate = a.join(name);

@@ -16,6 +16,7 @@ pub mod pose;
 pub mod ransac;
 pub mod refine;
 pub mod rigid;
+pub mod similarity;
 pub mod synthetic;
 
 pub use assignment::{max_weight_matching_dense, max_weight_matching_sparse, Matching};
@@ -24,3 +25,4 @@ pub use distortion::{DistortionError, RadialDistortion};
 pub use pose::{Pose, PoseError};
 pub use ransac::{estimate_absolute_pose, PnpError, PoseEstimate, RansacConfig, RansacOutcome};
 pub use rigid::CamFromWorld;
+pub use similarity::{fit_similarity, Similarity};

@@ -19,9 +19,11 @@ use crate::dataset::{DiskDataset, Format};
 use crate::error::{DataError, Result};
 use crate::frame::{DepthEncoding, FrameInfo, FrameSource, Role};
 use crate::io::read_pose_file;
+use crate::pose_source::PoseProvenance;
 use crate::split::{block_role, read_split_file, Split};
 
 pub use own::{write_camera_toml, CameraConfig, CAMERA_TOML};
+pub use seven_scenes::kinect_t_depth_colour;
 
 /// The cameras shared by the frames of a dataset.
 #[derive(Debug, Clone, PartialEq)]
@@ -46,7 +48,7 @@ impl Cameras {
 
 /// Where a candidate's pose comes from.
 #[derive(Debug, Clone)]
-pub(crate) enum PoseSource {
+pub(crate) enum CandidatePose {
     File(PathBuf),
     /// From a trajectory file: the pose, or why it was refused, and where it was read.
     Given(std::result::Result<Pose, PoseError>, PathBuf, usize),
@@ -59,7 +61,7 @@ pub(crate) struct Candidate {
     pub index: usize,
     pub colour: PathBuf,
     pub depth: PathBuf,
-    pub pose: PoseSource,
+    pub pose: CandidatePose,
     /// The role in the dataset's own split; `None`: not part of it.
     pub official: Option<Role>,
 }
@@ -130,8 +132,8 @@ pub(crate) fn finish(mut listing: Listing, split: &Split) -> Result<DiskDataset>
                 }
             }
             let (pose, pose_path) = match &c.pose {
-                PoseSource::File(path) => (read_pose_file(path), Some(path.clone())),
-                PoseSource::Given(pose, path, line) => (
+                CandidatePose::File(path) => (read_pose_file(path), Some(path.clone())),
+                CandidatePose::Given(pose, path, line) => (
                     pose.clone().map_err(|source| DataError::Pose {
                         path: PathBuf::from(format!("{}:{line}", path.display())),
                         source,
@@ -194,6 +196,7 @@ pub(crate) fn finish(mut listing: Listing, split: &Split) -> Result<DiskDataset>
         mapping,
         query,
         warnings: listing.warnings,
+        poses: PoseProvenance::dataset(&cameras.t_colour_depth),
     })
 }
 
@@ -301,7 +304,7 @@ pub(crate) fn sorted_files(dir: &Path) -> Result<Vec<String>> {
 }
 
 /// Poses of a trajectory file with one row-major 4x4 camera-to-world matrix per line.
-pub(crate) fn read_trajectory_lines(path: &Path) -> Result<Vec<PoseSource>> {
+pub(crate) fn read_trajectory_lines(path: &Path) -> Result<Vec<CandidatePose>> {
     let text = crate::io::read_text(path)?;
     let mut poses = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -312,7 +315,7 @@ pub(crate) fn read_trajectory_lines(path: &Path) -> Result<Vec<PoseSource>> {
             DataError::Parse { message, .. } => DataError::parse(path, i + 1, message),
             other => other,
         })?;
-        poses.push(PoseSource::Given(
+        poses.push(CandidatePose::Given(
             neuraloc_geometry::pose::pose_from_matrix(&m),
             path.to_path_buf(),
             i + 1,

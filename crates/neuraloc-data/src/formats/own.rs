@@ -16,7 +16,7 @@ use neuraloc_geometry::pose::pose_from_matrix;
 use neuraloc_geometry::{Intrinsics, Pose};
 use serde::{Deserialize, Serialize};
 
-use super::{sorted_files, Cameras, Candidate, Listing, PoseSource};
+use super::{sorted_files, Cameras, Candidate, CandidatePose, Listing};
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
 use crate::frame::{DepthEncoding, Role};
@@ -186,7 +186,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
             index,
             colour: colour_file(dir, &name),
             depth: dir.join(format!("{name}.depth.png")),
-            pose: PoseSource::File(dir.join(format!("{name}.pose.txt"))),
+            pose: CandidatePose::File(dir.join(format!("{name}.pose.txt"))),
             official,
             name,
         })

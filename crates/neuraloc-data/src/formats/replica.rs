@@ -17,7 +17,7 @@ use std::path::Path;
 use neuraloc_geometry::Intrinsics;
 
 use super::{
-    index_after, read_trajectory_lines, sorted_files, Cameras, Candidate, Listing, PoseSource,
+    index_after, read_trajectory_lines, sorted_files, Cameras, Candidate, CandidatePose, Listing,
 };
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
@@ -46,11 +46,11 @@ fn semantic_nerf_cameras() -> Cameras {
 /// The pose of frame `index` (colour file `file`): pose `index` (from 0) of `poses`, read from
 /// the trajectory file `traj`.
 fn pose_of_frame(
-    poses: &[PoseSource],
+    poses: &[CandidatePose],
     traj: &Path,
     index: usize,
     file: &str,
-) -> Result<PoseSource> {
+) -> Result<CandidatePose> {
     poses.get(index).cloned().ok_or_else(|| {
         DataError::config(
             traj,

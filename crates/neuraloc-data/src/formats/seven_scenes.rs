@@ -10,14 +10,37 @@
 
 use std::path::Path;
 
-use nalgebra::Isometry3;
-use neuraloc_geometry::Intrinsics;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use neuraloc_geometry::{Intrinsics, Pose};
 
-use super::{index_after, sorted_files, Cameras, Candidate, Listing, PoseSource};
+use super::{index_after, sorted_files, Cameras, Candidate, CandidatePose, Listing};
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
 use crate::frame::{DepthEncoding, Role};
 use crate::io::read_text;
+
+/// `T_depth_colour` of the Kinect that recorded 7-Scenes: the colour camera's pose in the depth
+/// camera's frame, 2.551 cm along x and turned by 0.67 deg. Derived from the shared files: the
+/// D-SLAM pseudo ground truth (colour-camera poses) of `seq-01` against the dataset's own
+/// (depth-camera) pose files, the mean of `T_world_depth^-1 * T_world_colour` over its 1000
+/// frames (spread 0.08 mm, 0.002 deg; the data crate's `pgt` test derives it again). The
+/// dataset's own poses keep their convention (colour shares the depth's pose); this extrinsic
+/// places the depth whenever the poses given are the colour camera's.
+pub fn kinect_t_depth_colour() -> Pose {
+    Pose::from_parts(
+        Translation3::new(
+            0.025503051128395196,
+            -7.67560244426274e-5,
+            -0.002137085899715247,
+        ),
+        UnitQuaternion::from_quaternion(Quaternion::new(
+            0.9999829722319578,
+            -0.0040806081382619075,
+            0.003945822931757389,
+            0.001354387224023384,
+        )),
+    )
+}
 
 pub(crate) fn cameras() -> Cameras {
     Cameras {
@@ -97,7 +120,7 @@ fn candidates_in(dir: &Path, sequence: &str, official: Option<Role>) -> Result<V
             index,
             colour: dir.join(colour),
             depth: dir.join(format!("{stem}.depth.png")),
-            pose: PoseSource::File(dir.join(format!("{stem}.pose.txt"))),
+            pose: CandidatePose::File(dir.join(format!("{stem}.pose.txt"))),
             official,
         })
         .collect())

@@ -11,7 +11,7 @@ use std::path::Path;
 use neuraloc_geometry::pose::pose_from_quaternion;
 use neuraloc_geometry::Intrinsics;
 
-use super::{Cameras, Candidate, Listing, PoseSource};
+use super::{Cameras, Candidate, CandidatePose, Listing};
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
 use crate::io::{parse_float, read_text};
@@ -134,7 +134,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
             index: candidates.len(),
             colour: dir.join(&fields[0]),
             depth: dir.join(&depth[d].1[0]),
-            pose: PoseSource::Given(pose_from_quaternion(tr, q), gt_path.clone(), *line),
+            pose: CandidatePose::Given(pose_from_quaternion(tr, q), gt_path.clone(), *line),
             official: None,
         });
     }

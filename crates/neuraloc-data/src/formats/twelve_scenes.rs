@@ -12,7 +12,7 @@ use nalgebra::Isometry3;
 use neuraloc_geometry::Intrinsics;
 
 use super::seven_scenes::frames_in;
-use super::{Cameras, Candidate, Listing, PoseSource};
+use super::{Cameras, Candidate, CandidatePose, Listing};
 use crate::dataset::Format;
 use crate::error::{DataError, Result};
 use crate::frame::{DepthEncoding, Role};
@@ -154,7 +154,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
                 index,
                 colour: data.join(colour),
                 depth: data.join(format!("{stem}.depth.png")),
-                pose: PoseSource::File(data.join(format!("{stem}.pose.txt"))),
+                pose: CandidatePose::File(data.join(format!("{stem}.pose.txt"))),
                 official: seq.map(|s| {
                     if s.0 == "sequence0" {
                         Role::Query
