@@ -7,10 +7,11 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use clap::Args;
 use neuraloc::check_field::{check_field, FieldCheckOptions, FieldCheckReport};
-use neuraloc::data::{open, Dataset};
+use neuraloc::data::Dataset;
 use neuraloc::localize::featurizer::ModelFeaturizer;
 use neuraloc::map::{read_header, MapKind, NeuralMap};
 
+use crate::pose_args::PoseArgs;
 use crate::report_output::{emit_report, query_progress};
 
 #[derive(Args)]
@@ -22,6 +23,8 @@ pub struct CheckFieldArgs {
     /// The split whose query frames are rendered.
     #[arg(long)]
     pub split: Option<String>,
+    #[command(flatten)]
+    pub poses: PoseArgs,
     /// Only the first N query frames.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -60,7 +63,9 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     let featurizer =
         ModelFeaturizer::for_map(&map.header.features, &models, args.max_keypoints, 0.5)
             .with_context(|| format!("the feature models for {}", args.map.display()))?;
-    let mut dataset = open(&args.dir, None, args.split.as_deref())?;
+    let mut poses = neuraloc::poses::PosesConfig::default();
+    args.poses.apply(&mut poses);
+    let mut dataset = PoseArgs::open(&poses, &args.dir, None, args.split.as_deref())?;
     if let Some(n) = args.limit {
         dataset.query.truncate(n);
     }

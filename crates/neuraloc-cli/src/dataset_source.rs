@@ -1,10 +1,13 @@
 //! A dataset folder with its format and split, as the dataset subcommands take it on the
-//! command line (`DIR [--format F] [--split S]`).
+//! command line (`DIR [--format F] [--split S] [--poses SOURCE]`).
 
 use std::path::PathBuf;
 
 use clap::Args;
-use neuraloc_data::{open, DiskDataset, Format};
+use neuraloc::poses::PosesConfig;
+use neuraloc_data::{DiskDataset, Format};
+
+use crate::pose_args::PoseArgs;
 
 /// A dataset folder with its format and split: what the dataset subcommands read.
 #[derive(Args)]
@@ -19,6 +22,8 @@ pub struct DatasetSource {
     /// redkitchen-dev-quick, or the path of a split file (`mapping NAME` / `query NAME` lines).
     #[arg(long)]
     pub split: Option<String>,
+    #[command(flatten)]
+    pub poses: PoseArgs,
 }
 
 impl DatasetSource {
@@ -29,6 +34,8 @@ impl DatasetSource {
             .as_deref()
             .map(str::parse::<Format>)
             .transpose()?;
-        Ok(open(&self.dir, format, self.split.as_deref())?)
+        let mut poses = PosesConfig::default();
+        self.poses.apply(&mut poses);
+        PoseArgs::open(&poses, &self.dir, format, self.split.as_deref())
     }
 }

@@ -114,6 +114,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let map = args.out.join("scene.nlmap");
     eprintln!("mapping {} (split {split})", dataset_dir.display());
     crate::map::run(MapArgs {
+        poses: Default::default(),
         dir: dataset_dir.clone(),
         split: split.clone(),
         out: map.clone(),
@@ -137,6 +138,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let report = args.out.join("report");
     eprintln!("localizing the query frames");
     crate::evaluate::run(EvaluateArgs {
+        poses: Default::default(),
         map,
         dir: dataset_dir,
         split,

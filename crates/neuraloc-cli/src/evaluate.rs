@@ -14,6 +14,8 @@ use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
 use std::path::{Path, PathBuf};
 
+use crate::pose_args::PoseArgs;
+
 #[derive(Args, Debug)]
 pub struct EvaluateArgs {
     /// The map to evaluate.
@@ -27,6 +29,8 @@ pub struct EvaluateArgs {
     /// Output folder for the report.
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub poses: PoseArgs,
     /// Also run the ablation variants, one table row each.
     #[arg(long)]
     pub ablations: bool,
@@ -146,13 +150,59 @@ fn evaluate_one(
         .collect()
 }
 
+/// Writes OUT/estimates.txt (the full method's estimates) and OUT/truth.txt (the queries'
+/// ground truth) in the exchange format, in the pose source's own units and names, so that
+/// `neuraloc score` or anyone's tool scores them; when the source's units are not metres, says
+/// the score in those units too.
+fn write_exchange_files(
+    results: &Results,
+    poses: &neuraloc::data::PoseProvenance,
+    out: &Path,
+) -> anyhow::Result<()> {
+    use neuraloc::data::pose_list::write_pose_list;
+    use neuraloc::data::{PoseEntry, PoseList};
+    use neuraloc::evaluate::score::{default_thresholds, estimates_of, score};
+    let estimates = estimates_of(&results.records, poses);
+    let truth_records: Vec<_> = results
+        .records
+        .iter()
+        .map(|r| neuraloc::evaluate::QueryRecord {
+            estimate: Some(r.truth),
+            ..r.clone()
+        })
+        .collect();
+    let truth = estimates_of(&truth_records, poses);
+    let (est_path, truth_path) = (out.join("estimates.txt"), out.join("truth.txt"));
+    write_pose_list(&est_path, &estimates)?;
+    write_pose_list(&truth_path, &truth)?;
+    eprintln!(
+        "estimates: {} (truth: {}; world to camera, `neuraloc score` scores them)",
+        est_path.display(),
+        truth_path.display()
+    );
+    if poses.scale != 1.0 {
+        let list = |p: &Path, e: Vec<PoseEntry>| PoseList::new(p, e);
+        let s = score(
+            &list(&est_path, estimates)?,
+            &list(&truth_path, truth)?,
+            &default_thresholds(),
+        );
+        print!(
+            "\nIn the pose source's own units ({} m per unit):\n\n{}",
+            poses.scale,
+            s.markdown()
+        );
+    }
+    Ok(())
+}
+
 pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     let mut config = crate::config::load(args.config.as_deref())?;
+    args.poses.apply(&mut config.poses);
     let models = crate::config::models_dir(&mut config, args.models.as_ref())?;
     crate::config::validate(&config, args.config.as_deref())?;
     let cfg = config.localize.clone();
-    let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
-        .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
+    let dataset = PoseArgs::open(&config.poses, &args.dir, None, Some(&args.split))?;
     for w in &dataset.warnings {
         eprintln!("warning: {w}");
     }
@@ -220,8 +270,13 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     }
     let mut main = all.remove(0);
     main.variants = all;
+    let poses = &dataset.poses;
+    if poses.source != neuraloc::data::PoseSource::Dataset || poses.scale != 1.0 {
+        main.ground_truth = Some(poses.describe());
+    }
     write_report(&main, &args.out)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;
+    write_exchange_files(&main, poses, &args.out)?;
     crate::config::write_effective(&args.out.join("config.toml"), &config, Some(&models))?;
     print!("{}", neuraloc::evaluate::report::markdown(&main));
     eprintln!("report: {}", args.out.join("index.html").display());

@@ -15,7 +15,9 @@ mod features;
 mod localize;
 mod map;
 mod mesh;
+mod pose_args;
 mod report_output;
+mod score;
 mod serve;
 
 /// 6-DoF visual localization in a neural implicit map.
@@ -47,6 +49,8 @@ enum Command {
     Localize(localize::LocalizeArgs),
     /// Localizes a split's query frames and writes the results report.
     Evaluate(evaluate::EvaluateArgs),
+    /// Scores pose estimates (exchange format, world to camera) against a ground-truth list.
+    Score(score::ScoreArgs),
     /// A neural map's rendered depth, descriptors and context against the sensors at a split's
     /// query frames.
     CheckField(check_field::CheckFieldArgs),
@@ -68,6 +72,7 @@ fn main() -> anyhow::Result<()> {
         Command::Features(args) => features::run(args),
         Command::Localize(args) => localize::run(args),
         Command::Evaluate(args) => evaluate::run(args),
+        Command::Score(args) => score::run(args),
         Command::CheckField(args) => check_field::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Config(command) => config::run(command),

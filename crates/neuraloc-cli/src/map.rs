@@ -19,6 +19,8 @@ use neuraloc::mapping::checkpoint_fingerprint::fingerprint_path;
 use neuraloc::mapping::lens::LensSource;
 use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingEvent};
 
+use crate::pose_args::PoseArgs;
+
 #[derive(Args, Debug)]
 pub struct MapArgs {
     /// The dataset folder (format detected from its layout).
@@ -29,6 +31,8 @@ pub struct MapArgs {
     /// The map file to write.
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub poses: PoseArgs,
     /// Build the explicit baseline (one f32 descriptor per mapping keypoint) instead.
     #[arg(long)]
     pub explicit: bool,
@@ -128,11 +132,11 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
     if let Some(c) = &args.cache {
         cfg.features.cache_dir = Auto::Value(c.clone());
     }
+    args.poses.apply(&mut cfg.poses);
     let models = crate::config::models_dir(&mut cfg, args.models.as_ref())?;
     crate::config::validate(&cfg, args.config.as_deref())?;
 
-    let dataset = neuraloc::data::open(&args.dir, None, Some(&args.split))
-        .with_context(|| format!("cannot open the dataset {}", args.dir.display()))?;
+    let dataset = PoseArgs::open(&cfg.poses, &args.dir, None, Some(&args.split))?;
     for w in &dataset.warnings {
         eprintln!("warning: {w}");
     }

@@ -1,6 +1,7 @@
 //! Pose lists in the exchange format of the visual-localization field: one image per line,
 //! `NAME qw qx qy qz tx ty tz [f]`, the pose mapping world to camera (`p_cam = R(q) p_world +
-//! t`, COLMAP's convention) and `f` the colour camera's focal length in pixels. The pseudo
+//! t`, COLMAP's convention) and `f` the colour camera's focal length in pixels (columns after
+//! a tenth are a producer's own, e.g. DSAC*'s errors, and are ignored). The pseudo
 //! ground truth of 7-Scenes and 12-Scenes (Brachmann et al., ICCV 2021) is published in it, and
 //! so are other methods' estimates; `neuraloc evaluate` writes its own estimates in it.
 //!
@@ -114,14 +115,17 @@ impl PoseList {
 
 fn parse_line(line: &str) -> std::result::Result<PoseEntry, String> {
     let fields: Vec<&str> = line.split_whitespace().collect();
-    if fields.len() != 8 && fields.len() != 9 {
+    if fields.len() < 8 {
         return Err(format!(
             "expected `NAME qw qx qy qz tx ty tz [f]`, found {} fields",
             fields.len()
         ));
     }
+    // A ninth field is the focal length (the pGT lists); lines of ten or more carry their
+    // producer's own columns after the pose (DSAC* writes its errors there): ignored.
+    let numbers = if fields.len() == 9 { 8 } else { 7 };
     let mut v = [0.0f64; 8];
-    for (slot, (k, text)) in v.iter_mut().zip(fields[1..].iter().enumerate()) {
+    for (slot, (k, text)) in v.iter_mut().zip(fields[1..=numbers].iter().enumerate()) {
         let what = ["qw", "qx", "qy", "qz", "tx", "ty", "tz", "f"][k];
         *slot = text
             .parse::<f64>()
@@ -132,7 +136,7 @@ fn parse_line(line: &str) -> std::result::Result<PoseEntry, String> {
     }
     let cam_from_world = pose_from_quaternion([v[4], v[5], v[6]], [v[0], v[1], v[2], v[3]])
         .map_err(|_| "the quaternion is zero".to_string())?;
-    let focal = if fields.len() == 9 {
+    let focal = if numbers == 8 {
         if v[7] <= 0.0 {
             return Err(format!("the focal length must be positive, found {}", v[7]));
         }
@@ -200,6 +204,12 @@ mod tests {
                 + Vector3::new(1.0, 2.0, 3.0);
         assert!((in_cam - expected).norm() < 1e-12);
         assert_eq!(list.get("seq-02/frame-000000").unwrap().focal, None);
+        // DSAC*'s lines carry two error columns after the pose: no focal, pose as written.
+        let dsac = PoseList::read(&write(dir.path(), "a.png 1 0 0 0 1 2 3 0.65 0.03\n")).unwrap();
+        assert_eq!(dsac.entries[0].focal, None);
+        assert!(
+            (dsac.entries[0].pose.translation.vector + Vector3::new(1.0, 2.0, 3.0)).norm() < 1e-12
+        );
         assert!(list.get("seq-01/frame-000008").is_none());
     }
 

@@ -125,9 +125,13 @@ pub struct PoseProvenance {
     pub focal: Option<f64>,
     /// Metres per unit of the pose source: the frames' translations were multiplied by it.
     pub scale: f64,
-    /// Whether the scale was fitted (the inverse of the agreement's similarity scale) rather
-    /// than given or 1 for a metric source.
+    /// Whether the scale was fitted rather than given or 1 for a metric source.
     pub scale_fitted: bool,
+    /// The fit the scale came from: the listed centres onto the dataset's own, over every frame
+    /// of the folder the list has (not only the split's), so that the scale does not depend on
+    /// the split.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scale_fit: Option<TrajectoryAgreement>,
     /// The similarity that maps the list's camera centres onto the dataset's own (its scale is
     /// metres per unit of the list), and the centres' residual after it, in metres: how far
     /// the two ground truths disagree.
@@ -147,6 +151,7 @@ impl PoseProvenance {
             focal: None,
             scale: 1.0,
             scale_fitted: false,
+            scale_fit: None,
             agreement: None,
         }
     }
@@ -171,8 +176,11 @@ impl PoseProvenance {
         }
         if self.scale != 1.0 || self.scale_fitted {
             s += &format!(", scale {:.5} m per unit", self.scale);
-            if self.scale_fitted {
-                s += " (fitted onto the dataset's own, depth-tracked poses)";
+            if let Some(f) = &self.scale_fit {
+                s += &format!(
+                    " (fitted onto the dataset's own, depth-tracked poses of {} frames)",
+                    f.frames
+                );
             }
         }
         if let Some(a) = &self.agreement {
@@ -482,6 +490,7 @@ pub fn apply_pose_source(mut dataset: DiskDataset, opts: &PoseOptions) -> Result
         PoseSource::File(p) => vec![p.clone()],
         pgt => pgt_files(&dataset, pgt, opts.pgt_dir.as_deref())?,
     };
+    let mut list_for_scale = None;
     if opts.source != PoseSource::Dataset {
         if files.is_empty() {
             return Err(DataError::Setting(format!(
@@ -523,6 +532,7 @@ pub fn apply_pose_source(mut dataset: DiskDataset, opts: &PoseOptions) -> Result
         provenance.t_colour_depth = neuraloc_geometry::pose::pose_to_wxyz_t(&extrinsic);
         provenance.focal = entries.iter().find_map(|e| e.focal);
         provenance.agreement = agreement;
+        list_for_scale = Some((list, provenance.sequence.clone()));
     }
     let scale = match opts.scale {
         Some(s) if !(s.is_finite() && s > 0.0) => {
@@ -533,13 +543,14 @@ pub fn apply_pose_source(mut dataset: DiskDataset, opts: &PoseOptions) -> Result
         Some(s) => s,
         None if opts.source.is_metric() => 1.0,
         None => {
-            let a = provenance.agreement.as_ref().ok_or_else(|| {
+            let a = scale_fit(&dataset, &list_for_scale)?.ok_or_else(|| {
                 DataError::Setting(format!(
                     "cannot fit the scale of {}: too few frames, or their own poses are degenerate; give poses.scale",
                     opts.source
                 ))
             })?;
             provenance.scale_fitted = true;
+            provenance.scale_fit = Some(a);
             a.similarity.scale
         }
     };
@@ -551,6 +562,32 @@ pub fn apply_pose_source(mut dataset: DiskDataset, opts: &PoseOptions) -> Result
     provenance.scale = scale;
     dataset.poses = provenance;
     Ok(dataset)
+}
+
+/// The similarity of the listed camera centres onto the dataset's own over every frame of the
+/// folder that the list has (the folder opened whole: the split's frames alone make the
+/// scale depend on the split, by 0.7 % on redkitchen). `None` without a pose list or with too
+/// few frames.
+fn scale_fit(
+    dataset: &DiskDataset,
+    list: &Option<(PoseList, Option<String>)>,
+) -> Result<Option<TrajectoryAgreement>> {
+    let Some((list, sequence)) = list else {
+        return Ok(None);
+    };
+    let whole = crate::formats::open(&dataset.root, Some(dataset.format), Some("all"))?;
+    let (mut src, mut dst) = (Vec::new(), Vec::new());
+    for f in whole.mapping.iter().chain(&whole.query) {
+        let key = match sequence {
+            Some(seq) if !f.name.contains('/') => format!("{seq}/{}", f.name),
+            _ => f.name.clone(),
+        };
+        if let Some(e) = list.get(&key) {
+            src.push(Point3::from(e.pose.translation.vector));
+            dst.push(Point3::from(f.pose.translation.vector));
+        }
+    }
+    Ok(trajectory_agreement(&src, &dst))
 }
 
 /// A list of another scene can share every frame name (each 7-Scenes sequence starts at

@@ -113,24 +113,15 @@ fn sfm_poses_are_scaled_to_the_depth() {
     assert_eq!(p.focal, Some(525.505));
     assert_eq!(ds.mapping()[0].k_colour.fx, 525.505);
     // The SfM centres map onto the dataset's by a similarity of scale about 0.99 (the pGT
-    // README: 0.9914 over all 1000 frames, residual median 3.8 cm); the scale applied is it.
+    // README: 0.9914 over all 1000 frames, residual median 3.8 cm); the scale applied is the
+    // fit over all the folder's frames, whatever the split.
     let a = p.agreement.unwrap();
     assert!((a.similarity.scale - 0.9914).abs() < 0.015, "{a:?}");
     assert!(a.median_residual_m < 0.06, "{a:?}");
-    assert!(p.scale_fitted && p.scale == a.similarity.scale);
-    let all = apply_pose_source(
-        open(&data, None, Some("all")).unwrap(),
-        &PoseOptions {
-            source: PoseSource::Sfm,
-            pgt_dir: Some(pgt.clone()),
-            scale: None,
-        },
-    )
-    .unwrap();
-    let p_all = all.pose_provenance();
-    let a_all = p_all.agreement.unwrap();
-    assert!((p_all.scale - 0.9914).abs() < 0.003, "{}", p_all.scale);
-    assert!((a_all.median_residual_m - 0.038).abs() < 0.002, "{a_all:?}");
+    let fit = p.scale_fit.unwrap();
+    assert!(p.scale_fitted && p.scale == fit.similarity.scale && fit.frames == 1000);
+    assert!((p.scale - 0.9914).abs() < 0.003, "{}", p.scale);
+    assert!((fit.median_residual_m - 0.038).abs() < 0.002, "{fit:?}");
     // A scale given is applied as it is.
     let fixed = with_source(&data, &pgt, PoseSource::Sfm, Some(1.0)).unwrap();
     assert!(!fixed.pose_provenance().scale_fitted);

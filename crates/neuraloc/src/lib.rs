@@ -65,6 +65,7 @@ pub mod localizer;
 pub mod check_field;
 pub mod map;
 pub mod mapping;
+pub mod poses;
 pub mod serve;
 
 pub use config::Config;

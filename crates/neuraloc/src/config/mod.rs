@@ -33,6 +33,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::localize::LocalizeConfig;
+use crate::poses::PosesConfig;
 
 /// Why a configuration could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -71,6 +72,9 @@ pub struct Config {
     pub localize: LocalizeConfig,
     /// Limits of the HTTP service (`neuraloc serve`).
     pub serve: ServeConfig,
+    /// Which ground truth the dataset's frames carry (`map`, `evaluate`, `check-field`, the
+    /// dataset tools).
+    pub poses: PosesConfig,
     /// What wrote this file (runs fill it in); ignored when read.
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schemars(skip)]
@@ -113,6 +117,7 @@ impl Config {
             ("train", self.train.validate()),
             ("localize", self.localize.validate()),
             ("serve", self.serve.validate()),
+            ("poses", self.poses.validate()),
         ];
         for (section, result) in sections {
             if let Err(e) = result {

@@ -1,7 +1,8 @@
 //! Evaluation of a localizer on a split: the per-query records and the summary that
 //! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
 //! PNG plots, index.html: [`report`]), and the optional dump of every query's matches
-//! ([`mod@matches`]).
+//! ([`mod@matches`]); scoring estimates in the field's exchange format against any ground
+//! truth ([`score`]).
 
 pub mod ablation;
 pub mod matches;
@@ -11,6 +12,7 @@ pub mod report;
 pub mod results;
 pub mod retrieval;
 pub mod run;
+pub mod score;
 
 pub use report::{write_report, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};

@@ -33,6 +33,20 @@ pub fn css(c: Colour) -> String {
     format!("#{:02x}{:02x}{:02x}", c.0[0], c.0[1], c.0[2])
 }
 
+/// A cumulative distribution as a polyline staircase over `sorted` values out of `n` in all
+/// (failures never reach the curve): flat until each value, then a step of `1/n`, flat again
+/// to `x_end`.
+pub fn staircase(sorted: &[f64], n: f64, x_end: f64) -> Vec<(f64, f64)> {
+    let mut pts = Vec::with_capacity(2 * sorted.len() + 2);
+    pts.push((0.0, 0.0));
+    for (i, v) in sorted.iter().enumerate() {
+        pts.push((*v, i as f64 / n));
+        pts.push((*v, (i + 1) as f64 / n));
+    }
+    pts.push((x_end, sorted.len() as f64 / n));
+    pts
+}
+
 /// One plotting panel: a rectangle of the image mapped to a data range.
 pub struct Panel {
     pub x0: u32,

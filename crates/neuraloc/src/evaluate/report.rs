@@ -71,8 +71,12 @@ pub fn markdown(results: &Results) -> String {
         .iter()
         .map(|r| (r.variant.clone(), r.summary.clone()))
         .collect();
+    let truth = match &results.ground_truth {
+        Some(t) => format!("Ground truth: {t}."),
+        None => "Ground truth: the dataset's own poses.".to_string(),
+    };
     let mut md = format!(
-        "# Localization results: split `{}`\n\nMap: `{}`. Medians count failed queries as infinite (`inf`).\n\n",
+        "# Localization results: split `{}`\n\nMap: `{}`. {truth} Medians count failed queries as infinite (`inf`).\n\n",
         results.split, results.map
     );
     md.push_str(&markdown_table(&rows));
@@ -234,14 +238,7 @@ pub fn cdf_plot(results: &Results) -> image::RgbImage {
                 .filter_map(|q| if pick == 0 { q.t_cm } else { q.r_deg })
                 .collect();
             e.sort_by(|a, b| a.total_cmp(b));
-            // A staircase: flat until each error, then a step of 1/n.
-            let mut pts = vec![(0.0, 0.0)];
-            for (i, v) in e.iter().enumerate() {
-                pts.push((*v, i as f64 / n));
-                pts.push((*v, (i + 1) as f64 / n));
-            }
-            pts.push((p.xmax, e.len() as f64 / n));
-            p.polyline(&mut img, &pts, colour, 2);
+            p.polyline(&mut img, &plot::staircase(&e, n, p.xmax), colour, 2);
         }
     }
     img

@@ -55,6 +55,10 @@ pub struct Results {
     pub localize_ms_p95: f64,
     /// Median milliseconds per stage over the queries.
     pub stage_ms_median: BTreeMap<String, f64>,
+    /// The ground truth the errors are measured against (the pose source, its files and
+    /// scale), when it is not the dataset's own poses.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_truth: Option<String>,
     /// Retrieval judged by surface overlap (when the dataset has the map's frames and depth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub retrieval: Option<RetrievalQuality>,
@@ -105,6 +109,7 @@ impl Results {
             localize_ms_median: percentile(&times, 0.5),
             localize_ms_p95: percentile(&times, 0.95),
             stage_ms_median,
+            ground_truth: None,
             retrieval: None,
             records,
             variants: Vec::new(),

@@ -1,0 +1,59 @@
+//! The pose-source flags that every command opening a dataset takes (`--poses`, `--pgt-dir`,
+//! `--pose-scale`), over the config's `[poses]` section.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use neuraloc::config::Auto;
+use neuraloc::data::{DiskDataset, Format};
+use neuraloc::poses::{open_dataset, PosesConfig};
+
+/// Where the frames' poses come from.
+#[derive(Args, Debug, Clone, Default)]
+pub struct PoseArgs {
+    /// The frames' poses: dataset (its own pose files), sfm or dslam (the pseudo ground truth of
+    /// 7-Scenes / 12-Scenes, from the pGT folder), or a pose list FILE (`NAME qw qx qy qz tx ty
+    /// tz [f]`, world to camera). Config: poses.source.
+    #[arg(long, value_name = "SOURCE")]
+    pub poses: Option<String>,
+    /// Folder of the pseudo ground truth (config: poses.pgt_dir; default NEURALOC_PGT or
+    /// shared/data/pgt).
+    #[arg(long)]
+    pub pgt_dir: Option<PathBuf>,
+    /// Metres per unit of the poses (config: poses.scale; default 1 for dataset and dslam, else
+    /// fitted onto the dataset's own poses).
+    #[arg(long)]
+    pub pose_scale: Option<f64>,
+}
+
+impl PoseArgs {
+    /// The flags given, written over the config's section.
+    pub fn apply(&self, cfg: &mut PosesConfig) {
+        if let Some(p) = &self.poses {
+            cfg.source = p.clone();
+        }
+        if let Some(d) = &self.pgt_dir {
+            cfg.pgt_dir = Auto::Value(d.clone());
+        }
+        if let Some(s) = self.pose_scale {
+            cfg.scale = Auto::Value(s);
+        }
+    }
+
+    /// Opens `dir` with the configured poses, says where they come from when they are not
+    /// the dataset's own, and prints the reader's warnings.
+    pub fn open(
+        cfg: &PosesConfig,
+        dir: &Path,
+        format: Option<Format>,
+        split: Option<&str>,
+    ) -> anyhow::Result<DiskDataset> {
+        let dataset = open_dataset(dir, format, split, cfg)
+            .with_context(|| format!("cannot open the dataset {}", dir.display()))?;
+        if dataset.poses.source != neuraloc::data::PoseSource::Dataset {
+            eprintln!("{}", dataset.poses.describe());
+        }
+        Ok(dataset)
+    }
+}
