@@ -139,6 +139,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     eprintln!("localizing the query frames");
     crate::evaluate::run(EvaluateArgs {
         poses: Default::default(),
+        truth: Vec::new(),
         map,
         dir: dataset_dir,
         split,

@@ -31,6 +31,11 @@ pub struct EvaluateArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub poses: PoseArgs,
+    /// Also score the full method under this ground truth of the same frames (dataset, sfm,
+    /// dslam or a pose list; repeatable): its own table in the report, the estimates aligned
+    /// to it by a similarity fit on the mapping frames when its world differs.
+    #[arg(long, value_name = "SOURCE")]
+    pub truth: Vec<String>,
     /// Also run the ablation variants, one table row each.
     #[arg(long)]
     pub ablations: bool,
@@ -273,6 +278,19 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     let poses = &dataset.poses;
     if poses.source != neuraloc::data::PoseSource::Dataset || poses.scale != 1.0 {
         main.ground_truth = Some(poses.describe());
+    }
+    for source in &args.truth {
+        // The scale given for the main source is not this one's.
+        let other_cfg = neuraloc::poses::PosesConfig {
+            source: source.clone(),
+            scale: neuraloc::config::Auto::Auto,
+            ..config.poses.clone()
+        };
+        let other = PoseArgs::open(&other_cfg, &args.dir, None, Some(&args.split))
+            .with_context(|| format!("--truth {source}"))?;
+        let scored = neuraloc::evaluate::truth::score_under(&main.records, &dataset, &other)
+            .map_err(|e| anyhow::anyhow!("--truth {source}: {e}"))?;
+        main.other_truths.push(scored);
     }
     write_report(&main, &args.out)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;

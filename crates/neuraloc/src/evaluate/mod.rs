@@ -2,7 +2,8 @@
 //! `results.json` holds ([`results`]), and the human-facing report around it (markdown table,
 //! PNG plots, index.html: [`report`]), and the optional dump of every query's matches
 //! ([`mod@matches`]); scoring estimates in the field's exchange format against any ground
-//! truth ([`score`]).
+//! truth ([`score`]); the estimates scored under another ground truth of the same frames
+//! ([`truth`]).
 
 pub mod ablation;
 pub mod matches;
@@ -13,6 +14,7 @@ pub mod results;
 pub mod retrieval;
 pub mod run;
 pub mod score;
+pub mod truth;
 
 pub use report::{write_report, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};

@@ -102,6 +102,20 @@ pub fn markdown(results: &Results) -> String {
             stages.join(", ")
         ));
     }
+    for o in &results.other_truths {
+        let aligned = match &o.alignment {
+            Some(a) => format!(
+                "the estimates carried into its world by a similarity fitted on {} mapping frames (scale {:.4}, centres within {:.2} cm median, {:.2} cm at 90 %)",
+                a.frames, a.scale, a.median_residual_cm, a.p90_residual_cm
+            ),
+            None => "the same world as the map's poses".to_string(),
+        };
+        md.push_str(&format!(
+            "\nUnder another ground truth: {}; {aligned}.\n\n{}",
+            o.ground_truth,
+            markdown_table(&[(results.variant.clone(), o.summary.clone())])
+        ));
+    }
     if let Some(q) = &results.retrieval {
         md.push_str(&format!(
             "\nRetrieval (`{}`, {} queries): the top-1 keyframe sees >= 10 % of the query's surface for {:.1} %, is the best keyframe for {:.1} % (mean {:.3} of the best overlap); one of the retrieved keyframes does for {:.1} %.\n",

@@ -5,6 +5,7 @@
 //! JSON has no infinity, so a median that is infinite (more than half the queries failed) is
 //! written as `null`, and a failed query's errors are `null` too.
 
+use crate::evaluate::truth::OtherTruth;
 use crate::geometry::metrics::{summarize, PoseErrorMetric, SceneSummary};
 use serde::{Deserialize, Serialize};
 
@@ -59,6 +60,9 @@ pub struct Results {
     /// scale), when it is not the dataset's own poses.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_truth: Option<String>,
+    /// The same estimates scored under other ground truths (`evaluate --truth`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub other_truths: Vec<OtherTruth>,
     /// Retrieval judged by surface overlap (when the dataset has the map's frames and depth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub retrieval: Option<RetrievalQuality>,
@@ -110,6 +114,7 @@ impl Results {
             localize_ms_p95: percentile(&times, 0.95),
             stage_ms_median,
             ground_truth: None,
+            other_truths: Vec::new(),
             retrieval: None,
             records,
             variants: Vec::new(),
