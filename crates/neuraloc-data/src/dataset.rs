@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{DataError, Result};
 use crate::frame::{Frame, FrameInfo, FrameSource};
 use crate::io;
-use crate::pose_source::PoseProvenance;
+use crate::pose_provenance::PoseProvenance;
 use neuraloc_geometry::Pose;
 
 /// The dataset layouts neuraloc reads.

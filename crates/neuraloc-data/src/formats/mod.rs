@@ -19,7 +19,7 @@ use crate::dataset::{DiskDataset, Format};
 use crate::error::{DataError, Result};
 use crate::frame::{DepthEncoding, FrameInfo, FrameSource, Role};
 use crate::io::read_pose_file;
-use crate::pose_source::PoseProvenance;
+use crate::pose_provenance::PoseProvenance;
 use crate::split::{block_role, read_split_file, Split};
 
 pub use own::{write_camera_toml, CameraConfig, CAMERA_TOML};
