@@ -25,4 +25,4 @@ pub use distortion::{DistortionError, RadialDistortion};
 pub use pose::{Pose, PoseError};
 pub use ransac::{estimate_absolute_pose, PnpError, PoseEstimate, RansacConfig, RansacOutcome};
 pub use rigid::CamFromWorld;
-pub use similarity::{fit_similarity, Similarity};
+pub use similarity::{fit_scale_translation, fit_similarity, Similarity};

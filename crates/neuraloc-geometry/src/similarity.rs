@@ -108,6 +108,37 @@ pub fn fit_similarity(src: &[Point3<f64>], dst: &[Point3<f64>]) -> Option<Simila
     })
 }
 
+/// Fits the scale and translation that map `src[i]` onto `dst[i]` with the rotation given (for
+/// trajectories: the mean of the cameras' relative orientations, which the orientations
+/// measure far better than the camera centres' shape does). `None` as for [`fit_similarity`].
+pub fn fit_scale_translation(
+    src: &[Point3<f64>],
+    dst: &[Point3<f64>],
+    rotation: UnitQuaternion<f64>,
+) -> Option<Similarity> {
+    let n = src.len();
+    if n < 3 || dst.len() != n {
+        return None;
+    }
+    let mean = |ps: &[Point3<f64>]| ps.iter().map(|p| p.coords).sum::<Vector3<f64>>() / n as f64;
+    let (mu_s, mu_d) = (mean(src), mean(dst));
+    let (mut num, mut den) = (0.0, 0.0);
+    for (s, d) in src.iter().zip(dst) {
+        let rs = rotation * (s.coords - mu_s);
+        num += (d.coords - mu_d).dot(&rs);
+        den += rs.norm_squared();
+    }
+    if den.is_nan() || den <= 1e-18 || !num.is_finite() {
+        return None;
+    }
+    let scale = num / den;
+    Some(Similarity {
+        scale,
+        rotation,
+        translation: mu_d - scale * (rotation * mu_s),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,6 +191,21 @@ mod tests {
         // Centre (1,0,0) -> rotated (0,1,0) -> scaled (0,2,0) -> shifted (1,2,0).
         assert!((moved.translation.vector - Vector3::new(1.0, 2.0, 0.0)).norm() < 1e-12);
         assert!(moved.rotation.angle_to(&s.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn with_the_rotation_given_scale_and_translation_are_exact() {
+        let truth = Similarity {
+            scale: 1.02,
+            rotation: UnitQuaternion::from_euler_angles(-0.2, 0.4, 1.0),
+            translation: Vector3::new(-1.0, 0.5, 2.0),
+        };
+        let src = random_points(20, 5);
+        let dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
+        let fit = fit_scale_translation(&src, &dst, truth.rotation).unwrap();
+        assert!((fit.scale - truth.scale).abs() < 1e-12);
+        assert!((fit.translation - truth.translation).norm() < 1e-12);
+        assert!(fit_scale_translation(&src[..2], &dst[..2], truth.rotation).is_none());
     }
 
     #[test]

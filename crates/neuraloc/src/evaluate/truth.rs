@@ -4,19 +4,24 @@
 //!
 //! The estimates live in the world of the poses the map was built and evaluated with; another
 //! pose source has its own world (and, for SfM, its own units). When the two differ, the
-//! estimates are carried into the other world by the similarity that maps the mapping frames'
-//! camera centres of the one onto the other's, as the literature aligns maps built on one
-//! ground truth to another, and the report says so with the fit's residual.
+//! estimates are carried into the other world by a similarity fitted on the mapping frames, and
+//! the report says so with the fit's residual. Its rotation is the mean of the mapping frames'
+//! relative orientations, its scale and translation then fitted on their camera centres: a
+//! rotation fitted on the centres alone is as uncertain as their disagreement over the
+//! trajectory's size (4 cm over half a metre on redkitchen, about 2 deg), which would land
+//! on every estimate's rotation error.
 
 use nalgebra::Point3;
-use neuraloc_data::pose_source::{trajectory_agreement, TrajectoryAgreement};
+use nalgebra::Vector3;
+use neuraloc_data::pose_source::{mean_transform, TrajectoryAgreement};
 use neuraloc_data::Dataset;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::record::QueryRecord;
+use crate::geometry::metrics::{median, nearest_rank};
 use crate::geometry::metrics::{pose_error, summarize, SceneSummary};
 use crate::geometry::pose::pose_from_quaternion;
-use crate::geometry::Similarity;
+use crate::geometry::{fit_scale_translation, Pose, Similarity};
 
 /// The full method's figures under another ground truth.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +56,26 @@ impl From<&TrajectoryAgreement> for AlignmentSummary {
     }
 }
 
+/// The residuals of `similarity` over the pairs.
+fn agreement_of(
+    similarity: Similarity,
+    src: &[Point3<f64>],
+    dst: &[Point3<f64>],
+) -> TrajectoryAgreement {
+    let mut r: Vec<f64> = src
+        .iter()
+        .zip(dst)
+        .map(|(s, d)| (similarity.apply(s) - d).norm())
+        .collect();
+    r.sort_by(f64::total_cmp);
+    TrajectoryAgreement {
+        frames: r.len(),
+        similarity,
+        median_residual_m: median(r.clone()),
+        p90_residual_m: nearest_rank(&r, 0.9),
+    }
+}
+
 /// Scores `records` (estimated under `own`'s poses) against `truth`'s poses of the same query
 /// frames. An error names a query or mapping frame the truth lacks.
 pub fn score_under(
@@ -58,7 +83,7 @@ pub fn score_under(
     own: &dyn Dataset,
     truth: &dyn Dataset,
 ) -> Result<OtherTruth, String> {
-    let (mut src, mut dst) = (Vec::new(), Vec::new());
+    let (mut src, mut dst, mut relative) = (Vec::new(), Vec::new(), Vec::new());
     let mut same = true;
     for f in own.mapping() {
         let t = truth
@@ -68,15 +93,20 @@ pub fn score_under(
             && f.pose.rotation.angle_to(&t.pose.rotation) < 1e-9;
         src.push(Point3::from(f.pose.translation.vector));
         dst.push(Point3::from(t.pose.translation.vector));
+        relative.push(Pose::from_parts(
+            Vector3::zeros().into(),
+            t.pose.rotation * f.pose.rotation.inverse(),
+        ));
     }
-    let agreement =
-        if same {
-            None
-        } else {
-            Some(trajectory_agreement(&src, &dst).ok_or_else(|| {
-                "too few mapping frames to align the two ground truths".to_string()
-            })?)
-        };
+    let agreement = if same {
+        None
+    } else {
+        let too_few = || "too few mapping frames to align the two ground truths".to_string();
+        let (rotation, _, _) = mean_transform(&relative).ok_or_else(too_few)?;
+        let similarity =
+            fit_scale_translation(&src, &dst, rotation.rotation).ok_or_else(too_few)?;
+        Some(agreement_of(similarity, &src, &dst))
+    };
     let similarity = agreement
         .as_ref()
         .map_or_else(Similarity::identity, |a| a.similarity);
@@ -103,8 +133,7 @@ pub fn score_under(
 mod tests {
     use super::*;
     use crate::data::{SynthConfig, SyntheticScene};
-    use crate::geometry::Pose;
-    use nalgebra::{UnitQuaternion, Vector3};
+    use nalgebra::UnitQuaternion;
     use std::collections::BTreeMap;
 
     fn record(name: &str, estimate: &Pose, truth: &Pose) -> QueryRecord {
