@@ -176,22 +176,28 @@ pub struct TrajectoryAgreement {
     pub p90_residual_m: f64,
 }
 
+impl TrajectoryAgreement {
+    /// How well a given `similarity` maps `src` onto `dst`: the residuals in `dst` units.
+    pub fn of(similarity: Similarity, src: &[Point3<f64>], dst: &[Point3<f64>]) -> Self {
+        let mut r: Vec<f64> = src
+            .iter()
+            .zip(dst)
+            .map(|(s, d)| (similarity.apply(s) - d).norm())
+            .collect();
+        r.sort_by(f64::total_cmp);
+        Self {
+            frames: r.len(),
+            similarity,
+            median_residual_m: median(r.clone()),
+            p90_residual_m: neuraloc_geometry::metrics::nearest_rank(&r, 0.9),
+        }
+    }
+}
+
 /// Fits a similarity from `src` to `dst` centres and measures the residuals (in `dst` units).
 pub fn trajectory_agreement(
     src: &[Point3<f64>],
     dst: &[Point3<f64>],
 ) -> Option<TrajectoryAgreement> {
-    let similarity = fit_similarity(src, dst)?;
-    let mut r: Vec<f64> = src
-        .iter()
-        .zip(dst)
-        .map(|(s, d)| (similarity.apply(s) - d).norm())
-        .collect();
-    r.sort_by(f64::total_cmp);
-    Some(TrajectoryAgreement {
-        frames: r.len(),
-        similarity,
-        median_residual_m: median(r.clone()),
-        p90_residual_m: neuraloc_geometry::metrics::nearest_rank(&r, 0.9),
-    })
+    Some(TrajectoryAgreement::of(fit_similarity(src, dst)?, src, dst))
 }

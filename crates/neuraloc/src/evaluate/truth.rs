@@ -11,14 +11,12 @@
 //! trajectory's size (4 cm over half a metre on redkitchen, about 2 deg), which would land
 //! on every estimate's rotation error.
 
-use nalgebra::Point3;
-use nalgebra::Vector3;
+use nalgebra::{Point3, Vector3};
 use neuraloc_data::pose_source::{mean_transform, TrajectoryAgreement};
 use neuraloc_data::Dataset;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::record::QueryRecord;
-use crate::geometry::metrics::{median, nearest_rank};
 use crate::geometry::metrics::{pose_error, summarize, SceneSummary};
 use crate::geometry::pose::pose_from_quaternion;
 use crate::geometry::{fit_scale_translation, Pose, Similarity};
@@ -56,26 +54,6 @@ impl From<&TrajectoryAgreement> for AlignmentSummary {
     }
 }
 
-/// The residuals of `similarity` over the pairs.
-fn agreement_of(
-    similarity: Similarity,
-    src: &[Point3<f64>],
-    dst: &[Point3<f64>],
-) -> TrajectoryAgreement {
-    let mut r: Vec<f64> = src
-        .iter()
-        .zip(dst)
-        .map(|(s, d)| (similarity.apply(s) - d).norm())
-        .collect();
-    r.sort_by(f64::total_cmp);
-    TrajectoryAgreement {
-        frames: r.len(),
-        similarity,
-        median_residual_m: median(r.clone()),
-        p90_residual_m: nearest_rank(&r, 0.9),
-    }
-}
-
 /// Scores `records` (estimated under `own`'s poses) against `truth`'s poses of the same query
 /// frames. An error names a query or mapping frame the truth lacks.
 pub fn score_under(
@@ -105,7 +83,7 @@ pub fn score_under(
         let (rotation, _, _) = mean_transform(&relative).ok_or_else(too_few)?;
         let similarity =
             fit_scale_translation(&src, &dst, rotation.rotation).ok_or_else(too_few)?;
-        Some(agreement_of(similarity, &src, &dst))
+        Some(TrajectoryAgreement::of(similarity, &src, &dst))
     };
     let similarity = agreement
         .as_ref()
