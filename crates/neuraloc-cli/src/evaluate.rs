@@ -166,17 +166,9 @@ fn write_exchange_files(
 ) -> anyhow::Result<()> {
     use neuraloc::data::pose_list::write_pose_list;
     use neuraloc::data::{PoseEntry, PoseList};
-    use neuraloc::evaluate::score::{default_thresholds, estimates_of, score};
+    use neuraloc::evaluate::score::{default_thresholds, estimates_of, score, truths_of};
     let estimates = estimates_of(&results.records, poses);
-    let truth_records: Vec<_> = results
-        .records
-        .iter()
-        .map(|r| neuraloc::evaluate::QueryRecord {
-            estimate: Some(r.truth),
-            ..r.clone()
-        })
-        .collect();
-    let truth = estimates_of(&truth_records, poses);
+    let truth = truths_of(&results.records, poses);
     let (est_path, truth_path) = (out.join("estimates.txt"), out.join("truth.txt"));
     write_pose_list(&est_path, &estimates)?;
     write_pose_list(&truth_path, &truth)?;

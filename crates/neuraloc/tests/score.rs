@@ -67,3 +67,41 @@ fn the_published_estimates_give_the_published_figures() {
         assert!((r.recalls[2].recall - r5).abs() < 1e-9, "{truth} {method}");
     }
 }
+
+#[test]
+fn exchange_lists_are_in_the_sources_units_and_names() {
+    use nalgebra::{UnitQuaternion, Vector3};
+    use neuraloc::evaluate::score::{estimates_of, truths_of};
+    use neuraloc::evaluate::QueryRecord;
+    use neuraloc::geometry::Pose;
+    let mut provenance = neuraloc::data::PoseProvenance::dataset(&Pose::identity());
+    provenance.scale = 0.5;
+    provenance.sequence = Some("seq-01".into());
+    let truth = Pose::from_parts(
+        Vector3::new(1.0, 2.0, 3.0).into(),
+        UnitQuaternion::identity(),
+    );
+    let record = |name: &str, estimate| {
+        QueryRecord::new(
+            name,
+            estimate,
+            &truth,
+            0,
+            0,
+            vec![],
+            1.0,
+            Default::default(),
+        )
+    };
+    let records = vec![
+        record("frame-000001", Ok(truth)),
+        record("frame-000002", Err("no pose".into())),
+    ];
+    let estimates = estimates_of(&records, &provenance);
+    assert_eq!(estimates.len(), 1, "a failed query has no line");
+    assert_eq!(estimates[0].name, "seq-01/frame-000001");
+    assert!((estimates[0].pose.translation.vector - Vector3::new(2.0, 4.0, 6.0)).norm() < 1e-12);
+    let truths = truths_of(&records, &provenance);
+    assert_eq!(truths.len(), 2);
+    assert_eq!(truths[1].name, "seq-01/frame-000002");
+}

@@ -50,20 +50,22 @@ pub struct ScoreReport {
     pub per_frame: Vec<ScoredFrame>,
 }
 
-/// The estimates of an evaluation as a pose list, in the pose source's own units and names:
-/// translations divided by the scale that brought them to metres, and a flat folder's frame
-/// names under the sequence its poses were matched to (`seq-01/frame-000000`), so that the
-/// list scores against the source's own file. Failed queries have no line.
-pub fn estimates_of(records: &[QueryRecord], poses: &PoseProvenance) -> Vec<PoseEntry> {
-    records
-        .iter()
-        .filter_map(|r| {
-            let [qw, qx, qy, qz, tx, ty, tz] = r.estimate?;
-            let s = poses.scale;
+/// Camera-to-world poses (`[qw, qx, qy, qz, tx, ty, tz]`) of named frames as a pose list, in
+/// the pose source's own units and names: translations divided by the scale that brought them
+/// to metres, and a flat folder's frame names under the sequence its poses were matched to
+/// (`seq-01/frame-000000`), so that the list scores against the source's own file.
+pub fn exchange_entries<'a>(
+    poses: impl IntoIterator<Item = (&'a str, [f64; 7])>,
+    provenance: &PoseProvenance,
+) -> Vec<PoseEntry> {
+    let s = provenance.scale;
+    poses
+        .into_iter()
+        .filter_map(|(name, [qw, qx, qy, qz, tx, ty, tz])| {
             let pose = pose_from_quaternion([tx / s, ty / s, tz / s], [qw, qx, qy, qz]).ok()?;
-            let name = match &poses.sequence {
-                Some(seq) if !r.name.contains('/') => format!("{seq}/{}", r.name),
-                _ => r.name.clone(),
+            let name = match &provenance.sequence {
+                Some(seq) if !name.contains('/') => format!("{seq}/{name}"),
+                _ => name.to_string(),
             };
             Some(PoseEntry {
                 name,
@@ -72,6 +74,24 @@ pub fn estimates_of(records: &[QueryRecord], poses: &PoseProvenance) -> Vec<Pose
             })
         })
         .collect()
+}
+
+/// An evaluation's estimates as a pose list ([`exchange_entries`]); failed queries have no line.
+pub fn estimates_of(records: &[QueryRecord], provenance: &PoseProvenance) -> Vec<PoseEntry> {
+    exchange_entries(
+        records
+            .iter()
+            .filter_map(|r| Some((r.name.as_str(), r.estimate?))),
+        provenance,
+    )
+}
+
+/// An evaluation's ground truth as a pose list ([`exchange_entries`]).
+pub fn truths_of(records: &[QueryRecord], provenance: &PoseProvenance) -> Vec<PoseEntry> {
+    exchange_entries(
+        records.iter().map(|r| (r.name.as_str(), r.truth)),
+        provenance,
+    )
 }
 
 /// The default thresholds: those of the evaluation report.
