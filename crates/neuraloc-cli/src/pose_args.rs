@@ -1,5 +1,5 @@
 //! The pose-source flags that every command opening a dataset takes (`--poses`, `--pgt-dir`,
-//! `--pose-scale`), over the config's `[poses]` section.
+//! `--pose-scale`, `--t-colour-depth`), over the config's `[poses]` section.
 
 use std::path::{Path, PathBuf};
 
@@ -25,6 +25,26 @@ pub struct PoseArgs {
     /// fitted onto the dataset's own poses).
     #[arg(long)]
     pub pose_scale: Option<f64>,
+    /// The depth camera's pose in the colour camera's frame, `QW,QX,QY,QZ,TX,TY,TZ` (metres),
+    /// used when the poses are the colour camera's (config: poses.t_colour_depth; default the
+    /// sensor's calibration, the Kinect's for 7-Scenes).
+    #[arg(long, value_name = "QW,QX,QY,QZ,TX,TY,TZ", value_parser = seven_numbers, allow_hyphen_values = true)]
+    pub t_colour_depth: Option<[f64; 7]>,
+}
+
+/// `QW,QX,QY,QZ,TX,TY,TZ` as seven numbers (the checks of their values are the config's).
+fn seven_numbers(s: &str) -> Result<[f64; 7], String> {
+    let values = s
+        .split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("{v:?} is not a number"))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    values
+        .try_into()
+        .map_err(|v: Vec<f64>| format!("expected 7 comma-separated numbers, found {}", v.len()))
 }
 
 impl PoseArgs {
@@ -39,6 +59,9 @@ impl PoseArgs {
         if let Some(s) = self.pose_scale {
             cfg.scale = Auto::Value(s);
         }
+        if let Some(e) = self.t_colour_depth {
+            cfg.t_colour_depth = Auto::Value(e);
+        }
     }
 
     /// Opens `dir` with the configured poses, says where they come from when they are not
@@ -49,6 +72,7 @@ impl PoseArgs {
         format: Option<Format>,
         split: Option<&str>,
     ) -> anyhow::Result<DiskDataset> {
+        cfg.validate().map_err(|e| anyhow::anyhow!("poses.{e}"))?;
         let dataset = open_dataset(dir, format, split, cfg)
             .with_context(|| format!("cannot open the dataset {}", dir.display()))?;
         if dataset.poses.source != neuraloc::data::PoseSource::Dataset {

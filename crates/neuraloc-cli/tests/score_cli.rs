@@ -91,3 +91,50 @@ fn a_pose_list_of_other_frames_is_refused_by_the_dataset_commands() {
         "{stderr}"
     );
 }
+
+#[test]
+fn t_colour_depth_places_the_depth_of_a_pose_list_and_bad_values_are_refused() {
+    use neuraloc_data::pose_list::write_pose_list;
+    use neuraloc_data::{Dataset, PoseEntry};
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SyntheticScene::new(SynthConfig::new(2, 96, 72).with_frames(4, 2)).unwrap();
+    scene.write(dir.path()).unwrap();
+    let entries: Vec<PoseEntry> = scene
+        .mapping()
+        .iter()
+        .chain(scene.query())
+        .map(|f| PoseEntry {
+            name: format!("{}.png", f.name),
+            pose: f.pose,
+            focal: None,
+        })
+        .collect();
+    let list = dir.path().join("exact.txt");
+    write_pose_list(&list, &entries).unwrap();
+    let info = |extrinsic: &str| {
+        Command::new(BIN)
+            .args(["dataset", "info"])
+            .arg(dir.path())
+            .arg("--poses")
+            .arg(&list)
+            .arg(format!("--t-colour-depth={extrinsic}"))
+            .output()
+            .unwrap()
+    };
+    let out = info("1,0,0,0,-0.02,0,0");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("depth placed 2.00 cm / 0.00 deg"), "{stderr}");
+
+    let out = info("1,0,0");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("expected 7 comma-separated numbers"), "{stderr}");
+    let out = info("0.5,0,0,0,0,0,0");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("poses.t_colour_depth") && stderr.contains("unit length"),
+        "{stderr}"
+    );
+}

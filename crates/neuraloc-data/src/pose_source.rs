@@ -51,6 +51,9 @@ pub struct PoseOptions {
     /// Metres per unit of the source; `None`: 1 for metric sources, else fitted onto the
     /// dataset's own poses.
     pub scale: Option<f64>,
+    /// The depth-to-colour extrinsic `T_colour_depth` that places the depth when a pose list
+    /// gives the colour camera's poses; `None`: [`sensor_t_colour_depth`], else the reader's.
+    pub t_colour_depth: Option<Pose>,
 }
 
 impl Default for PoseOptions {
@@ -59,6 +62,7 @@ impl Default for PoseOptions {
             source: PoseSource::Dataset,
             pgt_dir: None,
             scale: None,
+            t_colour_depth: None,
         }
     }
 }
@@ -326,7 +330,10 @@ pub fn apply_pose_source(mut dataset: DiskDataset, opts: &PoseOptions) -> Result
         if let Some(a) = &agreement {
             check_same_scene(&own, a, &list.path)?;
         }
-        let extrinsic = sensor_t_colour_depth(dataset.format).unwrap_or(own_extrinsic);
+        let extrinsic = opts
+            .t_colour_depth
+            .or_else(|| sensor_t_colour_depth(dataset.format))
+            .unwrap_or(own_extrinsic);
         let entries: Vec<PoseEntry> = entries.into_iter().cloned().collect();
         for (f, e) in dataset
             .mapping

@@ -33,6 +33,7 @@ fn with_source(
             source,
             pgt_dir: Some(pgt.to_path_buf()),
             scale,
+            t_colour_depth: None,
         },
     )
 }
