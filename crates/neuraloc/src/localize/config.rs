@@ -162,6 +162,10 @@ pub struct LocalizeConfig {
     /// Memory budget of the rendered candidates kept per keyframe, in MiB; the least recently
     /// used keyframes are dropped beyond it (about 1.3 kB per candidate point).
     pub candidate_cache_mib: f64,
+    /// Whether, once RANSAC has a pose, the keypoints are matched again among the candidates
+    /// it projects within the inlier radius, and the pose estimated again from those matches
+    /// (kept when it has more inliers).
+    pub guided_matching: bool,
     /// Render the keyframes' candidates when the map is opened (as many as the budget holds):
     /// a flat latency for a longer start.
     pub preload_candidates: bool,
@@ -200,6 +204,7 @@ impl Default for LocalizeConfig {
             // context in f32).
             candidate_cache_mib: (super::candidates::DEFAULT_CACHE_BYTES >> 20) as f64,
             preload_candidates: false,
+            guided_matching: false,
         }
     }
 }

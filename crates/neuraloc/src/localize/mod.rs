@@ -6,6 +6,7 @@ pub mod candidates;
 pub mod config;
 pub mod featurizer;
 pub mod graph;
+pub mod guided;
 pub mod maps;
 pub mod open;
 pub mod pipeline;

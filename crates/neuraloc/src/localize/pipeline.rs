@@ -15,6 +15,7 @@
 use super::candidates::Candidates;
 use super::config::{LocalizeConfig, Matcher};
 use super::graph::{build_graph, GraphError, Side};
+use super::guided::guided_pairs;
 use crate::geometry::assignment::{max_weight_matching_sparse, AssignmentError};
 use crate::geometry::{
     estimate_absolute_pose, Intrinsics, PnpError, Pose, RadialDistortion, RansacConfig,
@@ -395,23 +396,9 @@ pub fn localize_features(
     };
     lens.validate(k)
         .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
-    let pixels: Vec<Point2<f64>> = pairs
+    let pixels: Vec<Point2<f64>> = q.keypoints[..m]
         .iter()
-        .map(|&(i, _, _)| {
-            let kp = q.keypoints[i];
-            lens.undistort(k, &Point2::new(kp[0] as f64, kp[1] as f64))
-        })
-        .collect();
-    let world: Vec<_> = pairs.iter().map(|&(_, j, _)| cand.points[j]).collect();
-    out.correspondences = pairs
-        .iter()
-        .map(|&(i, j, score)| Correspondence {
-            pixel: q.keypoints[i],
-            point_id: cand.ids[j],
-            point: cand.points[j].coords.into(),
-            score,
-            inlier: false,
-        })
+        .map(|kp| lens.undistort(k, &Point2::new(kp[0] as f64, kp[1] as f64)))
         .collect();
     let rcfg = RansacConfig {
         threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
@@ -424,15 +411,40 @@ pub fn localize_features(
         seed: cfg.seed,
         ..RansacConfig::default()
     };
-    let outcome = estimate_absolute_pose(&pixels, &world, k, &rcfg)?;
+    let (mut correspondences, mut outcome) = pnp(&pairs, &pixels, q, &cand, k, &rcfg)?;
     out.stage_ms.insert("pnp".into(), ms_since(t));
     out.ransac_iterations = outcome.iterations();
+    if let (true, RansacOutcome::Pose(first)) = (cfg.guided_matching, &outcome) {
+        let t = Instant::now();
+        let query = Side {
+            desc: &q.desc[..m * q.desc_dim],
+            desc_dim: q.desc_dim,
+            ctx: qctx,
+            ctx_dim: qdc,
+        };
+        let guided = guided_pairs(
+            &first.t_world_cam,
+            k,
+            &pixels,
+            query,
+            &cand,
+            &gcfg,
+            rcfg.threshold_px,
+        );
+        if guided.len() >= cfg.min_inliers.max(4) {
+            let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
+            if o.pose().map(|p| p.num_inliers) > Some(first.num_inliers) {
+                out.matches = guided.len();
+                out.ransac_iterations += o.iterations();
+                (correspondences, outcome) = (c, o);
+            }
+        }
+        out.stage_ms.insert("guided".into(), ms_since(t));
+    }
+    out.correspondences = correspondences;
     match outcome {
         RansacOutcome::Pose(p) => {
             out.inliers = p.num_inliers;
-            for (c, &inlier) in out.correspondences.iter_mut().zip(&p.inliers) {
-                c.inlier = inlier;
-            }
             out.pose = Some(p.t_world_cam);
             // The pose is where this map's descriptors put the query; the corrections of the
             // keyframes whose points carry it take it to their recorded frame.
@@ -463,6 +475,34 @@ pub fn localize_features(
         }
     }
     Ok(finish(out, start))
+}
+
+/// RANSAC PnP on `(keypoint, candidate, score)` pairs, with the correspondences it was given
+/// (inlier flags set from the pose, if any). `pixels` are the keypoints undistorted.
+fn pnp(
+    pairs: &[(usize, usize, f32)],
+    pixels: &[Point2<f64>],
+    q: &QueryFeatures,
+    cand: &Candidates,
+    k: &Intrinsics,
+    rcfg: &RansacConfig,
+) -> Result<(Vec<Correspondence>, RansacOutcome), LocalizeError> {
+    let image: Vec<Point2<f64>> = pairs.iter().map(|&(i, _, _)| pixels[i]).collect();
+    let world: Vec<_> = pairs.iter().map(|&(_, j, _)| cand.points[j]).collect();
+    let outcome = estimate_absolute_pose(&image, &world, k, rcfg)?;
+    let inliers = outcome.pose().map(|p| p.inliers.as_slice()).unwrap_or(&[]);
+    let correspondences = pairs
+        .iter()
+        .enumerate()
+        .map(|(n, &(i, j, score))| Correspondence {
+            pixel: q.keypoints[i],
+            point_id: cand.ids[j],
+            point: cand.points[j].coords.into(),
+            score,
+            inlier: inliers.get(n).copied().unwrap_or(false),
+        })
+        .collect();
+    Ok((correspondences, outcome))
 }
 
 /// Inliers per retrieved keyframe (`sets[r]` is the r-th retrieved keyframe's candidates); a

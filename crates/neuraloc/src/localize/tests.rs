@@ -835,3 +835,32 @@ fn keyframe_corrections_recover_an_offset_of_the_recorded_poses_and_refuse_wrong
     assert_eq!((report.corrected, report.refused), (0, 8), "{report:?}");
     assert!(c.iter().all(|c| c.is_none()));
 }
+
+#[test]
+fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
+    let map = neural_map(5);
+    let room = Room::new(5);
+    let plain = LocalizeConfig::default();
+    let guided = LocalizeConfig {
+        guided_matching: true,
+        ..plain.clone()
+    };
+    let (mut more, mut errors) = (0, Vec::new());
+    for (i, pose) in query_poses().iter().enumerate() {
+        let q = query(&room, pose, 300, 150, 100 + i as u64);
+        let a = localize_features(&map, &q, &intrinsics(), &plain).unwrap();
+        let b = localize_features(&map, &q, &intrinsics(), &guided).unwrap();
+        assert!(!a.stage_ms.contains_key("guided"));
+        assert!(b.stage_ms.contains_key("guided"));
+        assert!(b.inliers >= a.inliers, "{} < {}", b.inliers, a.inliers);
+        assert_eq!(
+            b.correspondences.iter().filter(|c| c.inlier).count(),
+            b.inliers
+        );
+        assert_eq!(b.correspondences.len(), b.matches);
+        more += usize::from(b.inliers > a.inliers);
+        errors.push(pose_error(&b.pose.unwrap(), pose).trans_cm);
+    }
+    assert!(more > 0, "guided matching never added an inlier");
+    assert!(median(errors.clone()) < 1.5, "{errors:?}");
+}
