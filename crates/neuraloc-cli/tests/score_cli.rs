@@ -124,12 +124,18 @@ fn t_colour_depth_places_the_depth_of_a_pose_list_and_bad_values_are_refused() {
     let out = info("1,0,0,0,-0.02,0,0");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    assert!(stderr.contains("depth placed 2.00 cm / 0.00 deg"), "{stderr}");
+    assert!(
+        stderr.contains("depth placed 2.00 cm / 0.00 deg"),
+        "{stderr}"
+    );
 
     let out = info("1,0,0");
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("expected 7 comma-separated numbers"), "{stderr}");
+    assert!(
+        stderr.contains("expected 7 comma-separated numbers"),
+        "{stderr}"
+    );
     let out = info("0.5,0,0,0,0,0,0");
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
