@@ -17,6 +17,7 @@ mod frames;
 pub mod keyframe_corrections;
 pub mod lens;
 mod neural;
+pub mod partition;
 pub mod rays;
 pub mod registered;
 pub mod report;

@@ -1,0 +1,572 @@
+//! The partition of a place into submaps: which mapping frames each submap owns, which it
+//! trains on, and its bounds. A room stays one submap; a building becomes one per room or
+//! part of a corridor, each small enough for a field at the single-room resolution.
+//!
+//! The rule is covisibility clustering under an extent cap, from the depth alone:
+//! - Each frame's *footprint* is the set of coarse voxels its depth observes (a regular sample
+//!   of its back-projected pixels), each keyed also by the side it is seen from (the dominant
+//!   axis of the direction to the camera): the two faces of a wall are thinner than a voxel,
+//!   and without the side, rooms on either side of it would look covisible.
+//! - Two frames are covisible by the share of the smaller footprint that they both observe.
+//! - Clusters grow by merging the most covisible pairs first (single linkage), as long as the
+//!   merged footprint's bounds stay within `max_extent_m` on every axis. Walls cut
+//!   covisibility, so rooms fall apart where they are separate spaces; the cap splits open
+//!   spaces (a hall, a corridor) into pieces a field can hold.
+//! - Clusters with too few frames to train a field join the cluster they share most with.
+//! - A submap trains on its own frames and on every other frame that sees mostly its bounds,
+//!   so its field covers its seams; its keyframes are those of its own frames only, so each
+//!   keyframe is in exactly one submap.
+//!
+//! Why not tiles: a regular grid cuts rooms through the middle and puts both sides of a wall
+//! in one tile; why not keyframe k-means on camera centres: cameras on either side of a wall
+//! are close in space but see nothing in common.
+//!
+//! `max_extent_m` is derived from the depth: twice the far end of the depth range (what the
+//! sensor sees from one place), at least [`MIN_EXTENT_M`]. Voxels are a 64th of it.
+
+use std::collections::HashMap;
+
+use neuraloc_data::frame::back_project_world;
+use neuraloc_data::stats::{dataset_stats, StatsOptions};
+use neuraloc_data::{DataError, Dataset};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The smallest extent cap: a room of 6 m (with a margin) must never be split.
+pub const MIN_EXTENT_M: f64 = 8.0;
+/// Voxels per extent cap along one axis.
+const VOXELS_PER_EXTENT: f64 = 64.0;
+/// A voxel counts as observed by a frame when this many of its sampled points fall in it
+/// (single points are often depth noise or flying pixels at edges).
+const MIN_POINTS_PER_VOXEL: usize = 2;
+
+/// What the partition is derived from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PartitionSettings {
+    /// No submap's footprint is larger than this on any axis (metres).
+    pub max_extent_m: f64,
+    /// Edge of the voxels the footprints are made of (metres).
+    pub voxel_m: f64,
+    /// Frames sharing less than this share of the smaller footprint are not linked.
+    pub min_covisibility: f64,
+    /// A submap needs at least this many frames of its own.
+    pub min_frames: usize,
+    /// A frame trains a submap it does not belong to when this share of its footprint lies
+    /// within the submap's bounds.
+    pub training_overlap: f64,
+}
+
+impl PartitionSettings {
+    /// The settings for a sensor whose depth reaches `far_depth_m` (a high percentile of the
+    /// measured depth) and `frames` mapping frames.
+    pub fn derived(far_depth_m: f64, frames: usize) -> Self {
+        let max_extent_m = (2.0 * far_depth_m).max(MIN_EXTENT_M);
+        Self {
+            max_extent_m,
+            voxel_m: max_extent_m / VOXELS_PER_EXTENT,
+            min_covisibility: 0.1,
+            // A field needs views from several sides; 2 % of the frames, and never fewer than 8.
+            min_frames: (frames / 50).max(8),
+            training_overlap: 0.5,
+        }
+    }
+}
+
+/// The coarse voxels one frame observes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Footprint {
+    /// Sorted voxel keys.
+    voxels: Vec<u64>,
+    min: [f64; 3],
+    max: [f64; 3],
+}
+
+impl Footprint {
+    /// The footprint of world points (a frame's sampled depth) seen from `camera` (the depth
+    /// camera's centre), in voxels of `voxel_m`.
+    pub fn of_points(points: &[[f32; 3]], camera: [f64; 3], voxel_m: f64) -> Self {
+        let mut keys: Vec<u64> = points
+            .iter()
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .map(|p| voxel_key(p, voxel_m) | side_bits(p, camera))
+            .collect();
+        keys.sort_unstable();
+        let mut voxels = Vec::new();
+        let mut i = 0;
+        while i < keys.len() {
+            let run = keys[i..].iter().take_while(|&&k| k == keys[i]).count();
+            if run >= MIN_POINTS_PER_VOXEL {
+                voxels.push(keys[i]);
+            }
+            i += run;
+        }
+        let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for &k in &voxels {
+            let c = voxel_centre(k, voxel_m);
+            for a in 0..3 {
+                min[a] = min[a].min(c[a] - 0.5 * voxel_m);
+                max[a] = max[a].max(c[a] + 0.5 * voxel_m);
+            }
+        }
+        Self { voxels, min, max }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.voxels.is_empty()
+    }
+
+    pub fn len(&self) -> usize {
+        self.voxels.len()
+    }
+}
+
+/// Bits per voxel coordinate in a key; the coordinates are offset by half the range, so
+/// that +-5 km fits at 1 cm voxels.
+const COORD_BITS: u32 = 20;
+const COORD_MASK: u64 = (1 << COORD_BITS) - 1;
+const COORD_OFFSET: i64 = 1 << (COORD_BITS - 1);
+/// The side a voxel is seen from takes the three bits above the coordinates.
+const SIDE_SHIFT: u32 = 3 * COORD_BITS;
+
+/// The voxel of a point, its three coordinates packed in the low 60 bits.
+fn voxel_key(p: &[f32; 3], voxel_m: f64) -> u64 {
+    let mut key = 0u64;
+    for v in p {
+        let i = ((*v as f64 / voxel_m).floor() as i64 + COORD_OFFSET).clamp(0, COORD_MASK as i64);
+        key = (key << COORD_BITS) | i as u64;
+    }
+    key
+}
+
+/// The side a point is seen from, in the key's side bits: the dominant axis of the direction
+/// from the point to the camera and its sign (six sides).
+fn side_bits(p: &[f32; 3], camera: [f64; 3]) -> u64 {
+    let d = [0, 1, 2].map(|a| camera[a] - p[a] as f64);
+    let axis = (0..3)
+        .max_by(|&a, &b| d[a].abs().total_cmp(&d[b].abs()))
+        .unwrap_or(0);
+    let side = 2 * axis as u64 + u64::from(d[axis] < 0.0);
+    side << SIDE_SHIFT
+}
+
+/// The centre of a key's voxel (its side bits ignored).
+fn voxel_centre(key: u64, voxel_m: f64) -> [f64; 3] {
+    let idx = [2, 1, 0].map(|k| (key >> (k * COORD_BITS)) & COORD_MASK);
+    idx.map(|i| (i as i64 - COORD_OFFSET) as f64 * voxel_m + 0.5 * voxel_m)
+}
+
+/// One submap of a [`Partition`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubmapPlan {
+    /// Indices of the mapping frames it owns (sorted): its keyframes come from these.
+    pub frames: Vec<usize>,
+    /// Indices of the mapping frames it trains on (sorted; its own frames and the neighbours
+    /// that mostly see its bounds).
+    pub training_frames: Vec<usize>,
+    /// Bounds of its own frames' footprints (metres).
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+impl SubmapPlan {
+    /// The largest side of its bounds (metres).
+    pub fn extent(&self) -> f64 {
+        (0..3)
+            .map(|a| self.max[a] - self.min[a])
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Submaps ordered by their first frame; every frame with a footprint is owned by exactly one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Partition {
+    pub settings: PartitionSettings,
+    pub submaps: Vec<SubmapPlan>,
+    /// Frames without any observed voxel (no valid depth): owned and trained by none.
+    pub unplaced: Vec<usize>,
+}
+
+/// Clusters of frames under construction: union-find with each root's bounds and size.
+struct Clusters {
+    parent: Vec<usize>,
+    min: Vec<[f64; 3]>,
+    max: Vec<[f64; 3]>,
+    size: Vec<usize>,
+}
+
+impl Clusters {
+    fn root(&mut self, mut i: usize) -> usize {
+        while self.parent[i] != i {
+            self.parent[i] = self.parent[self.parent[i]];
+            i = self.parent[i];
+        }
+        i
+    }
+
+    /// The extent of the union of two roots' bounds.
+    fn merged_extent(&self, a: usize, b: usize) -> f64 {
+        (0..3)
+            .map(|k| self.max[a][k].max(self.max[b][k]) - self.min[a][k].min(self.min[b][k]))
+            .fold(0.0, f64::max)
+    }
+
+    fn union(&mut self, a: usize, b: usize) {
+        let (keep, gone) = if self.size[a] >= self.size[b] {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        self.parent[gone] = keep;
+        self.size[keep] += self.size[gone];
+        for k in 0..3 {
+            self.min[keep][k] = self.min[keep][k].min(self.min[gone][k]);
+            self.max[keep][k] = self.max[keep][k].max(self.max[gone][k]);
+        }
+    }
+}
+
+/// The partition of frames with these footprints (see the module doc).
+pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Partition {
+    let n = footprints.len();
+    let placed: Vec<usize> = (0..n).filter(|&i| !footprints[i].is_empty()).collect();
+    let unplaced: Vec<usize> = (0..n).filter(|&i| footprints[i].is_empty()).collect();
+    let shared = shared_voxels(footprints);
+
+    let mut edges: Vec<(f64, usize, usize)> = shared
+        .iter()
+        .map(|(&(i, j), &s)| {
+            let smaller = footprints[i].len().min(footprints[j].len()).max(1);
+            (s as f64 / smaller as f64, i, j)
+        })
+        .filter(|e| e.0 >= settings.min_covisibility)
+        .collect();
+    // Strongest first; ties by index so that the partition is deterministic.
+    edges.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+
+    let mut c = Clusters {
+        parent: (0..n).collect(),
+        min: footprints.iter().map(|f| f.min).collect(),
+        max: footprints.iter().map(|f| f.max).collect(),
+        size: vec![1; n],
+    };
+    for &(_, i, j) in &edges {
+        let (a, b) = (c.root(i), c.root(j));
+        if a != b && c.merged_extent(a, b) <= settings.max_extent_m {
+            c.union(a, b);
+        }
+    }
+    // Clusters too small to train a field join their most covisible neighbour, smallest first,
+    // until none is left (or only one cluster remains).
+    loop {
+        let mut roots: Vec<usize> = placed.iter().map(|&i| c.root(i)).collect();
+        roots.sort_unstable();
+        roots.dedup();
+        let small = roots
+            .iter()
+            .copied()
+            .filter(|&r| c.size[r] < settings.min_frames)
+            .min_by_key(|&r| (c.size[r], r));
+        let (Some(small), true) = (small, roots.len() > 1) else {
+            break;
+        };
+        let mut with: HashMap<usize, usize> = HashMap::new();
+        for (&(i, j), &s) in &shared {
+            let (a, b) = (c.root(i), c.root(j));
+            if a == small && b != small {
+                *with.entry(b).or_default() += s;
+            } else if b == small && a != small {
+                *with.entry(a).or_default() += s;
+            }
+        }
+        let target = with
+            .into_iter()
+            .max_by_key(|&(r, s)| (s, std::cmp::Reverse(r)))
+            .map(|(r, _)| r)
+            // Seeing nothing in common with anything: the nearest cluster by bounds.
+            .unwrap_or_else(|| {
+                *roots
+                    .iter()
+                    .filter(|&&r| r != small)
+                    .min_by(|&&a, &&b| {
+                        c.merged_extent(small, a)
+                            .total_cmp(&c.merged_extent(small, b))
+                            .then(a.cmp(&b))
+                    })
+                    .expect("more than one cluster")
+            });
+        c.union(small, target);
+    }
+
+    let mut by_root: HashMap<usize, Vec<usize>> = HashMap::new();
+    for &i in &placed {
+        let r = c.root(i);
+        by_root.entry(r).or_default().push(i);
+    }
+    let mut submaps: Vec<SubmapPlan> = by_root
+        .into_iter()
+        .map(|(r, frames)| SubmapPlan {
+            training_frames: Vec::new(),
+            min: c.min[r],
+            max: c.max[r],
+            frames,
+        })
+        .collect();
+    submaps.sort_by_key(|s| s.frames[0]);
+    for s in &mut submaps {
+        let own: std::collections::HashSet<usize> = s.frames.iter().copied().collect();
+        s.training_frames = placed
+            .iter()
+            .copied()
+            .filter(|i| {
+                own.contains(i)
+                    || share_inside(&footprints[*i], s, settings.voxel_m)
+                        >= settings.training_overlap
+            })
+            .collect();
+    }
+    Partition {
+        settings,
+        submaps,
+        unplaced,
+    }
+}
+
+/// About this many depth pixels of each frame make its footprint: a 64th of the extent cap
+/// is at least 12 cm, so a few thousand points cover a frame's view at that resolution.
+const FOOTPRINT_POINTS: f64 = 4800.0;
+
+/// The partition of a dataset's mapping frames, with settings derived from its depth.
+pub fn plan(dataset: &dyn Dataset) -> Result<Partition, DataError> {
+    let stats = dataset_stats(dataset, StatsOptions::default())?;
+    let mapping = dataset.mapping();
+    let settings = PartitionSettings::derived(stats.depth.max, mapping.len());
+    let footprints = mapping
+        .par_iter()
+        .map(|info| {
+            let depth = dataset.load_depth(info)?;
+            let pixels = (info.k_depth.width as f64) * (info.k_depth.height as f64);
+            let stride = (pixels / FOOTPRINT_POINTS).sqrt().floor().max(1.0) as u32;
+            let points = back_project_world(info, &depth, stride);
+            let c = info.pose_depth().translation.vector;
+            Ok(Footprint::of_points(
+                &points,
+                [c.x, c.y, c.z],
+                settings.voxel_m,
+            ))
+        })
+        .collect::<Result<Vec<_>, DataError>>()?;
+    Ok(partition(&footprints, settings))
+}
+
+/// Voxels shared by each pair of frames that share any, from an inverted index (voxel ->
+/// frames): the cost grows with how many frames see each voxel, not with all pairs.
+fn shared_voxels(footprints: &[Footprint]) -> HashMap<(usize, usize), usize> {
+    let mut seen_by: HashMap<u64, Vec<usize>> = HashMap::new();
+    for (i, f) in footprints.iter().enumerate() {
+        for &v in &f.voxels {
+            seen_by.entry(v).or_default().push(i);
+        }
+    }
+    let mut shared: HashMap<(usize, usize), usize> = HashMap::new();
+    for frames in seen_by.values() {
+        for (a, &i) in frames.iter().enumerate() {
+            for &j in &frames[a + 1..] {
+                *shared.entry((i, j)).or_default() += 1;
+            }
+        }
+    }
+    shared
+}
+
+/// The share of a footprint's voxels whose centres lie within a submap's bounds.
+fn share_inside(f: &Footprint, s: &SubmapPlan, voxel_m: f64) -> f64 {
+    if f.voxels.is_empty() {
+        return 0.0;
+    }
+    let inside = f
+        .voxels
+        .iter()
+        .filter(|&&k| {
+            let c = voxel_centre(k, voxel_m);
+            (0..3).all(|a| c[a] >= s.min[a] && c[a] <= s.max[a])
+        })
+        .count();
+    inside as f64 / f.voxels.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A frame in the room `[x0, x1] x [0, 4] x [0, 3]` at its centre looking along x (`dir`
+    /// +1 or -1): a patch of the wall it faces, from `y0` to `y0 + 3`, and the floor around
+    /// the room's centre (every frame of a room sees some of it, as tilted cameras do).
+    fn view(x0: f64, x1: f64, dir: f64, y0: f64) -> (Vec<[f32; 3]>, [f64; 3]) {
+        let centre = 0.5 * (x0 + x1);
+        let wall = if dir > 0.0 { x1 } else { x0 };
+        let mut pts = Vec::new();
+        for iy in 0..30 {
+            let y = (y0 + iy as f64 * 0.1).clamp(0.0, 4.0);
+            for iz in 0..30 {
+                pts.push([wall as f32, y as f32, (iz as f64 * 0.1) as f32]);
+            }
+        }
+        for ix in -10..10 {
+            for iy in 10..30 {
+                let x = centre + dir * 0.5 + ix as f64 * 0.1;
+                pts.push([x as f32, (iy as f64 * 0.1) as f32, 0.0]);
+            }
+        }
+        (pts, [centre, 2.0, 1.5])
+    }
+
+    fn footprint(v: (Vec<[f32; 3]>, [f64; 3]), s: &PartitionSettings) -> Footprint {
+        Footprint::of_points(&v.0, v.1, s.voxel_m)
+    }
+
+    fn settings(frames: usize) -> PartitionSettings {
+        PartitionSettings {
+            min_frames: 3,
+            ..PartitionSettings::derived(3.5, frames)
+        }
+    }
+
+    fn owned(p: &Partition) -> Vec<usize> {
+        let mut all: Vec<usize> = p.submaps.iter().flat_map(|m| m.frames.clone()).collect();
+        all.sort_unstable();
+        all
+    }
+
+    #[test]
+    fn one_room_is_one_submap_owning_and_training_on_every_frame() {
+        let s = settings(10);
+        let fps: Vec<Footprint> = (0..10)
+            .map(|i| {
+                let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
+                footprint(view(0.0, 5.0, dir, 0.1 * i as f64), &s)
+            })
+            .collect();
+        let p = partition(&fps, s);
+        assert_eq!(p.submaps.len(), 1, "{p:?}");
+        assert_eq!(p.submaps[0].frames, (0..10).collect::<Vec<_>>());
+        assert_eq!(p.submaps[0].training_frames, p.submaps[0].frames);
+        assert!(p.submaps[0].extent() <= s.max_extent_m);
+    }
+
+    #[test]
+    fn rooms_either_side_of_a_wall_are_apart_and_frames_without_depth_stay_out() {
+        let s = settings(40);
+        // Ten rooms of 5 m in a row, sharing their walls, four frames each, and one frame
+        // without depth.
+        let mut fps = Vec::new();
+        for room in 0..10 {
+            let x0 = room as f64 * 5.0;
+            for i in 0..4 {
+                let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
+                fps.push(footprint(view(x0, x0 + 5.0, dir, 0.3 * i as f64), &s));
+            }
+        }
+        fps.push(Footprint::default());
+        let p = partition(&fps, s);
+        assert_eq!(p.unplaced, vec![40]);
+        assert_eq!(p.submaps.len(), 10, "{p:?}");
+        for (room, m) in p.submaps.iter().enumerate() {
+            assert_eq!(m.frames, (4 * room..4 * room + 4).collect::<Vec<_>>());
+        }
+        assert_eq!(owned(&p), (0..40).collect::<Vec<_>>());
+        assert_eq!(partition(&fps, s), p, "deterministic");
+    }
+
+    #[test]
+    fn a_long_hall_is_cut_within_the_extent_cap_and_submaps_train_across_their_seams() {
+        let s = settings(60);
+        // Frames sliding along a 40 m wall at y = 4, each seeing 4 m of it.
+        let fps: Vec<Footprint> = (0..60)
+            .map(|i| {
+                let x = i as f64 * 0.6;
+                let pts: Vec<[f32; 3]> = (0..40)
+                    .flat_map(|ix| {
+                        (0..30).map(move |iz| {
+                            [(x + ix as f64 * 0.1) as f32, 4.0, (iz as f64 * 0.1) as f32]
+                        })
+                    })
+                    .collect();
+                Footprint::of_points(&pts, [x + 2.0, 1.0, 1.5], s.voxel_m)
+            })
+            .collect();
+        let p = partition(&fps, s);
+        assert!(p.submaps.len() >= 40 / s.max_extent_m as usize, "{p:?}");
+        assert_eq!(owned(&p), (0..60).collect::<Vec<_>>());
+        for m in &p.submaps {
+            assert!(m.extent() <= s.max_extent_m + 1e-9, "{}", m.extent());
+            assert!(m.frames.len() >= s.min_frames);
+            assert!(m.frames.iter().all(|f| m.training_frames.contains(f)));
+        }
+        assert!(
+            p.submaps
+                .iter()
+                .any(|m| m.training_frames.len() > m.frames.len()),
+            "no submap trains on a neighbour's frames: {p:?}"
+        );
+    }
+
+    #[test]
+    fn a_frame_too_few_to_stand_alone_joins_the_cluster_it_sees_most_of() {
+        let s = settings(9);
+        let mut fps: Vec<Footprint> = (0..8)
+            .map(|i| {
+                let x0 = if i < 4 { 0.0 } else { 30.0 };
+                let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
+                footprint(view(x0, x0 + 5.0, dir, 0.3 * i as f64), &s)
+            })
+            .collect();
+        // Sees a corner of the second room's far wall only, from a step aside: linked to
+        // nothing by covisibility, it still shares voxels with the second room only.
+        let (pts, _) = view(30.0, 35.0, 1.0, 0.0);
+        let corner: Vec<[f32; 3]> = pts.into_iter().filter(|p| p[0] > 34.9).take(40).collect();
+        fps.push(Footprint::of_points(&corner, [32.5, 2.0, 1.5], s.voxel_m));
+        let p = partition(&fps, s);
+        assert_eq!(p.submaps.len(), 2, "{p:?}");
+        assert!(p.submaps[1].frames.contains(&8), "{p:?}");
+    }
+
+    #[test]
+    fn the_synthetic_room_is_one_submap() {
+        let scene = neuraloc_data::SyntheticScene::new(
+            neuraloc_data::SynthConfig::new(3, 96, 72).with_frames(16, 4),
+        )
+        .unwrap();
+        let p = plan(&scene).unwrap();
+        assert_eq!(p.submaps.len(), 1, "{p:?}");
+        assert_eq!(p.submaps[0].frames.len(), 16);
+        assert!(p.unplaced.is_empty());
+    }
+
+    #[test]
+    fn derived_settings_follow_the_depth_and_never_split_a_room() {
+        assert_eq!(
+            PartitionSettings::derived(2.0, 100).max_extent_m,
+            MIN_EXTENT_M
+        );
+        let far = PartitionSettings::derived(6.0, 1000);
+        assert_eq!(far.max_extent_m, 12.0);
+        assert_eq!(far.min_frames, 20);
+        assert!((far.voxel_m - 12.0 / 64.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn voxel_keys_round_trip_to_their_centres_and_sides_tell_the_faces_of_a_wall_apart() {
+        for p in [[0.0f32, 0.0, 0.0], [-3.2, 7.9, 1.05], [120.0, -45.5, 2.0]] {
+            let k = voxel_key(&p, 0.125) | side_bits(&p, [0.0, 0.0, 10.0]);
+            let c = voxel_centre(k, 0.125);
+            for a in 0..3 {
+                assert!((c[a] - p[a] as f64).abs() <= 0.0625 + 1e-6, "{p:?} {c:?}");
+            }
+        }
+        let p = [5.0f32, 2.0, 1.0];
+        assert_ne!(
+            side_bits(&p, [2.5, 2.0, 1.5]),
+            side_bits(&p, [7.5, 2.0, 1.5])
+        );
+    }
+}
