@@ -39,16 +39,19 @@ pub enum Variant {
     NoGraphMatching,
     /// `Full` without the keyframes' localization corrections (ours, not the paper's).
     NoKeyframeCorrection,
+    /// `Full` without the pose-guided re-matching (ours, not the paper's).
+    NoGuidedMatching,
 }
 
 impl Variant {
-    pub const ALL: [Variant; 6] = [
+    pub const ALL: [Variant; 7] = [
         Variant::Full,
         Variant::DescriptorsNn,
         Variant::DescriptorsGraph,
         Variant::NoContextFilter,
         Variant::NoGraphMatching,
         Variant::NoKeyframeCorrection,
+        Variant::NoGuidedMatching,
     ];
 
     pub fn name(self) -> &'static str {
@@ -59,24 +62,8 @@ impl Variant {
             Variant::NoContextFilter => "no_context_filter",
             Variant::NoGraphMatching => "no_graph_matching",
             Variant::NoKeyframeCorrection => "no_keyframe_correction",
+            Variant::NoGuidedMatching => "no_guided_matching",
         }
-    }
-
-    /// (context in the score, context filter, matcher).
-    pub fn switches(self) -> (bool, bool, Matcher) {
-        match self {
-            Variant::Full => (true, true, Matcher::Assignment),
-            Variant::DescriptorsNn => (false, false, Matcher::NearestNeighbour),
-            Variant::DescriptorsGraph => (false, false, Matcher::Assignment),
-            Variant::NoContextFilter => (true, false, Matcher::Assignment),
-            Variant::NoGraphMatching => (true, true, Matcher::NearestNeighbour),
-            Variant::NoKeyframeCorrection => (true, true, Matcher::Assignment),
-        }
-    }
-
-    /// Whether the keyframes' localization corrections are applied.
-    pub fn keyframe_correction(self) -> bool {
-        self != Variant::NoKeyframeCorrection
     }
 }
 
@@ -204,19 +191,36 @@ impl Default for LocalizeConfig {
             // context in f32).
             candidate_cache_mib: (super::candidates::DEFAULT_CACHE_BYTES >> 20) as f64,
             preload_candidates: false,
-            guided_matching: false,
+            // After the first pose, matching among the few candidates it projects near each
+            // keypoint recovers correct matches that a look-alike elsewhere won in the graph:
+            // redkitchen dev split under the SfM truth, recall (1 cm, 1 deg) 73.8 -> 77.8 %
+            // (explicit baseline 84.6 -> 86.4 %), medians within 0.01 cm.
+            guided_matching: true,
         }
     }
 }
 
 impl LocalizeConfig {
-    /// The configuration with a variant's switches applied.
+    /// The configuration with a variant's switches applied: `Full` is the configuration as it
+    /// is, and each ablation changes only what it names (the rest stays as configured).
     pub fn with_variant(mut self, v: Variant) -> Self {
-        let (ctx, filter, matcher) = v.switches();
-        self.graph.use_context = ctx;
-        self.graph.context_filter = filter;
-        self.matcher = matcher;
-        self.keyframe_correction = v.keyframe_correction();
+        let g = &mut self.graph;
+        match v {
+            Variant::Full => {}
+            Variant::DescriptorsNn | Variant::DescriptorsGraph => {
+                g.use_context = false;
+                g.context_filter = false;
+                self.matcher = if v == Variant::DescriptorsNn {
+                    Matcher::NearestNeighbour
+                } else {
+                    Matcher::Assignment
+                };
+            }
+            Variant::NoContextFilter => g.context_filter = false,
+            Variant::NoGraphMatching => self.matcher = Matcher::NearestNeighbour,
+            Variant::NoKeyframeCorrection => self.keyframe_correction = false,
+            Variant::NoGuidedMatching => self.guided_matching = false,
+        }
         self
     }
 
@@ -300,11 +304,24 @@ mod tests {
         let c = LocalizeConfig::default().with_variant(Variant::DescriptorsNn);
         assert!(!c.graph.use_context && !c.graph.context_filter);
         assert_eq!(c.matcher, Matcher::NearestNeighbour);
-        let c = c.with_variant(Variant::NoKeyframeCorrection);
+        assert!(c.keyframe_correction && c.guided_matching);
+        let c = LocalizeConfig::default().with_variant(Variant::NoKeyframeCorrection);
         assert!(c.graph.use_context && c.graph.context_filter && !c.keyframe_correction);
-        let c = c.with_variant(Variant::Full);
-        assert!(c.graph.use_context && c.graph.context_filter && c.keyframe_correction);
-        assert_eq!(c.matcher, Matcher::Assignment);
+        let c = LocalizeConfig::default().with_variant(Variant::NoGuidedMatching);
+        assert!(c.keyframe_correction && !c.guided_matching);
+        let c = LocalizeConfig::default().with_variant(Variant::Full);
+        assert_eq!(c, LocalizeConfig::default());
+        // Full is the configuration as given, not the paper's switches forced back on.
+        let nn = LocalizeConfig {
+            matcher: Matcher::NearestNeighbour,
+            keyframe_correction: false,
+            ..LocalizeConfig::default()
+        };
+        assert_eq!(nn.clone().with_variant(Variant::Full), nn);
+        assert!(
+            !nn.with_variant(Variant::NoContextFilter)
+                .keyframe_correction
+        );
         let names: std::collections::HashSet<_> = Variant::ALL.iter().map(|v| v.name()).collect();
         assert_eq!(names.len(), Variant::ALL.len());
     }

@@ -158,14 +158,17 @@ pub struct Localization {
     pub candidates: usize,
     /// Edges in the matching graph.
     pub edges: usize,
-    /// 2D-3D matches given to PnP.
+    /// 2D-3D matches of the matcher (the graph's assignment or nearest neighbours).
     pub matches: usize,
+    /// 2D-3D matches of the pose-guided re-matching, when its pose was kept (0 otherwise);
+    /// the correspondences are then these.
+    pub guided_matches: usize,
     pub inliers: usize,
     pub ransac_iterations: usize,
     /// The keyframe correction applied to the pose: the retrieved keyframes' corrections
     /// weighted by their share of the inliers (a keyframe without one counts as none).
     pub correction: Option<Pose>,
-    /// The matches given to PnP, with their inlier flags.
+    /// The matches given to the PnP whose pose is returned, with their inlier flags.
     pub correspondences: Vec<Correspondence>,
     /// Retrieved keyframes (index, cosine), best first.
     pub retrieved: Vec<(usize, f32)>,
@@ -434,7 +437,7 @@ pub fn localize_features(
         if guided.len() >= cfg.min_inliers.max(4) {
             let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
             if o.pose().map(|p| p.num_inliers) > Some(first.num_inliers) {
-                out.matches = guided.len();
+                out.guided_matches = guided.len();
                 out.ransac_iterations += o.iterations();
                 (correspondences, outcome) = (c, o);
             }

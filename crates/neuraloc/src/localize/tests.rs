@@ -497,6 +497,14 @@ fn each_ablation_variant_switches_off_what_it_names() {
         total(Variant::NoKeyframeCorrection, matches),
         total(Variant::Full, matches)
     );
+    // No guided matching: the stage does not run; with it, never fewer inliers.
+    let guided = |v: Variant| of(v).iter().all(|l| l.stage_ms.contains_key("guided"));
+    assert!(guided(Variant::Full));
+    assert!(of(Variant::NoGuidedMatching)
+        .iter()
+        .all(|l| !l.stage_ms.contains_key("guided")));
+    let inliers = |l: &Localization| l.inliers;
+    assert!(total(Variant::Full, inliers) >= total(Variant::NoGuidedMatching, inliers));
 }
 
 #[test]
@@ -840,11 +848,9 @@ fn keyframe_corrections_recover_an_offset_of_the_recorded_poses_and_refuse_wrong
 fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
     let map = neural_map(5);
     let room = Room::new(5);
-    let plain = LocalizeConfig::default();
-    let guided = LocalizeConfig {
-        guided_matching: true,
-        ..plain.clone()
-    };
+    let guided = LocalizeConfig::default();
+    assert!(guided.guided_matching, "on by default");
+    let plain = guided.clone().with_variant(Variant::NoGuidedMatching);
     let (mut more, mut errors) = (0, Vec::new());
     for (i, pose) in query_poses().iter().enumerate() {
         let q = query(&room, pose, 300, 150, 100 + i as u64);
@@ -857,7 +863,13 @@ fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
             b.correspondences.iter().filter(|c| c.inlier).count(),
             b.inliers
         );
-        assert_eq!(b.correspondences.len(), b.matches);
+        let used = if b.guided_matches > 0 {
+            b.guided_matches
+        } else {
+            b.matches
+        };
+        assert_eq!(b.correspondences.len(), used);
+        assert_eq!(a.guided_matches, 0);
         more += usize::from(b.inliers > a.inliers);
         errors.push(pose_error(&b.pose.unwrap(), pose).trans_cm);
     }

@@ -37,7 +37,7 @@ pub fn parse_number(name: &str, v: &str) -> Result<f64, String> {
 
 /// The JSON of one localization, as `neuraloc localize --json` prints it and the service
 /// answers: `success`, `failure`, `t_world_cam` (4x4, camera-to-world), `qw_qx_qy_qz_tx_ty_tz`,
-/// `inliers`, `matches`, `keypoints`, `candidates`, `retrieved` (index, name, score),
+/// `inliers`, `matches`, `guided_matches`, `keypoints`, `candidates`, `retrieved` (index, name, score),
 /// `stage_ms` and `total_ms`.
 pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
     let matrix = l.pose.map(|p| {
@@ -58,6 +58,7 @@ pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
         "qw_qx_qy_qz_tx_ty_tz": l.pose.map(|p| pose_to_wxyz_t(&p)),
         "inliers": l.inliers,
         "matches": l.matches,
+        "guided_matches": l.guided_matches,
         "keypoints": l.keypoints,
         "candidates": l.candidates,
         "retrieved": retrieved,
