@@ -120,6 +120,9 @@ pub struct CandidateSettings {
     pub visibility_rel_tol: f64,
     /// Memory budget of the per-keyframe candidate cache (see [`CandidateCache`]).
     pub cache_bytes: usize,
+    /// Place each visible point where the field renders the surface along the keyframe's ray
+    /// to it, instead of where the keyframe's own depth put it.
+    pub field_depth: bool,
 }
 
 impl Default for CandidateSettings {
@@ -128,6 +131,7 @@ impl Default for CandidateSettings {
             max_candidates: 4096,
             visibility_rel_tol: 0.05,
             cache_bytes: DEFAULT_CACHE_BYTES,
+            field_depth: false,
         }
     }
 }
@@ -227,7 +231,12 @@ pub fn neural_candidates(
             continue;
         }
         out.ids.push(i);
-        out.points.push(surface[i as usize]);
+        out.points.push(if settings.field_depth {
+            let dir = (surface[i as usize].coords - c) / d;
+            Point3::from(c + dir * z)
+        } else {
+            surface[i as usize]
+        });
         out.desc.extend_from_slice(desc);
         out.ctx.extend_from_slice(ctx);
     }
@@ -470,6 +479,35 @@ mod tests {
         for &(i, _) in &sel {
             let px = k.project(&(pose.inverse() * pts[i as usize])).unwrap();
             assert!(k.contains(&px));
+        }
+    }
+
+    #[test]
+    fn with_field_depth_a_point_moves_along_its_ray_to_the_rendered_surface() {
+        let (pose, k) = camera();
+        // The keyframe's depth put the points at z = 2; the field's surface is at z = 2.04.
+        let scene = Scene {
+            wall: 2.04,
+            occluder: (1.0, [9.0, 9.0], 0.1),
+        };
+        let pts = wall_points();
+        let sensor =
+            neural_candidates(&pts, &pose, &k, &scene, &CandidateSettings::default()).unwrap();
+        let field = CandidateSettings {
+            field_depth: true,
+            ..CandidateSettings::default()
+        };
+        let moved = neural_candidates(&pts, &pose, &k, &scene, &field).unwrap();
+        assert_eq!(sensor.ids, moved.ids);
+        assert_eq!(
+            sensor.desc, moved.desc,
+            "features are rendered at the stored point"
+        );
+        for ((a, b), id) in sensor.points.iter().zip(&moved.points).zip(&moved.ids) {
+            assert_eq!(a, &pts[*id as usize]);
+            assert!((b.z - 2.04).abs() < 1e-5, "{b:?}");
+            // Same ray from the camera centre (the origin).
+            assert!((a.coords.normalize() - b.coords.normalize()).norm() < 1e-6);
         }
     }
 

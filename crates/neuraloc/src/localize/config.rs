@@ -21,6 +21,16 @@ pub enum Matcher {
     NearestNeighbour,
 }
 
+/// Where a neural map's candidate points are placed along their keyframe's ray.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum CandidateDepth {
+    /// Where the keyframe's own depth measured them (as stored in the map).
+    Sensor,
+    /// On the surface the field renders along the ray.
+    Field,
+}
+
 /// A named set of switches: the method and its ablations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -134,6 +144,10 @@ pub struct LocalizeConfig {
     /// A candidate point is visible from the reference camera when its depth is within this
     /// fraction of the rendered depth.
     pub visibility_rel_tol: f64,
+    /// Where a neural map's candidate points are: "sensor" (lifted with their keyframe's own
+    /// depth, as stored) or "field" (moved along the keyframe's ray to the surface the field
+    /// renders there, the consensus of every mapping view).
+    pub candidate_depth: CandidateDepth,
     /// Seed of RANSAC's sampling.
     pub seed: u64,
     /// Resolution factor of the query image given to the context network (1 = full).
@@ -181,6 +195,10 @@ impl Default for LocalizeConfig {
             // The occlusion test: a candidate is visible from the reference camera when its
             // depth is within 5 % of the depth rendered there.
             visibility_rel_tol: 0.05,
+            // The field fuses every mapping view's depth; one keyframe's depth is one noisy
+            // view: redkitchen dev split under the SfM truth, 0.64 -> 0.57 cm, recall
+            // (1 cm, 1 deg) 77.8 -> 80.0 % on the same map.
+            candidate_depth: CandidateDepth::Field,
             seed: 0,
             // The context is smooth at stride 16, so half resolution keeps it and quarters its
             // cost.
@@ -228,6 +246,7 @@ impl LocalizeConfig {
     pub fn candidate_settings(&self) -> super::candidates::CandidateSettings {
         super::candidates::CandidateSettings {
             visibility_rel_tol: self.visibility_rel_tol,
+            field_depth: self.candidate_depth == CandidateDepth::Field,
             cache_bytes: (self.candidate_cache_mib * (1u64 << 20) as f64) as usize,
             ..Default::default()
         }

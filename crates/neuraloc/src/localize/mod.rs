@@ -14,7 +14,7 @@ pub mod pipeline;
 mod tests;
 pub mod wire;
 
-pub use config::{GraphConfig, LocalizeConfig, Matcher, Variant};
+pub use config::{CandidateDepth, GraphConfig, LocalizeConfig, Matcher, Variant};
 pub use featurizer::ModelFeaturizer;
 pub use graph::{build_graph, GraphError, Side, SparseGraph};
 pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
