@@ -73,7 +73,14 @@ fn synthetic_scene_end_to_end_and_bad_input() {
     assert_eq!(matches.len(), 8);
     for (info, l) in &matches {
         let Some(est) = l.pose else { continue };
-        assert_eq!(l.correspondences.len(), l.matches);
+        // The correspondences are those of the returned pose: the guided re-matching's when
+        // its pose was kept.
+        let used = if l.guided_matches > 0 {
+            l.guided_matches
+        } else {
+            l.matches
+        };
+        assert_eq!(l.correspondences.len(), used);
         assert_eq!(
             l.correspondences.iter().filter(|c| c.inlier).count(),
             l.inliers
