@@ -29,4 +29,4 @@ pub use pose_provenance::{PoseProvenance, PoseSource};
 pub use pose_source::{apply_pose_source, PoseOptions};
 pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};
 pub use summary::{summarize, DatasetSummary};
-pub use synth::{SynthConfig, SyntheticScene};
+pub use synth::{BuildingConfig, SynthConfig, SyntheticBuilding, SyntheticScene};

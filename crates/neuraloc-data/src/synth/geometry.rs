@@ -61,7 +61,8 @@ pub struct Room {
     pub boxes: Vec<Aabb>,
 }
 
-fn face_normal(face: u32) -> Vector3<f64> {
+/// The outward normal of face `face` of a box (the face order of [`SurfaceId`]).
+pub(crate) fn face_normal(face: u32) -> Vector3<f64> {
     let mut n = Vector3::zeros();
     n[(face / 2) as usize] = if face.is_multiple_of(2) { -1.0 } else { 1.0 };
     n
@@ -145,7 +146,7 @@ impl Room {
 }
 
 /// Entry distance and entry face of a ray into a box (slab method), if it enters ahead.
-fn enter_box(b: &Aabb, o: &Point3<f64>, d: &Vector3<f64>) -> Option<(f64, u32)> {
+pub(crate) fn enter_box(b: &Aabb, o: &Point3<f64>, d: &Vector3<f64>) -> Option<(f64, u32)> {
     let mut t_enter = f64::NEG_INFINITY;
     let mut t_exit = f64::INFINITY;
     let mut face = 0u32;

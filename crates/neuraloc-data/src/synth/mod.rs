@@ -1,32 +1,49 @@
 //! A synthetic RGB-D scene with exact ground truth: a procedural room (floor, ceiling, walls,
 //! furniture boxes) with rich textures, ray-cast analytically to colour and depth at any
 //! resolution, along a mapping trajectory and a separate query trajectory (queries sit between
-//! mapping views), all deterministic from a seed.
+//! mapping views), all deterministic from a seed; and a procedural building of such rooms
+//! along a corridor ([`SyntheticBuilding`]), for building-scale maps.
 //!
 //! [`SyntheticScene`] implements [`Dataset`] in memory (frames are rendered on load, nothing
 //! touches the disk); [`SyntheticScene::write`] saves it in the own-data format. The exact
 //! geometry ([`Room::raycast`], [`Room::signed_distance`]) is public for tests of the field.
+//! Both scenes' geometries implement [`SceneGeometry`], which the renderer ([`render`]) and the
+//! own-data writer serve; either can add a depth sensor's noise ([`DepthNoise`]).
 
+pub mod building;
+pub mod building_metadata;
+pub mod building_plan;
+pub mod building_scene;
+mod building_trajectory;
+mod bvh;
+pub mod depth_noise;
 pub mod geometry;
+pub mod render;
+pub mod scene_geometry;
 pub mod texture;
 mod trajectory;
+mod writer;
 
 use std::path::Path;
 
-use image::{DynamicImage, ImageBuffer, Luma, RgbImage};
-use nalgebra::{Point2, Point3};
+use image::RgbImage;
 use neuraloc_geometry::{Intrinsics, Pose};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
 
+pub use building::{Building, BuildingRoom, Space};
+pub use building_metadata::{BuildingMetadata, FrameRecord, RoomRecord, METADATA_FILE};
+pub use building_plan::{Side, DOOR_HEIGHT, DOOR_WIDTH, MAX_ROOMS};
+pub use building_scene::{BuildingConfig, SyntheticBuilding, MAX_FRAMES_PER_ROOM};
+pub use depth_noise::{DepthNoise, Disparity};
 pub use geometry::{Aabb, Hit, Room, SurfaceId};
+pub use render::Sampling;
+pub use scene_geometry::SceneGeometry;
 
 use crate::dataset::{Dataset, Format};
 use crate::error::{DataError, Result};
-use crate::formats::{write_camera_toml, CameraConfig};
+use crate::formats::CameraConfig;
 use crate::frame::{DepthEncoding, Frame, FrameInfo, FrameSource, Role};
-use crate::io::{pose_to_text, write_atomic, write_png};
 
 /// Raw depth units per metre when a synthetic scene is written to disk (0.2 mm steps; rooms
 /// are small enough that the farthest surface stays below 65535 / 5000 = 13 m).
@@ -44,6 +61,8 @@ pub struct SynthConfig {
     pub t_colour_depth: Pose,
     /// Colour samples per pixel along each axis (anti-aliasing; depth always uses the centre).
     pub supersampling: u32,
+    /// The depth sensor's errors; `None`: exact depth.
+    pub depth_noise: Option<DepthNoise>,
 }
 
 /// A pinhole camera of the given size with a horizontal field of view of about 65 degrees.
@@ -71,6 +90,7 @@ impl SynthConfig {
             k_depth: k,
             t_colour_depth: Pose::identity(),
             supersampling: 2,
+            depth_noise: None,
         }
     }
 
@@ -97,7 +117,16 @@ impl SynthConfig {
         self
     }
 
+    /// A depth sensor model applied to the rendered depth (`None`: exact depth).
+    pub fn with_depth_noise(mut self, noise: Option<DepthNoise>) -> Self {
+        self.depth_noise = noise;
+        self
+    }
+
     fn validate(&self) -> Result<()> {
+        if let Some(noise) = &self.depth_noise {
+            noise.validate()?;
+        }
         for k in [&self.k_colour, &self.k_depth] {
             k.validate()
                 .map_err(|e| DataError::Setting(format!("synthetic camera: {e}")))?;
@@ -247,56 +276,34 @@ impl SyntheticScene {
 
     /// Renders z-depth (metres along the optical axis, row-major) seen by a camera.
     pub fn render_depth(&self, t_world_cam: &Pose, k: &Intrinsics) -> Vec<f32> {
-        let (w, h) = (k.width as usize, k.height as usize);
-        let origin = Point3::from(t_world_cam.translation.vector);
-        let r = t_world_cam.rotation;
-        let mut depth = vec![0f32; w * h];
-        depth.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
-            for (u, out) in row.iter_mut().enumerate() {
-                // The camera-frame direction has z = 1, so the ray parameter is the z-depth.
-                let d = r * k.ray_direction(&Point2::new(u as f64, v as f64));
-                *out = self
-                    .room
-                    .raycast(&origin, &d, 0.0)
-                    .map_or(0.0, |hit| hit.t as f32);
-            }
-        });
-        depth
+        render::depth(&self.room, t_world_cam, k)
     }
 
     /// Renders the colour image seen by a camera (supersampled box filter).
     pub fn render_colour(&self, t_world_cam: &Pose, k: &Intrinsics) -> RgbImage {
-        let (w, h) = (k.width as usize, k.height as usize);
-        let origin = Point3::from(t_world_cam.translation.vector);
-        let r = t_world_cam.rotation;
-        let s = self.config.supersampling as usize;
-        let mut buf = vec![0u8; w * h * 3];
-        buf.par_chunks_mut(w * 3).enumerate().for_each(|(v, row)| {
-            for u in 0..w {
-                let mut acc = [0f32; 3];
-                for sy in 0..s {
-                    for sx in 0..s {
-                        let px = u as f64 - 0.5 + (sx as f64 + 0.5) / s as f64;
-                        let py = v as f64 - 0.5 + (sy as f64 + 0.5) / s as f64;
-                        let d = r * k.ray_direction(&Point2::new(px, py));
-                        if let Some(hit) = self.room.raycast(&origin, &d, 0.0) {
-                            let c = self.surface_colour(&hit);
-                            for i in 0..3 {
-                                acc[i] += c[i];
-                            }
-                        }
-                    }
-                }
-                let n = (s * s) as f32;
-                for i in 0..3 {
-                    row[u * 3 + i] = (acc[i] / n * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
-                }
-            }
-        });
-        ImageBuffer::from_raw(k.width, k.height, buf).expect("buffer has the image's size")
+        let shade = |hit: &Hit| self.surface_colour(hit);
+        render::colour(
+            &self.room,
+            &shade,
+            t_world_cam,
+            k,
+            self.config.supersampling,
+        )
     }
 
-    fn check(&self, info: &FrameInfo) -> Result<()> {
+    /// The depth a frame's sensor gives: exact, or with the configured noise (seeded by the
+    /// scene's seed and the frame's index).
+    fn sensor_depth(&self, info: &FrameInfo, index: usize) -> Vec<f32> {
+        match &self.config.depth_noise {
+            None => self.render_depth(&info.pose_depth(), &info.k_depth),
+            Some(noise) => {
+                let exact = render::depth_samples(&self.room, &info.pose_depth(), &info.k_depth);
+                noise.apply(self.config.seed, index as u64, &exact)
+            }
+        }
+    }
+
+    fn check(&self, info: &FrameInfo) -> Result<usize> {
         let FrameSource::Synthetic { index } = info.source else {
             return Err(DataError::ForeignFrame {
                 name: info.name.clone(),
@@ -313,60 +320,20 @@ impl SyntheticScene {
                 ),
             });
         }
-        Ok(())
+        Ok(index)
     }
 
     /// Writes the scene in the own-data format (`camera.toml`, frames, `mapping.txt`,
     /// `query.txt`) into `dir`, which is created; each file is written atomically.
     pub fn write(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-        for sub in ["mapping", "query"] {
-            let d = dir.join(sub);
-            std::fs::create_dir_all(&d).map_err(|e| DataError::io(&d, e))?;
-        }
         let encoding = DepthEncoding::new(DEPTH_SCALE, vec![0]);
-        let frames: Vec<&FrameInfo> = self.mapping.iter().chain(&self.query).collect();
-        frames.par_iter().try_for_each(|info| -> Result<()> {
-            let frame = self.load(info)?;
-            write_png(
-                &dir.join(format!("{}.color.png", info.name)),
-                &DynamicImage::ImageRgb8(frame.colour),
-            )?;
-            let raw: Vec<u16> = frame
-                .depth
-                .iter()
-                .map(|&z| (z as f64 * DEPTH_SCALE).round().clamp(0.0, 65534.0) as u16)
-                .collect();
-            let depth: ImageBuffer<Luma<u16>, Vec<u16>> =
-                ImageBuffer::from_raw(info.k_depth.width, info.k_depth.height, raw)
-                    .expect("depth has the image's size");
-            write_png(
-                &dir.join(format!("{}.depth.png", info.name)),
-                &DynamicImage::ImageLuma16(depth),
-            )?;
-            write_atomic(
-                &dir.join(format!("{}.pose.txt", info.name)),
-                pose_to_text(&info.pose).as_bytes(),
-            )
-        })?;
-        let list = |frames: &[FrameInfo]| {
-            frames
-                .iter()
-                .map(|f| format!("{}\n", f.name))
-                .collect::<String>()
-        };
-        write_atomic(&dir.join("mapping.txt"), list(&self.mapping).as_bytes())?;
-        write_atomic(&dir.join("query.txt"), list(&self.query).as_bytes())?;
-        // camera.toml last: a folder without it is not mistaken for a complete dataset.
-        write_camera_toml(
-            dir,
-            &CameraConfig::from_cameras(
-                self.config.k_colour,
-                self.config.k_depth,
-                &self.config.t_colour_depth,
-                &encoding,
-            ),
-        )
+        let cameras = CameraConfig::from_cameras(
+            self.config.k_colour,
+            self.config.k_depth,
+            &self.config.t_colour_depth,
+            &encoding,
+        );
+        writer::write_own_data(self, dir, &cameras, &[])
     }
 }
 
@@ -384,16 +351,16 @@ impl Dataset for SyntheticScene {
         &self.query
     }
     fn load(&self, info: &FrameInfo) -> Result<Frame> {
-        self.check(info)?;
+        let index = self.check(info)?;
         Ok(Frame {
             info: info.clone(),
             colour: self.render_colour(&info.pose, &info.k_colour),
-            depth: self.render_depth(&info.pose_depth(), &info.k_depth),
+            depth: self.sensor_depth(info, index),
         })
     }
     fn load_depth(&self, info: &FrameInfo) -> Result<Vec<f32>> {
-        self.check(info)?;
-        Ok(self.render_depth(&info.pose_depth(), &info.k_depth))
+        let index = self.check(info)?;
+        Ok(self.sensor_depth(info, index))
     }
     fn load_colour(&self, info: &FrameInfo) -> Result<RgbImage> {
         self.check(info)?;

@@ -11,9 +11,9 @@ use rand_chacha::ChaCha8Rng;
 use super::geometry::Room;
 
 /// Free space required around a camera centre (metres).
-const CLEARANCE: f64 = 0.3;
+pub(crate) const CLEARANCE: f64 = 0.3;
 /// The nearest surface the optical axis may hit (metres): views into a wall are useless.
-const MIN_VIEW_DISTANCE: f64 = 0.8;
+pub(crate) const MIN_VIEW_DISTANCE: f64 = 0.8;
 
 /// Camera-to-world pose at `eye` looking at `target`, OpenCV axes, world z up, rolled by `roll`.
 pub(crate) fn look_at(eye: Point3<f64>, target: Point3<f64>, roll: f64) -> Pose {
