@@ -23,3 +23,47 @@ fn redkitchen_is_one_submap() {
         neuraloc::data::Dataset::mapping(&dataset).len()
     );
 }
+
+#[test]
+fn a_synthetic_building_splits_along_its_rooms() {
+    use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding};
+    use neuraloc::data::Dataset;
+    let building =
+        SyntheticBuilding::new(BuildingConfig::new(11, 6, 80, 60).with_frames_per_room(16, 2))
+            .unwrap();
+    let plan = neuraloc::mapping::partition::plan(&building).unwrap();
+    let mapping = building.mapping();
+    let rooms = |frames: &[usize]| -> Vec<Option<usize>> {
+        frames.iter().map(|&i| building.room_of(&mapping[i])).collect()
+    };
+    eprintln!("building: extent cap {:.2} m", plan.settings.max_extent_m);
+    for (s, m) in plan.submaps.iter().enumerate() {
+        eprintln!(
+            "submap {s}: {} frames ({} training), extent {:.2} m, rooms {:?}",
+            m.frames.len(),
+            m.training_frames.len(),
+            m.extent(),
+            rooms(&m.frames)
+        );
+    }
+    assert!(plan.unplaced.is_empty());
+    // No submap outgrows the cap, and the frames of one room are not spread over submaps:
+    // each room's frames are (nearly all) in one submap.
+    for m in &plan.submaps {
+        assert!(m.extent() <= plan.settings.max_extent_m + 1e-9);
+    }
+    for room in 0..6 {
+        let mut per_submap: Vec<usize> = plan
+            .submaps
+            .iter()
+            .map(|m| rooms(&m.frames).iter().filter(|r| **r == Some(room)).count())
+            .collect();
+        per_submap.sort_unstable();
+        let total: usize = per_submap.iter().sum();
+        assert!(
+            *per_submap.last().unwrap() as f64 >= 0.9 * total as f64,
+            "room {room} split over submaps: {per_submap:?}"
+        );
+    }
+    assert!(plan.submaps.len() >= 2, "a 6-room building is one submap");
+}

@@ -21,8 +21,10 @@
 //! in one tile; why not keyframe k-means on camera centres: cameras on either side of a wall
 //! are close in space but see nothing in common.
 //!
-//! `max_extent_m` is derived from the depth: twice the far end of the depth range (what the
-//! sensor sees from one place), at least [`MIN_EXTENT_M`]. Voxels are a 64th of it.
+//! `max_extent_m` is derived from the depth: four times the median depth (a view's typical
+//! reach, both ways across the place the camera stands in), at least [`MIN_EXTENT_M`]. Not the
+//! far end of the depth range: one view down a corridor would let a submap span the building.
+//! Voxels are a 64th of it.
 
 use std::collections::HashMap;
 
@@ -39,6 +41,9 @@ const VOXELS_PER_EXTENT: f64 = 64.0;
 /// A voxel counts as observed by a frame when this many of its sampled points fall in it
 /// (single points are often depth noise or flying pixels at edges).
 const MIN_POINTS_PER_VOXEL: usize = 2;
+
+/// The share of a frame's voxels left out at each end of each axis of its bounds.
+const BOUNDS_QUANTILE: f64 = 0.05;
 
 /// What the partition is derived from.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -57,10 +62,9 @@ pub struct PartitionSettings {
 }
 
 impl PartitionSettings {
-    /// The settings for a sensor whose depth reaches `far_depth_m` (a high percentile of the
-    /// measured depth) and `frames` mapping frames.
-    pub fn derived(far_depth_m: f64, frames: usize) -> Self {
-        let max_extent_m = (2.0 * far_depth_m).max(MIN_EXTENT_M);
+    /// The settings for frames whose median depth is `median_depth_m`, and `frames` of them.
+    pub fn derived(median_depth_m: f64, frames: usize) -> Self {
+        let max_extent_m = (4.0 * median_depth_m).max(MIN_EXTENT_M);
         Self {
             max_extent_m,
             voxel_m: max_extent_m / VOXELS_PER_EXTENT,
@@ -100,12 +104,17 @@ impl Footprint {
             }
             i += run;
         }
+        // Robust bounds: the few voxels a frame sees through a door or down a corridor must
+        // not stretch its cluster's extent.
         let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for &k in &voxels {
-            let c = voxel_centre(k, voxel_m);
+        if !voxels.is_empty() {
+            let centres: Vec<[f64; 3]> = voxels.iter().map(|&k| voxel_centre(k, voxel_m)).collect();
             for a in 0..3 {
-                min[a] = min[a].min(c[a] - 0.5 * voxel_m);
-                max[a] = max[a].max(c[a] + 0.5 * voxel_m);
+                let mut v: Vec<f64> = centres.iter().map(|c| c[a]).collect();
+                v.sort_by(f64::total_cmp);
+                let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+                min[a] = at(BOUNDS_QUANTILE) - 0.5 * voxel_m;
+                max[a] = at(1.0 - BOUNDS_QUANTILE) + 0.5 * voxel_m;
             }
         }
         Self { voxels, min, max }
@@ -278,10 +287,17 @@ pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Parti
                 *with.entry(a).or_default() += s;
             }
         }
-        let target = with
-            .into_iter()
-            .max_by_key(|&(r, s)| (s, std::cmp::Reverse(r)))
-            .map(|(r, _)| r)
+        // The neighbour shared with most among those the merge keeps within the cap, else
+        // among all: a cluster too small to train stays out of no submap.
+        let fits = |r: usize, c: &Clusters| c.merged_extent(small, r) <= settings.max_extent_m;
+        let best = |within: bool, c: &Clusters| {
+            with.iter()
+                .filter(|&(&r, _)| !within || fits(r, c))
+                .max_by_key(|&(&r, &s)| (s, std::cmp::Reverse(r)))
+                .map(|(&r, _)| r)
+        };
+        let target = best(true, &c)
+            .or_else(|| best(false, &c))
             // Seeing nothing in common with anything: the nearest cluster by bounds.
             .unwrap_or_else(|| {
                 *roots
@@ -339,7 +355,7 @@ const FOOTPRINT_POINTS: f64 = 4800.0;
 pub fn plan(dataset: &dyn Dataset) -> Result<Partition, DataError> {
     let stats = dataset_stats(dataset, StatsOptions::default())?;
     let mapping = dataset.mapping();
-    let settings = PartitionSettings::derived(stats.depth.max, mapping.len());
+    let settings = PartitionSettings::derived(stats.depth.median, mapping.len());
     let footprints = mapping
         .par_iter()
         .map(|info| {
@@ -427,7 +443,7 @@ mod tests {
     fn settings(frames: usize) -> PartitionSettings {
         PartitionSettings {
             min_frames: 3,
-            ..PartitionSettings::derived(3.5, frames)
+            ..PartitionSettings::derived(1.75, frames)
         }
     }
 
@@ -545,10 +561,10 @@ mod tests {
     #[test]
     fn derived_settings_follow_the_depth_and_never_split_a_room() {
         assert_eq!(
-            PartitionSettings::derived(2.0, 100).max_extent_m,
+            PartitionSettings::derived(1.0, 100).max_extent_m,
             MIN_EXTENT_M
         );
-        let far = PartitionSettings::derived(6.0, 1000);
+        let far = PartitionSettings::derived(3.0, 1000);
         assert_eq!(far.max_extent_m, 12.0);
         assert_eq!(far.min_frames, 20);
         assert!((far.voxel_m - 12.0 / 64.0).abs() < 1e-12);
