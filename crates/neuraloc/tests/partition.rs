@@ -34,7 +34,10 @@ fn a_synthetic_building_splits_along_its_rooms() {
     let plan = neuraloc::mapping::partition::plan(&building).unwrap();
     let mapping = building.mapping();
     let rooms = |frames: &[usize]| -> Vec<Option<usize>> {
-        frames.iter().map(|&i| building.room_of(&mapping[i])).collect()
+        frames
+            .iter()
+            .map(|&i| building.room_of(&mapping[i]))
+            .collect()
     };
     eprintln!("building: extent cap {:.2} m", plan.settings.max_extent_m);
     for (s, m) in plan.submaps.iter().enumerate() {
@@ -56,7 +59,12 @@ fn a_synthetic_building_splits_along_its_rooms() {
         let mut per_submap: Vec<usize> = plan
             .submaps
             .iter()
-            .map(|m| rooms(&m.frames).iter().filter(|r| **r == Some(room)).count())
+            .map(|m| {
+                rooms(&m.frames)
+                    .iter()
+                    .filter(|r| **r == Some(room))
+                    .count()
+            })
             .collect();
         per_submap.sort_unstable();
         let total: usize = per_submap.iter().sum();
