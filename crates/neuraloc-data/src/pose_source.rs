@@ -16,9 +16,14 @@
 //!
 //! Why not a scale fitted to the depth alone (ICP between the depth of frame pairs, the
 //! displacement along their baseline): on redkitchen under the SfM poses that fit gave 1.055
-//! with a spread of 3 % between pairs, against 0.991-1.004 from the trajectories. The depth
-//! placed by the SfM poses disagrees between far-apart frames by centimetres in directions
-//! that are not a scale, so the pairs measure that disagreement more than the scale.
+//! with a spread of 3 % between pairs, and the median ICP correction of the consistency check
+//! is smallest at 1.02, against 0.991-1.004 from the trajectories. Localization decides: maps
+//! built at 0.98 / 0.9933 (this fit) / 1.02 localize the dev queries to 0.66 / 0.65 / 0.93 cm
+//! (recall (1 cm, 1 deg) 73.2 / 73.8 / 57.0 %), and their keyframes' self-localization
+//! corrections are smallest at this fit. Depth against depth measures the depth camera's own
+//! lens and noise; localization matches colour against depth, as the trajectory tracked on
+//! the depth does. The same runs keep the calibrated extrinsic over none (57.0 against
+//! 53.2 % at 1.02), which the consistency check also preferred the other way.
 //!
 //! Frames meet the list's lines by name without the image extension (`seq-01/frame-000000`). A
 //! flat folder of one sequence (`frame-000000`, as `shared/data/7scenes-redkitchen`) meets the
