@@ -18,7 +18,8 @@ use super::geometry::Aabb;
 pub const DOOR_WIDTH: f64 = 0.9;
 /// Height of every door opening (metres).
 pub const DOOR_HEIGHT: f64 = 2.1;
-/// The most rooms a building may have (beyond, the corridor outgrows any depth sensor).
+/// The most rooms a building may have: a bound on generation time (about 5 s of CPU per room
+/// at the default resolution) and on the size of a test fixture, not on the method.
 pub const MAX_ROOMS: usize = 32;
 /// Buildings with up to this many rooms have them on one side of the corridor.
 const ONE_SIDE_UP_TO: usize = 3;
