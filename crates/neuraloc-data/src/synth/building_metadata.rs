@@ -5,10 +5,8 @@
 //! (`null` in the corridor). What later code needs to score retrieval by room (the wrong-submap
 //! rate) without the geometry.
 //!
-//! The structs derive serde's traits so that readers parse the file with `serde_json` (exact
-//! to the last bit with its `float_roundtrip` feature: the numbers are written as the shortest
-//! decimals that read back as the same f64); the writer is a few lines here because the data
-//! crate does not depend on a JSON library (a test checks that `serde_json` reads it back).
+//! Written and read with `serde_json` through the structs' derived traits (reading is exact
+//! to the last bit with its `float_roundtrip` feature).
 
 use serde::{Deserialize, Serialize};
 
@@ -112,184 +110,12 @@ impl BuildingMetadata {
             .collect()
     }
 
-    /// The file's text: pretty JSON, one line per frame.
+    /// The file's text: pretty JSON (numbers as the shortest decimals that read back as the
+    /// same f64).
     pub fn to_json(&self) -> String {
-        let aabb = |b: &Aabb| {
-            Json::Object(vec![
-                ("min", Json::numbers(&b.min)),
-                ("max", Json::numbers(&b.max)),
-            ])
-        };
-        let opt = |v: Option<usize>| v.map_or(Json::Null, |v| Json::Int(v as u64));
-        let side = |s: Side| {
-            Json::Str(match s {
-                Side::North => "north".into(),
-                Side::South => "south".into(),
-            })
-        };
-        let value = Json::Object(vec![
-            ("format", Json::Str(self.format.clone())),
-            ("version", Json::Int(self.version as u64)),
-            ("seed", Json::Int(self.seed)),
-            ("wall_thickness", Json::Num(self.wall_thickness)),
-            ("door_width", Json::Num(self.door_width)),
-            ("door_height", Json::Num(self.door_height)),
-            ("extent", aabb(&self.extent)),
-            (
-                "corridor",
-                Json::Object(vec![
-                    ("bounds", aabb(&self.corridor.bounds)),
-                    ("style_seed", Json::Int(self.corridor.style_seed)),
-                ]),
-            ),
-            (
-                "rooms",
-                Json::Array(
-                    self.rooms
-                        .iter()
-                        .map(|r| {
-                            Json::Object(vec![
-                                ("id", Json::Int(r.id as u64)),
-                                ("side", side(r.side)),
-                                ("bounds", aabb(&r.bounds)),
-                                ("origin", Json::numbers(&r.origin)),
-                                ("door", aabb(&r.door)),
-                                ("duplicate_of", opt(r.duplicate_of)),
-                                ("style_seed", Json::Int(r.style_seed)),
-                                (
-                                    "furniture_local",
-                                    Json::Array(r.furniture_local.iter().map(aabb).collect()),
-                                ),
-                            ])
-                        })
-                        .collect(),
-                ),
-            ),
-            (
-                "frames",
-                Json::Array(
-                    self.frames
-                        .iter()
-                        .map(|f| {
-                            Json::Object(vec![
-                                ("name", Json::Str(f.name.clone())),
-                                ("role", Json::Str(f.role.as_str().into())),
-                                ("room", opt(f.room)),
-                            ])
-                        })
-                        .collect(),
-                ),
-            ),
-        ]);
-        let mut out = String::new();
-        value.write(&mut out, 0);
-        out.push('\n');
-        out
-    }
-}
-
-/// Just enough JSON to write the metadata.
-enum Json {
-    Null,
-    Int(u64),
-    Num(f64),
-    Str(String),
-    Array(Vec<Json>),
-    Object(Vec<(&'static str, Json)>),
-}
-
-impl Json {
-    fn numbers(xs: &[f64]) -> Json {
-        Json::Array(xs.iter().map(|&x| Json::Num(x)).collect())
-    }
-
-    /// Scalars and arrays of scalars go on one line.
-    fn is_flat(&self) -> bool {
-        match self {
-            Json::Array(items) => items
-                .iter()
-                .all(|i| !matches!(i, Json::Array(_) | Json::Object(_))),
-            Json::Object(_) => false,
-            _ => true,
-        }
-    }
-
-    fn write(&self, out: &mut String, indent: usize) {
-        use std::fmt::Write;
-        match self {
-            Json::Null => out.push_str("null"),
-            Json::Int(v) => {
-                let _ = write!(out, "{v}");
-            }
-            // `{:?}` is the shortest text that reads back as the same f64 ("0.1", "2.0",
-            // "1e-7"): all valid JSON numbers. The metadata has no infinities or NaNs.
-            Json::Num(v) if v.is_finite() => {
-                let _ = write!(out, "{v:?}");
-            }
-            Json::Num(_) => out.push_str("null"),
-            Json::Str(s) => {
-                out.push('"');
-                for c in s.chars() {
-                    match c {
-                        '"' => out.push_str("\\\""),
-                        '\\' => out.push_str("\\\\"),
-                        c if (c as u32) < 0x20 => {
-                            let _ = write!(out, "\\u{:04x}", c as u32);
-                        }
-                        c => out.push(c),
-                    }
-                }
-                out.push('"');
-            }
-            Json::Array(items) => {
-                let inline = self.is_flat();
-                out.push('[');
-                for (i, item) in items.iter().enumerate() {
-                    if i > 0 {
-                        out.push(',');
-                        if inline {
-                            out.push(' ');
-                        }
-                    }
-                    if !inline {
-                        newline(out, indent + 1);
-                    }
-                    item.write(out, indent + 1);
-                }
-                if !inline && !items.is_empty() {
-                    newline(out, indent);
-                }
-                out.push(']');
-            }
-            Json::Object(members) => {
-                // Objects of flat members (a box, a frame) go on one line.
-                let inline = members.iter().all(|(_, v)| v.is_flat());
-                out.push('{');
-                for (i, (key, value)) in members.iter().enumerate() {
-                    if i > 0 {
-                        out.push(',');
-                        if inline {
-                            out.push(' ');
-                        }
-                    }
-                    if !inline {
-                        newline(out, indent + 1);
-                    }
-                    let _ = write!(out, "\"{key}\": ");
-                    value.write(out, indent + 1);
-                }
-                if !inline && !members.is_empty() {
-                    newline(out, indent);
-                }
-                out.push('}');
-            }
-        }
-    }
-}
-
-fn newline(out: &mut String, indent: usize) {
-    out.push('\n');
-    for _ in 0..indent {
-        out.push_str("  ");
+        let mut text = serde_json::to_string_pretty(self)
+            .expect("plain structs of numbers and strings always serialise");
+        text.push('\n');
+        text
     }
 }
