@@ -12,6 +12,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::furniture;
 use super::geometry::Aabb;
 
 /// Width of every door opening (metres).
@@ -108,11 +109,6 @@ pub fn duplicate_pairs(rooms: usize) -> usize {
     }
 }
 
-/// Whether two boxes overlap in plan view (x, y) by more than a hair.
-fn overlaps_xy(a: &Aabb, b: &Aabb) -> bool {
-    (0..2).all(|i| a.min[i] < b.max[i] - 1e-9 && b.min[i] < a.max[i] - 1e-9)
-}
-
 /// Furniture of a room of half extent (hx, hy) and height-free plan: cabinets, shelves and a
 /// sofa against the walls (never in front of the door), a table with an object on it near the
 /// centre, leaving a ring of free space for the cameras as the single room does.
@@ -132,63 +128,9 @@ fn furnish([hx, hy]: [f64; 2], door_x: f64, door_wall_y: f64, rng: &mut ChaCha8R
             max: [x1, y1, DOOR_HEIGHT],
         }
     };
-    let mut boxes = Vec::new();
-    let wall_boxes = rng.gen_range(4..=6);
-    for i in 0..wall_boxes {
-        let wall = i % 4;
-        let depth = rng.gen_range(0.3..0.55);
-        let width = rng.gen_range(0.6..1.4);
-        let height = rng.gen_range(0.45..2.0);
-        // Walls 0, 1: x- and x+ (the box runs along y); walls 2, 3: y- and y+.
-        let (along_half, across_half) = if wall < 2 { (hy, hx) } else { (hx, hy) };
-        let (lo, hi) = if wall % 2 == 0 {
-            (-across_half, -across_half + depth)
-        } else {
-            (across_half - depth, across_half)
-        };
-        let room_for = along_half - width / 2.0 - 0.05;
-        // A few tries to stand clear of the door; a box that never does is left out.
-        for _ in 0..8 {
-            let centre = rng.gen_range(-room_for..room_for);
-            let (a_min, a_max) = (centre - width / 2.0, centre + width / 2.0);
-            let b = if wall < 2 {
-                Aabb {
-                    min: [lo, a_min, 0.0],
-                    max: [hi, a_max, height],
-                }
-            } else {
-                Aabb {
-                    min: [a_min, lo, 0.0],
-                    max: [a_max, hi, height],
-                }
-            };
-            if !overlaps_xy(&b, &keep_out) {
-                boxes.push(b);
-                break;
-            }
-        }
-    }
-    // Near the centre: a table with an object on it (never reaches the keep-out: at most
-    // 0.3 hy from the centre, and hy >= 1.5 m).
-    let tx = rng.gen_range(-0.1..0.1) * hx;
-    let ty = rng.gen_range(-0.1..0.1) * hy;
-    let (thx, thy) = (rng.gen_range(0.12..0.2) * hx, rng.gen_range(0.12..0.2) * hy);
-    let th = rng.gen_range(0.7..0.8);
-    boxes.push(Aabb {
-        min: [tx - thx, ty - thy, 0.0],
-        max: [tx + thx, ty + thy, th],
-    });
-    let (ox, oy) = (
-        rng.gen_range(-0.5..0.5) * thx,
-        rng.gen_range(-0.5..0.5) * thy,
-    );
-    let os = rng.gen_range(0.1..0.2);
-    let top = th + rng.gen_range(0.15..0.4);
-    boxes.push(Aabb {
-        min: [tx + ox - os, ty + oy - os * 0.7, th],
-        max: [tx + ox + os, ty + oy + os * 0.7, top],
-    });
-    boxes
+    // The table near the centre never reaches the keep-out: at most 0.3 hy from the centre,
+    // and hy >= 1.5 m.
+    furniture::furnish([hx, hy], Some(&keep_out), rng)
 }
 
 fn draw_room(side: Side, rng: &mut ChaCha8Rng) -> RoomPlan {

@@ -17,6 +17,7 @@ pub mod building_scene;
 mod building_trajectory;
 mod bvh;
 pub mod depth_noise;
+mod furniture;
 pub mod geometry;
 pub mod render;
 pub mod scene_geometry;
@@ -159,58 +160,7 @@ fn generate_room(rng: &mut ChaCha8Rng) -> Room {
     let hx = rng.gen_range(2.0..3.0);
     let hy = rng.gen_range(1.7..2.5);
     let h = rng.gen_range(2.4..3.0);
-    let mut boxes = Vec::new();
-    // Against the walls: cabinets, shelves, a sofa.
-    let wall_boxes = rng.gen_range(4..=6);
-    for i in 0..wall_boxes {
-        let wall = i % 4;
-        let depth = rng.gen_range(0.3..0.55);
-        let width = rng.gen_range(0.6..1.4);
-        let height = rng.gen_range(0.45..2.0);
-        let (along_half, across_half) = if wall < 2 { (hy, hx) } else { (hx, hy) };
-        let centre =
-            rng.gen_range(-(along_half - width / 2.0 - 0.05)..(along_half - width / 2.0 - 0.05));
-        let (lo, hi) = if wall % 2 == 0 {
-            (-across_half, -across_half + depth)
-        } else {
-            (across_half - depth, across_half)
-        };
-        let (a_min, a_max) = (centre - width / 2.0, centre + width / 2.0);
-        let b = if wall < 2 {
-            Aabb {
-                min: [lo, a_min, 0.0],
-                max: [hi, a_max, height],
-            }
-        } else {
-            Aabb {
-                min: [a_min, lo, 0.0],
-                max: [a_max, hi, height],
-            }
-        };
-        boxes.push(b);
-    }
-    // Near the centre: a table with an object on it, and a low block.
-    let tx = rng.gen_range(-0.1..0.1) * hx;
-    let ty = rng.gen_range(-0.1..0.1) * hy;
-    let (thx, thy) = (rng.gen_range(0.12..0.2) * hx, rng.gen_range(0.12..0.2) * hy);
-    let th = rng.gen_range(0.7..0.8);
-    boxes.push(Aabb {
-        min: [tx - thx, ty - thy, 0.0],
-        max: [tx + thx, ty + thy, th],
-    });
-    let (ox, oy) = (
-        rng.gen_range(-0.5..0.5) * thx,
-        rng.gen_range(-0.5..0.5) * thy,
-    );
-    let os = rng.gen_range(0.1..0.2);
-    boxes.push(Aabb {
-        min: [tx + ox - os, ty + oy - os * 0.7, th],
-        max: [
-            tx + ox + os,
-            ty + oy + os * 0.7,
-            th + rng.gen_range(0.15..0.4),
-        ],
-    });
+    let boxes = furniture::furnish([hx, hy], None, rng);
     Room {
         bounds: Aabb {
             min: [-hx, -hy, 0.0],
