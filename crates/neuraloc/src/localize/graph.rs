@@ -243,8 +243,9 @@ fn dot_block(q: &[f32], c: &[f32], rows: usize, n: usize, d: usize, out: &mut [f
     }
 }
 
+/// The dot product of two rows (a cosine when both are normalised).
 #[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight independent accumulators let the compiler keep a full vector register of partial
     // sums per lane instead of one serial chain.
     let mut acc = [0f32; 8];

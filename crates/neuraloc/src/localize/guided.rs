@@ -17,7 +17,7 @@ use neuraloc_geometry::{Intrinsics, Pose};
 
 use super::candidates::Candidates;
 use super::config::GraphConfig;
-use super::graph::Side;
+use super::graph::{dot, Side};
 
 /// Nearest depth (metres) at which a projected candidate counts: a point at or behind the
 /// camera centre has no image position.
@@ -95,10 +95,6 @@ fn project(t_world_cam: &Pose, k: &Intrinsics, cand: &Candidates) -> Vec<Option<
                 .then(|| Point2::new(k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy))
         })
         .collect()
-}
-
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// Candidates sorted by image cell: `order[start[c]..start[c + 1]]` are the candidates of cell

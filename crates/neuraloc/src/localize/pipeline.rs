@@ -353,13 +353,14 @@ pub fn localize_features(
     } else {
         (&[][..], 0)
     };
+    let query = Side {
+        desc: &q.desc[..m * q.desc_dim],
+        desc_dim: q.desc_dim,
+        ctx: qctx,
+        ctx_dim: qdc,
+    };
     let graph = build_graph(
-        Side {
-            desc: &q.desc[..m * q.desc_dim],
-            desc_dim: q.desc_dim,
-            ctx: qctx,
-            ctx_dim: qdc,
-        },
+        query,
         Side {
             desc: &cand.desc,
             desc_dim: cand.desc_dim,
@@ -419,12 +420,6 @@ pub fn localize_features(
     out.ransac_iterations = outcome.iterations();
     if let (true, RansacOutcome::Pose(first)) = (cfg.guided_matching, &outcome) {
         let t = Instant::now();
-        let query = Side {
-            desc: &q.desc[..m * q.desc_dim],
-            desc_dim: q.desc_dim,
-            ctx: qctx,
-            ctx_dim: qdc,
-        };
         let guided = guided_pairs(
             &first.t_world_cam,
             k,
