@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use neuraloc::check_field::{check_field, FieldCheckOptions, FieldCheckReport};
+use neuraloc::check_field::{check_field, FieldCheckOptions, FieldCheckReport, MapFields};
 use neuraloc::data::Dataset;
 use neuraloc::localize::featurizer::ModelFeaturizer;
 use neuraloc::map::{read_header, MapKind, NeuralMap};
@@ -54,7 +54,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
         );
     }
     let map = NeuralMap::load(&args.map)?;
-    let field = map.field(&args.map)?;
+    let fields = MapFields::of(&map, &args.map)?;
     let models = match args.models.clone() {
         Some(m) => m,
         None => neuraloc::data::shared::models_dir()
@@ -79,7 +79,7 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
         colour_distortion: map.header.colour_distortion,
         ..Default::default()
     };
-    let report = check_field(&field, &featurizer, &dataset, &opts, &tick)
+    let report = check_field(&fields, &featurizer, &dataset, &opts, &tick)
         .with_context(|| format!("checking {} on {}", args.map.display(), args.dir.display()))?;
     bar.finish_and_clear();
     emit_report(&report, args.out.as_deref(), args.json, print_summary)

@@ -17,6 +17,7 @@ pub mod pose_source;
 pub mod shared;
 pub mod split;
 pub mod stats;
+pub mod subset;
 pub mod summary;
 pub mod synth;
 
@@ -28,5 +29,6 @@ pub use pose_list::{frame_key, PoseEntry, PoseList};
 pub use pose_provenance::{PoseProvenance, PoseSource};
 pub use pose_source::{apply_pose_source, PoseOptions};
 pub use stats::{DatasetStats, DepthRange, SceneBounds, StatsOptions};
+pub use subset::MappingSubset;
 pub use summary::{summarize, DatasetSummary};
 pub use synth::{BuildingConfig, SynthConfig, SyntheticBuilding, SyntheticScene};

@@ -40,8 +40,13 @@ pub struct RansacConfig {
     pub lo_lm_iterations: usize,
     /// Iterations of the final refinement on all inliers.
     pub final_lm_iterations: usize,
-    /// Scale of the Cauchy loss of the refinements, as a fraction of `threshold_px`.
+    /// Scale of the Cauchy loss of the local optimisations, as a fraction of `threshold_px`.
     pub loss_scale: f64,
+    /// Scale of the Cauchy loss of the final refinement on all inliers, in pixels, when it is
+    /// tighter than the local optimisations' (`loss_scale * threshold_px`, which is used
+    /// otherwise). The threshold must admit every correct match; the final pose is best set by
+    /// the matches that fit to about their keypoints' localization noise.
+    pub final_loss_px: Option<f64>,
     pub seed: u64,
 }
 
@@ -57,6 +62,7 @@ impl Default for RansacConfig {
             lo_lm_iterations: 10,
             final_lm_iterations: 50,
             loss_scale: 0.5,
+            final_loss_px: None,
             seed: 0,
         }
     }
@@ -85,6 +91,7 @@ impl RansacConfig {
             && self.confidence < 1.0
             && self.loss_scale.is_finite()
             && self.loss_scale > 0.0
+            && self.final_loss_px.is_none_or(|s| s.is_finite() && s > 0.0)
             && self.max_iterations >= 1
             && self.min_iterations <= self.max_iterations;
         if ok {
@@ -338,9 +345,11 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
         };
     }
     // Final refinement on all inliers; a second pass if the refined pose gathers more of them.
+    let lo_scale = cfg.loss_scale * cfg.threshold_px;
+    let final_loss = RobustLoss::Cauchy(cfg.final_loss_px.map_or(lo_scale, |s| s.min(lo_scale)));
     let final_cfg = RefineConfig {
         max_iterations: cfg.final_lm_iterations,
-        loss: lo_loss,
+        loss: final_loss,
         ..RefineConfig::default()
     };
     let mut pose = model;
@@ -542,6 +551,37 @@ mod tests {
             assert_eq!(again.inliers, est.inliers);
             assert_eq!(again.t_world_cam, est.t_world_cam);
         }
+    }
+
+    #[test]
+    fn a_tight_final_loss_follows_the_exact_matches_among_the_inliers() {
+        // A quarter of the matches are 3 px off in one direction: inliers at the 4 px
+        // threshold, but pulling a loosely refined pose towards themselves.
+        let mut p = PnpProblem::generate(&spec(400, 0.0, 0.3), 5);
+        for (i, px) in p.pixels.iter_mut().enumerate() {
+            if i % 4 == 0 {
+                px.x += 3.0;
+            }
+        }
+        let error = |final_loss_px| {
+            let cfg = RansacConfig {
+                final_loss_px,
+                ..RansacConfig::default()
+            };
+            let out = estimate_absolute_pose(&p.pixels, &p.world, &p.intrinsics, &cfg).unwrap();
+            p.errors(&out.pose().expect("a pose").t_world_cam)
+        };
+        let (loose_r, loose_t) = error(None);
+        let (tight_r, tight_t) = error(Some(0.5));
+        assert!(
+            tight_r < 0.5 * loose_r && tight_t < loose_t,
+            "tight {tight_r} deg {tight_t} rel, loose {loose_r} deg {loose_t} rel"
+        );
+        let bad = RansacConfig {
+            final_loss_px: Some(-1.0),
+            ..RansacConfig::default()
+        };
+        assert!(estimate_absolute_pose(&p.pixels, &p.world, &p.intrinsics, &bad).is_err());
     }
 
     #[test]

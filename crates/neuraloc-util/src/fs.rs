@@ -34,17 +34,71 @@ fn partial_path(path: &Path) -> std::io::Result<PathBuf> {
 /// Writes `bytes` to `path` atomically (see the module doc). On an error the temporary file is
 /// removed and `path` is untouched.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = partial_path(path)?;
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    let mut w = AtomicWriter::create(path)?;
+    w.write_all(bytes)?;
+    w.commit()
+}
+
+/// A file written piece by piece and published whole: the bytes go to a temporary file beside
+/// `path`; [`AtomicWriter::commit`] syncs it and renames it over `path`. Dropped without a
+/// commit (an error, a panic), it removes its temporary file and leaves `path` untouched. For
+/// outputs too large to assemble in memory first (a building's map).
+pub struct AtomicWriter {
+    target: PathBuf,
+    tmp: PathBuf,
+    file: Option<std::io::BufWriter<std::fs::File>>,
+}
+
+impl AtomicWriter {
+    pub fn create(path: &Path) -> std::io::Result<Self> {
+        let tmp = partial_path(path)?;
+        let file = std::fs::File::create(&tmp)?;
+        Ok(Self {
+            target: path.to_path_buf(),
+            tmp,
+            file: Some(std::io::BufWriter::with_capacity(1 << 20, file)),
+        })
     }
-    result
+
+    /// Syncs the bytes written and renames the temporary file over the target.
+    pub fn commit(mut self) -> std::io::Result<()> {
+        let file = self.file.take().expect("an AtomicWriter commits once");
+        let result = (|| {
+            let f = file.into_inner().map_err(|e| e.into_error())?;
+            f.sync_all()?;
+            std::fs::rename(&self.tmp, &self.target)
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        result
+    }
+}
+
+impl Write for AtomicWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.file.as_mut().expect("not committed").write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.as_mut().expect("not committed").flush()
+    }
+}
+
+/// Seeking flushes what is buffered first: a writer may go back to patch a length it learns
+/// at the end.
+impl std::io::Seek for AtomicWriter {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.file.as_mut().expect("not committed").seek(pos)
+    }
+}
+
+impl Drop for AtomicWriter {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -83,6 +137,25 @@ mod tests {
         names.sort();
         assert_eq!(names, vec!["out.bin", "sub"]);
         assert!(write_atomically(Path::new("/"), b"x").is_err());
+    }
+
+    #[test]
+    fn a_writer_dropped_without_commit_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big.bin");
+        write_atomically(&path, b"old").unwrap();
+        {
+            let mut w = AtomicWriter::create(&path).unwrap();
+            w.write_all(b"half of the new").unwrap();
+        }
+        assert_eq!(std::fs::read(&path).unwrap(), b"old");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        let mut w = AtomicWriter::create(&path).unwrap();
+        w.write_all(b"new, ").unwrap();
+        w.write_all(b"in two pieces").unwrap();
+        w.commit().unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"new, in two pieces");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 
     #[test]

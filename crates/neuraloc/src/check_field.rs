@@ -15,10 +15,12 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::geometry::metrics::nearest_rank;
-use crate::geometry::RadialDistortion;
+use crate::geometry::{Pose, RadialDistortion};
 use crate::localize::{LocalizeError, QueryFeaturizer};
+use crate::map::{MapFileError, NeuralMap};
 use crate::mapping::registered::RegisteredDepth;
 use crate::mapping::surface::lift_keypoint;
+use std::path::Path;
 
 /// What is sampled per frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,10 +109,55 @@ struct FrameSamples {
     ctx_cos: Vec<f64>,
 }
 
-/// Renders the field at every query frame of `dataset` (see the module doc). `on_frame` is
-/// called once per finished frame.
+/// The fields of a neural map's submaps, and which one renders a camera: the field of the
+/// submap whose keyframe is nearest to it (a building's rooms each have their own field).
+pub struct MapFields {
+    fields: Vec<NeuralField>,
+    /// Each keyframe's camera centre and submap.
+    keyframes: Vec<(nalgebra::Point3<f64>, usize)>,
+}
+
+impl MapFields {
+    /// Every submap's field of `map`; `path` names it in errors.
+    pub fn of(map: &NeuralMap, path: &Path) -> Result<Self, MapFileError> {
+        let fields = map
+            .submaps
+            .iter()
+            .map(|s| s.field(path))
+            .collect::<Result<Vec<_>, _>>()?;
+        let keyframes = (0..map.keyframes.len())
+            .map(|i| {
+                let c = map.keyframes[i].pose.translation.vector;
+                (c.into(), map.submap_of(i).unwrap_or(0))
+            })
+            .collect();
+        Ok(Self { fields, keyframes })
+    }
+
+    /// One field for every camera.
+    pub fn single(field: NeuralField) -> Self {
+        Self {
+            fields: vec![field],
+            keyframes: Vec::new(),
+        }
+    }
+
+    /// The field that renders a camera at `t_world_cam`.
+    pub fn for_camera(&self, t_world_cam: &Pose) -> &NeuralField {
+        let c: nalgebra::Point3<f64> = t_world_cam.translation.vector.into();
+        let nearest = self
+            .keyframes
+            .iter()
+            .min_by(|a, b| (a.0 - c).norm().total_cmp(&(b.0 - c).norm()))
+            .map_or(0, |k| k.1);
+        &self.fields[nearest.min(self.fields.len() - 1)]
+    }
+}
+
+/// Renders the map's fields at every query frame of `dataset` (see the module doc). `on_frame`
+/// is called once per finished frame.
 pub fn check_field(
-    field: &NeuralField,
+    fields: &MapFields,
     featurizer: &dyn QueryFeaturizer,
     dataset: &dyn Dataset,
     opts: &FieldCheckOptions,
@@ -123,6 +170,7 @@ pub fn check_field(
         .iter()
         .map(|info| {
             let frame = dataset.load(info)?;
+            let field = fields.for_camera(&frame.info.pose);
             let s = check_frame(field, featurizer, &frame, opts)?;
             on_frame();
             Ok(s)

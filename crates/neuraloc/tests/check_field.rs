@@ -2,7 +2,7 @@
 //! to within centimetres and descriptors that agree with XFeat's; a field with the same shape
 //! and untrained weights does neither (the check has teeth).
 
-use neuraloc::check_field::{check_field, FieldCheckOptions};
+use neuraloc::check_field::{check_field, FieldCheckOptions, MapFields};
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::field::field::NeuralField;
 use neuraloc::localize::ModelFeaturizer;
@@ -22,7 +22,8 @@ fn a_trained_map_renders_held_out_views_and_an_untrained_one_does_not() {
     opts.features.mapping_keypoints = 512;
     build_map(&scene, "synthetic", "official", &opts, &out, &mut |_| {}).unwrap();
     let map = NeuralMap::load(&out).unwrap();
-    let field = map.field(&out).unwrap();
+    let fields = MapFields::of(&map, &out).unwrap();
+    let field = map.submaps[0].field(&out).unwrap();
     let featurizer = ModelFeaturizer::for_map(&map.header.features, &models, 512, 0.5).unwrap();
     let frames = std::sync::atomic::AtomicUsize::new(0);
     let tick = || {
@@ -32,7 +33,7 @@ fn a_trained_map_renders_held_out_views_and_an_untrained_one_does_not() {
         depth_stride: 4,
         ..Default::default()
     };
-    let trained = check_field(&field, &featurizer, &scene, &cfg, &tick).unwrap();
+    let trained = check_field(&fields, &featurizer, &scene, &cfg, &tick).unwrap();
     assert_eq!(trained.frames, 3);
     assert_eq!(frames.into_inner(), 3);
     assert!(trained.depth_hit_fraction > 0.9, "{trained:?}");
@@ -46,7 +47,14 @@ fn a_trained_map_renders_held_out_views_and_an_untrained_one_does_not() {
     assert!(trained.context_cosine_mean > 0.6, "{trained:?}");
 
     let untrained = NeuralField::new(field.config().clone(), *field.bounds(), 1).unwrap();
-    let raw = check_field(&untrained, &featurizer, &scene, &cfg, &|| {}).unwrap();
+    let raw = check_field(
+        &MapFields::single(untrained),
+        &featurizer,
+        &scene,
+        &cfg,
+        &|| {},
+    )
+    .unwrap();
     assert!(
         raw.descriptor_cosine_mean < trained.descriptor_cosine_mean - 0.3,
         "untrained {} vs trained {}",

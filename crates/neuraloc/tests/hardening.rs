@@ -17,8 +17,8 @@ use neuraloc::localize::candidates::CandidateSettings;
 use neuraloc::localize::open_map;
 use neuraloc::map::ExplicitMap;
 use neuraloc::map::{
-    read_header, ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, NeuralMap, SceneBounds,
-    Tensor,
+    read_header, submap_info, ExtractorInfo, FeatureInfo, Keyframe, MapHeader, MapKind, NeuralMap,
+    SceneBounds, Submap, Tensor,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -177,18 +177,28 @@ fn damaged_and_foreign_files_are_clear_errors_never_panics() {
         &mut problems,
     );
 
+    let h = header(MapKind::Neural);
+    let field_box = neuraloc::field::hash_grid::Aabb::new(
+        h.bounds.min.map(|v| v as f32),
+        h.bounds.max.map(|v| v as f32),
+    )
+    .unwrap();
+    let field = neuraloc::field::field::FieldConfig::paper(8, 4, 0.1);
     let neural = NeuralMap {
-        header: header(MapKind::Neural),
-        field_tensors: vec![Tensor::new(
-            "grid.0",
-            vec![4, 2],
-            (0..8).map(|i| i as f32).collect(),
-        )],
+        header: h,
         keyframes: keyframes(2, 4),
-        surface_points: (0..10)
-            .map(|i| Point3::new(0.1 * i as f64 - 0.5, 0.0, 0.2))
-            .collect(),
-        keyframe_start: vec![0, 4, 10],
+        submaps: vec![Submap {
+            info: submap_info(field, field_box, 0..2, 2).unwrap(),
+            field_tensors: vec![Tensor::new(
+                "grid.0",
+                vec![4, 2],
+                (0..8).map(|i| i as f32).collect(),
+            )],
+            surface_points: (0..10)
+                .map(|i| Point3::new(0.1 * i as f64 - 0.5, 0.0, 0.2))
+                .collect(),
+            keyframe_start: vec![0, 4, 10],
+        }],
     };
     let path = dir.path().join("neural.nlmap");
     neural.save(&path).unwrap();

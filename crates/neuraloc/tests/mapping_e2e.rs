@@ -105,7 +105,8 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
         let n = kf.global.iter().map(|x| x * x).sum::<f32>().sqrt();
         assert!((n - 1.0).abs() < 1e-2, "keyframe {} norm {n}", kf.name);
     }
-    let field = map.field(&out).unwrap();
+    assert_eq!(map.submaps.len(), 1, "a room is one submap");
+    let field = map.submaps[0].field(&out).unwrap();
     let info = &scene.mapping()[3];
     eprintln!("phase timings: {:?}", side.timings_s);
     let truth = scene.load(info).unwrap();

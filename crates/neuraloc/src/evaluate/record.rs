@@ -32,6 +32,9 @@ pub struct QueryRecord {
     pub matches: usize,
     /// Retrieved reference keyframes (indices into the map's keyframes), best first.
     pub retrieved: Vec<usize>,
+    /// The submap the answer is from (maps of several submaps; `None` for one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub submap: Option<usize>,
     /// Wall time of the whole localization, ms.
     pub total_ms: f64,
     /// Milliseconds per stage (features, retrieval, candidates, graph, assignment, pnp).
@@ -72,9 +75,16 @@ impl QueryRecord {
             inliers,
             matches,
             retrieved,
+            submap: None,
             total_ms,
             stage_ms,
         }
+    }
+
+    /// The same record, naming the submap its answer is from.
+    pub fn with_submap(mut self, submap: Option<usize>) -> Self {
+        self.submap = submap;
+        self
     }
 
     /// The error, `None` when the query failed.

@@ -126,6 +126,12 @@ pub fn markdown(results: &Results) -> String {
             q.top1_relative_overlap,
             100.0 * q.any_retrieved_shares_surface
         ));
+        if let Some(w) = q.wrong_submap {
+            md.push_str(&format!(
+                "Submaps: {:.1} % of the localized queries were answered in a submap none of whose keyframes sees them (the wrong submap).\n",
+                100.0 * w
+            ));
+        }
     }
     md
 }

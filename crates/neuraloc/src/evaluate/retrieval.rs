@@ -32,6 +32,11 @@ pub struct RetrievalQuality {
     pub top1_relative_overlap: f64,
     /// Share of queries for which one of the retrieved keyframes sees >= 10 %.
     pub any_retrieved_shares_surface: f64,
+    /// Maps of several submaps: the share of the localized queries whose answer's submap has
+    /// no keyframe that sees >= 10 % of their surface (among queries that some keyframe of the
+    /// map sees): the pose was sought in the wrong place. `None` for a map of one submap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wrong_submap: Option<f64>,
 }
 
 /// Scores the retrievals recorded in `records` (one query each) against the geometry of
@@ -56,7 +61,7 @@ pub fn retrieval_quality(
         .par_iter()
         .map(|f| dataset.load_depth(f).ok())
         .collect::<Option<_>>()?;
-    let rows: Vec<(Vec<usize>, Vec<f64>)> = records
+    let rows: Vec<(Vec<usize>, Vec<f64>, Option<usize>)> = records
         .par_iter()
         .filter(|r| !r.retrieved.is_empty())
         .filter_map(|r| {
@@ -71,7 +76,7 @@ pub fn retrieval_quality(
                 .zip(&ref_depth)
                 .map(|(k, d)| s.seen_by(k, d, opts))
                 .collect();
-            Some((r.retrieved.clone(), row))
+            Some((r.retrieved.clone(), row, r.submap.filter(|_| r.success)))
         })
         .collect();
     if rows.is_empty() {
@@ -82,12 +87,28 @@ pub fn retrieval_quality(
     let s = score_retrieval(&top1, &overlap, MIN_SHARED);
     let any = rows
         .iter()
-        .filter(|(ret, row)| {
+        .filter(|(ret, row, _)| {
             ret.iter()
                 .any(|&k| row.get(k).is_some_and(|&v| v > MIN_SHARED))
         })
         .count();
+    // A submap is right when one of its keyframes sees the query.
+    let judged: Vec<bool> = rows
+        .iter()
+        .filter(|(_, row, _)| row.iter().any(|&v| v > MIN_SHARED))
+        .filter_map(|(_, row, submap)| {
+            let s = (*submap)?;
+            Some(
+                row.iter()
+                    .enumerate()
+                    .any(|(k, &v)| v > MIN_SHARED && map.submap_of(k) == s),
+            )
+        })
+        .collect();
+    let wrong_submap = (map.num_submaps() > 1 && !judged.is_empty())
+        .then(|| judged.iter().filter(|&&right| !right).count() as f64 / judged.len() as f64);
     Some(RetrievalQuality {
+        wrong_submap,
         queries: rows.len(),
         top1_shares_surface: s.shares_surface,
         top1_is_best: s.best_found,

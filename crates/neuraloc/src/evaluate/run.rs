@@ -150,6 +150,7 @@ pub fn run_queries(
                         features_ms + l.total_ms,
                         stage_ms,
                     )
+                    .with_submap(l.submap.filter(|_| map.num_submaps() > 1))
                 }
                 Err(e @ LocalizeError::Config(_)) => return Err(e.into()),
                 Err(e) => QueryRecord::new(

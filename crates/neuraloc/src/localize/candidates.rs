@@ -13,10 +13,10 @@
 //! Explicit map: the points observed in the keyframe, with their stored descriptors (visible by
 //! construction; the baseline stores no context).
 
+use super::lru::{LruCache, Weighed};
 use crate::geometry::{Intrinsics, Pose};
 use nalgebra::{Point2, Point3};
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 /// Candidate points of one or more keyframes.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -120,6 +120,9 @@ pub struct CandidateSettings {
     pub visibility_rel_tol: f64,
     /// Memory budget of the per-keyframe candidate cache (see [`CandidateCache`]).
     pub cache_bytes: usize,
+    /// Memory budget of the submaps a map read from its file holds at once (see
+    /// `maps::NeuralLocalizationMap::from_file`).
+    pub submap_cache_bytes: usize,
     /// Place each visible point where the field renders the surface along the keyframe's ray
     /// to it, instead of where the keyframe's own depth put it.
     pub field_depth: bool,
@@ -131,6 +134,7 @@ impl Default for CandidateSettings {
             max_candidates: 4096,
             visibility_rel_tol: 0.05,
             cache_bytes: DEFAULT_CACHE_BYTES,
+            submap_cache_bytes: DEFAULT_SUBMAP_CACHE_BYTES,
             field_depth: false,
         }
     }
@@ -282,109 +286,17 @@ pub fn explicit_candidates(
 /// room-sized map (a keyframe's candidates take about 1.3 kB per point, a few MB in all).
 pub const DEFAULT_CACHE_BYTES: usize = 512 << 20;
 
-/// Per-keyframe cache of candidates, filled on first use, within a memory budget: when a new
-/// keyframe's candidates do not fit, the least recently used keyframes are dropped (and
-/// rendered again if they are needed again). Without the bound a long-running service on a
-/// large map would end up holding every keyframe's rendered descriptors and context. The
-/// newest entry is always kept, so a budget smaller than one keyframe degrades to no reuse,
-/// not to failure. Concurrent queries may compute the same keyframe twice; the first result
-/// stored wins (the results are identical).
-pub struct CandidateCache {
-    budget_bytes: usize,
-    state: Mutex<CacheState>,
-}
+/// Default memory budget of the resident submaps (`localize.submap_cache_mib`).
+pub const DEFAULT_SUBMAP_CACHE_BYTES: usize = 1 << 30;
 
-#[derive(Default)]
-struct CacheState {
-    slots: HashMap<usize, CacheSlot>,
-    bytes: usize,
-    /// Advances on every hit and insertion; a slot's `last_used` is the clock at its last use.
-    clock: u64,
-}
+/// Per-keyframe cache of candidates, filled on first use, within a memory budget (see
+/// [`LruCache`]): without the bound a long-running service on a large map would end up
+/// holding every keyframe's rendered descriptors and context.
+pub type CandidateCache = LruCache<Candidates>;
 
-impl CacheState {
-    /// Advances the clock; the keyframe's candidates, marked as just used, if held.
-    fn touch(&mut self, keyframe: usize) -> Option<Arc<Candidates>> {
-        self.clock += 1;
-        let now = self.clock;
-        let slot = self.slots.get_mut(&keyframe)?;
-        slot.last_used = now;
-        Some(slot.candidates.clone())
-    }
-}
-
-struct CacheSlot {
-    candidates: Arc<Candidates>,
-    bytes: usize,
-    last_used: u64,
-}
-
-impl Default for CandidateCache {
-    fn default() -> Self {
-        Self::with_budget(DEFAULT_CACHE_BYTES)
-    }
-}
-
-impl CandidateCache {
-    /// An empty cache that holds at most `budget_bytes` of candidates (and always the newest).
-    pub fn with_budget(budget_bytes: usize) -> Self {
-        Self {
-            budget_bytes,
-            state: Mutex::default(),
-        }
-    }
-
-    pub fn get_or_compute(
-        &self,
-        keyframe: usize,
-        compute: impl FnOnce() -> Result<Candidates, String>,
-    ) -> Result<Arc<Candidates>, String> {
-        if let Some(c) = self.state.lock().expect("cache lock").touch(keyframe) {
-            return Ok(c);
-        }
-        // Computed outside the lock so that other keyframes are not blocked meanwhile.
-        let c = Arc::new(compute()?);
-        let mut st = self.state.lock().expect("cache lock");
-        if let Some(first) = st.touch(keyframe) {
-            return Ok(first);
-        }
-        let now = st.clock;
-        let bytes = c.heap_bytes();
-        st.bytes += bytes;
-        st.slots.insert(
-            keyframe,
-            CacheSlot {
-                candidates: c.clone(),
-                bytes,
-                last_used: now,
-            },
-        );
-        while st.bytes > self.budget_bytes && st.slots.len() > 1 {
-            let oldest = st
-                .slots
-                .iter()
-                .filter(|(k, _)| **k != keyframe)
-                .min_by_key(|(_, slot)| slot.last_used)
-                .map(|(k, _)| *k)
-                .expect("more than one slot");
-            let dropped = st.slots.remove(&oldest).expect("slot present");
-            st.bytes -= dropped.bytes;
-        }
-        Ok(c)
-    }
-
-    /// Keyframes whose candidates are held.
-    pub fn len(&self) -> usize {
-        self.state.lock().expect("cache lock").slots.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Memory held by the cached candidates.
-    pub fn bytes(&self) -> usize {
-        self.state.lock().expect("cache lock").bytes
+impl Weighed for Candidates {
+    fn heap_bytes(&self) -> usize {
+        Candidates::heap_bytes(self)
     }
 }
 
@@ -598,7 +510,7 @@ mod tests {
         let m = Candidates::merge(&[Arc::new(c0.clone()), Arc::new(c1), Arc::new(c0.clone())]);
         assert_eq!(m.ids, vec![0, 3, 1]);
         assert_eq!(m.desc.len(), 6);
-        let cache = CandidateCache::default();
+        let cache = CandidateCache::with_budget(DEFAULT_CACHE_BYTES);
         let mut calls = 0;
         for _ in 0..3 {
             cache

@@ -135,6 +135,11 @@ pub struct LocalizeConfig {
     /// RANSAC inlier threshold on the reprojection error, in pixels of a 640x480 image (scaled
     /// with the query's diagonal).
     pub ransac_threshold_px: f64,
+    /// Scale of the robust (Cauchy) loss of the pose's final refinement on its inliers, in
+    /// pixels of the query image (not scaled with its size: it stands for the keypoints'
+    /// localization noise, about a pixel at the resolution they are detected at); never looser
+    /// than RANSAC's local optimisation (half the inlier threshold).
+    pub refine_loss_px: f64,
     /// RANSAC stops once it is this sure to have drawn an all-inlier sample.
     pub ransac_confidence: f64,
     /// Upper bound of RANSAC iterations.
@@ -170,6 +175,20 @@ pub struct LocalizeConfig {
     /// Render the keyframes' candidates when the map is opened (as many as the budget holds):
     /// a flat latency for a longer start.
     pub preload_candidates: bool,
+    /// Maps of several submaps: the most submaps a query is localized in (the best-retrieved
+    /// first; see `submap_confident_inliers`), the pose with most inliers winning.
+    pub submaps_tried: usize,
+    /// Maps of several submaps: a pose with at least this many inliers ends the search across
+    /// submaps, unless the next submap retrieves within `submap_retrieval_margin`.
+    pub submap_confident_inliers: usize,
+    /// Maps of several submaps: the next submap is also tried, whatever the pose, when its best
+    /// keyframe's retrieval cosine is within this of the best one's (near-duplicate places,
+    /// which retrieval cannot tell apart).
+    pub submap_retrieval_margin: f32,
+    /// Memory budget of the submaps (fields and surface points) held at once, in MiB; beyond
+    /// it the least recently used are dropped and read back from the memory-mapped map file
+    /// when a query reaches them again.
+    pub submap_cache_mib: f64,
 }
 
 impl Default for LocalizeConfig {
@@ -189,6 +208,12 @@ impl Default for LocalizeConfig {
             // pose. Scaled with the image diagonal: a fixed pixel count would be far looser,
             // in angle, on a small image and let random matches form a consensus.
             ransac_threshold_px: 6.0,
+            // The inliers within 6 px include matches to a neighbouring point a few pixels off
+            // (at the SfM truth of the redkitchen dev split, half the inliers are more than 3 px
+            // off); a scale near the keypoints' own noise lets the pose follow the exact ones:
+            // same map, 3 px (half the threshold, the local optimisation's) -> 1.5 px gives
+            // 0.56 -> 0.54 cm, 0.179 -> 0.168 deg, recall (1 cm, 1 deg) 80.0 -> 82.8 %.
+            refine_loss_px: 1.5,
             ransac_confidence: 0.9999,
             ransac_max_iterations: 10_000,
             min_inliers: 12,
@@ -214,6 +239,17 @@ impl Default for LocalizeConfig {
             // redkitchen dev split under the SfM truth, recall (1 cm, 1 deg) 73.8 -> 77.8 %
             // (explicit baseline 84.6 -> 86.4 %), medians within 0.01 cm.
             guided_matching: true,
+            // Two: a query retrieved into the wrong room is usually rescued by the runner-up;
+            // a third attempt rarely changes the answer and costs a whole localization.
+            submaps_tried: 2,
+            // Four times the failure bound: a pose that many points agree on is not chance.
+            submap_confident_inliers: 48,
+            // Cosines of VLAD descriptors of one place differ by a few hundredths between
+            // viewpoints; look-alike rooms fall within that.
+            submap_retrieval_margin: 0.05,
+            // A room's field at the default map budget takes about 16 MB as f32 in memory:
+            // this holds a floor of dozens of rooms.
+            submap_cache_mib: (super::candidates::DEFAULT_SUBMAP_CACHE_BYTES >> 20) as f64,
         }
     }
 }
@@ -248,6 +284,7 @@ impl LocalizeConfig {
             visibility_rel_tol: self.visibility_rel_tol,
             field_depth: self.candidate_depth == CandidateDepth::Field,
             cache_bytes: (self.candidate_cache_mib * (1u64 << 20) as f64) as usize,
+            submap_cache_bytes: (self.submap_cache_mib * (1u64 << 20) as f64) as usize,
             ..Default::default()
         }
     }
@@ -260,6 +297,21 @@ impl LocalizeConfig {
                 self.candidate_cache_mib.is_finite() && self.candidate_cache_mib >= 0.0,
                 "candidate_cache_mib",
                 "must be a finite number of MiB, 0 or more",
+            ),
+            (
+                self.submap_cache_mib.is_finite() && self.submap_cache_mib >= 0.0,
+                "submap_cache_mib",
+                "must be a finite number of MiB, 0 or more",
+            ),
+            (
+                self.submaps_tried >= 1,
+                "submaps_tried",
+                "must be at least 1",
+            ),
+            (
+                self.submap_retrieval_margin.is_finite() && self.submap_retrieval_margin >= 0.0,
+                "submap_retrieval_margin",
+                "must be a finite cosine difference, 0 or more",
             ),
             (
                 self.context_scale > 0.05 && self.context_scale <= 1.0,
@@ -297,6 +349,11 @@ impl LocalizeConfig {
             (
                 self.ransac_threshold_px.is_finite() && self.ransac_threshold_px > 0.0,
                 "ransac_threshold_px",
+                "must be positive",
+            ),
+            (
+                self.refine_loss_px.is_finite() && self.refine_loss_px > 0.0,
+                "refine_loss_px",
                 "must be positive",
             ),
             (

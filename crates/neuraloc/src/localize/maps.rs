@@ -1,15 +1,18 @@
-//! The two maps behind [`LocalizationMap`]: the neural map (each keyframe's surface points + a
-//! field that renders descriptors and context) and the explicit baseline (stored descriptors),
+//! The two maps behind [`LocalizationMap`]: the neural map (per submap, a field that renders
+//! descriptors and context, and its keyframes' surface points; submaps held in memory or read
+//! from the map file within a memory budget) and the explicit baseline (stored descriptors),
 //! each with its per-keyframe candidate cache.
 
 use super::candidates::{
     explicit_candidates, neural_candidates, CandidateCache, CandidateSettings, Candidates,
-    RayRenderer,
+    RayRenderer, DEFAULT_CACHE_BYTES,
 };
-use super::pipeline::{KeyframeView, LocalizationMap};
+use super::field_renderer::FieldRenderer;
+use super::lru::{LruCache, Weighed};
+use super::pipeline::{KeyframeView, LocalizationMap, Residency};
 use crate::geometry::RadialDistortion;
-use crate::map::ExplicitMap;
 use crate::map::{check_keyframe_start, keyframe_slice, Keyframe};
+use crate::map::{ExplicitMap, MapFileError, NeuralMap, NeuralMapFile};
 use nalgebra::Point3;
 use neuraloc_features::global::Vlad;
 use std::sync::Arc;
@@ -34,7 +37,7 @@ impl ExplicitLocalizationMap {
     pub fn new(map: ExplicitMap) -> Self {
         Self {
             map,
-            cache: CandidateCache::default(),
+            cache: CandidateCache::with_budget(DEFAULT_CACHE_BYTES),
         }
     }
 
@@ -90,15 +93,74 @@ impl LocalizationMap for ExplicitLocalizationMap {
     }
 }
 
-/// A neural map ready for queries: keyframes, their surface points and the field that renders
-/// them.
-pub struct NeuralLocalizationMap {
-    pub keyframes: Vec<Keyframe>,
-    /// Surface points grouped by keyframe: keyframe `i` owns
-    /// `surface[keyframe_start[i]..keyframe_start[i + 1]]` (see `map::NeuralMap`).
+/// A submap as a localizer holds it: its field (as a renderer) and its home keyframes' surface
+/// points.
+pub struct ResidentSubmap {
+    pub renderer: Box<dyn RayRenderer>,
+    /// Surface points grouped by its home keyframes: its `j`-th keyframe owns
+    /// `surface[keyframe_start[j]..keyframe_start[j + 1]]` (see `map::Submap`).
     surface: Vec<Point3<f64>>,
     keyframe_start: Vec<u32>,
-    pub renderer: Box<dyn RayRenderer>,
+    /// Its first keyframe in the map's list.
+    first_keyframe: usize,
+    /// The id of its first point among all the map's points (ids tell the points of merged
+    /// keyframes apart).
+    first_point: u32,
+    /// What the field takes in memory, with the points.
+    bytes: usize,
+}
+
+impl ResidentSubmap {
+    /// Fails when `keyframe_start` does not split `surface` among its home keyframes in order.
+    pub fn new(
+        renderer: Box<dyn RayRenderer>,
+        surface: Vec<Point3<f64>>,
+        keyframe_start: Vec<u32>,
+        keyframes: std::ops::Range<usize>,
+        first_point: u32,
+        field_bytes: usize,
+    ) -> Result<Self, String> {
+        check_keyframe_start(&keyframe_start, keyframes.len(), surface.len())?;
+        let bytes = field_bytes + surface.len() * std::mem::size_of::<Point3<f64>>();
+        Ok(Self {
+            renderer,
+            surface,
+            keyframe_start,
+            first_keyframe: keyframes.start,
+            first_point,
+            bytes,
+        })
+    }
+}
+
+impl Weighed for ResidentSubmap {
+    fn heap_bytes(&self) -> usize {
+        self.bytes
+    }
+}
+
+/// Where a neural map's submaps come from.
+enum SubmapStore {
+    /// All in memory (a map built in this process, a test scene).
+    Held(Vec<Arc<ResidentSubmap>>),
+    /// Read from the map file when a query reaches them, at most `cache`'s budget at once.
+    File {
+        file: Box<NeuralMapFile>,
+        cache: LruCache<ResidentSubmap>,
+        /// The id of each submap's first point.
+        first_points: Vec<u32>,
+    },
+}
+
+/// A neural map ready for queries: keyframes, and per submap its surface points and the field
+/// that renders them.
+pub struct NeuralLocalizationMap {
+    pub keyframes: Vec<Keyframe>,
+    /// The submap each keyframe belongs to.
+    keyframe_submap: Vec<u32>,
+    store: SubmapStore,
+    descriptor_dim: usize,
+    context_dim: usize,
     pub settings: CandidateSettings,
     /// The codebook of VLAD keyframe descriptors (`None`: GeM keyframes).
     pub vlad: Option<Vlad>,
@@ -108,7 +170,8 @@ pub struct NeuralLocalizationMap {
 }
 
 impl NeuralLocalizationMap {
-    /// Fails when `keyframe_start` does not split `surface` among the keyframes in order.
+    /// A map of one submap held in memory. Fails when `keyframe_start` does not split
+    /// `surface` among the keyframes in order.
     pub fn new(
         keyframes: Vec<Keyframe>,
         surface: Vec<Point3<f64>>,
@@ -116,17 +179,149 @@ impl NeuralLocalizationMap {
         renderer: Box<dyn RayRenderer>,
         settings: CandidateSettings,
     ) -> Result<Self, String> {
-        check_keyframe_start(&keyframe_start, keyframes.len(), surface.len())?;
-        Ok(Self {
+        let n = keyframes.len();
+        let sub = ResidentSubmap::new(renderer, surface, keyframe_start, 0..n, 0, 0)?;
+        Self::held(keyframes, vec![sub], settings)
+    }
+
+    /// A map of submaps held in memory, which must own the keyframes in order.
+    pub fn held(
+        keyframes: Vec<Keyframe>,
+        submaps: Vec<ResidentSubmap>,
+        settings: CandidateSettings,
+    ) -> Result<Self, String> {
+        let first = submaps.first().ok_or("a neural map needs a submap")?;
+        let (descriptor_dim, context_dim) = (
+            first.renderer.descriptor_dim(),
+            first.renderer.context_dim(),
+        );
+        let mut keyframe_submap = Vec::with_capacity(keyframes.len());
+        for (i, s) in submaps.iter().enumerate() {
+            if s.first_keyframe != keyframe_submap.len() {
+                return Err(format!(
+                    "submap {i} does not start where the previous one ends"
+                ));
+            }
+            let n = s.keyframe_start.len() - 1;
+            keyframe_submap.extend(std::iter::repeat_n(i as u32, n));
+        }
+        if keyframe_submap.len() != keyframes.len() {
+            return Err(format!(
+                "the submaps own {} keyframes of {}",
+                keyframe_submap.len(),
+                keyframes.len()
+            ));
+        }
+        let store = SubmapStore::Held(submaps.into_iter().map(Arc::new).collect());
+        Ok(Self::with_store(
             keyframes,
-            surface,
-            keyframe_start,
-            renderer,
+            keyframe_submap,
+            store,
+            (descriptor_dim, context_dim),
+            settings,
+        ))
+    }
+
+    /// The map of a store; without a codebook and with a pinhole mapping camera.
+    fn with_store(
+        keyframes: Vec<Keyframe>,
+        keyframe_submap: Vec<u32>,
+        store: SubmapStore,
+        (descriptor_dim, context_dim): (usize, usize),
+        settings: CandidateSettings,
+    ) -> Self {
+        Self {
+            keyframes,
+            keyframe_submap,
+            store,
+            descriptor_dim,
+            context_dim,
             settings,
             vlad: None,
             colour_distortion: RadialDistortion::NONE,
             cache: CandidateCache::with_budget(settings.cache_bytes),
-        })
+        }
+    }
+
+    /// A map held in memory from a whole [`NeuralMap`] (its fields assembled from its tensors,
+    /// as they are); `path` names it in errors.
+    pub fn from_map(
+        map: NeuralMap,
+        path: &std::path::Path,
+        settings: CandidateSettings,
+    ) -> Result<Self, MapFileError> {
+        let mut submaps = Vec::with_capacity(map.submaps.len());
+        let mut first_point = 0u32;
+        for sub in map.submaps {
+            let field = sub.field(path)?;
+            let field_bytes = field.tensors().iter().map(|t| t.1.len() * 4).sum();
+            let n = sub.surface_points.len() as u32;
+            let resident = ResidentSubmap::new(
+                Box::new(FieldRenderer { field }),
+                sub.surface_points,
+                sub.keyframe_start,
+                sub.info.keyframe_range(),
+                first_point,
+                field_bytes,
+            )
+            .map_err(|detail| MapFileError::Corrupt {
+                path: path.to_path_buf(),
+                detail,
+            })?;
+            submaps.push(resident);
+            first_point += n;
+        }
+        let loc = Self::held(map.keyframes, submaps, settings).map_err(|detail| {
+            MapFileError::Corrupt {
+                path: path.to_path_buf(),
+                detail,
+            }
+        })?;
+        Ok(loc
+            .with_vlad(map.header.vlad)
+            .with_colour_distortion(map.header.colour_distortion))
+    }
+
+    /// A map read from its file one submap at a time, holding at most `submap_budget_bytes`
+    /// of submaps (and always the one in use).
+    pub fn from_file(
+        file: NeuralMapFile,
+        settings: CandidateSettings,
+        submap_budget_bytes: usize,
+    ) -> Result<Self, MapFileError> {
+        let keyframes = file.keyframes()?;
+        let infos = file.submaps();
+        let first = infos.first().ok_or_else(|| MapFileError::Corrupt {
+            path: file.path().to_path_buf(),
+            detail: "the map has no submap".into(),
+        })?;
+        let (descriptor_dim, context_dim) = (first.field.desc_dim, first.field.ctx_dim);
+        let mut keyframe_submap = vec![0u32; keyframes.len()];
+        let mut first_points = Vec::with_capacity(infos.len());
+        let mut points = 0u64;
+        for (i, s) in infos.iter().enumerate() {
+            keyframe_submap[s.keyframe_range()].fill(i as u32);
+            first_points.push(points as u32);
+            points += file.num_surface_points(i) as u64;
+        }
+        if points > u32::MAX as u64 {
+            return Err(MapFileError::Corrupt {
+                path: file.path().to_path_buf(),
+                detail: "more surface points than point ids".into(),
+            });
+        }
+        let store = SubmapStore::File {
+            file: Box::new(file),
+            cache: LruCache::with_budget(submap_budget_bytes),
+            first_points,
+        };
+        Ok(Self::with_store(
+            keyframes,
+            keyframe_submap,
+            store,
+            (descriptor_dim, context_dim),
+            settings,
+        ))
     }
 
     /// The same map with its mapping camera's distortion.
@@ -140,6 +335,51 @@ impl NeuralLocalizationMap {
         self.vlad = vlad;
         self
     }
+
+    /// Submap `s`, read from the file if it is not held.
+    pub fn submap(&self, s: usize) -> Result<Arc<ResidentSubmap>, String> {
+        match &self.store {
+            SubmapStore::Held(v) => v
+                .get(s)
+                .cloned()
+                .ok_or_else(|| format!("submap {s} does not exist")),
+            SubmapStore::File {
+                file,
+                cache,
+                first_points,
+            } => cache.get_or_compute(s, || {
+                let sub = file.load_submap(s).map_err(|e| e.to_string())?;
+                let field = sub.field(file.path()).map_err(|e| e.to_string())?;
+                let field_bytes = field.tensors().iter().map(|t| t.1.len() * 4).sum();
+                ResidentSubmap::new(
+                    Box::new(FieldRenderer { field }),
+                    sub.surface_points,
+                    sub.keyframe_start,
+                    sub.info.keyframe_range(),
+                    first_points[s],
+                    field_bytes,
+                )
+            }),
+        }
+    }
+
+    /// What is held of the submaps.
+    pub fn residency(&self) -> Residency {
+        match &self.store {
+            SubmapStore::Held(v) => Residency {
+                submaps: v.len(),
+                resident: (0..v.len()).collect(),
+                resident_bytes: v.iter().map(|s| s.bytes).sum(),
+                budget_bytes: None,
+            },
+            SubmapStore::File { file, cache, .. } => Residency {
+                submaps: file.submaps().len(),
+                resident: cache.keys(),
+                resident_bytes: cache.bytes(),
+                budget_bytes: Some(cache.budget_bytes()),
+            },
+        }
+    }
 }
 
 impl LocalizationMap for NeuralLocalizationMap {
@@ -152,11 +392,23 @@ impl LocalizationMap for NeuralLocalizationMap {
     fn keyframe(&self, i: usize) -> KeyframeView<'_> {
         view(&self.keyframes[i])
     }
+    fn num_submaps(&self) -> usize {
+        match &self.store {
+            SubmapStore::Held(v) => v.len(),
+            SubmapStore::File { file, .. } => file.submaps().len(),
+        }
+    }
+    fn submap_of(&self, keyframe: usize) -> usize {
+        self.keyframe_submap.get(keyframe).copied().unwrap_or(0) as usize
+    }
+    fn residency(&self) -> Option<Residency> {
+        Some(NeuralLocalizationMap::residency(self))
+    }
     fn descriptor_dim(&self) -> usize {
-        self.renderer.descriptor_dim()
+        self.descriptor_dim
     }
     fn context_dim(&self) -> usize {
-        self.renderer.context_dim()
+        self.context_dim
     }
     fn cached_candidates(&self) -> (usize, usize) {
         (self.cache.len(), self.cache.bytes())
@@ -167,15 +419,17 @@ impl LocalizationMap for NeuralLocalizationMap {
             .get(i)
             .ok_or_else(|| format!("keyframe {i} does not exist"))?;
         self.cache.get_or_compute(i, || {
+            let sub = self.submap(self.submap_of(i))?;
+            let j = i - sub.first_keyframe;
             let mut c = neural_candidates(
-                keyframe_slice(&self.surface, &self.keyframe_start, i),
+                keyframe_slice(&sub.surface, &sub.keyframe_start, j),
                 &kf.pose,
                 &kf.intrinsics,
-                self.renderer.as_ref(),
+                sub.renderer.as_ref(),
                 &self.settings,
             )?;
-            // Ids index the whole point list, so that merged keyframes keep them apart.
-            let first = self.keyframe_start[i];
+            // Ids index the whole map's points, so that merged keyframes keep them apart.
+            let first = sub.first_point + sub.keyframe_start[j];
             c.ids.iter_mut().for_each(|id| *id += first);
             Ok(c)
         })

@@ -5,8 +5,10 @@
 pub mod candidates;
 pub mod config;
 pub mod featurizer;
+pub mod field_renderer;
 pub mod graph;
 pub mod guided;
+pub mod lru;
 pub mod maps;
 pub mod open;
 pub mod pipeline;
@@ -16,10 +18,11 @@ pub mod wire;
 
 pub use config::{CandidateDepth, GraphConfig, LocalizeConfig, Matcher, Variant};
 pub use featurizer::ModelFeaturizer;
+pub use field_renderer::FieldRenderer;
 pub use graph::{build_graph, GraphError, Side, SparseGraph};
 pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
-pub use open::{open_map, FieldRenderer, OpenedMap};
+pub use open::{open_map, OpenedMap};
 pub use pipeline::{
     localize_features, localize_image, query_global, retrieve, Correspondence, Localization,
-    LocalizationMap, LocalizeError, QueryFeatures, QueryFeaturizer,
+    LocalizationMap, LocalizeError, QueryFeatures, QueryFeaturizer, Residency, SubmapAttempt,
 };

@@ -1,70 +1,15 @@
-//! Opening a map file for localization: reads the header, then builds the neural map (field +
-//! surface points, rendered through [`FieldRenderer`]) or the explicit baseline, behind
+//! Opening a map file for localization: reads the header, then opens the neural map (its
+//! submaps read from the file when queries reach them, rendered through `FieldRenderer`) or
+//! loads the explicit baseline, behind
 //! [`LocalizationMap`]; also the facts a report needs (file size, mapping time from the
 //! sidecar `<map>.json`).
 
-use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
+use super::candidates::CandidateSettings;
 use super::maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
 use super::pipeline::LocalizationMap;
 use crate::map::ExplicitMap;
-use crate::map::{read_header, MapFileError, MapHeader, MapKind, NeuralMap};
-use neuraloc_field::field::{FieldError, NeuralField, RenderOptions};
+use crate::map::{read_header, MapFileError, MapHeader, MapKind, NeuralMapFile};
 use std::path::{Path, PathBuf};
-
-/// The trained field as a [`RayRenderer`]: depth from the first-surface search (for the
-/// visibility test), descriptor and context in the band around each candidate point's own
-/// distance, as semantic training renders a keypoint ray around its measured depth (no
-/// colour: localization does not use it). Centring the band on the field's surface instead
-/// moves it by the field's depth error (about 1 cm median on 7-Scenes) and renders what no
-/// training ray saw.
-pub struct FieldRenderer {
-    pub field: NeuralField,
-}
-
-impl RayRenderer for FieldRenderer {
-    fn descriptor_dim(&self) -> usize {
-        self.field.config().desc_dim
-    }
-    fn context_dim(&self) -> usize {
-        self.field.config().ctx_dim
-    }
-    fn render_rays(
-        &self,
-        origin: [f32; 3],
-        dirs: &[[f32; 3]],
-        distances: &[f32],
-        near: f32,
-        far: f32,
-    ) -> Result<RenderedRays, String> {
-        let mut opts = RenderOptions::for_field(&self.field, near, far);
-        opts.colour = false;
-        opts.descriptor = false;
-        opts.context = false;
-        let origins = vec![origin; dirs.len()];
-        let fail = |e: FieldError| format!("rendering candidates: {e}");
-        let r = self
-            .field
-            .render_rays(&origins, dirs, &opts)
-            .map_err(fail)?;
-        let depth = r
-            .hit
-            .iter()
-            .zip(&r.depth)
-            .map(|(&h, &d)| if h { d } else { f32::NAN })
-            .collect();
-        let (desc, ctx) = self
-            .field
-            .render_semantics_at(
-                &origins,
-                dirs,
-                distances,
-                opts.fine_samples,
-                opts.fine_half_width,
-            )
-            .map_err(fail)?;
-        Ok(RenderedRays { depth, desc, ctx })
-    }
-}
 
 /// A map ready for queries, with what the reports say about it.
 pub struct OpenedMap {
@@ -91,23 +36,11 @@ pub fn open_map(path: &Path, settings: CandidateSettings) -> Result<OpenedMap, M
                 .with_cache_budget(settings.cache_bytes),
         ),
         MapKind::Neural => {
-            let m = NeuralMap::load(path)?;
-            let field = m.field(path)?;
-            let map = NeuralLocalizationMap::new(
-                m.keyframes,
-                m.surface_points,
-                m.keyframe_start,
-                Box::new(FieldRenderer { field }),
-                settings,
-            )
-            .map_err(|detail| MapFileError::Corrupt {
-                path: path.to_path_buf(),
-                detail,
-            })?;
-            Box::new(
-                map.with_vlad(m.header.vlad)
-                    .with_colour_distortion(m.header.colour_distortion),
-            )
+            let file = NeuralMapFile::open(path)?;
+            let (vlad, lens) = (file.header().vlad.clone(), file.header().colour_distortion);
+            let budget = settings.submap_cache_bytes;
+            let map = NeuralLocalizationMap::from_file(file, settings, budget)?;
+            Box::new(map.with_vlad(vlad).with_colour_distortion(lens))
         }
     };
     Ok(OpenedMap {

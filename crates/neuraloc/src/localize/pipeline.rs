@@ -3,6 +3,12 @@
 //! neighbour, for the ablations) -> LO-RANSAC PnP with refinement -> pose, inliers and the
 //! milliseconds of each stage.
 //!
+//! A map of several submaps (a building) is searched submap by submap: retrieval ranks every
+//! keyframe, the submaps are ranked by their best keyframe, and the query is localized with the
+//! best submap's top-k keyframes; the next submap is tried while the pose is weak (fewer than
+//! `submap_confident_inliers`) or while its keyframes retrieve about as well (within
+//! `submap_retrieval_margin`: a near-duplicate room), and the pose with most inliers wins.
+//!
 //! The map is seen through [`LocalizationMap`], which the neural map and the explicit baseline
 //! both implement (`maps.rs`), and the query image through [`QueryFeaturizer`], so the same
 //! code measures both maps with the same extractor and the same PnP.
@@ -53,6 +59,17 @@ pub enum LocalizeError {
     Pnp(#[from] PnpError),
 }
 
+/// What a localizer holds of a map's submaps, for `/health` and the benchmarks.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Residency {
+    pub submaps: usize,
+    /// The submaps held (all of them for a map held in memory).
+    pub resident: Vec<usize>,
+    pub resident_bytes: usize,
+    /// The budget of resident submaps (`None`: all are held).
+    pub budget_bytes: Option<usize>,
+}
+
 /// A mapping frame as localization sees it.
 #[derive(Debug, Clone)]
 pub struct KeyframeView<'a> {
@@ -74,6 +91,18 @@ pub trait LocalizationMap: Send + Sync {
     fn descriptor_dim(&self) -> usize;
     /// Context feature dimension; 0 when the map has no context (the explicit baseline).
     fn context_dim(&self) -> usize;
+    /// How many submaps the map has (each with its own field and keyframes).
+    fn num_submaps(&self) -> usize {
+        1
+    }
+    /// The submap keyframe `i` belongs to.
+    fn submap_of(&self, _keyframe: usize) -> usize {
+        0
+    }
+    /// What is held of the submaps (`None`: a map without submaps, the explicit baseline).
+    fn residency(&self) -> Option<Residency> {
+        None
+    }
     /// Candidate points of keyframe `i`, computed on first use and cached.
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String>;
     /// Keyframes whose candidates the cache holds, and the memory they take (bytes).
@@ -147,6 +176,14 @@ pub struct Correspondence {
     pub inlier: bool,
 }
 
+/// One submap a query was localized in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct SubmapAttempt {
+    pub submap: usize,
+    /// Inliers of its pose; 0 when it gave none.
+    pub inliers: usize,
+}
+
 /// The outcome of one query.
 #[derive(Debug, Clone, Default)]
 pub struct Localization {
@@ -170,8 +207,12 @@ pub struct Localization {
     pub correction: Option<Pose>,
     /// The matches given to the PnP whose pose is returned, with their inlier flags.
     pub correspondences: Vec<Correspondence>,
-    /// Retrieved keyframes (index, cosine), best first.
+    /// Retrieved keyframes (index, cosine), best first: those of the submap the answer is from.
     pub retrieved: Vec<(usize, f32)>,
+    /// The submap the answer is from (of the attempt kept, pose or not).
+    pub submap: Option<usize>,
+    /// Each submap localized in, in order, with the inliers of its pose (0: none).
+    pub submap_attempts: Vec<SubmapAttempt>,
     /// Milliseconds per stage.
     pub stage_ms: BTreeMap<String, f64>,
     pub total_ms: f64,
@@ -306,12 +347,93 @@ pub fn localize_features(
 
     let t = Instant::now();
     let global = query_global(map, q, m)?;
-    out.retrieved = retrieve(map, &global, cfg.top_k);
+    let attempts = submap_attempts(map, &global, cfg);
     out.stage_ms.insert("retrieval".into(), ms_since(t));
-    if out.retrieved.is_empty() {
+    let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
         return Ok(finish(out.fail("no keyframe to retrieve"), start));
+    };
+    let mut best: Option<Localization> = None;
+    let mut tried = Vec::new();
+    let mut stage_ms = out.stage_ms.clone();
+    for (submap, retrieved) in attempts {
+        if let Some(b) = &best {
+            // A confident pose ends the search unless this submap's keyframes retrieve about
+            // as well as the best ones (a near-duplicate place, told apart by the pose alone).
+            let close = retrieved[0].1 >= best_score - cfg.submap_retrieval_margin;
+            if b.inliers >= cfg.submap_confident_inliers && !close {
+                break;
+            }
+        }
+        let mut attempt = out.clone();
+        attempt.retrieved = retrieved;
+        attempt.submap = Some(submap);
+        let attempt = localize_retrieved(map, q, k, cfg, &gcfg, m, attempt)?;
+        for (stage, ms) in &attempt.stage_ms {
+            *stage_ms.entry(stage.clone()).or_default() += ms;
+        }
+        tried.push(SubmapAttempt {
+            submap,
+            inliers: if attempt.pose.is_some() {
+                attempt.inliers
+            } else {
+                0
+            },
+        });
+        let better = best.as_ref().is_none_or(|b| {
+            (attempt.pose.is_some(), attempt.inliers) > (b.pose.is_some(), b.inliers)
+        });
+        if better {
+            best = Some(attempt);
+        }
     }
+    let mut out = best.expect("one submap was tried");
+    out.stage_ms = stage_ms;
+    out.submap_attempts = tried;
+    Ok(finish(out, start))
+}
 
+/// The submaps to localize a query in, best first, each with its best-retrieved keyframes
+/// (at most `top_k`, best first): submaps ranked by their best keyframe's cosine, at most
+/// `submaps_tried` of them. A map of one submap gives one attempt with the top-k keyframes.
+fn submap_attempts(
+    map: &dyn LocalizationMap,
+    global: &[f32],
+    cfg: &LocalizeConfig,
+) -> Vec<(usize, Vec<(usize, f32)>)> {
+    let ranked = if map.num_submaps() <= 1 {
+        retrieve(map, global, cfg.top_k)
+    } else {
+        retrieve(map, global, map.num_keyframes())
+    };
+    let mut attempts: Vec<(usize, Vec<(usize, f32)>)> = Vec::new();
+    for (i, score) in ranked {
+        let s = map.submap_of(i);
+        match attempts.iter().position(|a| a.0 == s) {
+            Some(a) if attempts[a].1.len() < cfg.top_k => attempts[a].1.push((i, score)),
+            Some(_) => {}
+            None if attempts.len() < cfg.submaps_tried => attempts.push((s, vec![(i, score)])),
+            None => {}
+        }
+        let full =
+            attempts.len() == cfg.submaps_tried && attempts.iter().all(|a| a.1.len() == cfg.top_k);
+        if full {
+            break;
+        }
+    }
+    attempts
+}
+
+/// Localizes with the keyframes `out.retrieved` (all of one submap): candidates, graph,
+/// matching, PnP, guided re-matching and keyframe correction.
+fn localize_retrieved(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    gcfg: &super::config::GraphConfig,
+    m: usize,
+    mut out: Localization,
+) -> Result<Localization, LocalizeError> {
     let t = Instant::now();
     let sets = out
         .retrieved
@@ -327,13 +449,10 @@ pub fn localize_features(
     out.candidates = cand.len();
     out.stage_ms.insert("candidates".into(), ms_since(t));
     if cand.len() < 4 {
-        return Ok(finish(
-            out.fail(format!(
-                "{} candidate points in the retrieved keyframes",
-                cand.len()
-            )),
-            start,
-        ));
+        return Ok(out.fail(format!(
+            "{} candidate points in the retrieved keyframes",
+            cand.len()
+        )));
     }
 
     let t = Instant::now();
@@ -367,7 +486,7 @@ pub fn localize_features(
             ctx: if needs_ctx { &cand.ctx } else { &[] },
             ctx_dim: if needs_ctx { cand.ctx_dim } else { 0 },
         },
-        &gcfg,
+        gcfg,
     )?;
     out.edges = graph.edges();
     out.stage_ms.insert("graph".into(), ms_since(t));
@@ -389,7 +508,7 @@ pub fn localize_features(
     out.matches = pairs.len();
     out.stage_ms.insert("assignment".into(), ms_since(t));
     if pairs.len() < cfg.min_inliers.max(4) {
-        return Ok(finish(out.fail(format!("{} matches", pairs.len())), start));
+        return Ok(out.fail(format!("{} matches", pairs.len())));
     }
 
     let t = Instant::now();
@@ -406,6 +525,7 @@ pub fn localize_features(
         .collect();
     let rcfg = RansacConfig {
         threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
+        final_loss_px: Some(cfg.refine_loss_px),
         confidence: cfg.ransac_confidence,
         max_iterations: cfg.ransac_max_iterations,
         min_iterations: RansacConfig::default()
@@ -426,7 +546,7 @@ pub fn localize_features(
             &pixels,
             query,
             &cand,
-            &gcfg,
+            gcfg,
             rcfg.threshold_px,
         );
         if guided.len() >= cfg.min_inliers.max(4) {
@@ -472,7 +592,7 @@ pub fn localize_features(
             ));
         }
     }
-    Ok(finish(out, start))
+    Ok(out)
 }
 
 /// RANSAC PnP on `(keypoint, candidate, score)` pairs, with the correspondences it was given

@@ -38,7 +38,8 @@ pub fn parse_number(name: &str, v: &str) -> Result<f64, String> {
 /// The JSON of one localization, as `neuraloc localize --json` prints it and the service
 /// answers: `success`, `failure`, `t_world_cam` (4x4, camera-to-world), `qw_qx_qy_qz_tx_ty_tz`,
 /// `inliers`, `matches`, `guided_matches`, `keypoints`, `candidates`, `retrieved` (index, name, score),
-/// `stage_ms` and `total_ms`.
+/// `submap` (the submap the answer is from) and `submap_attempts` (each submap tried, with its
+/// inliers), `stage_ms` and `total_ms`.
 pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
     let matrix = l.pose.map(|p| {
         let m = p.to_homogeneous();
@@ -62,6 +63,8 @@ pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
         "keypoints": l.keypoints,
         "candidates": l.candidates,
         "retrieved": retrieved,
+        "submap": l.submap,
+        "submap_attempts": l.submap_attempts,
         "keyframe_correction_wxyz_t": l.correction.map(|c| pose_to_wxyz_t(&c)),
         "stage_ms": l.stage_ms,
         "total_ms": l.total_ms,

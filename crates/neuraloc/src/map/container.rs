@@ -1,38 +1,71 @@
-//! The binary container every map kind shares: magic, format version, a JSON header
-//! (map header, keyframe metadata, table of sections), the typed sections back to back, and a
-//! SHA-256 of everything before it. Loading checks magic, version, length and checksum before
-//! it trusts anything.
+//! The binary container every map kind shares, written by [`ContainerWriter`] and read by
+//! [`Container`].
+//!
+//! Version 4, written (all integers little-endian):
+//! ```text
+//! magic "NLMAP\0\x1a\n" (8) | version u32 | file length u64
+//! sections, back to back (f16 / f32 / u16 / u32 arrays)
+//! index: UTF-8 JSON {header, keyframes, submaps, sections: [{name, dtype, shape, offset, sha256}]}
+//! index length u64 | SHA-256 of the index (32)
+//! ```
+//! Each section carries its own SHA-256, checked whenever it is read, and the index carries
+//! the checksum of none but itself: a reader maps the file and reads only what it needs (the
+//! index to open a map; one submap's sections when a query reaches it), so that opening a
+//! building's map costs what its index costs. The index comes last so that a writer streams
+//! the sections as they are produced (one submap at a time) instead of holding the whole map;
+//! the file length in the preamble, patched in when the file is complete, tells a cut file
+//! from a damaged one.
+//!
+//! Version 3, still read: `magic | version | header length u64 | header JSON | sections |
+//! SHA-256 of everything before it`, one checksum verified when the file is opened (the file is
+//! read whole: version 3 maps are single rooms). Its neural sections have the names of a map
+//! without submaps; `neural.rs` reads them as one submap.
+//!
+//! Why `memmap2` rather than reading: a localizer that drops a submap under its memory budget
+//! and needs it again reads it back from the page cache without a copy of the file in memory.
+//! Maps are only ever replaced by a rename (see `neuraloc_util::fs`), never rewritten in place,
+//! so a mapped file does not change under its reader.
 
 use std::fs;
-use std::path::Path;
+use std::io::{Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
 
 use half::f16;
 use neuraloc_features::global::Vlad;
 use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t};
 use neuraloc_geometry::Intrinsics;
+use neuraloc_util::fs::AtomicWriter;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::error::{corrupt, invalid, MapFileError};
 use super::header::{Keyframe, MapHeader, MapKind};
+use super::submap::SubmapInfo;
 
 /// The first bytes of every map file. The `\0\x1a\n` tail catches text-mode transfers and
 /// tells a map from a text file at a glance.
 pub const MAGIC: [u8; 8] = *b"NLMAP\0\x1a\n";
 /// The version of the layout and of the meaning of its contents. Bump it whenever either changes:
-/// a map of another version is refused rather than misread.
-pub const FORMAT_VERSION: u32 = 3;
+/// a map of an unknown version is refused rather than misread.
+pub const FORMAT_VERSION: u32 = 4;
+/// The older version this build still reads (single-room maps without submaps).
+pub const OLDEST_READ_VERSION: u32 = 3;
 /// The section holding the VLAD codebook of the keyframe descriptors.
 pub const VLAD_SECTION: &str = "retrieval.vlad_centres";
+/// The section of the keyframes' global descriptors.
+const GLOBAL_SECTION: &str = "keyframes.global";
 
+/// magic, version, file length (v4) or header length (v3).
 const PREAMBLE: usize = 8 + 4 + 8;
 const CHECKSUM_LEN: usize = 32;
-/// A header larger than this is not something we wrote (keyframe metadata is ~300 bytes each).
-const MAX_HEADER_BYTES: u64 = 256 << 20;
+/// index length + its checksum.
+const TRAILER: usize = 8 + CHECKSUM_LEN;
+/// An index larger than this is not something we wrote (keyframe metadata is ~300 bytes each).
+const MAX_INDEX_BYTES: u64 = 256 << 20;
 
-/// Reads only the header of a map file (any kind), after the full verification.
+/// Reads only the header of a map file (any kind and version): the index alone is verified.
 pub fn read_header(path: &Path) -> Result<MapHeader, MapFileError> {
-    Ok(Container::read(path)?.header)
+    Ok(Container::open(path)?.header)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -60,14 +93,22 @@ pub(crate) struct SectionInfo {
     pub shape: Vec<usize>,
     /// Byte offset from the start of the payload.
     pub offset: u64,
+    /// Hex SHA-256 of the section's bytes (version 4; version 3 has one for the whole file).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub sha256: String,
 }
 
 impl SectionInfo {
     fn elements(&self) -> Option<usize> {
         self.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))
     }
+
+    fn byte_len(&self) -> Option<u64> {
+        Some(self.elements()?.checked_mul(self.dtype.size())? as u64)
+    }
 }
 
+/// A section's values, decoded.
 pub(crate) enum SectionData {
     F16(Vec<f16>),
     F32(Vec<f32>),
@@ -76,33 +117,6 @@ pub(crate) enum SectionData {
 }
 
 impl SectionData {
-    fn dtype(&self) -> Dtype {
-        match self {
-            SectionData::F16(_) => Dtype::F16,
-            SectionData::F32(_) => Dtype::F32,
-            SectionData::U16(_) => Dtype::U16,
-            SectionData::U32(_) => Dtype::U32,
-        }
-    }
-
-    fn len(&self) -> usize {
-        match self {
-            SectionData::F16(v) => v.len(),
-            SectionData::F32(v) => v.len(),
-            SectionData::U16(v) => v.len(),
-            SectionData::U32(v) => v.len(),
-        }
-    }
-
-    fn write_le(&self, out: &mut Vec<u8>) {
-        match self {
-            SectionData::F16(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
-            SectionData::F32(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
-            SectionData::U16(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
-            SectionData::U32(v) => v.iter().for_each(|x| out.extend(x.to_le_bytes())),
-        }
-    }
-
     fn read_le(dtype: Dtype, bytes: &[u8]) -> Self {
         match dtype {
             Dtype::F16 => SectionData::F16(
@@ -133,12 +147,7 @@ impl SectionData {
     }
 }
 
-pub(crate) struct Section {
-    pub info: SectionInfo,
-    pub data: SectionData,
-}
-
-/// Keyframe metadata in the JSON header; the global descriptors go to an f16 section.
+/// Keyframe metadata in the index; the global descriptors go to an f16 section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct KeyframeMeta {
     name: String,
@@ -151,33 +160,164 @@ struct KeyframeMeta {
 }
 
 #[derive(Serialize, Deserialize)]
-struct FileHeader {
+struct Index {
     header: MapHeader,
     keyframes: Vec<KeyframeMeta>,
+    /// The neural map's submaps (absent in version 3 and in explicit maps).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    submaps: Vec<SubmapInfo>,
     sections: Vec<SectionInfo>,
+    /// The whole file's length (version 4), which the preamble repeats.
+    #[serde(default)]
+    file_length: u64,
 }
 
-pub(crate) struct Container {
-    pub header: MapHeader,
-    keyframes: Vec<KeyframeMeta>,
-    pub sections: Vec<Section>,
+/// Writes a container section by section to a temporary file and publishes it whole
+/// ([`ContainerWriter::finish`]); dropped unfinished, it leaves nothing behind.
+pub(crate) struct ContainerWriter {
+    path: PathBuf,
+    out: AtomicWriter,
+    sections: Vec<SectionInfo>,
+    /// Payload bytes written so far.
+    offset: u64,
 }
 
-impl Container {
-    /// A container with the header and keyframes of a map (validated).
-    pub fn new(
-        path: &Path,
+impl ContainerWriter {
+    pub fn create(path: &Path) -> Result<Self, MapFileError> {
+        let io = |source| MapFileError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut out = AtomicWriter::create(path).map_err(io)?;
+        out.write_all(&MAGIC).map_err(io)?;
+        out.write_all(&FORMAT_VERSION.to_le_bytes()).map_err(io)?;
+        // The file length, patched in by `finish`.
+        out.write_all(&0u64.to_le_bytes()).map_err(io)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            out,
+            sections: Vec::new(),
+            offset: 0,
+        })
+    }
+
+    fn io(&self, source: std::io::Error) -> MapFileError {
+        MapFileError::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Appends one section of `count` values encoded into `bytes`.
+    fn push_bytes(
+        &mut self,
+        name: &str,
+        dtype: Dtype,
+        shape: &[usize],
+        count: usize,
+        bytes: &[u8],
+    ) -> Result<(), MapFileError> {
+        check_shape(&self.path, name, shape, count)?;
+        if self.sections.iter().any(|s| s.name == name) {
+            return Err(invalid(&self.path, format!("section {name} written twice")));
+        }
+        self.out.write_all(bytes).map_err(|e| self.io(e))?;
+        self.sections.push(SectionInfo {
+            name: name.to_string(),
+            dtype,
+            shape: shape.to_vec(),
+            offset: self.offset,
+            sha256: hex(&Sha256::digest(bytes)),
+        });
+        self.offset += bytes.len() as u64;
+        Ok(())
+    }
+
+    /// Adds an f32 array stored as f16, refusing values that f16 cannot hold.
+    pub fn push_f16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[f32],
+    ) -> Result<(), MapFileError> {
+        let mut bytes = Vec::with_capacity(data.len() * 2);
+        for &x in data {
+            let h = f16::from_f32(x);
+            if !h.is_finite() {
+                return Err(invalid(
+                    &self.path,
+                    format!("tensor {name} holds {x}, which f16 cannot store"),
+                ));
+            }
+            bytes.extend(h.to_le_bytes());
+        }
+        self.push_bytes(name, Dtype::F16, shape, data.len(), &bytes)
+    }
+
+    /// Adds an f32 array stored as f32, refusing non-finite values.
+    pub fn push_f32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[f32],
+    ) -> Result<(), MapFileError> {
+        if data.iter().any(|x| !x.is_finite()) {
+            return Err(invalid(&self.path, format!("tensor {name} is not finite")));
+        }
+        let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.push_bytes(name, Dtype::F32, shape, data.len(), &bytes)
+    }
+
+    pub fn push_u16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[u16],
+    ) -> Result<(), MapFileError> {
+        let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.push_bytes(name, Dtype::U16, shape, data.len(), &bytes)
+    }
+
+    pub fn push_u32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[u32],
+    ) -> Result<(), MapFileError> {
+        let bytes: Vec<u8> = data.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.push_bytes(name, Dtype::U32, shape, data.len(), &bytes)
+    }
+
+    /// Copies a section of another container, verified on the way, under a new name.
+    pub fn copy_section(
+        &mut self,
+        from: &Container,
+        name: &str,
+        as_name: &str,
+    ) -> Result<(), MapFileError> {
+        let (info, bytes) = from.verified_bytes(name)?;
+        let count = info.elements().unwrap_or(0);
+        let (dtype, shape) = (info.dtype, info.shape.clone());
+        self.push_bytes(as_name, dtype, &shape, count, bytes)
+    }
+
+    /// Validates the header and keyframes, adds the keyframes' descriptors and the VLAD
+    /// codebook, writes the index and publishes the file; returns its size in bytes.
+    pub fn finish(
+        mut self,
         header: &MapHeader,
         keyframes: &[Keyframe],
-    ) -> Result<Self, MapFileError> {
-        header.bounds.validate().map_err(|e| invalid(path, e))?;
+        submaps: &[SubmapInfo],
+    ) -> Result<u64, MapFileError> {
+        let path = self.path.clone();
+        header.bounds.validate().map_err(|e| invalid(&path, e))?;
         let gdim = header.features.global.dim;
         let mut globals = Vec::with_capacity(keyframes.len() * gdim);
         let mut metas = Vec::with_capacity(keyframes.len());
         for kf in keyframes {
             if kf.global.len() != gdim {
                 return Err(invalid(
-                    path,
+                    &path,
                     format!(
                         "keyframe {} has a {}-d global descriptor, the header says {gdim}",
                         kf.name,
@@ -187,18 +327,18 @@ impl Container {
             }
             kf.intrinsics
                 .validate()
-                .map_err(|e| invalid(path, format!("keyframe {}: {e}", kf.name)))?;
+                .map_err(|e| invalid(&path, format!("keyframe {}: {e}", kf.name)))?;
             let pose = pose_to_wxyz_t(&kf.pose);
             if !pose.iter().all(|v| v.is_finite()) {
                 return Err(invalid(
-                    path,
+                    &path,
                     format!("keyframe {} pose is not finite", kf.name),
                 ));
             }
             let correction = kf.correction.as_ref().map(pose_to_wxyz_t);
             if correction.is_some_and(|c| !c.iter().all(|v| v.is_finite())) {
                 return Err(invalid(
-                    path,
+                    &path,
                     format!("keyframe {} correction is not finite", kf.name),
                 ));
             }
@@ -210,16 +350,11 @@ impl Container {
                 correction_wxyz_t: correction,
             });
         }
-        let mut c = Self {
-            header: header.clone(),
-            keyframes: metas,
-            sections: Vec::new(),
-        };
-        c.push_f16(path, "keyframes.global", &[keyframes.len(), gdim], &globals)?;
+        self.push_f16(GLOBAL_SECTION, &[keyframes.len(), gdim], &globals)?;
         if let Some(v) = &header.vlad {
             if v.dim() != header.features.local.dim || v.output_dim() != gdim {
                 return Err(invalid(
-                    path,
+                    &path,
                     format!(
                         "VLAD codebook of {} x {} does not give the header's {gdim}-d global \
                          descriptors of {}-d local ones",
@@ -229,121 +364,175 @@ impl Container {
                     ),
                 ));
             }
-            c.push_f32(path, VLAD_SECTION, &[v.k(), v.dim()], v.centres().to_vec())?;
+            self.push_f32(VLAD_SECTION, &[v.k(), v.dim()], v.centres())?;
         }
-        Ok(c)
-    }
-
-    pub fn push(&mut self, name: &str, shape: Vec<usize>, data: SectionData) {
-        self.sections.push(Section {
-            info: SectionInfo {
-                name: name.to_string(),
-                dtype: data.dtype(),
-                shape,
-                offset: 0,
-            },
-            data,
-        });
-    }
-
-    /// Adds an f32 array stored as f16, refusing values that f16 cannot hold.
-    pub fn push_f16(
-        &mut self,
-        path: &Path,
-        name: &str,
-        shape: &[usize],
-        data: &[f32],
-    ) -> Result<(), MapFileError> {
-        check_shape(path, name, shape, data.len())?;
-        let mut out = Vec::with_capacity(data.len());
-        for &x in data {
-            let h = f16::from_f32(x);
-            if !h.is_finite() {
-                return Err(invalid(
-                    path,
-                    format!("tensor {name} holds {x}, which f16 cannot store"),
-                ));
-            }
-            out.push(h);
+        for s in submaps {
+            s.validate(keyframes.len()).map_err(|e| invalid(&path, e))?;
         }
-        self.push(name, shape.to_vec(), SectionData::F16(out));
-        Ok(())
-    }
-
-    /// Adds an f32 array stored as f32, refusing non-finite values.
-    pub fn push_f32(
-        &mut self,
-        path: &Path,
-        name: &str,
-        shape: &[usize],
-        data: Vec<f32>,
-    ) -> Result<(), MapFileError> {
-        check_shape(path, name, shape, data.len())?;
-        if data.iter().any(|x| !x.is_finite()) {
-            return Err(invalid(path, format!("tensor {name} is not finite")));
-        }
-        self.push(name, shape.to_vec(), SectionData::F32(data));
-        Ok(())
-    }
-
-    /// Serializes, checksums and writes atomically; returns the file size.
-    pub fn write(mut self, path: &Path) -> Result<u64, MapFileError> {
-        let mut payload = Vec::new();
-        for s in &mut self.sections {
-            check_shape(path, &s.info.name, &s.info.shape, s.data.len())?;
-            s.info.offset = payload.len() as u64;
-            s.data.write_le(&mut payload);
-        }
-        let file_header = FileHeader {
-            header: self.header,
-            keyframes: self.keyframes,
-            sections: self.sections.into_iter().map(|s| s.info).collect(),
+        let mut index = Index {
+            header: header.clone(),
+            keyframes: metas,
+            submaps: submaps.to_vec(),
+            sections: std::mem::take(&mut self.sections),
+            file_length: 0,
         };
-        let json = serde_json::to_vec(&file_header)
-            .map_err(|e| invalid(path, format!("header does not serialize: {e}")))?;
-        let mut bytes = Vec::with_capacity(PREAMBLE + json.len() + payload.len() + CHECKSUM_LEN);
-        bytes.extend_from_slice(&MAGIC);
-        bytes.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        bytes.extend_from_slice(&(json.len() as u64).to_le_bytes());
-        bytes.extend_from_slice(&json);
-        bytes.extend_from_slice(&payload);
-        let digest = Sha256::digest(&bytes);
-        bytes.extend_from_slice(&digest);
-        neuraloc_util::fs::write_atomically(path, &bytes).map_err(|source| MapFileError::Io {
-            path: path.to_path_buf(),
+        // The length is part of the index: serialise once to know the index's size, then with
+        // the length (the digits of a length only grow the index by a few bytes; retry if the
+        // count changed).
+        let mut json = Vec::new();
+        for _ in 0..3 {
+            json = serde_json::to_vec(&index)
+                .map_err(|e| invalid(&path, format!("header does not serialize: {e}")))?;
+            let total = (PREAMBLE as u64) + self.offset + json.len() as u64 + TRAILER as u64;
+            if index.file_length == total {
+                break;
+            }
+            index.file_length = total;
+        }
+        let total = index.file_length;
+        let io = |source| MapFileError::Io {
+            path: path.clone(),
             source,
-        })?;
-        Ok(bytes.len() as u64)
+        };
+        self.out.write_all(&json).map_err(io)?;
+        self.out
+            .write_all(&(json.len() as u64).to_le_bytes())
+            .map_err(io)?;
+        self.out.write_all(&Sha256::digest(&json)).map_err(io)?;
+        self.out.seek(SeekFrom::Start(12)).map_err(io)?;
+        self.out.write_all(&total.to_le_bytes()).map_err(io)?;
+        self.out.commit().map_err(io)?;
+        Ok(total)
     }
+}
 
-    /// Reads and verifies a container: magic, version, lengths, checksum, section table.
-    pub fn read(path: &Path) -> Result<Self, MapFileError> {
-        let bytes = fs::read(path).map_err(|source| MapFileError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+/// The bytes of an opened map file.
+enum Backing {
+    /// Version 4: mapped; sections are checked when read.
+    Mapped(memmap2::Mmap),
+    /// Version 3: read whole and checked whole when opened.
+    Owned(Vec<u8>),
+}
+
+impl Backing {
+    fn bytes(&self) -> &[u8] {
+        match self {
+            Backing::Mapped(m) => m,
+            Backing::Owned(v) => v,
+        }
+    }
+}
+
+/// An opened map file: its verified index, and its sections read on demand.
+pub(crate) struct Container {
+    path: PathBuf,
+    pub version: u32,
+    pub header: MapHeader,
+    keyframes: Vec<KeyframeMeta>,
+    pub submaps: Vec<SubmapInfo>,
+    sections: Vec<SectionInfo>,
+    bytes: Backing,
+    /// Where the payload starts in the file.
+    payload_start: usize,
+}
+
+impl Container {
+    /// Opens a container of either version: checks magic, version, length and the index's
+    /// checksum (version 3: the whole file's), and that the sections tile the payload.
+    pub fn open(path: &Path) -> Result<Self, MapFileError> {
         let p = || path.to_path_buf();
+        let io = |source| MapFileError::Io { path: p(), source };
+        let file = fs::File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len() as usize;
         let truncated = |detail: String| MapFileError::Truncated { path: p(), detail };
-        if bytes.len() < MAGIC.len() || bytes[..MAGIC.len()] != MAGIC {
+        let mut head = [0u8; PREAMBLE];
+        let got = read_prefix(&file, &mut head).map_err(io)?;
+        if got < MAGIC.len() || head[..MAGIC.len()] != MAGIC {
             // A file cut inside the magic is still recognisably ours.
-            if !bytes.is_empty() && bytes.len() < MAGIC.len() && MAGIC.starts_with(&bytes) {
-                return Err(truncated(format!("{} bytes", bytes.len())));
+            if got > 0 && got < MAGIC.len() && MAGIC.starts_with(&head[..got]) {
+                return Err(truncated(format!("{got} bytes")));
             }
             return Err(MapFileError::NotAMap { path: p() });
         }
+        if got < PREAMBLE {
+            return Err(truncated(format!("{got} bytes")));
+        }
+        let version = u32::from_le_bytes(head[8..12].try_into().unwrap());
+        let word = u64::from_le_bytes(head[12..20].try_into().unwrap());
+        match version {
+            FORMAT_VERSION => Self::open_v4(path, file, len, word),
+            3 => {
+                drop(file);
+                let bytes = fs::read(path).map_err(io)?;
+                Self::open_v3(path, bytes)
+            }
+            found => Err(MapFileError::Version {
+                path: p(),
+                found,
+                expected: FORMAT_VERSION,
+            }),
+        }
+    }
+
+    fn open_v4(
+        path: &Path,
+        file: fs::File,
+        len: usize,
+        recorded: u64,
+    ) -> Result<Self, MapFileError> {
+        let truncated = |detail: String| MapFileError::Truncated {
+            path: path.to_path_buf(),
+            detail,
+        };
+        if (len as u64) < recorded {
+            return Err(truncated(format!("{len} bytes, the file says {recorded}")));
+        }
+        if (len as u64) > recorded || len < PREAMBLE + TRAILER {
+            // Longer than it says, or a length that cannot hold an index: a damaged preamble.
+            return Err(MapFileError::Checksum {
+                path: path.to_path_buf(),
+            });
+        }
+        // SAFETY: maps are replaced by rename, never modified in place (module doc), so the
+        // mapped bytes do not change while this container holds them.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| MapFileError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let trailer = &map[len - TRAILER..];
+        let index_len = u64::from_le_bytes(trailer[..8].try_into().unwrap());
+        if index_len > MAX_INDEX_BYTES || index_len as usize > len - PREAMBLE - TRAILER {
+            return Err(MapFileError::Checksum {
+                path: path.to_path_buf(),
+            });
+        }
+        let index_start = len - TRAILER - index_len as usize;
+        let json = &map[index_start..len - TRAILER];
+        if Sha256::digest(json)[..] != trailer[8..] {
+            return Err(MapFileError::Checksum {
+                path: path.to_path_buf(),
+            });
+        }
+        let index: Index =
+            serde_json::from_slice(json).map_err(|e| corrupt(path, format!("index: {e}")))?;
+        if index.file_length != recorded {
+            return Err(corrupt(
+                path,
+                "the index and the preamble disagree on the length",
+            ));
+        }
+        let payload = index_start - PREAMBLE;
+        Self::from_index(path, FORMAT_VERSION, index, Backing::Mapped(map), payload)
+    }
+
+    fn open_v3(path: &Path, bytes: Vec<u8>) -> Result<Self, MapFileError> {
+        let p = || path.to_path_buf();
+        let truncated = |detail: String| MapFileError::Truncated { path: p(), detail };
         if bytes.len() < PREAMBLE + CHECKSUM_LEN {
             return Err(truncated(format!("{} bytes", bytes.len())));
         }
-        let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
-        if version != FORMAT_VERSION {
-            return Err(MapFileError::Version {
-                path: p(),
-                found: version,
-                expected: FORMAT_VERSION,
-            });
-        }
         let header_len = u64::from_le_bytes(bytes[12..20].try_into().unwrap());
-        if header_len > MAX_HEADER_BYTES {
+        if header_len > MAX_INDEX_BYTES {
             return Err(corrupt(
                 path,
                 format!("header length {header_len} is absurd"),
@@ -358,79 +547,85 @@ impl Container {
             )));
         }
         let body_end = bytes.len() - CHECKSUM_LEN;
-        let file_header: Option<FileHeader> =
-            serde_json::from_slice(&bytes[PREAMBLE..header_end]).ok();
-        // The payload size the header promises: tells a cut file from a damaged one.
-        let expected_payload = file_header.as_ref().and_then(|h| {
-            h.sections
-                .iter()
-                .try_fold(0usize, |acc, s| Some(acc + s.elements()? * s.dtype.size()))
-        });
+        let index: Option<Index> = serde_json::from_slice(&bytes[PREAMBLE..header_end]).ok();
         if Sha256::digest(&bytes[..body_end])[..] != bytes[body_end..] {
-            if let Some(expected) = expected_payload {
-                if header_end + expected + CHECKSUM_LEN > bytes.len() {
+            // The payload size the header promises: tells a cut file from a damaged one.
+            let expected = index.as_ref().and_then(|h| {
+                h.sections
+                    .iter()
+                    .try_fold(0u64, |acc, s| Some(acc + s.byte_len()?))
+            });
+            if let Some(expected) = expected {
+                if header_end as u64 + expected + CHECKSUM_LEN as u64 > bytes.len() as u64 {
                     return Err(truncated(format!(
                         "{} bytes, the header promises {}",
                         bytes.len(),
-                        header_end + expected + CHECKSUM_LEN
+                        header_end as u64 + expected + CHECKSUM_LEN as u64
                     )));
                 }
             }
             return Err(MapFileError::Checksum { path: p() });
         }
-        let file_header = file_header.ok_or_else(|| {
-            let err = serde_json::from_slice::<FileHeader>(&bytes[PREAMBLE..header_end])
+        let index = index.ok_or_else(|| {
+            let err = serde_json::from_slice::<Index>(&bytes[PREAMBLE..header_end])
                 .err()
                 .map(|e| e.to_string())
                 .unwrap_or_default();
             corrupt(path, format!("header: {err}"))
         })?;
-        file_header
+        let payload = body_end - header_end;
+        let mut c = Self::from_index(path, 3, index, Backing::Owned(bytes), payload)?;
+        // Version 3 sections follow the header, not the preamble.
+        c.payload_start = header_end;
+        Ok(c)
+    }
+
+    /// Checks the index against the payload's size and loads the VLAD codebook.
+    fn from_index(
+        path: &Path,
+        version: u32,
+        index: Index,
+        bytes: Backing,
+        payload_len: usize,
+    ) -> Result<Self, MapFileError> {
+        index
             .header
             .bounds
             .validate()
             .map_err(|e| corrupt(path, e))?;
-        let payload = &bytes[header_end..body_end];
-        let mut sections = Vec::with_capacity(file_header.sections.len());
         let mut cursor = 0u64;
-        for info in file_header.sections {
-            let n = info
-                .elements()
+        for info in &index.sections {
+            let len = info
+                .byte_len()
                 .ok_or_else(|| corrupt(path, format!("section {} shape overflows", info.name)))?;
-            let len = (n * info.dtype.size()) as u64;
-            if info.offset != cursor || info.offset + len > payload.len() as u64 {
+            if info.offset != cursor || info.offset + len > payload_len as u64 {
                 return Err(corrupt(
                     path,
                     format!("section {} lies outside the payload", info.name),
                 ));
             }
-            let raw = &payload[info.offset as usize..(info.offset + len) as usize];
             cursor += len;
-            let data = SectionData::read_le(info.dtype, raw);
-            let finite = match &data {
-                SectionData::F16(v) => v.iter().all(|x| x.is_finite()),
-                SectionData::F32(v) => v.iter().all(|x| x.is_finite()),
-                _ => true,
-            };
-            if !finite {
-                return Err(corrupt(
-                    path,
-                    format!("section {} is not finite", info.name),
-                ));
-            }
-            sections.push(Section { info, data });
         }
-        if cursor != payload.len() as u64 {
+        if cursor != payload_len as u64 {
             return Err(corrupt(path, "payload is longer than its sections"));
         }
+        for s in &index.submaps {
+            s.validate(index.keyframes.len())
+                .map_err(|e| corrupt(path, e))?;
+        }
         let mut c = Self {
-            header: file_header.header,
-            keyframes: file_header.keyframes,
-            sections,
+            path: path.to_path_buf(),
+            version,
+            header: index.header,
+            keyframes: index.keyframes,
+            submaps: index.submaps,
+            sections: index.sections,
+            bytes,
+            payload_start: PREAMBLE,
         };
-        if c.sections.iter().any(|s| s.info.name == VLAD_SECTION) {
+        if c.has(VLAD_SECTION) {
             let ldim = c.header.features.local.dim;
-            let centres = c.take_f32(path, VLAD_SECTION, Some(ldim))?;
+            let centres = c.f32(VLAD_SECTION, Some(ldim))?;
             let vlad = Vlad::from_centres(centres, ldim)
                 .map_err(|e| corrupt(path, format!("VLAD codebook: {e}")))?;
             if vlad.output_dim() != c.header.features.global.dim {
@@ -448,10 +643,14 @@ impl Container {
         Ok(c)
     }
 
-    pub fn expect_kind(&self, path: &Path, expected: MapKind) -> Result<(), MapFileError> {
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn expect_kind(&self, expected: MapKind) -> Result<(), MapFileError> {
         if self.header.kind != expected {
             return Err(MapFileError::WrongKind {
-                path: path.to_path_buf(),
+                path: self.path.clone(),
                 found: self.header.kind,
                 expected,
             });
@@ -459,94 +658,122 @@ impl Container {
         Ok(())
     }
 
-    fn take(&mut self, path: &Path, name: &str) -> Result<Section, MapFileError> {
-        let i = self
-            .sections
-            .iter()
-            .position(|s| s.info.name == name)
-            .ok_or_else(|| corrupt(path, format!("section {name} is missing")))?;
-        Ok(self.sections.remove(i))
+    pub fn has(&self, name: &str) -> bool {
+        self.sections.iter().any(|s| s.name == name)
     }
 
-    /// Removes a section and checks its dtype and (optionally) its last dimension.
-    fn take_checked(
-        &mut self,
-        path: &Path,
+    /// The names of the sections, in file order.
+    pub fn section_names(&self) -> impl Iterator<Item = &str> {
+        self.sections.iter().map(|s| s.name.as_str())
+    }
+
+    /// The shape of a section, if it exists.
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.sections
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s| s.shape.as_slice())
+    }
+
+    /// A section's bytes, after its checksum (version 4; version 3 was checked whole).
+    fn verified_bytes(&self, name: &str) -> Result<(&SectionInfo, &[u8]), MapFileError> {
+        let info = self
+            .sections
+            .iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| corrupt(&self.path, format!("section {name} is missing")))?;
+        let start = self.payload_start + info.offset as usize;
+        let len = info.byte_len().unwrap_or(0) as usize;
+        let raw = &self.bytes.bytes()[start..start + len];
+        if self.version >= 4 && hex(&Sha256::digest(raw)) != info.sha256 {
+            return Err(MapFileError::Checksum {
+                path: self.path.clone(),
+            });
+        }
+        Ok((info, raw))
+    }
+
+    /// A section, verified, of this dtype and (optionally) `[N, cols]` shape.
+    fn read(
+        &self,
         name: &str,
         dtype: Dtype,
         cols: Option<usize>,
-    ) -> Result<Section, MapFileError> {
-        let s = self.take(path, name)?;
-        if s.info.dtype != dtype {
+    ) -> Result<SectionData, MapFileError> {
+        let (info, raw) = self.verified_bytes(name)?;
+        if info.dtype != dtype {
             return Err(corrupt(
-                path,
-                format!("section {name} is {:?}", s.info.dtype),
+                &self.path,
+                format!("section {name} is {:?}", info.dtype),
             ));
         }
         if let Some(cols) = cols {
-            if s.info.shape.len() != 2 || s.info.shape[1] != cols {
+            if info.shape.len() != 2 || info.shape[1] != cols {
                 return Err(corrupt(
-                    path,
+                    &self.path,
                     format!(
                         "section {name} has shape {:?}, expected [N, {cols}]",
-                        s.info.shape
+                        info.shape
                     ),
                 ));
             }
         }
-        Ok(s)
+        let data = SectionData::read_le(info.dtype, raw);
+        let finite = match &data {
+            SectionData::F16(v) => v.iter().all(|x| x.is_finite()),
+            SectionData::F32(v) => v.iter().all(|x| x.is_finite()),
+            _ => true,
+        };
+        if !finite {
+            return Err(corrupt(&self.path, format!("section {name} is not finite")));
+        }
+        Ok(data)
     }
 
-    pub fn take_u16(
-        &mut self,
-        path: &Path,
-        name: &str,
-        cols: Option<usize>,
-    ) -> Result<Vec<u16>, MapFileError> {
-        match self.take_checked(path, name, Dtype::U16, cols)?.data {
+    pub fn u16(&self, name: &str, cols: Option<usize>) -> Result<Vec<u16>, MapFileError> {
+        match self.read(name, Dtype::U16, cols)? {
             SectionData::U16(v) => Ok(v),
             _ => unreachable!("dtype checked"),
         }
     }
 
-    pub fn take_u32(
-        &mut self,
-        path: &Path,
-        name: &str,
-        cols: Option<usize>,
-    ) -> Result<Vec<u32>, MapFileError> {
-        match self.take_checked(path, name, Dtype::U32, cols)?.data {
+    pub fn u32(&self, name: &str, cols: Option<usize>) -> Result<Vec<u32>, MapFileError> {
+        match self.read(name, Dtype::U32, cols)? {
             SectionData::U32(v) => Ok(v),
             _ => unreachable!("dtype checked"),
         }
     }
 
-    pub fn take_f32(
-        &mut self,
-        path: &Path,
-        name: &str,
-        cols: Option<usize>,
-    ) -> Result<Vec<f32>, MapFileError> {
-        match self.take_checked(path, name, Dtype::F32, cols)?.data {
+    pub fn f32(&self, name: &str, cols: Option<usize>) -> Result<Vec<f32>, MapFileError> {
+        match self.read(name, Dtype::F32, cols)? {
             SectionData::F32(v) => Ok(v),
             _ => unreachable!("dtype checked"),
         }
     }
 
+    /// An f16 section, widened to f32, with its shape.
+    pub fn f16_as_f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), MapFileError> {
+        let shape = self.shape(name).map(<[usize]>::to_vec).unwrap_or_default();
+        match self.read(name, Dtype::F16, None)? {
+            SectionData::F16(v) => Ok((shape, v.iter().map(|h| h.to_f32()).collect())),
+            _ => unreachable!("dtype checked"),
+        }
+    }
+
     /// The keyframes, with their global descriptors from the f16 section.
-    pub fn take_keyframes(&mut self, path: &Path) -> Result<Vec<Keyframe>, MapFileError> {
+    pub fn keyframes(&self) -> Result<Vec<Keyframe>, MapFileError> {
+        let path = &self.path;
         let gdim = self.header.features.global.dim;
-        let s = self.take_checked(path, "keyframes.global", Dtype::F16, Some(gdim))?;
-        let SectionData::F16(globals) = s.data else {
+        let SectionData::F16(globals) = self.read(GLOBAL_SECTION, Dtype::F16, Some(gdim))? else {
             unreachable!("dtype checked")
         };
-        if s.info.shape[0] != self.keyframes.len() {
+        if globals.len() != self.keyframes.len() * gdim {
             return Err(corrupt(
                 path,
                 format!(
                     "{} keyframes but {} global descriptors",
                     self.keyframes.len(),
-                    s.info.shape[0]
+                    globals.len() / gdim.max(1)
                 ),
             ));
         }
@@ -581,6 +808,28 @@ impl Container {
         }
         Ok(out)
     }
+
+    /// The number of keyframes the index lists.
+    pub fn num_keyframes(&self) -> usize {
+        self.keyframes.len()
+    }
+}
+
+/// Reads as many bytes as the file has, up to `buf`'s length.
+fn read_prefix(mut file: &fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+    use std::io::Read;
+    let mut got = 0;
+    while got < buf.len() {
+        match file.read(&mut buf[got..])? {
+            0 => break,
+            n => got += n,
+        }
+    }
+    Ok(got)
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn check_shape(path: &Path, name: &str, shape: &[usize], len: usize) -> Result<(), MapFileError> {

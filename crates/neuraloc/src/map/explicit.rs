@@ -2,8 +2,8 @@
 //! local descriptor for every mapping keypoint with valid depth (what PNeRFLoc- and hloc-style
 //! maps store), built with the same extractor and keyframes as the neural map.
 //!
-//! It is stored in the `.nlmap` container (`MapKind::Explicit`): same magic, version, header,
-//! keyframes and checksum, with three f32/u32 sections instead of the field: `points.xyz`
+//! It is stored in the `.nlmap` container (`MapKind::Explicit`): same magic, version, index,
+//! keyframes and checksums, with three f32/u32 sections instead of the field: `points.xyz`
 //! \[N, 3\] (world, metres), `points.desc` \[N, D\] and `points.keyframe` \[N\] (the keyframe that
 //! observed each point, for frustum selection at query time). Points are not deduplicated:
 //! each observation keeps its own descriptor, which is the point of the baseline.
@@ -12,7 +12,7 @@ use std::path::Path;
 
 use nalgebra::Point3;
 
-use super::container::{Container, SectionData};
+use super::container::{Container, ContainerWriter};
 use super::error::{corrupt, invalid, MapFileError};
 use super::header::{Keyframe, MapHeader, MapKind};
 
@@ -57,27 +57,23 @@ impl ExplicitMap {
         {
             return Err(invalid(path, format!("point refers to keyframe {k}")));
         }
-        let mut c = Container::new(path, &self.header, &self.keyframes)?;
-        let xyz = self.points.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-        c.push_f32(path, "points.xyz", &[n, 3], xyz)?;
-        c.push_f32(path, "points.desc", &[n, d], self.descriptors.clone())?;
-        c.push(
-            "points.keyframe",
-            vec![n],
-            SectionData::U32(self.point_keyframe.clone()),
-        );
-        c.write(path)
+        let mut c = ContainerWriter::create(path)?;
+        let xyz: Vec<f32> = self.points.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+        c.push_f32("points.xyz", &[n, 3], &xyz)?;
+        c.push_f32("points.desc", &[n, d], &self.descriptors)?;
+        c.push_u32("points.keyframe", &[n], &self.point_keyframe)?;
+        c.finish(&self.header, &self.keyframes, &[])
     }
 
     /// Reads and verifies an explicit map.
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
-        let mut c = Container::read(path)?;
-        c.expect_kind(path, MapKind::Explicit)?;
-        let keyframes = c.take_keyframes(path)?;
+        let c = Container::open(path)?;
+        c.expect_kind(MapKind::Explicit)?;
+        let keyframes = c.keyframes()?;
         let d = c.header.features.local.dim;
-        let xyz = c.take_f32(path, "points.xyz", Some(3))?;
-        let descriptors = c.take_f32(path, "points.desc", Some(d))?;
-        let point_keyframe = c.take_u32(path, "points.keyframe", None)?;
+        let xyz = c.f32("points.xyz", Some(3))?;
+        let descriptors = c.f32("points.desc", Some(d))?;
+        let point_keyframe = c.u32("points.keyframe", None)?;
         let n = xyz.len() / 3;
         if descriptors.len() != n * d || point_keyframe.len() != n {
             return Err(corrupt(
@@ -91,14 +87,18 @@ impl ExplicitMap {
         {
             return Err(corrupt(path, "a point refers to a missing keyframe"));
         }
-        if let Some(s) = c.sections.first() {
-            return Err(corrupt(
-                path,
-                format!("unexpected section {:?}", s.info.name),
-            ));
+        const KNOWN: [&str; 5] = [
+            "points.xyz",
+            "points.desc",
+            "points.keyframe",
+            "keyframes.global",
+            super::container::VLAD_SECTION,
+        ];
+        if let Some(s) = c.section_names().find(|s| !KNOWN.contains(s)) {
+            return Err(corrupt(path, format!("unexpected section {s:?}")));
         }
         Ok(Self {
-            header: c.header,
+            header: c.header.clone(),
             keyframes,
             points: xyz
                 .chunks_exact(3)

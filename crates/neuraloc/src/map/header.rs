@@ -164,15 +164,14 @@ impl MapHeader {
     }
 }
 
-/// The hyper-parameters a map records. Neural maps carry all four; explicit maps only the
-/// mapping settings.
+/// The hyper-parameters a map records: the mapping settings and (neural maps) the trainer's.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct MapHyper {
-    /// The field's shape: with [`MapHyper::field_bounds`], what assembles the field from the
-    /// map's tensors.
+    /// Version 3 maps only (read, never written): the one field's shape. Version 4 records each
+    /// submap's field in its [`SubmapInfo`](super::SubmapInfo).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub field: Option<FieldConfig>,
-    /// The box the field's hash grids cover.
+    /// Version 3 maps only: the box of the one field's hash grids.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub field_bounds: Option<Aabb>,
     /// The settings of the mapping run, as it recorded them: informative, for reproducing the

@@ -1,200 +1,358 @@
-//! The neural implicit map as stored: its header, the field's tensors (f16 on disk), the
-//! keyframes and, per keyframe, its sparse surface points (u16 per axis in the scene bounds).
+//! The neural implicit map as stored: its header, the keyframes and its submaps (each a field
+//! of f16 tensors on disk and its home keyframes' surface points, u16 per axis in its box).
+//!
+//! Three ways in: [`NeuralMap`] holds a whole map in memory (what tests and tools use);
+//! [`NeuralMapFile`] opens a map by its index and reads one submap at a time (what a localizer
+//! of a building uses); [`NeuralMapWriter`] writes a map one submap at a time (what mapping
+//! uses, holding one submap's training state at a time).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use nalgebra::Point3;
-use neuraloc_field::field::NeuralField;
 
-use super::container::{Container, SectionData};
+use super::container::{Container, ContainerWriter};
 use super::error::{corrupt, invalid, MapFileError};
 use super::header::{Keyframe, MapHeader, MapKind};
+use super::submap::{
+    bounds_of, check_keyframe_start, check_submaps_tile, Submap, SubmapInfo, Tensor,
+};
 
-/// The section of keyframe `i`'s first surface point (u32, one per keyframe plus the end).
+/// The section of a submap's keyframe point offsets (u32, one per home keyframe plus the end).
 pub const KEYFRAME_START_SECTION: &str = "points.keyframe_start";
+/// The section of a submap's quantized surface points (u16 [N, 3]).
+const POINTS_SECTION: &str = "points.q16";
+/// The prefix of a submap's field tensors.
+const FIELD_PREFIX: &str = "field.";
 
-/// A named f32 tensor (row-major), as the field exports its parameters.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Tensor {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub data: Vec<f32>,
-}
-
-impl Tensor {
-    pub fn new(name: impl Into<String>, shape: Vec<usize>, data: Vec<f32>) -> Self {
-        Self {
-            name: name.into(),
-            shape,
-            data,
-        }
+/// The name of a section of submap `i` in a file of `version` (version 3 maps are one submap
+/// whose sections carry no prefix).
+fn section_name(version: u32, i: usize, name: &str) -> String {
+    if version <= 3 {
+        name.to_string()
+    } else {
+        format!("submap.{i}.{name}")
     }
 }
 
-/// The neural implicit map as stored: header, field tensors (f32 here, f16 on disk), keyframes
-/// and sparse surface points.
+/// The neural implicit map in memory: header, keyframes (grouped by submap) and submaps.
 #[derive(Debug, Clone)]
 pub struct NeuralMap {
     pub header: MapHeader,
-    /// The field's parameters, by name; [`NeuralMap::field`] assembles them.
-    pub field_tensors: Vec<Tensor>,
     pub keyframes: Vec<Keyframe>,
-    /// Surface points in world coordinates (after quantization when loaded from a file),
-    /// grouped by keyframe: see [`NeuralMap::keyframe_points`].
-    pub surface_points: Vec<Point3<f64>>,
-    /// Where each keyframe's points start in `surface_points`, plus the end: keyframe `i` owns
-    /// `keyframe_start[i]..keyframe_start[i + 1]`. Points are kept per keyframe, each lifted
-    /// with that keyframe's own depth and pose, because merging observations of several frames
-    /// mixes their pose errors (on redkitchen merged points localized 0.5 cm worse).
-    pub keyframe_start: Vec<u32>,
+    /// The submaps, owning the keyframes in order (see [`SubmapInfo::keyframes`]).
+    pub submaps: Vec<Submap>,
 }
 
 impl NeuralMap {
-    pub fn field_tensor(&self, name: &str) -> Option<&Tensor> {
-        self.field_tensors.iter().find(|t| t.name == name)
+    /// The submap that keyframe `i` belongs to (`None` out of range).
+    pub fn submap_of(&self, i: usize) -> Option<usize> {
+        self.submaps
+            .iter()
+            .position(|s| s.info.keyframe_range().contains(&i))
     }
 
     /// The surface points observed by keyframe `i` (empty for an index out of range).
     pub fn keyframe_points(&self, i: usize) -> &[Point3<f64>] {
-        keyframe_slice(&self.surface_points, &self.keyframe_start, i)
+        match self.submap_of(i) {
+            Some(s) => {
+                let sub = &self.submaps[s];
+                sub.keyframe_points(i - sub.info.keyframes[0])
+            }
+            None => &[],
+        }
     }
 
-    /// The field, assembled from the tensors as the header's [`MapHyper`](super::MapHyper)
-    /// describes it, ready to render; `path` names the map in errors.
-    pub fn field(&self, path: &Path) -> Result<NeuralField, MapFileError> {
-        let config = self
-            .header
-            .hyper
-            .field
-            .clone()
-            .ok_or_else(|| corrupt(path, "field configuration: the header records no field"))?;
-        let bounds = self
-            .header
-            .hyper
-            .field_bounds
-            .ok_or_else(|| corrupt(path, "field bounds: the header records none"))?;
-        let tensors = self
-            .field_tensors
-            .iter()
-            .map(|t| (t.name.clone(), t.data.clone()))
-            .collect();
-        NeuralField::from_tensors(config, bounds, tensors)
-            .map_err(|e| corrupt(path, format!("field: {e}")))
+    /// Every surface point, submap after submap.
+    pub fn num_surface_points(&self) -> usize {
+        self.submaps.iter().map(|s| s.surface_points.len()).sum()
     }
 
     /// The same map with its field tensors rounded to f16, as [`NeuralMap::save`] stores them
     /// and [`NeuralMap::load`] gives them back.
     pub fn as_stored(&self) -> Self {
         let mut map = self.clone();
-        for t in &mut map.field_tensors {
-            t.data
-                .iter_mut()
-                .for_each(|v| *v = half::f16::from_f32(*v).to_f32());
+        for s in &mut map.submaps {
+            for t in &mut s.field_tensors {
+                t.data
+                    .iter_mut()
+                    .for_each(|v| *v = half::f16::from_f32(*v).to_f32());
+            }
         }
         map
     }
 
-    /// Checks that `keyframe_start` partitions the points among the keyframes.
-    fn check_grouping(&self) -> Result<(), String> {
-        check_keyframe_start(
-            &self.keyframe_start,
-            self.keyframes.len(),
-            self.surface_points.len(),
-        )
-    }
-
     /// Writes the map atomically; returns the file's size in bytes.
     pub fn save(&self, path: &Path) -> Result<u64, MapFileError> {
-        if self.header.kind != MapKind::Neural {
-            return Err(invalid(path, "a NeuralMap must have kind `neural`"));
+        let mut w = NeuralMapWriter::create(path)?;
+        for s in &self.submaps {
+            w.add(s)?;
         }
-        self.check_grouping().map_err(|e| invalid(path, e))?;
-        let mut c = Container::new(path, &self.header, &self.keyframes)?;
-        for t in &self.field_tensors {
-            c.push_f16(path, &format!("field.{}", t.name), &t.shape, &t.data)?;
-        }
-        c.push(
-            KEYFRAME_START_SECTION,
-            vec![self.keyframe_start.len()],
-            SectionData::U32(self.keyframe_start.clone()),
-        );
-        let mut q = Vec::with_capacity(self.surface_points.len() * 3);
-        for p in &self.surface_points {
-            if !p.iter().all(|v| v.is_finite()) {
-                return Err(invalid(path, "a surface point is not finite"));
-            }
-            q.extend_from_slice(&self.header.bounds.quantize(p));
-        }
-        c.push(
-            "points.q16",
-            vec![self.surface_points.len(), 3],
-            SectionData::U16(q),
-        );
-        c.write(path)
+        w.finish(&self.header, &self.keyframes)
     }
 
-    /// Reads and verifies a neural map.
+    /// Reads and verifies a neural map, every submap.
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
-        let mut c = Container::read(path)?;
-        c.expect_kind(path, MapKind::Neural)?;
-        let keyframes = c.take_keyframes(path)?;
-        let q = c.take_u16(path, "points.q16", Some(3))?;
-        let keyframe_start = c.take_u32(path, KEYFRAME_START_SECTION, None)?;
-        let bounds = c.header.bounds;
+        let file = NeuralMapFile::open(path)?;
+        let submaps = (0..file.submaps().len())
+            .map(|i| file.load_submap(i))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            header: file.header().clone(),
+            keyframes: file.keyframes()?,
+            submaps,
+        })
+    }
+}
+
+/// A neural map opened by its index: header, keyframes and submap records at once, each
+/// submap's sections read and verified when asked for.
+pub struct NeuralMapFile {
+    container: Container,
+    submaps: Vec<SubmapInfo>,
+}
+
+impl NeuralMapFile {
+    /// Opens a neural map (either version) and checks its index.
+    pub fn open(path: &Path) -> Result<Self, MapFileError> {
+        let mut container = Container::open(path)?;
+        container.expect_kind(MapKind::Neural)?;
+        let n = container.num_keyframes();
+        let submaps = if container.version <= 3 {
+            vec![v3_submap(&mut container, n)?]
+        } else {
+            std::mem::take(&mut container.submaps)
+        };
+        check_submaps_tile(&submaps, n).map_err(|e| corrupt(path, e))?;
+        Ok(Self { container, submaps })
+    }
+
+    pub fn path(&self) -> &Path {
+        self.container.path()
+    }
+
+    pub fn header(&self) -> &MapHeader {
+        &self.container.header
+    }
+
+    /// The format version of the file.
+    pub fn version(&self) -> u32 {
+        self.container.version
+    }
+
+    pub fn submaps(&self) -> &[SubmapInfo] {
+        &self.submaps
+    }
+
+    /// The keyframes, with their global descriptors.
+    pub fn keyframes(&self) -> Result<Vec<Keyframe>, MapFileError> {
+        self.container.keyframes()
+    }
+
+    /// The number of surface points of submap `i`, from the index alone.
+    pub fn num_surface_points(&self, i: usize) -> usize {
+        let name = section_name(self.container.version, i, POINTS_SECTION);
+        self.container
+            .shape(&name)
+            .and_then(|s| s.first().copied())
+            .unwrap_or(0)
+    }
+
+    /// Reads and verifies submap `i`: its field tensors and its keyframes' surface points.
+    pub fn load_submap(&self, i: usize) -> Result<Submap, MapFileError> {
+        let c = &self.container;
+        let path = c.path();
+        let info = self
+            .submaps
+            .get(i)
+            .ok_or_else(|| corrupt(path, format!("submap {i} does not exist")))?
+            .clone();
+        let name = |n: &str| section_name(c.version, i, n);
+        let q = c.u16(&name(POINTS_SECTION), Some(3))?;
+        let keyframe_start = c.u32(&name(KEYFRAME_START_SECTION), None)?;
+        let bounds = info.bounds;
         let surface_points: Vec<_> = q
             .chunks_exact(3)
             .map(|c| bounds.dequantize([c[0], c[1], c[2]]))
             .collect();
-        check_keyframe_start(&keyframe_start, keyframes.len(), surface_points.len())
-            .map_err(|e| corrupt(path, e))?;
+        check_keyframe_start(&keyframe_start, info.num_keyframes(), surface_points.len())
+            .map_err(|e| corrupt(path, format!("submap {i}: {e}")))?;
+        let prefix = name(FIELD_PREFIX);
         let mut field_tensors = Vec::new();
-        for s in std::mem::take(&mut c.sections) {
-            let Some(name) = s.info.name.strip_prefix("field.") else {
-                return Err(corrupt(
-                    path,
-                    format!("unexpected section {:?}", s.info.name),
-                ));
-            };
-            let data = match s.data {
-                SectionData::F16(v) => v.iter().map(|h| h.to_f32()).collect(),
-                _ => return Err(corrupt(path, format!("field tensor {name} is not f16"))),
-            };
-            field_tensors.push(Tensor::new(name, s.info.shape, data));
+        for section in c.section_names().filter(|s| s.starts_with(&prefix)) {
+            let (shape, data) = c.f16_as_f32(section)?;
+            field_tensors.push(Tensor::new(&section[prefix.len()..], shape, data));
         }
-        Ok(Self {
-            header: c.header,
+        if field_tensors.is_empty() {
+            return Err(corrupt(path, format!("submap {i} has no field tensors")));
+        }
+        Ok(Submap {
+            info,
             field_tensors,
-            keyframes,
             surface_points,
             keyframe_start,
         })
     }
 }
 
-/// `points[start[i]..start[i + 1]]`, empty when `i` is out of range.
-pub fn keyframe_slice<'a, T>(points: &'a [T], start: &[u32], i: usize) -> &'a [T] {
-    match (start.get(i), start.get(i + 1)) {
-        (Some(&a), Some(&b)) if a <= b && b as usize <= points.len() => {
-            &points[a as usize..b as usize]
+/// A version 3 map's one submap: its field's record moves from the header to the submap, its
+/// points are quantized in the scene bounds, and it owns every keyframe.
+fn v3_submap(c: &mut Container, keyframes: usize) -> Result<SubmapInfo, MapFileError> {
+    let path = c.path().to_path_buf();
+    let hyper = &mut c.header.hyper;
+    let field = hyper
+        .field
+        .take()
+        .ok_or_else(|| corrupt(&path, "field configuration: the header records no field"))?;
+    let field_bounds = hyper
+        .field_bounds
+        .take()
+        .ok_or_else(|| corrupt(&path, "field bounds: the header records none"))?;
+    // Every section of a version 3 neural map is known; anything else is not ours.
+    for name in c.section_names() {
+        let known = name.starts_with(FIELD_PREFIX)
+            || [POINTS_SECTION, KEYFRAME_START_SECTION, "keyframes.global"].contains(&name)
+            || name == super::container::VLAD_SECTION;
+        if !known {
+            return Err(corrupt(&path, format!("unexpected section {name:?}")));
         }
-        _ => &[],
+    }
+    Ok(SubmapInfo {
+        field,
+        field_bounds,
+        bounds: c.header.bounds,
+        keyframes: [0, keyframes],
+        training_frames: keyframes,
+    })
+}
+
+/// Writes a neural map one submap at a time: each [`NeuralMapWriter::add`]ed submap goes to
+/// the file at once, so that only the submap being added is in memory; the keyframes and the
+/// header, which mapping completes last, go in with [`NeuralMapWriter::finish`].
+pub struct NeuralMapWriter {
+    path: PathBuf,
+    out: ContainerWriter,
+    submaps: Vec<SubmapInfo>,
+}
+
+impl NeuralMapWriter {
+    pub fn create(path: &Path) -> Result<Self, MapFileError> {
+        Ok(Self {
+            path: path.to_path_buf(),
+            out: ContainerWriter::create(path)?,
+            submaps: Vec::new(),
+        })
+    }
+
+    /// Appends the next submap, whose home keyframes must follow the previous submap's.
+    /// Surface points outside its box are refused (mapping keeps only points its field
+    /// covers).
+    pub fn add(&mut self, s: &Submap) -> Result<(), MapFileError> {
+        let path = &self.path;
+        let i = self.submaps.len();
+        let expected_start = self.submaps.last().map_or(0, |p| p.keyframes[1]);
+        if s.info.keyframes[0] != expected_start || s.info.keyframes[1] < s.info.keyframes[0] {
+            return Err(invalid(
+                path,
+                format!(
+                    "submap {i} owns keyframes {}..{}, expected them to start at {expected_start}",
+                    s.info.keyframes[0], s.info.keyframes[1]
+                ),
+            ));
+        }
+        s.info.bounds.validate().map_err(|e| invalid(path, e))?;
+        s.check_grouping()
+            .map_err(|e| invalid(path, format!("submap {i}: {e}")))?;
+        let name = |n: &str| section_name(4, i, n);
+        for t in &s.field_tensors {
+            self.out.push_f16(
+                &name(&format!("{FIELD_PREFIX}{}", t.name)),
+                &t.shape,
+                &t.data,
+            )?;
+        }
+        self.out.push_u32(
+            &name(KEYFRAME_START_SECTION),
+            &[s.keyframe_start.len()],
+            &s.keyframe_start,
+        )?;
+        let mut q = Vec::with_capacity(s.surface_points.len() * 3);
+        for p in &s.surface_points {
+            if !p.iter().all(|v| v.is_finite()) {
+                return Err(invalid(path, "a surface point is not finite"));
+            }
+            q.extend_from_slice(&s.info.bounds.quantize(p));
+        }
+        self.out
+            .push_u16(&name(POINTS_SECTION), &[s.surface_points.len(), 3], &q)?;
+        self.submaps.push(s.info.clone());
+        Ok(())
+    }
+
+    /// Appends submap `i` of another map file (a part that one mapping job wrote) as the next
+    /// submap: its sections verified and copied as they are, its keyframes renumbered to
+    /// follow the previous submap's. Returns its keyframes, for [`NeuralMapWriter::finish`].
+    pub fn add_from(
+        &mut self,
+        file: &NeuralMapFile,
+        i: usize,
+    ) -> Result<Vec<Keyframe>, MapFileError> {
+        let c = &file.container;
+        let mut info = file
+            .submaps
+            .get(i)
+            .ok_or_else(|| corrupt(c.path(), format!("submap {i} does not exist")))?
+            .clone();
+        let keyframes = file.keyframes()?[info.keyframe_range()].to_vec();
+        let n = self.submaps.len();
+        let start = self.submaps.last().map_or(0, |p| p.keyframes[1]);
+        info.keyframes = [start, start + keyframes.len()];
+        let own = |name: &str| -> Option<String> {
+            if c.version <= 3 {
+                let submap_section = name.starts_with(FIELD_PREFIX)
+                    || name == POINTS_SECTION
+                    || name == KEYFRAME_START_SECTION;
+                submap_section.then(|| name.to_string())
+            } else {
+                name.strip_prefix(&format!("submap.{i}."))
+                    .map(str::to_string)
+            }
+        };
+        let names: Vec<(String, String)> = c
+            .section_names()
+            .filter_map(|name| own(name).map(|suffix| (name.to_string(), suffix)))
+            .collect();
+        for (name, suffix) in names {
+            self.out
+                .copy_section(c, &name, &section_name(4, n, &suffix))?;
+        }
+        self.submaps.push(info);
+        Ok(keyframes)
+    }
+
+    /// Writes the index (header, keyframes, the submaps' records) and publishes the file;
+    /// returns its size in bytes.
+    pub fn finish(self, header: &MapHeader, keyframes: &[Keyframe]) -> Result<u64, MapFileError> {
+        if header.kind != MapKind::Neural {
+            return Err(invalid(&self.path, "a NeuralMap must have kind `neural`"));
+        }
+        check_submaps_tile(&self.submaps, keyframes.len()).map_err(|e| invalid(&self.path, e))?;
+        self.out.finish(header, keyframes, &self.submaps)
     }
 }
 
-/// Checks that `start` (one entry per keyframe plus the end) partitions `points` points.
-pub fn check_keyframe_start(start: &[u32], keyframes: usize, points: usize) -> Result<(), String> {
-    if start.len() != keyframes + 1 {
-        return Err(format!(
-            "{} keyframe point offsets for {keyframes} keyframes (expected {})",
-            start.len(),
-            keyframes + 1
-        ));
-    }
-    if start[0] != 0 || start.windows(2).any(|w| w[0] > w[1]) || start[keyframes] as usize != points
-    {
-        return Err(format!(
-            "the keyframe point offsets do not split the {points} surface points in order"
-        ));
-    }
-    Ok(())
+/// The record of a submap covering a field's box, owning `keyframes`, trained on
+/// `training_frames` frames.
+pub fn submap_info(
+    field: neuraloc_field::field::FieldConfig,
+    field_bounds: neuraloc_field::hash_grid::Aabb,
+    keyframes: std::ops::Range<usize>,
+    training_frames: usize,
+) -> Result<SubmapInfo, String> {
+    Ok(SubmapInfo {
+        bounds: bounds_of(&field_bounds)?,
+        field,
+        field_bounds,
+        keyframes: [keyframes.start, keyframes.end],
+        training_frames,
+    })
 }

@@ -5,7 +5,7 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use super::container::Container;
+use super::container::ContainerWriter;
 use super::*;
 use nalgebra::Point3;
 use nalgebra::{Translation3, UnitQuaternion};
@@ -50,28 +50,57 @@ pub(crate) fn keyframes() -> Vec<Keyframe> {
         .collect()
 }
 
+fn tensors(seed: usize) -> Vec<Tensor> {
+    let grid: Vec<f32> = (0..2 * 16 * 2)
+        .map(|i| (((i + seed) * 37 % 101) as f32 - 50.0) * 1e-4)
+        .collect();
+    let w: Vec<f32> = (0..32 * 4)
+        .map(|i| ((i + seed) as f32 * 0.731).sin())
+        .collect();
+    vec![
+        Tensor::new("geo.grid", vec![2, 16, 2], grid),
+        Tensor::new("geo.mlp.w0", vec![32, 4], w),
+    ]
+}
+
+fn aabb(min: [f32; 3], max: [f32; 3]) -> neuraloc_field::hash_grid::Aabb {
+    neuraloc_field::hash_grid::Aabb::new(min, max).unwrap()
+}
+
+/// Two submaps: the first owns keyframes 0 and 1 (the second of which observed nothing), the
+/// second keyframe 2; their boxes overlap, as neighbouring rooms' do.
 fn sample_map() -> NeuralMap {
     let bounds = SceneBounds::new([-1.0, -0.5, 0.0], [2.0, 1.5, 3.0]).unwrap();
     let header = MapHeader::new(MapKind::Neural, features(), bounds, MapHyper::default());
-    let grid: Vec<f32> = (0..2 * 16 * 2)
-        .map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-4)
-        .collect();
-    let w: Vec<f32> = (0..32 * 4).map(|i| (i as f32 * 0.731).sin()).collect();
+    let field = neuraloc_field::field::FieldConfig::paper(64, 256, 0.1);
+    let curve = |i: usize, n: usize| {
+        let t = i as f64 / (n - 1) as f64;
+        Point3::new(-1.0 + 2.0 * t, 1.5 - 2.0 * t * t, 3.0 * (1.0 - t))
+    };
+    let first = Submap {
+        info: submap_info(
+            field.clone(),
+            aabb([-1.0, -0.5, 0.0], [1.0, 1.5, 3.0]),
+            0..2,
+            2,
+        )
+        .unwrap(),
+        field_tensors: tensors(0),
+        surface_points: (0..20).map(|i| curve(i, 20)).collect(),
+        keyframe_start: vec![0, 20, 20],
+    };
+    let second = Submap {
+        info: submap_info(field, aabb([0.5, -0.5, 0.0], [2.0, 1.5, 3.0]), 2..3, 3).unwrap(),
+        field_tensors: tensors(5),
+        surface_points: (0..30)
+            .map(|i| Point3::new(0.5 + 0.05 * i as f64, 0.0, 1.0))
+            .collect(),
+        keyframe_start: vec![0, 30],
+    };
     NeuralMap {
         header,
-        field_tensors: vec![
-            Tensor::new("geo.grid", vec![2, 16, 2], grid),
-            Tensor::new("geo.mlp.w0", vec![32, 4], w),
-        ],
         keyframes: keyframes(),
-        surface_points: (0..50)
-            .map(|i| {
-                let t = i as f64 / 49.0;
-                Point3::new(-1.0 + 3.0 * t, 1.5 - 2.0 * t * t, 3.0 * (1.0 - t))
-            })
-            .collect(),
-        // The middle keyframe observed nothing.
-        keyframe_start: vec![0, 20, 20, 50],
+        submaps: vec![first, second],
     }
 }
 
@@ -80,13 +109,13 @@ fn keyframe_point_offsets_must_partition_the_points() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.nlmap");
     for bad in [
-        vec![0, 20, 50],
-        vec![1, 20, 20, 50],
-        vec![0, 30, 20, 50],
-        vec![0, 20, 20, 49],
+        vec![0, 20],
+        vec![1, 20, 20],
+        vec![0, 30, 20],
+        vec![0, 20, 19],
     ] {
         let mut map = sample_map();
-        map.keyframe_start = bad.clone();
+        map.submaps[0].keyframe_start = bad.clone();
         let err = map.save(&path).unwrap_err().to_string();
         assert!(
             err.contains("bad.nlmap") && err.contains("offsets"),
@@ -94,6 +123,16 @@ fn keyframe_point_offsets_must_partition_the_points() {
         );
         assert!(!path.exists(), "no file is written");
     }
+    // Submaps must own the keyframes in order, each once.
+    let mut map = sample_map();
+    map.submaps[1].info.keyframes = [1, 3];
+    let err = map.save(&path).unwrap_err().to_string();
+    assert!(err.contains("submap 1"), "{err}");
+    let mut map = sample_map();
+    map.submaps.pop();
+    let err = map.save(&path).unwrap_err().to_string();
+    assert!(err.contains("2 of the map's 3 keyframes"), "{err}");
+    assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0);
 }
 
 #[test]
@@ -105,14 +144,24 @@ fn round_trip_within_f16() {
     assert_eq!(bytes, fs::metadata(&path).unwrap().len());
     let back = NeuralMap::load(&path).unwrap();
     assert_eq!(back.header, map.header);
-    assert_eq!(back.field_tensors.len(), map.field_tensors.len());
-    for (a, b) in map.field_tensors.iter().zip(&back.field_tensors) {
-        assert_eq!(a.name, b.name);
-        assert_eq!(a.shape, b.shape);
-        for (x, y) in a.data.iter().zip(&b.data) {
-            // f16 keeps 11 significant bits; tiny values are subnormal with a fixed step.
-            assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-7, "{x} vs {y}");
+    assert_eq!(back.submaps.len(), 2);
+    for (sa, sb) in map.submaps.iter().zip(&back.submaps) {
+        assert_eq!(sa.info, sb.info);
+        assert_eq!(sa.field_tensors.len(), sb.field_tensors.len());
+        for (a, b) in sa.field_tensors.iter().zip(&sb.field_tensors) {
+            assert_eq!(a.name, b.name);
+            assert_eq!(a.shape, b.shape);
+            for (x, y) in a.data.iter().zip(&b.data) {
+                // f16 keeps 11 significant bits; tiny values are subnormal with a fixed step.
+                assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-7, "{x} vs {y}");
+            }
         }
+        let tol = sa.info.bounds.quantization_error() + 1e-12;
+        assert_eq!(sa.surface_points.len(), sb.surface_points.len());
+        for (a, b) in sa.surface_points.iter().zip(&sb.surface_points) {
+            assert!((a - b).norm() <= tol, "{a} vs {b}");
+        }
+        assert_eq!(sa.keyframe_start, sb.keyframe_start);
     }
     assert_eq!(back.keyframes.len(), 3);
     for (a, b) in map.keyframes.iter().zip(&back.keyframes) {
@@ -133,20 +182,153 @@ fn round_trip_within_f16() {
             assert!(d < 1e-12, "{ca} vs {cb}");
         }
     }
-    let tol = map.header.bounds.quantization_error() + 1e-12;
-    assert_eq!(back.surface_points.len(), 50);
-    for (a, b) in map.surface_points.iter().zip(&back.surface_points) {
-        assert!((a - b).norm() <= tol, "{a} vs {b}");
-    }
-    assert_eq!(back.keyframe_start, map.keyframe_start);
     assert_eq!(back.keyframe_points(0).len(), 20);
     assert!(back.keyframe_points(1).is_empty());
     assert_eq!(back.keyframe_points(2).len(), 30);
     assert!(back.keyframe_points(3).is_empty(), "out of range");
+    assert_eq!(back.submap_of(2), Some(1));
     // No temporary file is left beside the map.
     let names: Vec<_> = fs::read_dir(dir.path()).unwrap().collect();
     assert_eq!(names.len(), 1);
     assert_eq!(read_header(&path).unwrap().kind, MapKind::Neural);
+}
+
+#[test]
+fn submaps_are_read_one_at_a_time_and_each_is_verified_on_its_own() {
+    let (_dir, path, bytes) = written();
+    let file = NeuralMapFile::open(&path).unwrap();
+    assert_eq!(file.version(), FORMAT_VERSION);
+    assert_eq!(file.submaps().len(), 2);
+    assert_eq!(file.num_surface_points(1), 30);
+    let second = file.load_submap(1).unwrap();
+    assert_eq!(second.keyframe_points(0).len(), 30);
+    assert!(file.load_submap(2).is_err());
+    drop(file);
+    // Damage the first submap's points: the index still opens, the second submap still reads,
+    // the first is refused with the file's name.
+    let index = serde_index(&bytes);
+    let first_points = index["sections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "submap.0.points.q16")
+        .unwrap()["offset"]
+        .as_u64()
+        .unwrap() as usize;
+    let mut b = bytes.clone();
+    b[20 + first_points + 3] ^= 0x40;
+    fs::write(&path, &b).unwrap();
+    let file = NeuralMapFile::open(&path).unwrap();
+    assert!(file.load_submap(1).is_ok());
+    let err = file.load_submap(0).unwrap_err();
+    assert!(matches!(err, MapFileError::Checksum { .. }), "{err}");
+    assert_names_file(&err, &path);
+    assert!(NeuralMap::load(&path).is_err());
+}
+
+/// The index of a version 4 file, as JSON.
+fn serde_index(bytes: &[u8]) -> serde_json::Value {
+    let n = bytes.len();
+    let len = u64::from_le_bytes(bytes[n - 40..n - 32].try_into().unwrap()) as usize;
+    serde_json::from_slice(&bytes[n - 40 - len..n - 40]).unwrap()
+}
+
+#[test]
+fn a_version_3_map_loads_as_one_submap() {
+    // A version 3 file as that version wrote it: one field recorded in the header, the
+    // surface points quantized in the scene bounds, one checksum at the end.
+    let bounds = SceneBounds::new([-1.0, -0.5, 0.0], [2.0, 1.5, 3.0]).unwrap();
+    let field = neuraloc_field::field::FieldConfig::paper(64, 256, 0.1);
+    let field_bounds = aabb([-1.0, -0.5, 0.0], [2.0, 1.5, 3.0]);
+    let mut header = MapHeader::new(MapKind::Neural, features(), bounds, MapHyper::default());
+    header.hyper.field = Some(field.clone());
+    header.hyper.field_bounds = Some(field_bounds);
+    let points: Vec<Point3<f64>> = (0..10)
+        .map(|i| Point3::new(0.1 * i as f64, 0.2, 1.0))
+        .collect();
+    let kfs = keyframes();
+    let globals: Vec<f32> = kfs.iter().flat_map(|k| k.global.clone()).collect();
+    let grid = &tensors(0)[0];
+    let mut payload: Vec<u8> = Vec::new();
+    let mut sections = Vec::new();
+    let mut push = |name: &str, dtype: &str, shape: Vec<usize>, bytes: Vec<u8>| {
+        sections.push(serde_json::json!({
+            "name": name, "dtype": dtype, "shape": shape, "offset": payload.len()
+        }));
+        payload.extend(bytes);
+    };
+    let f16 = |v: &[f32]| -> Vec<u8> {
+        v.iter()
+            .flat_map(|x| half::f16::from_f32(*x).to_le_bytes())
+            .collect()
+    };
+    push("keyframes.global", "f16", vec![3, 8], f16(&globals));
+    push("field.geo.grid", "f16", grid.shape.clone(), f16(&grid.data));
+    push(
+        "points.keyframe_start",
+        "u32",
+        vec![4],
+        [0u32, 4, 4, 10]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+    );
+    let q: Vec<u8> = points
+        .iter()
+        .flat_map(|p| bounds.quantize(p))
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    push("points.q16", "u16", vec![10, 3], q);
+    let metas: Vec<serde_json::Value> = kfs
+        .iter()
+        .map(|k| {
+            serde_json::json!({
+                "name": k.name,
+                "pose_wxyz_t": neuraloc_geometry::pose::pose_to_wxyz_t(&k.pose),
+                "intrinsics": k.intrinsics,
+            })
+        })
+        .collect();
+    let json = serde_json::to_vec(&serde_json::json!({
+        "header": header, "keyframes": metas, "sections": sections
+    }))
+    .unwrap();
+    let mut bytes = MAGIC.to_vec();
+    bytes.extend(3u32.to_le_bytes());
+    bytes.extend((json.len() as u64).to_le_bytes());
+    bytes.extend(&json);
+    bytes.extend(&payload);
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(&bytes);
+    bytes.extend(digest);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("old.nlmap");
+    fs::write(&path, &bytes).unwrap();
+
+    let map = NeuralMap::load(&path).unwrap();
+    assert_eq!(map.submaps.len(), 1);
+    let s = &map.submaps[0];
+    assert_eq!(s.info.field, field);
+    assert_eq!(s.info.field_bounds, field_bounds);
+    assert_eq!(s.info.keyframes, [0, 3]);
+    assert_eq!(map.keyframe_points(0).len(), 4);
+    assert_eq!(map.keyframe_points(2).len(), 6);
+    for (a, b) in points.iter().zip(&s.surface_points) {
+        assert!((a - b).norm() <= bounds.quantization_error() + 1e-12);
+    }
+    assert_eq!(s.field_tensor("geo.grid").unwrap().shape, grid.shape);
+    // The header no longer carries the field: the submap does.
+    assert!(map.header.hyper.field.is_none());
+    // Saved again, it is a version 4 map with the same content.
+    let new = dir.path().join("new.nlmap");
+    map.save(&new).unwrap();
+    let again = NeuralMap::load(&new).unwrap();
+    assert_eq!(again.submaps[0].info, s.info);
+    assert_eq!(NeuralMapFile::open(&new).unwrap().version(), FORMAT_VERSION);
+    // A damaged version 3 file is refused by its checksum.
+    bytes[30] ^= 1;
+    fs::write(&path, &bytes).unwrap();
+    assert!(NeuralMap::load(&path).is_err());
 }
 
 fn written() -> (tempfile::TempDir, PathBuf, Vec<u8>) {
@@ -236,9 +418,9 @@ fn refuses_other_versions_foreign_files_and_wrong_kinds() {
         MapHyper::default(),
     );
     let other = dir.path().join("explicit.nlmap");
-    Container::new(&other, &header, &keyframes())
+    ContainerWriter::create(&other)
         .unwrap()
-        .write(&other)
+        .finish(&header, &keyframes(), &[])
         .unwrap();
     let err = NeuralMap::load(&other).unwrap_err();
     assert!(matches!(err, MapFileError::WrongKind { .. }), "{err}");
@@ -249,16 +431,16 @@ fn refuses_unstorable_values_and_leaves_no_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.nlmap");
     let mut map = sample_map();
-    map.field_tensors[0].data[3] = f32::NAN;
+    map.submaps[0].field_tensors[0].data[3] = f32::NAN;
     assert!(matches!(
         map.save(&path).unwrap_err(),
         MapFileError::Invalid { .. }
     ));
     let mut map = sample_map();
-    map.field_tensors[1].data[0] = 1e6; // beyond f16
+    map.submaps[1].field_tensors[1].data[0] = 1e6; // beyond f16
     assert!(map.save(&path).is_err());
     let mut map = sample_map();
-    map.field_tensors[1].shape = vec![3, 3];
+    map.submaps[1].field_tensors[1].shape = vec![3, 3];
     assert!(map.save(&path).is_err());
     let mut map = sample_map();
     map.keyframes[1].global.pop();
@@ -280,7 +462,7 @@ fn vlad_codebook_round_trips_and_must_fit_the_descriptors() {
     let back = NeuralMap::load(&path).unwrap();
     assert_eq!(back.header.vlad.as_ref().unwrap().centres(), &centres[..]);
     assert_eq!(read_header(&path).unwrap().vlad, map.header.vlad);
-    assert_eq!(back.field_tensors.len(), map.field_tensors.len());
+    assert_eq!(back.submaps.len(), map.submaps.len());
 
     // A codebook that does not produce the keyframes' dimension is refused on write.
     map.header.vlad = Some(Vlad::from_centres(centres[..6].to_vec(), 2).unwrap());

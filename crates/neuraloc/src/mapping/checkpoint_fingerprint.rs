@@ -25,9 +25,36 @@ pub struct TrainingFingerprint {
 
 /// `<map>.ckpt.fit.json`.
 pub fn fingerprint_path(map: &Path) -> PathBuf {
-    let mut s = map.as_os_str().to_os_string();
-    s.push(".ckpt.fit.json");
+    fingerprint_path_of_checkpoint(&super::checkpoint_path(map))
+}
+
+/// The fingerprint beside a checkpoint: `<checkpoint>.fit.json`.
+pub fn fingerprint_path_of_checkpoint(checkpoint: &Path) -> PathBuf {
+    let mut s = checkpoint.as_os_str().to_os_string();
+    s.push(".fit.json");
     PathBuf::from(s)
+}
+
+/// A mapping run's settings (as JSON) less those that do not change what is trained: folders,
+/// the checkpoint interval, the resume switch.
+pub fn training_settings(job: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+    let mut settings = match job {
+        serde_json::Value::Object(m) => m,
+        _ => serde_json::Map::new(),
+    };
+    for k in ["models_dir", "cache_dir", "resume"] {
+        settings.remove(k);
+    }
+    let section = |settings: &mut serde_json::Map<_, _>, name: &str, keys: &[&str]| {
+        if let Some(serde_json::Value::Object(s)) = settings.get_mut(name) {
+            keys.iter().for_each(|k| {
+                s.remove(*k);
+            });
+        }
+    };
+    section(&mut settings, "features", &["models_dir", "cache_dir"]);
+    section(&mut settings, "mapping", &["checkpoint_every"]);
+    settings
 }
 
 impl TrainingFingerprint {
@@ -40,22 +67,7 @@ impl TrainingFingerprint {
                 h.update(v.to_le_bytes());
             }
         }
-        let mut settings = match serde_json::to_value(job) {
-            Ok(serde_json::Value::Object(m)) => m,
-            _ => serde_json::Map::new(),
-        };
-        for k in ["models_dir", "cache_dir", "resume"] {
-            settings.remove(k);
-        }
-        let section = |settings: &mut serde_json::Map<_, _>, name: &str, keys: &[&str]| {
-            if let Some(serde_json::Value::Object(s)) = settings.get_mut(name) {
-                keys.iter().for_each(|k| {
-                    s.remove(*k);
-                });
-            }
-        };
-        section(&mut settings, "features", &["models_dir", "cache_dir"]);
-        section(&mut settings, "mapping", &["checkpoint_every"]);
+        let settings = training_settings(serde_json::to_value(job).unwrap_or_default());
         Self {
             frames: keyframes.len(),
             frames_sha256: h.finalize().iter().map(|b| format!("{b:02x}")).collect(),

@@ -63,6 +63,11 @@ pub struct MappingConfig {
     /// the inliers (localize.keyframe_correction). It aligns the estimate with the recorded
     /// poses near the keyframe where the field's consensus of all views departs from them.
     pub keyframe_corrections: bool,
+    /// Neural maps: the largest side of a submap, in metres (a building is split into submaps
+    /// of its rooms and corridor parts, each with a field of its own; see
+    /// `mapping::partition`); "auto": four times the frames' median depth, at least 8 m, so
+    /// that a room stays one submap. A smaller value splits a room.
+    pub submap_extent_m: Auto<f64>,
 }
 
 impl Default for MappingConfig {
@@ -82,6 +87,7 @@ impl Default for MappingConfig {
             vlad_clusters: 64,
             colour_distortion: Auto::Auto,
             keyframe_corrections: true,
+            submap_extent_m: Auto::Auto,
         }
     }
 }
@@ -95,6 +101,13 @@ impl MappingConfig {
                 self.iterations != Auto::Value(0),
                 "iterations",
                 "must be at least 1 (or \"auto\")",
+            ),
+            (
+                self.submap_extent_m
+                    .get()
+                    .is_none_or(|e| e.is_finite() && e >= 0.5),
+                "submap_extent_m",
+                "must be \"auto\" or at least 0.5 (metres)",
             ),
             (
                 self.checkpoint_every >= 1,

@@ -44,13 +44,31 @@ pub(super) struct FrameKeypoints {
     pub height: u32,
 }
 
+/// What a feature pass gathers besides the keyframes and the keypoint counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct PassOutputs {
+    /// A neural map's training rays and each frame's lifted keypoints (its surface points).
+    pub rays: bool,
+    /// The keyframes' global descriptors (and the VLAD codebook learnt on the frames).
+    pub retrieval: bool,
+}
+
+impl PassOutputs {
+    /// Everything: a map of one submap.
+    pub const ALL: Self = Self {
+        rays: true,
+        retrieval: true,
+    };
+}
+
 /// The feature pass: for every mapping frame, features (cached), registered depth, rays,
-/// lifted keypoints and its keyframe.
+/// lifted keypoints and its keyframe, as far as `outputs` asks.
 pub(super) fn feature_pass(
     dataset: &dyn Dataset,
     job: &MappingJob,
     pipeline: &FeaturePipeline,
     distortion: &RadialDistortion,
+    outputs: PassOutputs,
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<FeaturePass, MappingError> {
     let frames = dataset.mapping();
@@ -84,7 +102,9 @@ pub(super) fn feature_pass(
             });
         }
         let f = pipeline.extract(&frame)?;
-        retrieval.add(fi, &f.local);
+        if outputs.retrieval {
+            retrieval.add(fi, &f.local);
+        }
         let registered = RegisteredDepth::from_frame(&frame);
         let lifted = lift_keypoints(
             &frame.info,
@@ -108,7 +128,8 @@ pub(super) fn feature_pass(
                 g.explicit_kf.push(fi as u32);
             }
         }
-        if !job.explicit {
+        let surface = !job.explicit && outputs.rays;
+        if surface {
             let rays = job.mapping.rays(frame.info.k_depth.width);
             let targets = KeypointTargets {
                 keypoints: &f.local.keypoints,
@@ -124,7 +145,7 @@ pub(super) fn feature_pass(
             ));
         }
         let n_lifted = lifted.len();
-        if !job.explicit {
+        if surface {
             g.frame_keypoints.push(FrameKeypoints {
                 lifted,
                 pixels: f.local.keypoints.clone(),
@@ -149,6 +170,8 @@ pub(super) fn feature_pass(
             ),
         });
     }
-    g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?;
+    if outputs.retrieval {
+        g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?;
+    }
     Ok(g)
 }

@@ -32,8 +32,8 @@ use super::{MappingError, MappingEvent, MappingJob};
 use crate::geometry::metrics::nearest_rank;
 use crate::geometry::Pose;
 use crate::localize::{
-    localize_image, FieldRenderer, LocalizationMap, LocalizeConfig, ModelFeaturizer,
-    NeuralLocalizationMap, QueryFeaturizer,
+    localize_image, LocalizationMap, LocalizeConfig, ModelFeaturizer, NeuralLocalizationMap,
+    QueryFeaturizer,
 };
 use crate::map::NeuralMap;
 
@@ -55,6 +55,42 @@ pub struct CorrectionReport {
     pub p90_translation_cm: f64,
     pub max_translation_cm: f64,
     pub median_rotation_deg: f64,
+}
+
+impl CorrectionReport {
+    /// The report of several maps' corrections together (a building's submaps): the counts
+    /// summed, the sizes pooled from the corrections kept.
+    pub fn pooled(parts: &[CorrectionReport], corrections: &[Option<Pose>]) -> Self {
+        let mut report = CorrectionReport::default();
+        for p in parts {
+            report.keyframes += p.keyframes;
+            report.failed += p.failed;
+            report.refused += p.refused;
+        }
+        let (moved, turned): (Vec<f64>, Vec<f64>) = corrections
+            .iter()
+            .flatten()
+            .map(|c| {
+                let (t, r) = size_of(c);
+                (t * 100.0, r)
+            })
+            .unzip();
+        report.set_sizes(moved, turned);
+        report
+    }
+
+    /// Counts the corrections kept and sums up their sizes (cm, degrees).
+    fn set_sizes(&mut self, mut moved: Vec<f64>, mut turned: Vec<f64>) {
+        self.corrected = moved.len();
+        moved.sort_by(f64::total_cmp);
+        turned.sort_by(f64::total_cmp);
+        if !moved.is_empty() {
+            self.median_translation_cm = nearest_rank(&moved, 0.5);
+            self.p90_translation_cm = nearest_rank(&moved, 0.9);
+            self.max_translation_cm = moved[moved.len() - 1];
+            self.median_rotation_deg = nearest_rank(&turned, 0.5);
+        }
+    }
 }
 
 /// The correction that takes `estimate` (where the map puts the keyframe's image) to
@@ -118,15 +154,7 @@ pub fn measure_corrections(
         corrections.push(correction);
         on_done(i);
     }
-    report.corrected = moved.len();
-    moved.sort_by(f64::total_cmp);
-    turned.sort_by(f64::total_cmp);
-    if !moved.is_empty() {
-        report.median_translation_cm = nearest_rank(&moved, 0.5);
-        report.p90_translation_cm = nearest_rank(&moved, 0.9);
-        report.max_translation_cm = moved[moved.len() - 1];
-        report.median_rotation_deg = nearest_rank(&turned, 0.5);
-    }
+    report.set_sizes(moved, turned);
     Ok((corrections, report))
 }
 
@@ -155,19 +183,11 @@ pub(super) fn correct_keyframes(
     let cfg = &job.localize;
     cfg.validate()
         .map_err(|e| MappingError::KeyframeCorrections(e.in_section("localize").to_string()))?;
-    let as_read = map.as_stored();
-    let field = as_read.field(Path::new("(the map being built)"))?;
-    let settings = cfg.candidate_settings();
-    let loc_map = NeuralLocalizationMap::new(
-        as_read.keyframes,
-        as_read.surface_points,
-        as_read.keyframe_start,
-        Box::new(FieldRenderer { field }),
-        settings,
-    )
-    .map_err(MappingError::KeyframeCorrections)?
-    .with_vlad(as_read.header.vlad.clone())
-    .with_colour_distortion(as_read.header.colour_distortion);
+    let loc_map = NeuralLocalizationMap::from_map(
+        map.as_stored(),
+        Path::new("(the map being built)"),
+        cfg.candidate_settings(),
+    )?;
     let featurizer = ModelFeaturizer::for_map(
         &map.header.features,
         &job.models_dir,

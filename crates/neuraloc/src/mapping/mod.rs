@@ -2,6 +2,9 @@
 //! cache) -> training rays -> trained field -> surface points -> keyframes -> `.nlmap` file and
 //! its JSON sidecar (`<map>.json`: timings per phase, iterations, final losses, map bytes).
 //!
+//! A place larger than a room is split into submaps first (`partition`), each trained on its
+//! own (`submapped`); a room is one submap and takes the path below.
+//!
 //! The same feature pass (the private `frames` module) also builds the explicit baseline map
 //! ([`MappingJob::explicit`], the `explicit` module), which skips training; the neural map is
 //! trained, given surface points and keyframe corrections in the `neural` module. Training
@@ -21,6 +24,7 @@ pub mod partition;
 pub mod rays;
 pub mod registered;
 pub mod report;
+pub mod submapped;
 pub mod surface;
 pub mod training;
 
@@ -113,8 +117,15 @@ pub fn build_map(
         return Err(MappingError::NoFrames);
     }
     let ckpt = checkpoint_path(out);
-    if !job.explicit && ckpt.exists() && !job.resume {
-        return Err(MappingError::Interrupted { checkpoint: ckpt });
+    let parts = submapped::parts_dir(out);
+    if !job.explicit && !job.resume {
+        for leftover in [&ckpt, &parts] {
+            if leftover.exists() {
+                return Err(MappingError::Interrupted {
+                    checkpoint: leftover.clone(),
+                });
+            }
+        }
     }
 
     // Scene bounds from the data (robust percentiles of the back-projected depth).
@@ -135,15 +146,17 @@ pub fn build_map(
     let (distortion, lens_report) = colour_distortion(dataset, job, &pipeline, on_event)?;
     times.lens_s = t.elapsed().as_secs_f64();
 
-    // Features, rays and lifted keypoints, frame by frame.
-    let t = Instant::now();
-    let pass = frames::feature_pass(dataset, job, &pipeline, &distortion, on_event)?;
-    times.features_s = t.elapsed().as_secs_f64();
-
+    // Submaps: a room is one; a building is cut where covisibility ends (see `partition`).
+    let partition = if job.explicit {
+        None
+    } else {
+        let t = Instant::now();
+        let p = partition::plan_with_extent(dataset, job.mapping.submap_extent_m.get())?;
+        times.partition_s = t.elapsed().as_secs_f64();
+        Some(p)
+    };
     let mut report = MappingReport::new(dataset_label, split_label, out, job);
     report.mapping_frames = frames.len();
-    report.keypoints = pass.keypoints;
-    report.keypoints_with_depth = pass.lifted;
     report.bounds = bounds;
     report.lens = lens_report;
     let scene = Scene {
@@ -151,14 +164,24 @@ pub fn build_map(
         aabb,
         distortion,
     };
-    if job.explicit {
-        explicit::build(pass, &scene, job, out, &mut report, &mut times)?;
-    } else {
-        neural::build(
+    if let Some(p) = partition.as_ref().filter(|p| p.submaps.len() > 1) {
+        submapped::build(
             dataset,
-            pass,
+            p,
             &scene,
             job,
+            &pipeline,
+            out,
+            &mut report,
+            &mut times,
+            on_event,
+        )?;
+    } else {
+        one_submap(
+            dataset,
+            &scene,
+            job,
+            &pipeline,
             out,
             &mut report,
             &mut times,
@@ -174,6 +197,39 @@ pub fn build_map(
         let _ = std::fs::remove_file(checkpoint_fingerprint::fingerprint_path(out));
     }
     Ok(report)
+}
+
+/// A map of one room: one feature pass, one field (or the explicit baseline).
+#[allow(clippy::too_many_arguments)]
+fn one_submap(
+    dataset: &dyn Dataset,
+    scene: &Scene,
+    job: &MappingJob,
+    pipeline: &FeaturePipeline,
+    out: &Path,
+    report: &mut MappingReport,
+    times: &mut PhaseTimes,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<(), MappingError> {
+    // Features, rays and lifted keypoints, frame by frame.
+    let t = Instant::now();
+    let pass = frames::feature_pass(
+        dataset,
+        job,
+        pipeline,
+        &scene.distortion,
+        frames::PassOutputs::ALL,
+        on_event,
+    )?;
+    times.features_s = t.elapsed().as_secs_f64();
+
+    report.keypoints = pass.keypoints;
+    report.keypoints_with_depth = pass.lifted;
+    if job.explicit {
+        explicit::build(pass, scene, job, out, report, times)
+    } else {
+        neural::build(dataset, pass, scene, job, out, report, times, on_event)
+    }
 }
 
 /// What mapping derived from the data before the map is built.

@@ -1,6 +1,6 @@
-//! The neural map from the feature pass: training (resumable from its checkpoint), the field's
-//! tensors, each keyframe's surface points within the map budget, and the keyframes'
-//! localization corrections measured on the finished map.
+//! The neural map from the feature pass: training one submap's field (resumable from its
+//! checkpoint), its tensors, each home keyframe's surface points within the map budget, and
+//! (a one-submap map) the keyframes' localization corrections measured on the finished map.
 
 use std::path::Path;
 use std::time::Instant;
@@ -11,19 +11,23 @@ use neuraloc_field::trainer::{
     default_field_config, StepTerms, TrainConfig, TrainError, Trainer, TrainingData,
 };
 
-use super::checkpoint_fingerprint::{fingerprint_path, TrainingFingerprint};
+use super::checkpoint_fingerprint::{fingerprint_path_of_checkpoint, TrainingFingerprint};
 use super::frames::FeaturePass;
 use super::keyframe_corrections::correct_keyframes;
 use super::report::{MappingReport, PhaseTimes};
 use super::surface::{keyframe_points, points_per_keyframe};
 use super::{checkpoint_path, MappingError, MappingEvent, MappingJob, Scene};
-use crate::map::{Keyframe, MapHeader, MapHyper, MapKind, NeuralMap, Tensor, TrainRecord};
+use crate::map::{
+    submap_info, MapHeader, MapHyper, MapKind, NeuralMap, Submap, Tensor, TrainRecord,
+};
+use neuraloc_field::hash_grid::Aabb;
 
-/// Trains the field of `pass`, writes the neural map to `out` and fills in the report.
+/// Trains the field of `pass`, writes the neural map of one submap to `out` and fills in the
+/// report.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn build(
     dataset: &dyn Dataset,
-    pass: FeaturePass,
+    mut pass: FeaturePass,
     scene: &Scene,
     job: &MappingJob,
     out: &Path,
@@ -31,13 +35,96 @@ pub(super) fn build(
     times: &mut PhaseTimes,
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<(), MappingError> {
-    let ckpt = checkpoint_path(out);
-    // Training.
+    let home: Vec<usize> = (0..pass.frame_keypoints.len()).collect();
+    let vlad_bytes = pass.vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
+    let trained = train_submap(
+        &mut pass,
+        scene.aabb,
+        &home,
+        vlad_bytes,
+        job,
+        &checkpoint_path(out),
+        on_event,
+    )?;
+    trained.record(report, times);
+    let t = Instant::now();
+    let hyper = MapHyper {
+        field: None,
+        field_bounds: None,
+        mapping: serde_json::to_value(job).unwrap_or_default(),
+        train: Some(TrainRecord::of(&trained.train_config)),
+    };
+    let header = MapHeader::new(MapKind::Neural, pass.features, scene.bounds, hyper)
+        .with_vlad(pass.vlad)
+        .with_colour_distortion(scene.distortion);
+    let mut map = NeuralMap {
+        header,
+        keyframes: pass.keyframes,
+        submaps: vec![trained.submap],
+    };
+    times.write_s = t.elapsed().as_secs_f64();
+    if job.mapping.keyframe_corrections {
+        let t = Instant::now();
+        let max_translation = trained.truncation as f64;
+        let r = correct_keyframes(&mut map, dataset, job, max_translation, on_event)?;
+        report.keyframe_corrections = Some(r);
+        times.corrections_s = t.elapsed().as_secs_f64();
+    }
+    let t = Instant::now();
+    report.keyframes = map.keyframes.len();
+    report.surface_points = map.num_surface_points();
+    report.map_bytes = map.save(out)?;
+    times.write_s += t.elapsed().as_secs_f64();
+    Ok(())
+}
+
+/// One trained submap and what its training measured.
+pub(super) struct TrainedSubmap {
+    /// Its home keyframes are `0..home.len()` (the caller places them in the map's list).
+    pub submap: Submap,
+    pub train_config: TrainConfig,
+    /// The field's truncation distance (metres): the largest keyframe correction kept.
+    pub truncation: f32,
+    pub training_rays: usize,
+    pub iterations: u64,
+    pub resumed_from: Option<u64>,
+    pub final_losses: serde_json::Value,
+    pub points_per_keyframe: usize,
+    pub training_data_s: f64,
+    pub training_s: f64,
+}
+
+impl TrainedSubmap {
+    /// Fills in a one-submap map's report.
+    pub fn record(&self, report: &mut MappingReport, times: &mut PhaseTimes) {
+        report.training_rays = self.training_rays;
+        report.iterations = self.iterations;
+        report.resumed_from = self.resumed_from;
+        report.final_losses = self.final_losses.clone();
+        report.points_per_keyframe = self.points_per_keyframe;
+        times.training_data_s = self.training_data_s;
+        times.training_s = self.training_s;
+    }
+}
+
+/// Trains a field over `aabb` on the rays of `pass` (taken out of it; resuming from `ckpt` when the job says
+/// so) and chooses the surface points of the frames `home` (indices into
+/// `pass.frame_keypoints`) within the map budget; the submap owns `0..home.len()`. Points
+/// outside the field's box are left out: the field cannot render them.
+pub(super) fn train_submap(
+    pass: &mut FeaturePass,
+    aabb: Aabb,
+    home: &[usize],
+    vlad_bytes: usize,
+    job: &MappingJob,
+    ckpt: &Path,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<TrainedSubmap, MappingError> {
     let t = Instant::now();
     let desc_dim = pass.features.local.dim;
     let ctx_dim = pass.features.context.dim;
-    let data = TrainingData::new(pass.rays, scene.aabb, desc_dim, ctx_dim)?;
-    report.training_rays = data.num_pixel_rays();
+    let data = TrainingData::new(std::mem::take(&mut pass.rays), aabb, desc_dim, ctx_dim)?;
+    let training_rays = data.num_pixel_rays();
     let field_config = field_config_for(&data, job.mapping.map_budget_bytes)?;
     let mut train = TrainConfig::for_data(&data, field_config.truncation);
     if let Some(n) = job.mapping.iterations.get() {
@@ -49,35 +136,36 @@ pub(super) fn build(
         train.loss.kl = 0.0;
     }
     let fingerprint = TrainingFingerprint::new(&pass.keyframes, data.num_pixel_rays(), job);
-    let fingerprint_file = fingerprint_path(out);
+    let fingerprint_file = fingerprint_path_of_checkpoint(ckpt);
+    let mut resumed_from = None;
     let mut trainer = if job.resume && ckpt.exists() {
-        fingerprint.check(&fingerprint_file, &ckpt)?;
-        let trainer = Trainer::resume(&ckpt)?;
+        fingerprint.check(&fingerprint_file, ckpt)?;
+        let trainer = Trainer::resume(ckpt)?;
         if trainer.config() != &train {
             return Err(MappingError::CheckpointMismatch {
-                checkpoint: ckpt,
+                checkpoint: ckpt.to_path_buf(),
                 detail: "its training configuration differs".into(),
             });
         }
-        if trainer.field().config() != &field_config || trainer.field().bounds() != &scene.aabb {
+        if trainer.field().config() != &field_config || trainer.field().bounds() != &aabb {
             return Err(MappingError::CheckpointMismatch {
-                checkpoint: ckpt,
+                checkpoint: ckpt.to_path_buf(),
                 detail: "its field configuration or scene bounds differ".into(),
             });
         }
         on_event(MappingEvent::Resumed {
             iteration: trainer.iteration(),
-            checkpoint: &ckpt,
+            checkpoint: ckpt,
         });
-        report.resumed_from = Some(trainer.iteration());
+        resumed_from = Some(trainer.iteration());
         trainer
     } else {
         fingerprint.write(&fingerprint_file)?;
-        let field = NeuralField::new(field_config.clone(), scene.aabb, job.mapping.seed)
+        let field = NeuralField::new(field_config.clone(), aabb, job.mapping.seed)
             .map_err(TrainError::from)?;
         Trainer::new(field, train)?
     };
-    times.training_data_s = t.elapsed().as_secs_f64();
+    let training_data_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let total = trainer.config().iterations;
     on_event(MappingEvent::Phase {
@@ -88,7 +176,7 @@ pub(super) fn build(
     let last: StepTerms = trainer.train(
         &data,
         report_every,
-        Some((&ckpt, job.mapping.checkpoint_every)),
+        Some((ckpt, job.mapping.checkpoint_every)),
         |p| {
             let g = &p.terms.geometry;
             on_event(MappingEvent::Progress {
@@ -105,72 +193,74 @@ pub(super) fn build(
             });
         },
     )?;
-    times.training_s = t.elapsed().as_secs_f64();
-    report.iterations = trainer.iteration();
-    report.final_losses = serde_json::to_value(last).unwrap_or_default();
+    drop(data);
+    let training_s = t.elapsed().as_secs_f64();
+    let iterations = trainer.iteration();
     let train_config = trainer.config().clone();
     let field = trainer.into_field();
+    let truncation = field.config().truncation;
 
-    // The map file.
-    let t = Instant::now();
-    let hyper = MapHyper {
-        field: Some(field.config().clone()),
-        field_bounds: Some(*field.bounds()),
-        mapping: serde_json::to_value(job).unwrap_or_default(),
-        train: Some(TrainRecord::of(&train_config)),
-    };
-    let header = MapHeader::new(MapKind::Neural, pass.features, scene.bounds, hyper)
-        .with_vlad(pass.vlad)
-        .with_colour_distortion(scene.distortion);
     let field_tensors: Vec<Tensor> = field
         .tensors()
         .into_iter()
         .map(|(name, data)| Tensor::new(name, vec![data.len()], data.to_vec()))
         .collect();
+    let global_dim = pass.features.global.dim;
     let cap = job.mapping.points_per_keyframe.get().unwrap_or_else(|| {
-        let other = bytes_besides_points(&header, &field_tensors, &pass.keyframes);
-        points_per_keyframe(job.mapping.map_budget_bytes, other, pass.keyframes.len())
+        let other = bytes_besides_points(&field_tensors, home.len(), global_dim, vlad_bytes);
+        points_per_keyframe(job.mapping.map_budget_bytes, other, home.len())
     });
+    let info = submap_info(
+        field.config().clone(),
+        aabb,
+        0..home.len(),
+        pass.keyframes.len(),
+    )
+    .map_err(MappingError::Bounds)?;
     let mut surface_points = Vec::new();
     let mut keyframe_start = vec![0u32];
-    for f in &pass.frame_keypoints {
-        surface_points.extend(keyframe_points(
-            &f.lifted, &f.pixels, f.width, f.height, cap,
-        ));
+    for &h in home {
+        let f = &pass.frame_keypoints[h];
+        let inside: Vec<_> = f
+            .lifted
+            .iter()
+            .filter(|l| info.bounds.contains(&l.world))
+            .cloned()
+            .collect();
+        surface_points.extend(keyframe_points(&inside, &f.pixels, f.width, f.height, cap));
         keyframe_start.push(surface_points.len() as u32);
     }
-    report.points_per_keyframe = cap;
-    let mut map = NeuralMap {
-        header,
-        field_tensors,
-        keyframes: pass.keyframes,
-        surface_points,
-        keyframe_start,
-    };
-    times.write_s = t.elapsed().as_secs_f64();
-    if job.mapping.keyframe_corrections {
-        let t = Instant::now();
-        let max_translation = field.config().truncation as f64;
-        let r = correct_keyframes(&mut map, dataset, job, max_translation, on_event)?;
-        report.keyframe_corrections = Some(r);
-        times.corrections_s = t.elapsed().as_secs_f64();
-    }
-    let t = Instant::now();
-    report.keyframes = map.keyframes.len();
-    report.surface_points = map.surface_points.len();
-    report.map_bytes = map.save(out)?;
-    times.write_s += t.elapsed().as_secs_f64();
-    Ok(())
+    Ok(TrainedSubmap {
+        submap: Submap {
+            info,
+            field_tensors,
+            surface_points,
+            keyframe_start,
+        },
+        train_config,
+        truncation,
+        training_rays,
+        iterations,
+        resumed_from,
+        final_losses: serde_json::to_value(last).unwrap_or_default(),
+        points_per_keyframe: cap,
+        training_data_s,
+        training_s,
+    })
 }
 
-/// What a neural map file takes besides its surface points: field tensors and keyframe
-/// descriptors (f16), the VLAD codebook (f32), the point offsets and the JSON header (about
-/// 300 bytes per keyframe, plus the hyper-parameters).
-fn bytes_besides_points(header: &MapHeader, tensors: &[Tensor], keyframes: &[Keyframe]) -> usize {
+/// What a submap takes in a map file besides its surface points: field tensors and its
+/// keyframes' descriptors (f16), the VLAD codebook (f32), the point offsets and the index
+/// (about 300 bytes per keyframe, plus the hyper-parameters).
+fn bytes_besides_points(
+    tensors: &[Tensor],
+    keyframes: usize,
+    global_dim: usize,
+    vlad_bytes: usize,
+) -> usize {
     let field: usize = tensors.iter().map(|t| t.data.len() * 2).sum();
-    let global: usize = keyframes.iter().map(|k| k.global.len() * 2).sum();
-    let vlad = header.vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
-    field + global + vlad + 4 * (keyframes.len() + 1) + 400 * keyframes.len() + 16_384
+    let global = keyframes * global_dim * 2;
+    field + global + vlad_bytes + 4 * (keyframes + 1) + 400 * keyframes + 16_384
 }
 
 /// The paper's field for `data`, with hash tables sized so that the map fits the budget

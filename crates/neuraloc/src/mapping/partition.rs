@@ -353,9 +353,22 @@ const FOOTPRINT_POINTS: f64 = 4800.0;
 
 /// The partition of a dataset's mapping frames, with settings derived from its depth.
 pub fn plan(dataset: &dyn Dataset) -> Result<Partition, DataError> {
+    plan_with_extent(dataset, None)
+}
+
+/// [`plan`], with the extent cap given (`None`: derived from the depth); voxels are a 64th of
+/// it either way.
+pub fn plan_with_extent(
+    dataset: &dyn Dataset,
+    max_extent_m: Option<f64>,
+) -> Result<Partition, DataError> {
     let stats = dataset_stats(dataset, StatsOptions::default())?;
     let mapping = dataset.mapping();
-    let settings = PartitionSettings::derived(stats.depth.median, mapping.len());
+    let mut settings = PartitionSettings::derived(stats.depth.median, mapping.len());
+    if let Some(e) = max_extent_m {
+        settings.max_extent_m = e;
+        settings.voxel_m = e / VOXELS_PER_EXTENT;
+    }
     let footprints = mapping
         .par_iter()
         .map(|info| {

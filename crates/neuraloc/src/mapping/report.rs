@@ -17,6 +17,9 @@ pub struct PhaseTimes {
     /// The colour camera's distortion estimated (frame pairs loaded and matched).
     #[serde(default)]
     pub lens_s: f64,
+    /// The partition into submaps.
+    #[serde(default)]
+    pub partition_s: f64,
     /// Frames loaded, 2D features (cached or computed), rays and surface points gathered.
     pub features_s: f64,
     /// Training data indexed and the field initialised (or resumed).
@@ -59,6 +62,31 @@ pub struct MappingReport {
     pub keyframe_corrections: Option<super::keyframe_corrections::CorrectionReport>,
     /// The run's settings.
     pub options: MappingJob,
+    /// The submaps, when the place was split into several (a building); empty for one.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub submaps: Vec<SubmapReport>,
+}
+
+/// What mapping one submap of a building measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubmapReport {
+    /// Its home keyframes (its own frames).
+    pub keyframes: usize,
+    /// The frames its field was trained on.
+    pub training_frames: usize,
+    /// Its field's box (metres).
+    pub bounds: SceneBounds,
+    pub training_rays: usize,
+    pub iterations: u64,
+    pub surface_points: usize,
+    pub points_per_keyframe: usize,
+    /// Its part file's bytes.
+    pub part_bytes: u64,
+    /// Seconds from its feature pass to its part file.
+    pub seconds: f64,
+    /// Whether a finished part of an earlier run was kept instead (`--resume`).
+    pub reused: bool,
+    pub keyframe_corrections: Option<super::keyframe_corrections::CorrectionReport>,
 }
 
 impl MappingReport {
@@ -88,6 +116,7 @@ impl MappingReport {
             lens: Default::default(),
             keyframe_corrections: None,
             options: job.clone(),
+            submaps: Vec::new(),
         }
     }
 

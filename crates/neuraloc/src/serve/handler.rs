@@ -146,11 +146,21 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
 
 fn health(shared: &Shared) -> Value {
     let (cached, bytes) = shared.service.map.cached_candidates();
+    let mib = |b: usize| b as f64 / (1u64 << 20) as f64;
+    let submaps = shared.service.map.residency().map(|r| {
+        json!({
+            "submaps": r.submaps,
+            "resident": r.resident,
+            "resident_mib": mib(r.resident_bytes),
+            "budget_mib": r.budget_bytes.map(mib),
+        })
+    });
     json!({
         "candidate_cache": {
             "keyframes": cached,
-            "mib": bytes as f64 / (1u64 << 20) as f64,
+            "mib": mib(bytes),
         },
+        "submaps": submaps,
         "status": "ok",
         "in_flight": shared.in_flight.load(Ordering::Relaxed),
         "served": shared.served.load(Ordering::Relaxed),
@@ -262,16 +272,22 @@ fn answer(s: &Service, l: &Localization, decode_ms: f64, start: Instant) -> Valu
     v
 }
 
-/// The number of stored 3D points of a map file (the rows of its point section), which the
-/// [`LocalizationMap`] trait does not expose. Reads the file's sections once more.
+/// The number of stored 3D points of a map file (the rows of its point sections, from its
+/// index), which the [`LocalizationMap`] trait does not expose.
 pub fn count_points(
     path: &std::path::Path,
-    _header: &MapHeader,
+    header: &MapHeader,
 ) -> Result<usize, crate::map::MapFileError> {
-    let c = crate::map::Container::read(path)?;
-    Ok(c.sections
-        .iter()
-        .find(|s| s.info.name == "points.q16" || s.info.name == "points.xyz")
-        .and_then(|s| s.info.shape.first().copied())
-        .unwrap_or(0))
+    Ok(match header.kind {
+        crate::map::MapKind::Neural => {
+            let f = crate::map::NeuralMapFile::open(path)?;
+            (0..f.submaps().len())
+                .map(|i| f.num_surface_points(i))
+                .sum()
+        }
+        crate::map::MapKind::Explicit => crate::map::Container::open(path)?
+            .shape("points.xyz")
+            .and_then(|s| s.first().copied())
+            .unwrap_or(0),
+    })
 }

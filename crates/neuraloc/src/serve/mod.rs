@@ -5,9 +5,9 @@
 //!   part) and the intrinsics as query parameters `fx,fy,cx,cy` (or `intrinsics=fx,fy,cx,cy`,
 //!   headers `X-Fx`.. / `X-Intrinsics`, or form fields): the pose as JSON (camera-to-world 4x4
 //!   matrix, `qw qx qy qz tx ty tz`, inliers, matches, milliseconds per stage).
-//! - `GET /health`: liveness, load and the candidate cache's memory; `GET /map`: the map's
-//!   header, size, keyframes, points; `GET /config`: the effective configuration with its
-//!   provenance, as JSON.
+//! - `GET /health`: liveness, load, the candidate cache's memory and the resident submaps;
+//!   `GET /map`: the map's header, size, keyframes, points; `GET /config`: the effective
+//!   configuration with its provenance, as JSON.
 //!
 //! A malformed request gets a 4xx with `{"error": reason}`; the service keeps running whatever
 //! a request holds (a panic in a handler is caught and answered with a 500). Limits: bodies over

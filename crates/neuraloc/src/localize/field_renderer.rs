@@ -1,0 +1,59 @@
+//! The trained field as the renderer of a neural map's candidate points.
+
+use super::candidates::{RayRenderer, RenderedRays};
+use neuraloc_field::field::{FieldError, NeuralField, RenderOptions};
+
+/// The trained field as a [`RayRenderer`]: depth from the first-surface search (for the
+/// visibility test), descriptor and context in the band around each candidate point's own
+/// distance, as semantic training renders a keypoint ray around its measured depth (no
+/// colour: localization does not use it). Centring the band on the field's surface instead
+/// moves it by the field's depth error (about 1 cm median on 7-Scenes) and renders what no
+/// training ray saw.
+pub struct FieldRenderer {
+    pub field: NeuralField,
+}
+
+impl RayRenderer for FieldRenderer {
+    fn descriptor_dim(&self) -> usize {
+        self.field.config().desc_dim
+    }
+    fn context_dim(&self) -> usize {
+        self.field.config().ctx_dim
+    }
+    fn render_rays(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        distances: &[f32],
+        near: f32,
+        far: f32,
+    ) -> Result<RenderedRays, String> {
+        let mut opts = RenderOptions::for_field(&self.field, near, far);
+        opts.colour = false;
+        opts.descriptor = false;
+        opts.context = false;
+        let origins = vec![origin; dirs.len()];
+        let fail = |e: FieldError| format!("rendering candidates: {e}");
+        let r = self
+            .field
+            .render_rays(&origins, dirs, &opts)
+            .map_err(fail)?;
+        let depth = r
+            .hit
+            .iter()
+            .zip(&r.depth)
+            .map(|(&h, &d)| if h { d } else { f32::NAN })
+            .collect();
+        let (desc, ctx) = self
+            .field
+            .render_semantics_at(
+                &origins,
+                dirs,
+                distances,
+                opts.fine_samples,
+                opts.fine_half_width,
+            )
+            .map_err(fail)?;
+        Ok(RenderedRays { depth, desc, ctx })
+    }
+}
