@@ -133,6 +133,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         restart: false,
         retrieval: None,
         no_kl: false,
+        plan: false,
+        submap: None,
+        merge: false,
     })?;
 
     let report = args.out.join("report");

@@ -3,8 +3,13 @@
 //! per phase, and writes `scene.nlmap.json` (the report) and `scene.nlmap.config.toml` (the
 //! effective config with its provenance) beside it.
 //!
+//! A building (several submaps, see `neuraloc::mapping::partition`) is mapped submap by
+//! submap through `<out>.parts/`; `--plan`, `--submap I` and `--merge` run those steps as
+//! separate jobs (`deploy/` has a Kubernetes Indexed Job and a Slurm array job for them).
+//!
 //! A crash or Ctrl-C leaves no map file, only the training checkpoint (`<out>.ckpt`, with its
-//! fingerprint `<out>.ckpt.fit.json`). The next run over the same dataset and settings resumes
+//! fingerprint `<out>.ckpt.fit.json`; a building's finished parts and its current submap's
+//! checkpoint in `<out>.parts/`). The next run over the same dataset and settings resumes
 //! from it and says so; `--restart` discards it; a checkpoint of other data or settings is an
 //! error that says what differs. Temporary files of a killed run are removed by the next one.
 
@@ -17,7 +22,11 @@ use neuraloc::config::{map_config_path, Auto};
 use neuraloc::features::extractor::LocalModel;
 use neuraloc::mapping::checkpoint_fingerprint::fingerprint_path;
 use neuraloc::mapping::lens::LensSource;
-use neuraloc::mapping::{build_map, checkpoint_path, sidecar_path, MappingError, MappingEvent};
+use neuraloc::mapping::submapped::{parts_dir, plan_path};
+use neuraloc::mapping::{
+    build_map, checkpoint_path, map_submap, merge_map, plan_map, sidecar_path, MappingError,
+    MappingEvent,
+};
 
 use crate::pose_args::PoseArgs;
 
@@ -72,6 +81,17 @@ pub struct MapArgs {
     /// `evaluate --ablation-map-no-kl`).
     #[arg(long)]
     pub no_kl: bool,
+    /// A building as separate jobs, step 1: partition it into submaps and write what every job
+    /// needs to `<out>.parts/plan.json`, then stop.
+    #[arg(long, conflicts_with_all = ["submap", "merge", "explicit"])]
+    pub plan: bool,
+    /// Step 2: build submap I of the plan as `<out>.parts/submap-I.nlmap` (any machine that
+    /// sees the same storage; a killed job resumes from its checkpoint), then stop.
+    #[arg(long, value_name = "I", conflicts_with_all = ["merge", "explicit"])]
+    pub submap: Option<usize>,
+    /// Step 3: merge the plan's submap parts into the map.
+    #[arg(long, conflicts_with = "explicit")]
+    pub merge: bool,
 }
 
 /// Removes the temporary files that a killed run left beside `out` (`.<name>.<pid>.partial`,
@@ -150,6 +170,12 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
                 eprintln!("--restart: removed {}", p.display());
             }
         }
+        let parts = parts_dir(&args.out);
+        if parts.exists() && args.submap.is_none() && !args.merge {
+            std::fs::remove_dir_all(&parts)
+                .with_context(|| format!("cannot remove {}", parts.display()))?;
+            eprintln!("--restart: removed {}", parts.display());
+        }
     }
     let mut job = cfg.mapping_job(models.clone(), cfg.cache_dir());
     job.explicit = args.explicit;
@@ -189,14 +215,52 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
             checkpoint.display()
         ),
     };
-    let result = build_map(
-        &dataset,
-        &args.dir.display().to_string(),
-        &args.split,
-        &job,
-        &args.out,
-        &mut on_event,
-    );
+    let label = args.dir.display().to_string();
+    if args.plan {
+        let plan = plan_map(&dataset, &job, &args.out, &mut on_event)
+            .with_context(|| format!("planning {} failed", args.dir.display()))?;
+        if let Some(b) = bar.take() {
+            b.finish();
+        }
+        let n = plan.partition.submaps.len();
+        println!(
+            "wrote {}: {n} submap(s) (extent cap {:.1} m); next: `--submap I` for I in 0..{n}, \
+             then `--merge`",
+            plan_path(&args.out).display(),
+            plan.partition.settings.max_extent_m
+        );
+        return Ok(());
+    }
+    if let Some(i) = args.submap {
+        let r = map_submap(&dataset, &job, &args.out, i, &mut on_event)
+            .with_context(|| format!("mapping submap {i} of {} failed", args.dir.display()))?;
+        if let Some(b) = bar.take() {
+            b.finish();
+        }
+        println!(
+            "{} submap {i}: {} keyframes ({} training frames), {} surface points, {:.2} MB in \
+             {:.1} s",
+            if r.reused { "kept" } else { "built" },
+            r.keyframes,
+            r.training_frames,
+            r.surface_points,
+            r.part_bytes as f64 / 1e6,
+            r.seconds
+        );
+        return Ok(());
+    }
+    let result = if args.merge {
+        merge_map(&label, &args.split, &job, &args.out)
+    } else {
+        build_map(
+            &dataset,
+            &label,
+            &args.split,
+            &job,
+            &args.out,
+            &mut on_event,
+        )
+    };
     let report = match result {
         Ok(r) => r,
         Err(e @ MappingError::CheckpointMismatch { .. }) => {

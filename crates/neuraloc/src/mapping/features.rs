@@ -140,6 +140,9 @@ pub struct RetrievalBuilder {
     opts: RetrievalOptions,
     seed: u64,
     frames: usize,
+    /// Whether each frame's descriptors are kept to encode it at the end (not when only the
+    /// codebook is learnt: a building's plan).
+    keep: bool,
     /// Per frame, its best descriptors (VLAD only).
     kept: Vec<Vec<f16>>,
     dim: usize,
@@ -153,9 +156,19 @@ impl RetrievalBuilder {
             opts,
             seed,
             frames: frames.max(1),
+            keep: true,
             kept: Vec::new(),
             dim: 0,
             sample: Vec::new(),
+        }
+    }
+
+    /// A builder that learns the codebook only ([`RetrievalBuilder::codebook`]), keeping no
+    /// frame's descriptors: its memory does not grow with the frames.
+    pub fn codebook_only(opts: RetrievalOptions, seed: u64, frames: usize) -> Self {
+        Self {
+            keep: false,
+            ..Self::new(opts, seed, frames)
         }
     }
 
@@ -168,8 +181,10 @@ impl RetrievalBuilder {
         self.dim = local.dim;
         let n = local.len().min(self.opts.keypoints.max(1));
         let best = &local.descriptors[..n * local.dim];
-        self.kept
-            .push(best.iter().map(|&x| f16::from_f32(x)).collect());
+        if self.keep {
+            self.kept
+                .push(best.iter().map(|&x| f16::from_f32(x)).collect());
+        }
         let per_frame = self.opts.kmeans_samples.div_ceil(self.frames).min(n);
         let mut rng =
             ChaCha8Rng::seed_from_u64(self.seed ^ (index as u64).wrapping_mul(0x9e37_79b9));
@@ -196,6 +211,31 @@ impl RetrievalBuilder {
                 self.kept.len()
             )));
         }
+        let vlad = self.learn()?;
+        let mut buf = Vec::new();
+        for (kf, desc) in keyframes.iter_mut().zip(&self.kept) {
+            buf.clear();
+            buf.extend(desc.iter().map(|h| h.to_f32()));
+            kf.global = vlad
+                .encode(&buf)
+                .map_err(|e| FeatureError::Codebook(format!("keyframe {}: {e}", kf.name)))?;
+        }
+        features.global = vlad_info(&vlad);
+        Ok(Some(vlad))
+    }
+
+    /// The codebook learnt on the frames added (VLAD) or `None` (GeM), encoding nothing.
+    pub fn codebook(self, features: &mut FeatureInfo) -> Result<Option<Vlad>, FeatureError> {
+        if self.opts.kind != RetrievalKind::Vlad {
+            return Ok(None);
+        }
+        let vlad = self.learn()?;
+        features.global = vlad_info(&vlad);
+        Ok(Some(vlad))
+    }
+
+    /// Seeded k-means on the sample.
+    fn learn(&self) -> Result<Vlad, FeatureError> {
         // A scene with very few keypoints gets a smaller codebook rather than no map.
         let n = self.sample.len() / self.dim.max(1);
         if n == 0 {
@@ -203,7 +243,7 @@ impl RetrievalBuilder {
                 "no mapping frame has a keypoint".into(),
             ));
         }
-        let vlad = Vlad::train(
+        Vlad::train(
             &self.sample,
             self.dim,
             KMeansOptions {
@@ -213,21 +253,32 @@ impl RetrievalBuilder {
                 seed: self.seed,
             },
         )
-        .map_err(|e| FeatureError::Codebook(e.to_string()))?;
-        let mut buf = Vec::new();
-        for (kf, desc) in keyframes.iter_mut().zip(&self.kept) {
-            buf.clear();
-            buf.extend(desc.iter().map(|h| h.to_f32()));
-            kf.global = vlad
-                .encode(&buf)
-                .map_err(|e| FeatureError::Codebook(format!("keyframe {}: {e}", kf.name)))?;
-        }
-        features.global = ExtractorInfo {
-            name: RetrievalKind::Vlad.global_name().into(),
-            dim: vlad.output_dim(),
-        };
-        Ok(Some(vlad))
+        .map_err(|e| FeatureError::Codebook(e.to_string()))
     }
+}
+
+/// What a map records of VLAD keyframe descriptors of this codebook.
+pub fn vlad_info(vlad: &Vlad) -> ExtractorInfo {
+    ExtractorInfo {
+        name: RetrievalKind::Vlad.global_name().into(),
+        dim: vlad.output_dim(),
+    }
+}
+
+/// A frame's VLAD descriptor with a given codebook, exactly as [`RetrievalBuilder::finish`]
+/// encodes it: its best `opts.keypoints` descriptors, rounded to f16.
+pub fn encode_frame(
+    vlad: &Vlad,
+    opts: &RetrievalOptions,
+    local: &LocalFeatures,
+) -> Result<Vec<f32>, FeatureError> {
+    let n = local.len().min(opts.keypoints.max(1));
+    let best: Vec<f32> = local.descriptors[..n * local.dim]
+        .iter()
+        .map(|&x| f16::from_f32(x).to_f32())
+        .collect();
+    vlad.encode(&best)
+        .map_err(|e| FeatureError::Codebook(e.to_string()))
 }
 
 /// A DeepLab context map at stride 16 (cell (i, j) centred on pixel (16 j, 16 i)).

@@ -7,12 +7,13 @@ use nalgebra::Point3;
 use neuraloc_data::Dataset;
 use neuraloc_geometry::RadialDistortion;
 
-use super::features::{FeaturePipeline, RetrievalBuilder};
+use super::features::{encode_frame, vlad_info, FeatureError, FeaturePipeline, RetrievalBuilder};
 use super::rays::{frame_rays, KeypointTargets};
 use super::registered::RegisteredDepth;
 use super::surface::{lift_keypoints, LiftedKeypoint};
 use super::{MappingError, MappingEvent, MappingJob};
 use crate::map::{FeatureInfo, Keyframe};
+use neuraloc_features::global::Vlad;
 
 /// Everything the feature pass gathers from the mapping frames.
 pub(super) struct FeaturePass {
@@ -45,19 +46,30 @@ pub(super) struct FrameKeypoints {
 }
 
 /// What a feature pass gathers besides the keyframes and the keypoint counts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) struct PassOutputs {
+#[derive(Clone, Copy)]
+pub(super) struct PassOutputs<'a> {
     /// A neural map's training rays and each frame's lifted keypoints (its surface points).
     pub rays: bool,
-    /// The keyframes' global descriptors (and the VLAD codebook learnt on the frames).
-    pub retrieval: bool,
+    pub retrieval: Retrieval<'a>,
 }
 
-impl PassOutputs {
+/// How a feature pass gives its keyframes their global descriptors.
+#[derive(Clone, Copy)]
+pub(super) enum Retrieval<'a> {
+    /// Learns the VLAD codebook on the frames and encodes every keyframe with it.
+    Learn,
+    /// Learns the codebook only (a building's plan): the keyframes are not encoded.
+    CodebookOnly,
+    /// Encodes each keyframe with a codebook learnt before (`None`: GeM keyframes, which
+    /// hold what the extractor computes).
+    With(Option<&'a Vlad>),
+}
+
+impl PassOutputs<'_> {
     /// Everything: a map of one submap.
     pub const ALL: Self = Self {
         rays: true,
-        retrieval: true,
+        retrieval: Retrieval::Learn,
     };
 }
 
@@ -89,11 +101,13 @@ pub(super) fn feature_pass(
         features,
         vlad: None,
     };
-    let mut retrieval = RetrievalBuilder::new(
-        job.mapping.retrieval_options(),
-        job.mapping.seed,
-        frames.len(),
-    );
+    let opts = job.mapping.retrieval_options();
+    let mut retrieval = match outputs.retrieval {
+        Retrieval::CodebookOnly => {
+            RetrievalBuilder::codebook_only(opts, job.mapping.seed, frames.len())
+        }
+        _ => RetrievalBuilder::new(opts, job.mapping.seed, frames.len()),
+    };
     for (fi, info) in frames.iter().enumerate() {
         let frame = dataset.load(info)?;
         if !frame.depth.iter().any(|z| z.is_finite() && *z > 0.0) {
@@ -101,9 +115,14 @@ pub(super) fn feature_pass(
                 frame: info.name.clone(),
             });
         }
-        let f = pipeline.extract(&frame)?;
-        if outputs.retrieval {
-            retrieval.add(fi, &f.local);
+        let mut f = pipeline.extract(&frame)?;
+        match outputs.retrieval {
+            Retrieval::Learn | Retrieval::CodebookOnly => retrieval.add(fi, &f.local),
+            Retrieval::With(Some(vlad)) => {
+                f.global = encode_frame(vlad, &opts, &f.local)
+                    .map_err(|e| MappingError::Features(frame_error(&info.name, e)))?;
+            }
+            Retrieval::With(None) => {}
         }
         let registered = RegisteredDepth::from_frame(&frame);
         let lifted = lift_keypoints(
@@ -170,8 +189,23 @@ pub(super) fn feature_pass(
             ),
         });
     }
-    if outputs.retrieval {
-        g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?;
+    match outputs.retrieval {
+        Retrieval::Learn => g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?,
+        Retrieval::CodebookOnly => g.vlad = retrieval.codebook(&mut g.features)?,
+        Retrieval::With(vlad) => {
+            if let Some(v) = vlad {
+                g.features.global = vlad_info(v);
+            }
+            g.vlad = vlad.cloned();
+        }
     }
     Ok(g)
+}
+
+/// A feature error of one frame, naming it.
+fn frame_error(frame: &str, e: FeatureError) -> FeatureError {
+    FeatureError::Frame {
+        frame: frame.to_string(),
+        detail: e.to_string(),
+    }
 }

@@ -71,6 +71,8 @@ pub enum MappingError {
     Distortion(#[from] neuraloc_geometry::DistortionError),
     #[error("keyframe corrections: {0}")]
     KeyframeCorrections(String),
+    #[error("building map: {0}")]
+    Plan(String),
 }
 
 /// What the pipeline tells its caller as it goes (the CLI draws progress bars from it).
@@ -128,24 +130,7 @@ pub fn build_map(
         }
     }
 
-    // Scene bounds from the data (robust percentiles of the back-projected depth).
-    let t = Instant::now();
-    let stats = dataset_stats(dataset, StatsOptions::default())?;
-    let bounds =
-        SceneBounds::new(stats.bounds.min, stats.bounds.max).map_err(MappingError::Bounds)?;
-    let aabb = Aabb::new(
-        stats.bounds.min.map(|v| v as f32),
-        stats.bounds.max.map(|v| v as f32),
-    )
-    .map_err(|e| MappingError::Bounds(e.to_string()))?;
-    times.bounds_s = t.elapsed().as_secs_f64();
-
-    // The colour camera's distortion, before anything is lifted with it.
-    let t = Instant::now();
-    let pipeline = FeaturePipeline::load(&job.features, &job.models_dir, &job.cache_dir)?;
-    let (distortion, lens_report) = colour_distortion(dataset, job, &pipeline, on_event)?;
-    times.lens_s = t.elapsed().as_secs_f64();
-
+    let (scene, pipeline) = prepare(dataset, job, &mut times, on_event)?;
     // Submaps: a room is one; a building is cut where covisibility ends (see `partition`).
     let partition = if job.explicit {
         None
@@ -157,27 +142,21 @@ pub fn build_map(
     };
     let mut report = MappingReport::new(dataset_label, split_label, out, job);
     report.mapping_frames = frames.len();
-    report.bounds = bounds;
-    report.lens = lens_report;
-    let scene = Scene {
-        bounds,
-        aabb,
-        distortion,
-    };
-    if let Some(p) = partition.as_ref().filter(|p| p.submaps.len() > 1) {
-        submapped::build(
-            dataset,
-            p,
-            &scene,
-            job,
-            &pipeline,
-            out,
-            &mut report,
-            &mut times,
-            on_event,
-        )?;
-    } else {
-        one_submap(
+    report.bounds = scene.bounds;
+    report.lens = scene.lens.clone();
+    match partition.filter(|p| p.submaps.len() > 1) {
+        Some(p) => {
+            let n = p.submaps.len();
+            let plan = submapped::make_plan(dataset, p, &scene, job, &pipeline, out, on_event)?;
+            for i in 0..n {
+                submapped::build_submap(dataset, &plan, i, job, &pipeline, out, on_event)?;
+            }
+            let (bounds_s, lens_s, partition_s) = (times.bounds_s, times.lens_s, times.partition_s);
+            submapped::merge(&plan, job, out, &mut report)?;
+            times = report.timings_s.clone();
+            (times.bounds_s, times.lens_s, times.partition_s) = (bounds_s, lens_s, partition_s);
+        }
+        None => one_submap(
             dataset,
             &scene,
             job,
@@ -186,7 +165,7 @@ pub fn build_map(
             &mut report,
             &mut times,
             on_event,
-        )?;
+        )?,
     }
     times.total_s = t_start.elapsed().as_secs_f64();
     report.timings_s = times;
@@ -196,6 +175,93 @@ pub fn build_map(
         let _ = std::fs::remove_file(&ckpt);
         let _ = std::fs::remove_file(checkpoint_fingerprint::fingerprint_path(out));
     }
+    Ok(report)
+}
+
+/// What mapping derives from the data before anything is built: the scene bounds (robust
+/// percentiles of the back-projected depth), the colour camera's distortion (before anything
+/// is lifted with it), and the feature networks.
+fn prepare(
+    dataset: &dyn Dataset,
+    job: &MappingJob,
+    times: &mut PhaseTimes,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<(Scene, FeaturePipeline), MappingError> {
+    let t = Instant::now();
+    let stats = dataset_stats(dataset, StatsOptions::default())?;
+    let bounds =
+        SceneBounds::new(stats.bounds.min, stats.bounds.max).map_err(MappingError::Bounds)?;
+    let aabb = Aabb::new(
+        stats.bounds.min.map(|v| v as f32),
+        stats.bounds.max.map(|v| v as f32),
+    )
+    .map_err(|e| MappingError::Bounds(e.to_string()))?;
+    times.bounds_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let pipeline = FeaturePipeline::load(&job.features, &job.models_dir, &job.cache_dir)?;
+    let (distortion, lens_report) = colour_distortion(dataset, job, &pipeline, on_event)?;
+    times.lens_s = t.elapsed().as_secs_f64();
+    let scene = Scene {
+        bounds,
+        aabb,
+        distortion,
+        lens: lens_report,
+    };
+    Ok((scene, pipeline))
+}
+
+/// `neuraloc map --plan`: the partition of `dataset`'s mapping frames and what every submap
+/// job needs, written to `<out>.parts/plan.json` (see [`submapped`]).
+pub fn plan_map(
+    dataset: &dyn Dataset,
+    job: &MappingJob,
+    out: &Path,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<submapped::MappingPlan, MappingError> {
+    if dataset.mapping().is_empty() {
+        return Err(MappingError::NoFrames);
+    }
+    if job.explicit {
+        return Err(MappingError::Plan(
+            "the explicit baseline has no submaps: map it in one run".into(),
+        ));
+    }
+    let mut times = PhaseTimes::default();
+    let (scene, pipeline) = prepare(dataset, job, &mut times, on_event)?;
+    let partition = partition::plan_with_extent(dataset, job.mapping.submap_extent_m.get())?;
+    submapped::make_plan(dataset, partition, &scene, job, &pipeline, out, on_event)
+}
+
+/// `neuraloc map --submap I`: submap `i` of the plan beside `out`, written as its part file
+/// (resuming its training checkpoint, or keeping a finished part, when `job.resume`).
+pub fn map_submap(
+    dataset: &dyn Dataset,
+    job: &MappingJob,
+    out: &Path,
+    i: usize,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<report::SubmapReport, MappingError> {
+    let plan = submapped::MappingPlan::read(&submapped::plan_path(out))?;
+    plan.check(dataset, job)?;
+    let pipeline = FeaturePipeline::load(&job.features, &job.models_dir, &job.cache_dir)?;
+    submapped::build_submap(dataset, &plan, i, job, &pipeline, out, on_event)
+}
+
+/// `neuraloc map --merge`: the map `out` (and `<out>.json`) from the plan and every submap's
+/// part; the parts are removed.
+pub fn merge_map(
+    dataset_label: &str,
+    split_label: &str,
+    job: &MappingJob,
+    out: &Path,
+) -> Result<MappingReport, MappingError> {
+    let plan = submapped::MappingPlan::read(&submapped::plan_path(out))?;
+    let mut report = MappingReport::new(dataset_label, split_label, out, job);
+    report.mapping_frames = plan.mapping_frames;
+    submapped::merge(&plan, job, out, &mut report)?;
+    let t = &mut report.timings_s;
+    t.total_s = t.features_s + t.training_s + t.write_s;
+    report.write(&sidecar_path(out))?;
     Ok(report)
 }
 
@@ -238,8 +304,9 @@ struct Scene {
     bounds: SceneBounds,
     /// The same box for the field's hash grids.
     aabb: Aabb,
-    /// The colour camera's radial distortion.
+    /// The colour camera's radial distortion, and how it was found.
     distortion: RadialDistortion,
+    lens: lens::LensReport,
 }
 
 /// The colour camera's distortion: the configured one (checked against every mapping frame's

@@ -1,44 +1,60 @@
-//! Mapping a place of several submaps (a building; see `partition` for how it is cut):
+//! Mapping a place of several submaps (a building; see `partition` for how it is cut), as three
+//! steps that meet through files in `<map>.parts/`, so that they can run as separate jobs on
+//! machines that share the storage:
 //!
-//! 1. one feature pass over every mapping frame for retrieval only: the keyframes' global
-//!    descriptors and the VLAD codebook, one index for the whole place;
-//! 2. submap after submap: the features of its training frames (from the feature cache), its
-//!    field's box from their depth, its field trained, its home keyframes' surface points and
-//!    localization corrections (each keyframe localized in its own submap, as a query that
-//!    retrieves it is), written as a part file `<map>.parts/submap-<i>.nlmap` (a map of one
-//!    submap) and dropped: memory holds one submap's training state at a time;
-//! 3. the parts merged into the map, section by section, without loading a field.
+//! 1. **plan** (`plan.json`): the scene bounds, the colour lens, the partition, and the VLAD
+//!    codebook learnt on every mapping frame (one retrieval index for the whole place; the
+//!    pass keeps no frame's descriptors, so its memory does not grow with the place);
+//! 2. **submap jobs**, one per submap, in any order or at once (`submap-<i>.nlmap`, a map of
+//!    one submap, and its report `submap-<i>.nlmap.json`): the features of its training frames
+//!    (from the feature cache), its field's box from their depth, its field trained (with a
+//!    checkpoint beside the part, from which a killed job resumes), its home keyframes' global
+//!    descriptors with the plan's codebook, their surface points inside the box and their
+//!    localization corrections, each keyframe localized in its own submap as a query that
+//!    retrieves it is;
+//! 3. **merge**: the parts copied into the map section by section (each verified on the way),
+//!    without loading a field, and the report assembled from the parts' reports.
 //!
-//! A run interrupted in step 2 keeps the finished parts (and the training checkpoint of the one
-//! it was on); rerun with `--resume`, it keeps the parts that were built from the same frames
-//! with the same settings and goes on where it stopped. The parts are removed once the map is
-//! written.
+//! `neuraloc map` runs the three in one process, one submap at a time (memory holds one
+//! submap's training state), keeping the parts a killed run finished; `--plan`, `--submap I`
+//! and `--merge` run them one by one. A part is reused only when it was built from the same
+//! frames with the same settings; the parts are removed once the map is written.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use neuraloc_data::stats::{dataset_stats, StatsOptions};
 use neuraloc_data::{Dataset, MappingSubset};
+use neuraloc_features::global::Vlad;
 use neuraloc_field::hash_grid::Aabb;
+use neuraloc_geometry::RadialDistortion;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use super::checkpoint_fingerprint::training_settings;
 use super::features::FeaturePipeline;
-use super::frames::{feature_pass, FeaturePass, PassOutputs};
+use super::frames::{feature_pass, PassOutputs, Retrieval};
 use super::keyframe_corrections::{correct_keyframes, CorrectionReport};
+use super::lens::LensReport;
 use super::neural::train_submap;
-use super::partition::{Partition, SubmapPlan};
-use super::report::{MappingReport, PhaseTimes, SubmapReport};
+use super::partition::Partition;
+use super::report::{MappingReport, SubmapReport};
 use super::{checkpoint_path, MappingError, MappingEvent, MappingJob, Scene};
 use crate::map::{
-    bounds_of, Keyframe, MapHeader, MapHyper, MapKind, NeuralMap, NeuralMapFile, NeuralMapWriter,
-    TrainRecord,
+    FeatureInfo, MapFileError, MapHeader, MapHyper, MapKind, NeuralMap, NeuralMapFile,
+    NeuralMapWriter, SceneBounds,
 };
 
-/// The folder of a map's submap parts: `<map>.parts`.
+/// The folder of a map's plan and submap parts: `<map>.parts`.
 pub fn parts_dir(map: &Path) -> PathBuf {
     let mut s = map.as_os_str().to_os_string();
     s.push(".parts");
     PathBuf::from(s)
+}
+
+/// The plan of a map: `<map>.parts/plan.json`.
+pub fn plan_path(map: &Path) -> PathBuf {
+    parts_dir(map).join("plan.json")
 }
 
 /// The part file of submap `i`.
@@ -46,96 +62,321 @@ pub fn part_path(map: &Path, i: usize) -> PathBuf {
     parts_dir(map).join(format!("submap-{i:03}.nlmap"))
 }
 
-/// Builds the map of `partition`'s submaps into `out` (see the module doc).
-#[allow(clippy::too_many_arguments)]
-pub(super) fn build(
+/// What every submap job needs, decided once for the whole place.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MappingPlan {
+    pub partition: Partition,
+    /// The robust bounds of every mapping frame's depth.
+    pub bounds: SceneBounds,
+    pub colour_distortion: RadialDistortion,
+    pub lens: LensReport,
+    /// The extractors, and the keyframes' global descriptors the codebook gives.
+    pub features: FeatureInfo,
+    /// The VLAD codebook, row-major `[k, local dim]` (`None`: GeM keyframes).
+    pub vlad_centres: Option<Vec<f32>>,
+    /// The mapping frames the plan was made for: how many, and a hash of their names and
+    /// poses (a job over other frames is refused).
+    pub mapping_frames: usize,
+    pub frames_sha256: String,
+    /// The settings it was made with, less folders and switches that do not change the map
+    /// (a job with others is refused).
+    pub settings: serde_json::Map<String, serde_json::Value>,
+    /// Keypoints of all mapping frames, and of them lifted with depth.
+    pub keypoints: usize,
+    pub keypoints_with_depth: usize,
+    /// Seconds the plan took (bounds, lens, partition, codebook).
+    pub seconds: f64,
+}
+
+impl MappingPlan {
+    /// Writes the plan atomically.
+    pub fn write(&self, path: &Path) -> Result<(), MappingError> {
+        let text = serde_json::to_vec_pretty(self).map_err(|e| invalid(path, e.to_string()))?;
+        neuraloc_util::fs::write_atomically(path, &text).map_err(|source| io(path, source))
+    }
+
+    /// Reads a plan; a missing one says how to make it.
+    pub fn read(path: &Path) -> Result<Self, MappingError> {
+        let bytes = std::fs::read(path).map_err(|source| {
+            if source.kind() == std::io::ErrorKind::NotFound {
+                MappingError::Plan(format!(
+                    "{} does not exist: run `neuraloc map ... --plan` first",
+                    path.display()
+                ))
+            } else {
+                io(path, source)
+            }
+        })?;
+        serde_json::from_slice(&bytes).map_err(|e| {
+            MappingError::Map(MapFileError::Corrupt {
+                path: path.to_path_buf(),
+                detail: format!("mapping plan: {e}"),
+            })
+        })
+    }
+
+    /// The codebook, rebuilt from its centres.
+    pub fn vlad(&self) -> Result<Option<Vlad>, MappingError> {
+        self.vlad_centres
+            .as_ref()
+            .map(|c| Vlad::from_centres(c.clone(), self.features.local.dim))
+            .transpose()
+            .map_err(|e| MappingError::Plan(format!("the plan's VLAD codebook: {e}")))
+    }
+
+    /// Refuses a job over other frames or with other settings than the plan's.
+    pub fn check(&self, dataset: &dyn Dataset, job: &MappingJob) -> Result<(), MappingError> {
+        if self.mapping_frames != dataset.mapping().len()
+            || self.frames_sha256 != frames_hash(dataset)
+        {
+            return Err(MappingError::Plan(format!(
+                "the plan was made for {} other mapping frames; make it again with --plan",
+                self.mapping_frames
+            )));
+        }
+        if self.settings != job_settings(job) {
+            return Err(MappingError::Plan(
+                "the plan was made with other mapping settings; make it again with --plan".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The header of the map and of its parts.
+    fn header(&self, job: &MappingJob) -> Result<MapHeader, MappingError> {
+        let hyper = MapHyper {
+            field: None,
+            field_bounds: None,
+            mapping: serde_json::to_value(job).unwrap_or_default(),
+            train: None,
+        };
+        Ok(
+            MapHeader::new(MapKind::Neural, self.features.clone(), self.bounds, hyper)
+                .with_vlad(self.vlad()?)
+                .with_colour_distortion(self.colour_distortion),
+        )
+    }
+}
+
+/// The plan's hash of the mapping frames: names and poses.
+fn frames_hash(dataset: &dyn Dataset) -> String {
+    let mut h = Sha256::new();
+    for f in dataset.mapping() {
+        h.update(f.name.as_bytes());
+        h.update([0]);
+        for v in f.pose.to_homogeneous().iter() {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn job_settings(job: &MappingJob) -> serde_json::Map<String, serde_json::Value> {
+    training_settings(serde_json::to_value(job).unwrap_or_default())
+}
+
+fn io(path: &Path, source: std::io::Error) -> MappingError {
+    MappingError::Map(MapFileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+fn invalid(path: &Path, detail: String) -> MappingError {
+    MappingError::Map(MapFileError::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    })
+}
+
+/// Step 1: the plan of `partition` (the scene and pipeline already derived), with the
+/// codebook learnt on every mapping frame; written to `<out>.parts/plan.json`.
+pub(super) fn make_plan(
     dataset: &dyn Dataset,
-    partition: &Partition,
+    partition: Partition,
     scene: &Scene,
     job: &MappingJob,
     pipeline: &FeaturePipeline,
     out: &Path,
-    report: &mut MappingReport,
-    times: &mut PhaseTimes,
     on_event: &mut dyn FnMut(MappingEvent),
-) -> Result<(), MappingError> {
+) -> Result<MappingPlan, MappingError> {
     let t = Instant::now();
-    let retrieval_only = PassOutputs {
+    let codebook_only = PassOutputs {
         rays: false,
-        retrieval: true,
+        retrieval: Retrieval::CodebookOnly,
     };
     let pass = feature_pass(
         dataset,
         job,
         pipeline,
         &scene.distortion,
-        retrieval_only,
+        codebook_only,
         on_event,
     )?;
-    times.features_s = t.elapsed().as_secs_f64();
-    report.keypoints = pass.keypoints;
-    report.keypoints_with_depth = pass.lifted;
-    let header = MapHeader::new(
-        MapKind::Neural,
-        pass.features.clone(),
-        scene.bounds,
-        MapHyper {
-            field: None,
-            field_bounds: None,
-            mapping: serde_json::to_value(job).unwrap_or_default(),
-            train: None,
-        },
-    )
-    .with_vlad(pass.vlad.clone())
-    .with_colour_distortion(scene.distortion);
-
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| MappingError::Map(crate::map::MapFileError::Io { path, source })
+    let plan = MappingPlan {
+        partition,
+        bounds: scene.bounds,
+        colour_distortion: scene.distortion,
+        lens: scene.lens.clone(),
+        features: pass.features.clone(),
+        vlad_centres: pass.vlad.as_ref().map(|v| v.centres().to_vec()),
+        mapping_frames: dataset.mapping().len(),
+        frames_sha256: frames_hash(dataset),
+        settings: job_settings(job),
+        keypoints: pass.keypoints,
+        keypoints_with_depth: pass.lifted,
+        seconds: t.elapsed().as_secs_f64(),
     };
     let dir = parts_dir(out);
-    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-    let mut train_record = None;
-    for (i, plan) in partition.submaps.iter().enumerate() {
-        let t = Instant::now();
+    std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+    plan.write(&plan_path(out))?;
+    Ok(plan)
+}
+
+/// Step 2: submap `i` of the plan, written as its part (and the part's report); a part of an
+/// earlier run that fits is kept (`job.resume`).
+pub fn build_submap(
+    dataset: &dyn Dataset,
+    plan: &MappingPlan,
+    i: usize,
+    job: &MappingJob,
+    pipeline: &FeaturePipeline,
+    out: &Path,
+    on_event: &mut dyn FnMut(MappingEvent),
+) -> Result<SubmapReport, MappingError> {
+    let t = Instant::now();
+    let sub = plan.partition.submaps.get(i).ok_or_else(|| {
+        MappingError::Plan(format!(
+            "there is no submap {i}: the plan has {}",
+            plan.partition.submaps.len()
+        ))
+    })?;
+    let header = plan.header(job)?;
+    let part = part_path(out, i);
+    let mapping = dataset.mapping();
+    let home_names: Vec<&str> = sub
+        .frames
+        .iter()
+        .map(|&f| mapping[f].name.as_str())
+        .collect();
+    if job.resume {
+        if let Some(report) = fitting_part(&part, &header, &home_names, sub.training_frames.len()) {
+            return Ok(report);
+        }
+    }
+    let view = MappingSubset::new(dataset, &sub.training_frames);
+    let aabb = field_box(&view)?;
+    let vlad = plan.vlad()?;
+    let with_rays = PassOutputs {
+        rays: true,
+        retrieval: Retrieval::With(vlad.as_ref()),
+    };
+    let mut pass = feature_pass(
+        &view,
+        job,
+        pipeline,
+        &plan.colour_distortion,
+        with_rays,
+        on_event,
+    )?;
+    // The home frames' places among the training frames (both lists are sorted).
+    let positions: Vec<usize> = sub
+        .frames
+        .iter()
+        .filter_map(|f| sub.training_frames.binary_search(f).ok())
+        .collect();
+    let vlad_bytes = vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
+    let ckpt = checkpoint_path(&part);
+    let trained = train_submap(
+        &mut pass, aabb, &positions, vlad_bytes, job, &ckpt, on_event,
+    )?;
+    let home = positions
+        .iter()
+        .map(|&p| pass.keyframes[p].clone())
+        .collect();
+    drop(pass);
+    let mut part_header = header;
+    part_header.hyper.train = Some(crate::map::TrainRecord::of(&trained.train_config));
+    let mut map = NeuralMap {
+        header: part_header,
+        keyframes: home,
+        submaps: vec![trained.submap],
+    };
+    let corrections = if job.mapping.keyframe_corrections {
+        let max = trained.truncation as f64;
+        Some(correct_keyframes(&mut map, dataset, job, max, on_event)?)
+    } else {
+        None
+    };
+    let part_bytes = map.save(&part)?;
+    let _ = std::fs::remove_file(&ckpt);
+    let _ = std::fs::remove_file(super::checkpoint_fingerprint::fingerprint_path(&part));
+    let s = &map.submaps[0];
+    let report = SubmapReport {
+        keyframes: map.keyframes.len(),
+        training_frames: sub.training_frames.len(),
+        bounds: s.info.bounds,
+        training_rays: trained.training_rays,
+        iterations: trained.iterations,
+        surface_points: s.surface_points.len(),
+        points_per_keyframe: trained.points_per_keyframe,
+        part_bytes,
+        seconds: t.elapsed().as_secs_f64(),
+        reused: false,
+        keyframe_corrections: corrections,
+    };
+    write_json(&part_report_path(&part), &report)?;
+    Ok(report)
+}
+
+/// Step 3: the parts of every submap merged into `out`, with the map's report; the parts are
+/// removed once the map is written.
+pub fn merge(
+    plan: &MappingPlan,
+    job: &MappingJob,
+    out: &Path,
+    report: &mut MappingReport,
+) -> Result<(), MappingError> {
+    let t = Instant::now();
+    let n = plan.partition.submaps.len();
+    let missing: Vec<String> = (0..n)
+        .filter(|&i| !part_path(out, i).exists())
+        .map(|i| i.to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(MappingError::Plan(format!(
+            "submap part(s) {} of {n} are not built yet in {}: run `neuraloc map ... --submap I` \
+             for each",
+            missing.join(", "),
+            parts_dir(out).display()
+        )));
+    }
+    let mut header = plan.header(job)?;
+    let mut writer = NeuralMapWriter::create(out)?;
+    let mut keyframes = Vec::new();
+    report.submaps.clear();
+    for i in 0..n {
         let part = part_path(out, i);
-        let home: Vec<Keyframe> = plan
-            .frames
-            .iter()
-            .map(|&f| pass.keyframes[f].clone())
-            .collect();
-        let reused = job.resume && part_fits(&part, &header, &home, plan);
-        let mut sub = if reused {
-            reused_part(&part, plan)?
-        } else {
-            let (map, sub) = build_part(
-                dataset, plan, &header, home, scene, job, pipeline, &part, on_event,
-            )?;
-            train_record.get_or_insert(map);
-            sub
-        };
-        sub.seconds = t.elapsed().as_secs_f64();
-        times.training_s += sub.seconds;
+        let file = NeuralMapFile::open(&part)?;
+        if header.hyper.train.is_none() {
+            header.hyper.train = file.header().hyper.train.clone();
+        }
+        keyframes.extend(writer.add_from(&file, 0)?);
+        let sub = read_json::<SubmapReport>(&part_report_path(&part))
+            .unwrap_or_else(|_| reused_report(&file, &part, plan, i));
         report.submaps.push(sub);
     }
-
-    // The parts, merged.
-    let t = Instant::now();
-    let mut writer = NeuralMapWriter::create(out)?;
-    let mut keyframes = Vec::with_capacity(pass.keyframes.len());
-    let mut train = None;
-    for i in 0..partition.submaps.len() {
-        let file = NeuralMapFile::open(&part_path(out, i))?;
-        train = train.or_else(|| file.header().hyper.train.clone());
-        keyframes.extend(writer.add_from(&file, 0)?);
-    }
-    let mut header = header;
-    header.hyper.train = train_record.or(train);
     report.map_bytes = writer.finish(&header, &keyframes)?;
-    times.write_s = t.elapsed().as_secs_f64();
-    let _ = std::fs::remove_dir_all(&dir);
+    report.timings_s.write_s = t.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(parts_dir(out));
 
     report.keyframes = keyframes.len();
+    report.keypoints = plan.keypoints;
+    report.keypoints_with_depth = plan.keypoints_with_depth;
+    report.bounds = plan.bounds;
+    report.lens = plan.lens.clone();
+    report.timings_s.features_s = plan.seconds;
+    report.timings_s.training_s = report.submaps.iter().map(|s| s.seconds).sum();
     report.surface_points = report.submaps.iter().map(|s| s.surface_points).sum();
     report.training_rays = report.submaps.iter().map(|s| s.training_rays).sum();
     report.iterations = report
@@ -148,6 +389,7 @@ pub(super) fn build(
         .submaps
         .iter()
         .map(|s| s.points_per_keyframe)
+        .filter(|&p| p > 0)
         .min()
         .unwrap_or(0);
     if job.mapping.keyframe_corrections {
@@ -162,79 +404,24 @@ pub(super) fn build(
     Ok(())
 }
 
-/// Trains submap `plan` and writes its part file; returns the trainer's record and what it
-/// measured.
-#[allow(clippy::too_many_arguments)]
-fn build_part(
-    dataset: &dyn Dataset,
-    plan: &SubmapPlan,
-    header: &MapHeader,
-    home: Vec<Keyframe>,
-    scene: &Scene,
-    job: &MappingJob,
-    pipeline: &FeaturePipeline,
-    part: &Path,
-    on_event: &mut dyn FnMut(MappingEvent),
-) -> Result<(TrainRecord, SubmapReport), MappingError> {
-    let view = MappingSubset::new(dataset, &plan.training_frames);
-    let aabb = field_box(&view)?;
-    let with_rays = PassOutputs {
-        rays: true,
-        retrieval: false,
-    };
-    let mut pass: FeaturePass =
-        feature_pass(&view, job, pipeline, &scene.distortion, with_rays, on_event)?;
-    // The home frames' places among the training frames (both lists are sorted).
-    let positions: Vec<usize> = plan
-        .frames
-        .iter()
-        .filter_map(|f| plan.training_frames.binary_search(f).ok())
-        .collect();
-    let vlad_bytes = header.vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
-    let ckpt = checkpoint_path(part);
-    let trained = train_submap(
-        &mut pass, aabb, &positions, vlad_bytes, job, &ckpt, on_event,
-    )?;
-    drop(pass);
-    let record = TrainRecord::of(&trained.train_config);
-    let mut part_header = header.clone();
-    part_header.hyper.train = Some(record.clone());
-    let mut map = NeuralMap {
-        header: part_header,
-        keyframes: home,
-        submaps: vec![trained.submap],
-    };
-    let corrections = if job.mapping.keyframe_corrections {
-        Some(correct_keyframes(
-            &mut map,
-            dataset,
-            job,
-            trained.truncation as f64,
-            on_event,
-        )?)
-    } else {
-        None
-    };
-    let part_bytes = map.save(part)?;
-    let _ = std::fs::remove_file(&ckpt);
-    let _ = std::fs::remove_file(super::checkpoint_fingerprint::fingerprint_path(part));
-    let sub = &map.submaps[0];
-    Ok((
-        record,
-        SubmapReport {
-            keyframes: map.keyframes.len(),
-            training_frames: plan.training_frames.len(),
-            bounds: sub.info.bounds,
-            training_rays: trained.training_rays,
-            iterations: trained.iterations,
-            surface_points: sub.surface_points.len(),
-            points_per_keyframe: trained.points_per_keyframe,
-            part_bytes,
-            seconds: 0.0,
-            reused: false,
-            keyframe_corrections: corrections,
-        },
-    ))
+/// The report beside a part: `<part>.json`.
+fn part_report_path(part: &Path) -> PathBuf {
+    super::sidecar_path(part)
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), MappingError> {
+    let text = serde_json::to_vec_pretty(value).map_err(|e| invalid(path, e.to_string()))?;
+    neuraloc_util::fs::write_atomically(path, &text).map_err(|source| io(path, source))
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, MappingError> {
+    let bytes = std::fs::read(path).map_err(|source| io(path, source))?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        MappingError::Map(MapFileError::Corrupt {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })
+    })
 }
 
 /// The box of a submap's field: the robust bounds of its training frames' depth.
@@ -247,39 +434,39 @@ fn field_box(view: &dyn Dataset) -> Result<Aabb, MappingError> {
     .map_err(|e| MappingError::Bounds(e.to_string()))
 }
 
-/// Whether the part file of an earlier run is this submap's: same settings, same home
-/// keyframes (names and poses), same number of training frames.
-fn part_fits(part: &Path, header: &MapHeader, home: &[Keyframe], plan: &SubmapPlan) -> bool {
-    let Ok(file) = NeuralMapFile::open(part) else {
-        return false;
-    };
-    let Ok(kfs) = file.keyframes() else {
-        return false;
-    };
-    let same_frames = kfs.len() == home.len()
-        && kfs.iter().zip(home).all(|(a, b)| {
-            a.name == b.name
-                && (a.pose.to_homogeneous() - b.pose.to_homogeneous())
-                    .abs()
-                    .max()
-                    < 1e-9
-        });
+/// The report of the part an earlier run left, when it is this submap's: the same settings and
+/// extractors, the same home keyframes, the same number of training frames.
+fn fitting_part(
+    part: &Path,
+    header: &MapHeader,
+    home: &[&str],
+    training_frames: usize,
+) -> Option<SubmapReport> {
+    let file = NeuralMapFile::open(part).ok()?;
+    let kfs = file.keyframes().ok()?;
     let settings = |h: &MapHeader| training_settings(h.hyper.mapping.clone());
-    settings(file.header()) == settings(header)
+    let fits = settings(file.header()) == settings(header)
         && file.header().features == header.features
+        && file.header().vlad == header.vlad
         && file.submaps().len() == 1
-        && file.submaps()[0].training_frames == plan.training_frames.len()
-        && same_frames
+        && file.submaps()[0].training_frames == training_frames
+        && kfs.len() == home.len()
+        && kfs.iter().zip(home).all(|(k, &h)| k.name == h);
+    if !fits {
+        return None;
+    }
+    let mut r = read_json::<SubmapReport>(&part_report_path(part)).ok()?;
+    r.reused = true;
+    Some(r)
 }
 
-/// The report of a part kept from an earlier run.
-fn reused_part(part: &Path, plan: &SubmapPlan) -> Result<SubmapReport, MappingError> {
-    let file = NeuralMapFile::open(part)?;
+/// A part's report from the part itself, when its own report is gone.
+fn reused_report(file: &NeuralMapFile, part: &Path, plan: &MappingPlan, i: usize) -> SubmapReport {
     let info = &file.submaps()[0];
-    Ok(SubmapReport {
+    SubmapReport {
         keyframes: info.num_keyframes(),
-        training_frames: plan.training_frames.len(),
-        bounds: bounds_of(&info.field_bounds).map_err(MappingError::Bounds)?,
+        training_frames: plan.partition.submaps[i].training_frames.len(),
+        bounds: info.bounds,
         training_rays: 0,
         iterations: 0,
         surface_points: file.num_surface_points(0),
@@ -288,5 +475,5 @@ fn reused_part(part: &Path, plan: &SubmapPlan) -> Result<SubmapReport, MappingEr
         seconds: 0.0,
         reused: true,
         keyframe_corrections: None,
-    })
+    }
 }
