@@ -6,17 +6,22 @@
 //! folder first (a short training run: the timings, not the accuracy, are the point) and
 //! localizes that room's query frames.
 //!
-//! Each query is localized once untimed before the timed pass, so the per-keyframe candidate
-//! caches are filled as in a long-running service; the first pass's median is reported as
-//! `cold_total_ms_median`. The image is decoded before the clock starts. Also reported: the
-//! memory the candidate cache holds afterwards, and how long `localize.preload_candidates`
-//! takes on a freshly opened map.
+//! Each query is localized once before the timed pass, so the per-keyframe candidate caches
+//! are filled as in a long-running service; the first pass's median is reported as
+//! `cold_total_ms_median`. In a map of several submaps, a first-pass query whose submaps were
+//! not resident before it (read from the file, within `--submap-cache-mib`) is a cold-submap
+//! query: `cold_submap_ms_median` / `_p95` are theirs. The image is decoded before the clock
+//! starts. Also reported: the accuracy against the frames' poses, the memory the candidate
+//! cache and the submaps hold afterwards, the process's peak resident memory, how long
+//! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
+//! query's submap, error and times (what `bench scale` judges the submaps with).
 
 use anyhow::{bail, Context};
 use clap::Args;
 use neuraloc::config_value::Auto;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
+use neuraloc::geometry::metrics::{pose_error, summarize};
 use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer};
 use neuraloc::mapping::{build_map, MappingJob};
@@ -57,6 +62,12 @@ pub struct LocalizeBenchArgs {
     /// Training iterations of the synthetic map.
     #[arg(long, default_value_t = 300)]
     pub synthetic_iterations: u64,
+    /// The budget of resident submaps, in MiB (default: localize.submap_cache_mib's).
+    #[arg(long, value_name = "MIB")]
+    pub submap_cache_mib: Option<f64>,
+    /// Add every query's name, submap, error and milliseconds to the JSON.
+    #[arg(long)]
+    pub per_query: bool,
 }
 
 /// A scratch folder removed when dropped (the synthetic map lives there).
@@ -119,7 +130,13 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
             _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
         };
 
-    let cfg = LocalizeConfig::default();
+    let mut cfg = LocalizeConfig::default();
+    if let Some(mib) = args.submap_cache_mib {
+        if !(mib.is_finite() && mib >= 0.0) {
+            bail!("--submap-cache-mib must be a finite number of MiB, 0 or more, not {mib}");
+        }
+        cfg.submap_cache_mib = mib;
+    }
     let opened = open_map(&map_path, cfg.candidate_settings())
         .with_context(|| format!("cannot open the map {}", map_path.display()))?;
     let featurizer = ModelFeaturizer::for_map(
@@ -142,22 +159,59 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         images.push((img, info.k_colour));
     }
 
+    // The first pass: cold candidates everywhere; a query is cold-submap when a submap it
+    // tried was not resident before it.
+    let resident = |m: &dyn neuraloc::localize::LocalizationMap| {
+        m.residency().map(|r| r.resident).unwrap_or_default()
+    };
     let mut cold = Vec::with_capacity(n);
+    let mut cold_submap = Vec::new();
+    let mut was_cold = Vec::with_capacity(n);
     for (img, k) in &images {
-        cold.push(localize_image(opened.map.as_ref(), &featurizer, img, k, &cfg)?.total_ms);
+        let before = resident(opened.map.as_ref());
+        let l = localize_image(opened.map.as_ref(), &featurizer, img, k, &cfg)?;
+        let missed = opened.map.num_submaps() > 1
+            && l.submap_attempts
+                .iter()
+                .any(|a| !before.contains(&a.submap));
+        if missed {
+            cold_submap.push(l.total_ms);
+        }
+        was_cold.push(missed);
+        cold.push(l.total_ms);
     }
     let mut stage: Vec<Vec<f64>> = vec![Vec::with_capacity(n); STAGES.len()];
     let mut total = Vec::with_capacity(n);
-    let mut failures = 0usize;
-    for (img, k) in &images {
+    let mut errors = Vec::with_capacity(n);
+    let mut per_query = Vec::new();
+    let mut max_resident_bytes = 0usize;
+    for (i, ((img, k), info)) in images.iter().zip(&picked).enumerate() {
         let l = localize_image(opened.map.as_ref(), &featurizer, img, k, &cfg)?;
-        failures += l.pose.is_none() as usize;
+        let error = l.pose.as_ref().map(|p| pose_error(p, &info.pose));
+        errors.push(error);
         total.push(l.total_ms);
         for (s, name) in stage.iter_mut().zip(STAGES) {
             // A stage a query did not reach (it failed before) costs nothing.
             s.push(l.stage_ms.get(name).copied().unwrap_or(0.0));
         }
+        if let Some(r) = opened.map.residency() {
+            max_resident_bytes = max_resident_bytes.max(r.resident_bytes);
+        }
+        if args.per_query {
+            per_query.push(json!({
+                "name": info.name,
+                "submap": l.submap,
+                "submaps_tried": l.submap_attempts.len(),
+                "trans_cm": error.map(|e| e.trans_cm),
+                "rot_deg": error.map(|e| e.rot_deg),
+                "first_pass_ms": cold[i],
+                "first_pass_cold_submap": was_cold[i],
+                "ms": l.total_ms,
+            }));
+        }
     }
+    let failures = errors.iter().filter(|e| e.is_none()).count();
+    let accuracy = summarize(&errors);
 
     let mut out = Map::new();
     out.insert("map".into(), json!(map_path.display().to_string()));
@@ -181,11 +235,36 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     out.insert("total_ms_median".into(), json!(m));
     out.insert("total_ms_p95".into(), json!(p));
     out.insert("cold_total_ms_median".into(), json!(median_p95(cold).0));
+    out.insert("cold_submap_queries".into(), json!(cold_submap.len()));
+    let (m, p) = median_p95(cold_submap);
+    out.insert("cold_submap_ms_median".into(), json!(m));
+    out.insert("cold_submap_ms_p95".into(), json!(p));
+    out.insert("accuracy".into(), serde_json::to_value(&accuracy)?);
+    out.insert("submaps".into(), json!(opened.map.num_submaps()));
+    if let Some(r) = opened.map.residency() {
+        let mib = |b: usize| b as f64 / (1u64 << 20) as f64;
+        out.insert("resident_submaps".into(), json!(r.resident.len()));
+        out.insert("resident_submap_mib".into(), json!(mib(r.resident_bytes)));
+        out.insert(
+            "max_resident_submap_mib".into(),
+            json!(mib(max_resident_bytes)),
+        );
+        out.insert("submap_budget_mib".into(), json!(r.budget_bytes.map(mib)));
+    }
     let (held, bytes) = opened.map.cached_candidates();
     out.insert("candidate_cache_keyframes".into(), json!(held));
     out.insert(
         "candidate_cache_mib".into(),
         json!(bytes as f64 / (1u64 << 20) as f64),
+    );
+    out.insert(
+        "candidate_cache_budget_mib".into(),
+        json!(cfg.candidate_cache_mib),
+    );
+    // The peak of localizing, before the preload below holds every keyframe's candidates.
+    out.insert(
+        "peak_rss_mib".into(),
+        json!(neuraloc_util::process::peak_rss_bytes() as f64 / (1u64 << 20) as f64),
     );
     // What `localize.preload_candidates` costs at start, on a freshly opened map.
     let fresh = open_map(&map_path, cfg.candidate_settings())
@@ -194,6 +273,9 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     let preloaded = preload_candidates(fresh.map.as_ref()).map_err(anyhow::Error::msg)?;
     out.insert("preload_keyframes".into(), json!(preloaded));
     out.insert("preload_s".into(), json!(start.elapsed().as_secs_f64()));
+    if args.per_query {
+        out.insert("per_query".into(), Value::Array(per_query));
+    }
     let v = Value::Object(out);
     if args.json {
         println!("{v}");

@@ -6,6 +6,7 @@ mod features;
 mod field;
 mod geometry;
 mod localize;
+mod scale;
 
 use clap::Subcommand;
 
@@ -21,6 +22,9 @@ pub enum BenchCommand {
     Field(field::FieldBenchArgs),
     /// Localization of query frames, every stage: medians and p95 in milliseconds.
     Localize(localize::LocalizeBenchArgs),
+    /// Buildings of growing size mapped and localized: time, bytes, memory, latency, accuracy
+    /// and the wrong-submap rate per size, and how they grow.
+    Scale(scale::ScaleBenchArgs),
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
@@ -30,5 +34,6 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Features(args) => features::run(args),
         BenchCommand::Field(args) => field::run(args),
         BenchCommand::Localize(args) => localize::run(args),
+        BenchCommand::Scale(args) => scale::run(args),
     }
 }

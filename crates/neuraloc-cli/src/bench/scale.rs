@@ -1,0 +1,396 @@
+//! `neuraloc bench scale --rooms 1,4,12 --json`: how the cost of a map grows with the place.
+//! Per building size it writes a seeded synthetic building (`dataset synth --building`), maps
+//! it with `neuraloc map` and localizes its query frames with `neuraloc bench localize`, each a
+//! child process of this binary so that its peak resident memory is its own (a process's peak
+//! only grows, and its allocator keeps what an earlier size freed). Reported per size: mapping
+//! wall and CPU seconds, map bytes, the peak memory of mapping and of localization, the
+//! localization latency (median and p95 warm; median and p95 of the first queries into a
+//! submap that was not resident), accuracy, and the wrong-submap rate: a localized query whose
+//! answer's submap holds no keyframe of the query's room (the corridor counts as a room).
+//! Then the ratios the scaling targets are about, largest size against smallest: per-room
+//! mapping time and map bytes, peak mapping memory, warm latency, median error.
+//!
+//! Every size maps with its own empty feature cache, so mapping time includes the features.
+//! `--iterations` shortens training for a quick run (the ratios, not the accuracy, are then the
+//! point); the default is the mapping default.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use anyhow::{bail, Context};
+use clap::Args;
+use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding};
+use neuraloc::data::Dataset;
+use neuraloc::map::NeuralMapFile;
+use neuraloc::mapping::report::MappingReport;
+use neuraloc::mapping::sidecar_path;
+use neuraloc_util::process::{wait_measured, ChildUsage};
+use serde_json::{json, Map, Value};
+
+#[derive(Args, Debug)]
+pub struct ScaleBenchArgs {
+    /// Building sizes, in rooms (ascending; 1 to 32 each).
+    #[arg(long, value_delimiter = ',', default_value = "1,4,12")]
+    pub rooms: Vec<usize>,
+    /// Mapping views per room.
+    #[arg(long, default_value_t = 12)]
+    pub frames_per_room: usize,
+    /// Query views per room.
+    #[arg(long, default_value_t = 8)]
+    pub queries_per_room: usize,
+    /// Image width and height.
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub height: u32,
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Training iterations per submap (default: the mapping default).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// The localizer's budget of resident submaps, in MiB (localize.submap_cache_mib).
+    #[arg(long, default_value_t = 64.0)]
+    pub submap_cache_mib: f64,
+    /// Model weights folder (default: NEURALOC_MODELS or shared/models).
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Work in this folder and keep it (buildings, maps, logs); default: a temporary folder,
+    /// removed at the end.
+    #[arg(long)]
+    pub keep: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A scratch folder removed when dropped, unless kept.
+struct WorkDir {
+    path: PathBuf,
+    keep: bool,
+}
+
+impl Drop for WorkDir {
+    fn drop(&mut self) {
+        if !self.keep {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
+fn mib(bytes: u64) -> f64 {
+    bytes as f64 / (1u64 << 20) as f64
+}
+
+/// Runs this binary with `args`, stdout to `stdout`, stderr to `log`; a failure quotes the
+/// log's end.
+fn run_child(args: &[&std::ffi::OsStr], stdout: &Path, log: &Path) -> anyhow::Result<ChildUsage> {
+    let exe = std::env::current_exe().context("cannot find this binary")?;
+    let open = |p: &Path| {
+        std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))
+    };
+    let child = Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(open(stdout)?)
+        .stderr(open(log)?)
+        .spawn()
+        .context("cannot start a child process")?;
+    let usage = wait_measured(child).context("waiting for a child process")?;
+    if !usage.status.success() {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        let tail: Vec<&str> = text.lines().rev().take(15).collect();
+        let tail: Vec<&str> = tail.into_iter().rev().collect();
+        bail!(
+            "`neuraloc {}` failed ({}); the end of {}:\n{}",
+            args.iter()
+                .map(|a| a.to_string_lossy())
+                .collect::<Vec<_>>()
+                .join(" "),
+            usage.status,
+            log.display(),
+            tail.join("\n")
+        );
+    }
+    Ok(usage)
+}
+
+/// One building size, end to end.
+fn measure(
+    args: &ScaleBenchArgs,
+    models: &Path,
+    rooms: usize,
+    dir: &Path,
+) -> anyhow::Result<Value> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let t = std::time::Instant::now();
+    let building = SyntheticBuilding::new(
+        BuildingConfig::new(args.seed, rooms, args.width, args.height)
+            .with_frames_per_room(args.frames_per_room, args.queries_per_room),
+    )?;
+    let data = dir.join("building");
+    building.write(&data)?;
+    let synth_s = t.elapsed().as_secs_f64();
+
+    let config = dir.join("run.toml");
+    let mut toml = format!(
+        "[features]\nmodels_dir = {:?}\ncache_dir = {:?}\n",
+        models.display().to_string(),
+        dir.join("cache").display().to_string()
+    );
+    if let Some(n) = args.iterations {
+        toml.push_str(&format!("[mapping]\niterations = {n}\n"));
+    }
+    std::fs::write(&config, toml).with_context(|| format!("writing {}", config.display()))?;
+
+    let map = dir.join("building.nlmap");
+    let mapping = run_child(
+        &[
+            "map".as_ref(),
+            data.as_os_str(),
+            "--out".as_ref(),
+            map.as_os_str(),
+            "--config".as_ref(),
+            config.as_os_str(),
+        ],
+        &dir.join("map.out"),
+        &dir.join("map.log"),
+    )?;
+    let map_bytes = std::fs::metadata(&map)
+        .with_context(|| format!("reading {}", map.display()))?
+        .len();
+    let report = MappingReport::read(&sidecar_path(&map))?;
+
+    let loc_json = dir.join("localize.json");
+    let budget = args.submap_cache_mib.to_string();
+    let localization = run_child(
+        &[
+            "bench".as_ref(),
+            "localize".as_ref(),
+            map.as_os_str(),
+            data.as_os_str(),
+            "--queries".as_ref(),
+            "100000".as_ref(),
+            "--models".as_ref(),
+            models.as_os_str(),
+            "--submap-cache-mib".as_ref(),
+            budget.as_ref(),
+            "--per-query".as_ref(),
+            "--json".as_ref(),
+        ],
+        &loc_json,
+        &dir.join("localize.log"),
+    )?;
+    let loc: Value = serde_json::from_slice(
+        &std::fs::read(&loc_json).with_context(|| format!("reading {}", loc_json.display()))?,
+    )
+    .with_context(|| {
+        format!(
+            "{} is not the localize benchmark's JSON",
+            loc_json.display()
+        )
+    })?;
+
+    // The wrong-submap rate: rooms of the answer's submap's keyframes against the query's.
+    let room: HashMap<&str, Option<usize>> = building
+        .mapping()
+        .iter()
+        .chain(building.query())
+        .map(|f| (f.name.as_str(), building.room_of(f)))
+        .collect();
+    let file = NeuralMapFile::open(&map)?;
+    let keyframes = file.keyframes()?;
+    let submap_rooms: Vec<Vec<Option<usize>>> = file
+        .submaps()
+        .iter()
+        .map(|s| {
+            s.keyframe_range()
+                .map(|k| room.get(keyframes[k].name.as_str()).copied().flatten())
+                .collect()
+        })
+        .collect();
+    let (mut judged, mut wrong) = (0usize, 0usize);
+    for q in loc["per_query"].as_array().into_iter().flatten() {
+        let (Some(name), Some(s)) = (q["name"].as_str(), q["submap"].as_u64()) else {
+            continue;
+        };
+        if q["trans_cm"].is_null() {
+            continue;
+        }
+        judged += 1;
+        let here = room.get(name).copied().flatten();
+        if !submap_rooms
+            .get(s as usize)
+            .is_some_and(|r| r.contains(&here))
+        {
+            wrong += 1;
+        }
+    }
+
+    let frames = building.mapping().len();
+    let mut out = Map::new();
+    out.insert("rooms".into(), json!(rooms));
+    out.insert("mapping_frames".into(), json!(frames));
+    out.insert("query_frames".into(), json!(building.query().len()));
+    out.insert(
+        "near_duplicate_rooms".into(),
+        json!(building.metadata().duplicates().len()),
+    );
+    out.insert("synth_s".into(), json!(synth_s));
+    out.insert("submaps".into(), json!(report.submaps.len().max(1)));
+    out.insert("mapping_s".into(), json!(mapping.wall_seconds));
+    out.insert("mapping_cpu_s".into(), json!(mapping.cpu_seconds));
+    out.insert(
+        "mapping_s_per_room".into(),
+        json!(mapping.wall_seconds / rooms as f64),
+    );
+    out.insert(
+        "mapping_cpu_s_per_room".into(),
+        json!(mapping.cpu_seconds / rooms as f64),
+    );
+    out.insert(
+        "mapping_peak_rss_mib".into(),
+        json!(mib(mapping.peak_rss_bytes)),
+    );
+    out.insert("map_bytes".into(), json!(map_bytes));
+    out.insert(
+        "map_bytes_per_room".into(),
+        json!(map_bytes as f64 / rooms as f64),
+    );
+    out.insert(
+        "localization_peak_rss_mib".into(),
+        json!(mib(localization.peak_rss_bytes)),
+    );
+    for key in [
+        "queries",
+        "failures",
+        "total_ms_median",
+        "total_ms_p95",
+        "cold_total_ms_median",
+        "cold_submap_queries",
+        "cold_submap_ms_median",
+        "cold_submap_ms_p95",
+        "accuracy",
+        "max_resident_submap_mib",
+        "submap_budget_mib",
+        "candidate_cache_mib",
+        "candidate_cache_budget_mib",
+    ] {
+        out.insert(format!("localize_{key}"), loc[key].clone());
+    }
+    out.insert("wrong_submap_judged".into(), json!(judged));
+    out.insert(
+        "wrong_submap_rate".into(),
+        json!((judged > 0).then(|| wrong as f64 / judged as f64)),
+    );
+    Ok(Value::Object(out))
+}
+
+/// `largest / smallest` of a per-size figure (`None` where either is missing or zero).
+fn ratio(first: &Value, last: &Value, key: &str) -> Value {
+    let get = |v: &Value| v.pointer(key).and_then(Value::as_f64);
+    match (get(first), get(last)) {
+        (Some(a), Some(b)) if a > 0.0 => json!(b / a),
+        _ => Value::Null,
+    }
+}
+
+pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
+    if args.rooms.is_empty() || args.rooms.windows(2).any(|w| w[0] >= w[1]) {
+        bail!("--rooms must be ascending sizes, e.g. 1,4,12");
+    }
+    if let Some(&r) = args.rooms.iter().find(|&&r| !(1..=32).contains(&r)) {
+        bail!("--rooms: {r} is not 1 to 32 rooms");
+    }
+    if !(args.submap_cache_mib.is_finite() && args.submap_cache_mib >= 0.0) {
+        bail!("--submap-cache-mib must be a finite number of MiB, 0 or more");
+    }
+    let models = match &args.models {
+        Some(m) => m.clone(),
+        None => neuraloc::data::shared::models_dir().context(
+            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
+        )?,
+    };
+    let work = match &args.keep {
+        Some(p) => WorkDir {
+            path: p.clone(),
+            keep: true,
+        },
+        None => WorkDir {
+            path: std::env::temp_dir().join(format!("neuraloc-bench-scale-{}", std::process::id())),
+            keep: false,
+        },
+    };
+    let mut sizes = Vec::new();
+    for &rooms in &args.rooms {
+        eprintln!("bench scale: {rooms} room(s)");
+        let v = measure(
+            &args,
+            &models,
+            rooms,
+            &work.path.join(format!("rooms-{rooms}")),
+        )
+        .with_context(|| format!("the {rooms}-room building"))?;
+        eprintln!("bench scale: {rooms} room(s): {v}");
+        sizes.push(v);
+    }
+    let (first, last) = (&sizes[0], &sizes[sizes.len() - 1]);
+    let mut ratios = Map::new();
+    for (name, key) in [
+        ("mapping_s_per_room", "/mapping_s_per_room"),
+        ("mapping_cpu_s_per_room", "/mapping_cpu_s_per_room"),
+        ("map_bytes_per_room", "/map_bytes_per_room"),
+        ("mapping_peak_rss", "/mapping_peak_rss_mib"),
+        ("localization_peak_rss", "/localization_peak_rss_mib"),
+        ("warm_latency_median", "/localize_total_ms_median"),
+        ("median_trans_error", "/localize_accuracy/median_t_cm"),
+        ("median_rot_error", "/localize_accuracy/median_r_deg"),
+    ] {
+        ratios.insert(name.into(), ratio(first, last, key));
+    }
+    let recall = |v: &Value| {
+        v.pointer("/localize_accuracy/recall_5cm_5deg")
+            .and_then(Value::as_f64)
+    };
+    ratios.insert(
+        "recall_5cm_5deg_points_lost".into(),
+        match (recall(first), recall(last)) {
+            (Some(a), Some(b)) => json!(100.0 * (a - b)),
+            _ => Value::Null,
+        },
+    );
+    let v = json!({
+        "benchmark": "scale",
+        "threads": rayon::current_num_threads(),
+        "frames_per_room": args.frames_per_room,
+        "queries_per_room": args.queries_per_room,
+        "image": [args.width, args.height],
+        "seed": args.seed,
+        "iterations": args.iterations,
+        "submap_cache_mib": args.submap_cache_mib,
+        "sizes": sizes,
+        "largest_over_smallest": ratios,
+    });
+    if args.json {
+        println!("{v}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ratio;
+    use serde_json::json;
+
+    #[test]
+    fn ratios_are_largest_over_smallest_and_null_when_undefined() {
+        let a = json!({"x": 2.0, "acc": {"m": 1.0}, "z": 0.0});
+        let b = json!({"x": 3.0, "acc": {"m": 1.5}, "z": 1.0});
+        assert_eq!(ratio(&a, &b, "/x"), json!(1.5));
+        assert_eq!(ratio(&a, &b, "/acc/m"), json!(1.5));
+        assert_eq!(ratio(&a, &b, "/z"), json!(null));
+        assert_eq!(ratio(&a, &b, "/missing"), json!(null));
+    }
+}
