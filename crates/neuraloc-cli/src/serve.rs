@@ -83,7 +83,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     };
     let server = Server::start(service, &cfg.serve.addr, cfg.serve.limits())?;
     eprintln!(
-        "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map, GET /config)",
+        "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map, GET /config, GET /metrics)",
         args.map.display(),
         server.addr()
     );

@@ -1,5 +1,5 @@
-//! What a process cost: its peak resident memory, and for a child its wall time, CPU time and
-//! peak memory together. Benchmarks that compare the memory of runs of different sizes run
+//! What a process cost: its resident memory now and at its peak, and for a child its wall
+//! time, CPU time and peak memory together. Benchmarks that compare the memory of runs of different sizes run
 //! each as a child process, since a process's peak only grows and its allocator keeps what an
 //! earlier run freed. std reports a child's exit status but not its resource use; `wait4`
 //! (and `getrusage` for the process itself) do, so they are read here.
@@ -82,6 +82,29 @@ pub fn peak_rss_bytes() -> u64 {
     }
 }
 
+/// This process's resident set now, in bytes (Linux: `/proc/self/statm`; 0 elsewhere).
+pub fn resident_bytes() -> u64 {
+    let Ok(text) = std::fs::read_to_string("/proc/self/statm") else {
+        return 0;
+    };
+    let pages: u64 = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    #[cfg(unix)]
+    {
+        // SAFETY: sysconf has no preconditions.
+        let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+        pages * page.max(0) as u64
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = pages;
+        0
+    }
+}
+
 #[cfg(unix)]
 fn seconds(t: libc::timeval) -> f64 {
     t.tv_sec as f64 + t.tv_usec as f64 * 1e-6
@@ -123,7 +146,12 @@ mod tests {
     }
 
     #[test]
-    fn this_process_has_a_peak() {
-        assert!(peak_rss_bytes() > 1 << 20);
+    fn this_process_has_a_peak_and_a_resident_set_below_it() {
+        let peak = peak_rss_bytes();
+        assert!(peak > 1 << 20);
+        if cfg!(target_os = "linux") {
+            let now = resident_bytes();
+            assert!(now > 1 << 20 && now <= peak + (1 << 20), "{now} {peak}");
+        }
     }
 }

@@ -4,7 +4,7 @@
 //! body, wrong method and path), after which the service still answers; and slow clients: one
 //! that sends its headers and stalls, one that trickles its request byte by byte, more of them
 //! than there are workers, each dropped with a 408 within the limits while the service keeps
-//! answering others.
+//! answering others. `GET /metrics` counts what was sent, and every answer has a request id.
 //!
 //! Needs the model weights in shared/models (skipped locally without them, fails under CI).
 
@@ -289,8 +289,79 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         "{health}"
     );
 
+    metrics_and_request_ids(addr, answers.len());
     slow_clients(addr, 4);
     server.stop();
+}
+
+/// One raw exchange: the whole response text.
+fn raw(addr: SocketAddr, request: &str) -> String {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    s.write_all(request.as_bytes()).unwrap();
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn header<'a>(response: &'a str, name: &str) -> Option<&'a str> {
+    let head = response.split("\r\n\r\n").next()?;
+    head.lines().find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        k.eq_ignore_ascii_case(name).then(|| v.trim())
+    })
+}
+
+/// `GET /metrics` counts what the test sent (localizations, their stages, the 4xx), and every
+/// answer has a request id: the client's own when well-formed, a fresh one otherwise.
+fn metrics_and_request_ids(addr: SocketAddr, localized: usize) {
+    let r = raw(
+        addr,
+        "GET /metrics HTTP/1.1\r\nX-Request-Id: probe-1.a_b:c\r\n\r\n",
+    );
+    assert!(r.starts_with("HTTP/1.1 200"), "{r}");
+    assert_eq!(header(&r, "x-request-id"), Some("probe-1.a_b:c"));
+    assert!(header(&r, "content-type")
+        .unwrap()
+        .starts_with("text/plain; version=0.0.4"));
+    let text = r.split("\r\n\r\n").nth(1).unwrap();
+    let value = |line_start: &str| -> f64 {
+        text.lines()
+            .find(|l| l.starts_with(line_start))
+            .unwrap_or_else(|| panic!("no {line_start} in\n{text}"))
+            .rsplit(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let ok = value("neuraloc_requests_total{endpoint=\"/localize\",status=\"200\"}");
+    assert!(ok as usize >= localized, "{text}");
+    assert!(value("neuraloc_requests_total{endpoint=\"/localize\",status=\"415\"}") >= 1.0);
+    assert!(value("neuraloc_requests_total{endpoint=\"other\",status=\"404\"}") >= 1.0);
+    assert_eq!(
+        value("neuraloc_stage_duration_seconds_count{stage=\"features\"}"),
+        value("neuraloc_localizations_total{pose=\"true\"}")
+            + value("neuraloc_localizations_total{pose=\"false\"}")
+    );
+    assert!(value("neuraloc_resident_memory_bytes") > 1e6);
+    assert_eq!(value("neuraloc_in_flight"), 0.0);
+    assert_eq!(value("neuraloc_worker_threads"), 4.0);
+
+    // A malformed id (spaces) is replaced; two fresh ids differ.
+    let a = raw(
+        addr,
+        "GET /health HTTP/1.1\r\nX-Request-Id: has spaces\r\n\r\n",
+    );
+    let b = raw(addr, "GET /nowhere HTTP/1.1\r\n\r\n");
+    let (ia, ib) = (
+        header(&a, "x-request-id").unwrap(),
+        header(&b, "x-request-id").unwrap(),
+    );
+    assert!(
+        !ia.is_empty() && ia != "has spaces" && ia != ib,
+        "{ia} {ib}"
+    );
 }
 
 /// Reads a whole response from a client socket; the status code (0 when none came).

@@ -1,9 +1,11 @@
 //! Routing and answering one HTTP request: reads the head and body within the size and time
 //! limits (`http.rs`), runs the localization within its time limit, and turns every outcome
 //! (a pose, a failure to localize, a malformed or stalled request, an internal error, a panic)
-//! into a JSON response.
+//! into a JSON response (`GET /metrics`: the Prometheus text). Every answer carries an
+//! `X-Request-Id` (the client's, when it sent a well-formed one) and is counted in the metrics.
 
-use super::http::{Conn, Head, ReadFailure};
+use super::http::{Conn, Head, ReadFailure, Response};
+use super::metrics::{endpoint_of, Gauges, Metrics};
 use super::request::{decode_image, image_and_intrinsics, query_pairs, url_path, Rejection};
 use super::ServeLimits;
 use crate::localize::wire::localization_json;
@@ -44,26 +46,95 @@ pub(super) struct Shared {
     service: Arc<Service>,
     opts: ServeLimits,
     in_flight: Arc<AtomicUsize>,
+    /// Connections accepted and waiting for a worker (the acceptor adds, a worker takes).
+    pub(super) queued: AtomicUsize,
     served: AtomicU64,
     started: Instant,
+    pub(super) metrics: Metrics,
+    /// Request ids are `<id_base>-<n>`: unique within the process, and across restarts.
+    id_base: u64,
+    next_id: AtomicU64,
 }
 
 impl Shared {
     pub(super) fn new(service: Service, opts: ServeLimits) -> Self {
+        let epoch = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
         Self {
             service: Arc::new(service),
             opts,
             in_flight: Arc::new(AtomicUsize::new(0)),
+            queued: AtomicUsize::new(0),
             served: AtomicU64::new(0),
             started: Instant::now(),
+            metrics: Metrics::default(),
+            id_base: (epoch << 20) ^ u64::from(std::process::id()),
+            next_id: AtomicU64::new(1),
         }
+    }
+
+    /// A new request id.
+    pub(super) fn request_id(&self) -> String {
+        let n = self.next_id.fetch_add(1, Ordering::Relaxed);
+        format!("{:x}-{n}", self.id_base)
+    }
+
+    /// Counts an answer and gives the response with its request id.
+    pub(super) fn finish(
+        &self,
+        endpoint: &str,
+        request_id: String,
+        answer: Answer,
+        started: Instant,
+    ) -> Response {
+        let (status, body) = answer;
+        self.metrics
+            .record_request(endpoint, status, started.elapsed().as_secs_f64());
+        let mut r = match body {
+            Body::Json(v) => Response::json(status, &v.to_string()),
+            Body::Text(text) => Response {
+                status,
+                content_type: "text/plain; version=0.0.4; charset=utf-8",
+                body: text,
+                headers: Vec::new(),
+            },
+        };
+        r.headers.push(("X-Request-Id", request_id));
+        r
     }
 }
 
-type Answer = (u16, Value);
+/// What an answer holds: JSON, or the metrics' text.
+pub(super) enum Body {
+    Json(Value),
+    Text(String),
+}
 
-fn reject(r: Rejection) -> Answer {
-    (r.status, json!({"error": r.reason, "status": r.status}))
+pub(super) type Answer = (u16, Body);
+
+pub(super) fn reject(r: Rejection) -> Answer {
+    (
+        r.status,
+        Body::Json(json!({"error": r.reason, "status": r.status})),
+    )
+}
+
+/// A client's `X-Request-Id`, when it is one we can echo safely: 1 to 128 characters of
+/// letters, digits and `-_.:`.
+fn client_request_id(head: &Head) -> Option<String> {
+    let id = head.header("x-request-id")?;
+    let ok = (1..=128).contains(&id.len())
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"-_.:".contains(&b));
+    ok.then(|| id.to_string())
+}
+
+/// What routing learnt of the request, for its metrics and id.
+struct Seen {
+    endpoint: &'static str,
+    request_id: Option<String>,
 }
 
 /// What to answer (nothing when the client is gone) and whether unread body bytes must be
@@ -73,57 +144,69 @@ type Outcome = Option<(Answer, bool)>;
 /// Reads and answers one request on `stream`; never panics, and answers every client that is
 /// still there.
 pub(super) fn handle(shared: &Shared, stream: TcpStream) {
+    let started = Instant::now();
     let mut conn = Conn::new(
         stream,
         shared.opts.read_timeout,
         shared.opts.request_read_limit,
     );
-    let outcome = catch_unwind(AssertUnwindSafe(|| route(shared, &mut conn))).unwrap_or_else(|p| {
-        let why = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_else(|| "unknown".into());
-        Some((
-            reject(Rejection::new(
-                500,
-                format!("internal error (panic: {why})"),
-            )),
-            true,
-        ))
-    });
-    let Some(((status, body), drain)) = outcome else {
+    let mut seen = Seen {
+        endpoint: "other",
+        request_id: None,
+    };
+    let outcome = catch_unwind(AssertUnwindSafe(|| route(shared, &mut conn, &mut seen)))
+        .unwrap_or_else(|p| {
+            let why = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown".into());
+            Some((
+                reject(Rejection::new(
+                    500,
+                    format!("internal error (panic: {why})"),
+                )),
+                true,
+            ))
+        });
+    let Some((answer, drain)) = outcome else {
         return;
     };
     shared.served.fetch_add(1, Ordering::Relaxed);
-    conn.respond(status, &body.to_string(), drain);
+    let id = seen.request_id.unwrap_or_else(|| shared.request_id());
+    let response = shared.finish(seen.endpoint, id, answer, started);
+    conn.respond_with(&response, drain);
 }
 
-fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
+fn route(shared: &Shared, conn: &mut Conn, seen: &mut Seen) -> Outcome {
     let mut head = match conn.read_head() {
         Ok(h) => h,
         Err(ReadFailure::Gone) => return None,
         Err(ReadFailure::Reject(r)) => return Some((reject(r), true)),
     };
+    seen.request_id = client_request_id(&head);
     let path = url_path(&head.target).to_string();
+    seen.endpoint = endpoint_of(&path);
     let unread = head.content_length > 0;
     let allowed = match path.as_str() {
-        "/health" | "/map" | "/config" => "GET",
+        "/health" | "/map" | "/config" | "/metrics" => "GET",
         "/localize" => "POST",
         _ => {
             let r = Rejection::new(
                 404,
                 format!(
-                    "no such endpoint {path:?}: POST /localize, GET /health, GET /map, GET /config"
+                    "no such endpoint {path:?}: POST /localize, GET /health, GET /map, GET \
+                     /config, GET /metrics"
                 ),
             );
             return Some((reject(r), unread));
         }
     };
     let answer = match (path.as_str(), head.method.as_str()) {
-        ("/health", "GET") => (200, health(shared)),
-        ("/map", "GET") => (200, map_info(&shared.service)),
-        ("/config", "GET") => (200, shared.service.effective_config.clone()),
+        ("/health", "GET") => (200, Body::Json(health(shared))),
+        ("/map", "GET") => (200, Body::Json(map_info(&shared.service))),
+        ("/config", "GET") => (200, Body::Json(shared.service.effective_config.clone())),
+        ("/metrics", "GET") => (200, Body::Text(metrics(shared))),
         ("/localize", "POST") => {
             let body = match conn.read_body(&mut head, shared.opts.max_body_bytes) {
                 Ok(b) => b,
@@ -131,7 +214,7 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
                 Err(ReadFailure::Reject(r)) => return Some((reject(r), true)),
             };
             let a = match localize(shared, &head, &body) {
-                Ok(v) => (200, v),
+                Ok(v) => (200, Body::Json(v)),
                 Err(r) => reject(r),
             };
             return Some((a, false));
@@ -142,6 +225,28 @@ fn route(shared: &Shared, conn: &mut Conn) -> Outcome {
         )),
     };
     Some((answer, unread))
+}
+
+/// `GET /metrics`: the counters, and the gauges read now.
+fn metrics(shared: &Shared) -> String {
+    let map = shared.service.map.as_ref();
+    let (candidate_keyframes, candidate_bytes) = map.cached_candidates();
+    let r = map.residency();
+    let g = Gauges {
+        in_flight: shared.in_flight.load(Ordering::Relaxed),
+        queued: shared.queued.load(Ordering::Relaxed),
+        threads: shared.opts.threads,
+        uptime_s: shared.started.elapsed().as_secs_f64(),
+        candidate_keyframes,
+        candidate_bytes,
+        submaps: map.num_submaps(),
+        resident_submaps: r.as_ref().map_or(map.num_submaps(), |r| r.resident.len()),
+        resident_submap_bytes: r.as_ref().map_or(0, |r| r.resident_bytes),
+        submap_budget_bytes: r.and_then(|r| r.budget_bytes),
+        resident_memory_bytes: neuraloc_util::process::resident_bytes(),
+        peak_resident_memory_bytes: neuraloc_util::process::peak_rss_bytes(),
+    };
+    shared.metrics.render(&g)
 }
 
 fn health(shared: &Shared) -> Value {
@@ -241,7 +346,12 @@ fn localize(shared: &Shared, head: &Head, body: &[u8]) -> Result<Value, Rejectio
         )
     })?;
     let loc = match outcome {
-        Ok(Ok(l)) => l,
+        Ok(Ok(l)) => {
+            shared
+                .metrics
+                .record_localization(&l.stage_ms, l.pose.is_some());
+            l
+        }
         Ok(Err(e)) => return Err(localize_rejection(e)),
         Err(_) => {
             return Err(Rejection::new(

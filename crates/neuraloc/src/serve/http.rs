@@ -1,5 +1,5 @@
 //! The HTTP/1.1 wire of the service: reading one request from a socket within the limits and
-//! writing one response. One request per connection (`Connection: close`): a localization is
+//! writing one response (JSON, or the metrics' text, with the request id as a header). One request per connection (`Connection: close`): a localization is
 //! hundreds of milliseconds of CPU, so keep-alive would save nothing measurable.
 //!
 //! Written on `std::net` with `httparse` for the request head because the HTTP crate used
@@ -49,6 +49,26 @@ pub enum ReadFailure {
     Gone,
     /// Answer this and close.
     Reject(Rejection),
+}
+
+/// One response: status, body and its type, and extra headers.
+#[derive(Debug, Clone)]
+pub struct Response {
+    pub status: u16,
+    pub content_type: &'static str,
+    pub body: String,
+    pub headers: Vec<(&'static str, String)>,
+}
+
+impl Response {
+    pub fn json(status: u16, body: &str) -> Self {
+        Self {
+            status,
+            content_type: "application/json",
+            body: body.to_string(),
+            headers: Vec::new(),
+        }
+    }
 }
 
 /// Reads from one connection within a deadline.
@@ -162,18 +182,32 @@ impl Conn {
         Ok(body)
     }
 
-    /// Writes a JSON response and closes the connection. When the request body was not read
-    /// (a refusal before it), the unread bytes are drained for a moment first: closing a
-    /// socket with unread data resets it, and the client would lose the response.
-    pub fn respond(mut self, status: u16, json: &str, drain: bool) {
-        let head = format!(
-            "HTTP/1.1 {status} {}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\
-             Connection: close\r\n\r\n",
+    /// Writes a JSON response and closes the connection (see [`Conn::respond_with`]).
+    pub fn respond(self, status: u16, json: &str, drain: bool) {
+        self.respond_with(&Response::json(status, json), drain);
+    }
+
+    /// Writes `response` and closes the connection; a 503 says when to retry
+    /// (`Retry-After`). When the request body was not read (a refusal before it), the unread
+    /// bytes are drained for a moment first: closing a socket with unread data resets it, and
+    /// the client would lose the response.
+    pub fn respond_with(mut self, response: &Response, drain: bool) {
+        let status = response.status;
+        let mut head = format!(
+            "HTTP/1.1 {status} {}\r\nContent-Type: {}\r\nContent-Length: {}\r\n",
             reason_phrase(status),
-            json.len()
+            response.content_type,
+            response.body.len()
         );
+        if status == 503 {
+            head.push_str("Retry-After: 1\r\n");
+        }
+        for (name, value) in &response.headers {
+            head.push_str(&format!("{name}: {value}\r\n"));
+        }
+        head.push_str("Connection: close\r\n\r\n");
         let mut out = head.into_bytes();
-        out.extend_from_slice(json.as_bytes());
+        out.extend_from_slice(response.body.as_bytes());
         if self.stream.write_all(&out).is_err() {
             return;
         }
@@ -256,5 +290,45 @@ fn reason_phrase(status: u16) -> &'static str {
         500 => "Internal Server Error",
         503 => "Service Unavailable",
         _ => "Status",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::net::TcpListener;
+
+    /// Writes `response` on the server side of a loopback connection; the client's bytes.
+    fn written(response: &Response) -> String {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let mut client = TcpStream::connect(listener.local_addr().unwrap()).unwrap();
+        let (server, _) = listener.accept().unwrap();
+        Conn::new(server, Duration::from_secs(1), Duration::from_secs(1))
+            .respond_with(response, false);
+        let mut out = String::new();
+        client.read_to_string(&mut out).unwrap();
+        out
+    }
+
+    #[test]
+    fn a_503_says_when_to_retry_and_extra_headers_are_written() {
+        let mut r = Response::json(503, "{\"error\":\"busy\"}");
+        r.headers.push(("X-Request-Id", "abc-1".into()));
+        let out = written(&r);
+        assert!(
+            out.starts_with("HTTP/1.1 503 Service Unavailable\r\n"),
+            "{out}"
+        );
+        for want in [
+            "Retry-After: 1\r\n",
+            "X-Request-Id: abc-1\r\n",
+            "Content-Type: application/json\r\n",
+            "Content-Length: 16\r\n",
+        ] {
+            assert!(out.contains(want), "{want:?} missing in {out:?}");
+        }
+        assert!(out.ends_with("\r\n\r\n{\"error\":\"busy\"}"), "{out}");
+        let ok = written(&Response::json(200, "{}"));
+        assert!(!ok.contains("Retry-After"), "{ok}");
     }
 }

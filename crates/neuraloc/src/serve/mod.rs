@@ -7,7 +7,11 @@
 //!   matrix, `qw qx qy qz tx ty tz`, inliers, matches, milliseconds per stage).
 //! - `GET /health`: liveness, load, the candidate cache's memory and the resident submaps;
 //!   `GET /map`: the map's header, size, keyframes, points; `GET /config`: the effective
-//!   configuration with its provenance, as JSON.
+//!   configuration with its provenance, as JSON; `GET /metrics`: requests by endpoint and
+//!   status, latency histograms per request and per stage, in flight, queue depth, cache
+//!   residency and memory, in the Prometheus text format ([`metrics`]).
+//! - Every answer carries an `X-Request-Id` header (the client's own when it sent a
+//!   well-formed one); a 503 carries `Retry-After`.
 //!
 //! A malformed request gets a 4xx with `{"error": reason}`; the service keeps running whatever
 //! a request holds (a panic in a handler is caught and answered with a 500). Limits: bodies over
@@ -26,6 +30,7 @@
 mod config;
 pub mod handler;
 pub mod http;
+pub mod metrics;
 pub mod request;
 
 pub use config::{ServeConfig, ServeLimits};
@@ -58,13 +63,12 @@ pub struct Server {
 }
 
 /// Answers a connection that no worker can take now, without reading it.
-fn refuse_busy(stream: TcpStream) {
+fn refuse_busy(shared: &handler::Shared, stream: TcpStream) {
+    let started = std::time::Instant::now();
     let conn = http::Conn::new(stream, Duration::from_secs(1), Duration::from_secs(1));
-    let body = serde_json::json!({
-        "error": "busy: too many connections waiting; retry later",
-        "status": 503,
-    });
-    conn.respond(503, &body.to_string(), true);
+    let r = Rejection::new(503, "busy: too many connections waiting; retry later");
+    let response = shared.finish("other", shared.request_id(), handler::reject(r), started);
+    conn.respond_with(&response, true);
 }
 
 fn worker_loop(queue: &Mutex<Receiver<TcpStream>>, shared: &handler::Shared) {
@@ -75,7 +79,10 @@ fn worker_loop(queue: &Mutex<Receiver<TcpStream>>, shared: &handler::Shared) {
             Err(_) => return,
         };
         match next {
-            Ok(stream) => handler::handle(shared, stream),
+            Ok(stream) => {
+                shared.queued.fetch_sub(1, Ordering::Relaxed);
+                handler::handle(shared, stream)
+            }
             Err(_) => return, // the acceptor stopped
         }
     }
@@ -114,6 +121,7 @@ impl Server {
             workers.push(worker);
         }
         let halt = stop.clone();
+        let accepting = shared.clone();
         let acceptor = std::thread::Builder::new()
             .name("neuraloc-accept".into())
             .spawn(move || {
@@ -127,10 +135,18 @@ impl Server {
                         std::thread::sleep(Duration::from_millis(10));
                         continue;
                     };
+                    // Counted before it is sent, so that the worker's decrement never comes first.
+                    accepting.queued.fetch_add(1, Ordering::Relaxed);
                     match tx.try_send(stream) {
                         Ok(()) => {}
-                        Err(TrySendError::Full(s)) => refuse_busy(s),
-                        Err(TrySendError::Disconnected(_)) => break,
+                        Err(TrySendError::Full(s)) => {
+                            accepting.queued.fetch_sub(1, Ordering::Relaxed);
+                            refuse_busy(&accepting, s)
+                        }
+                        Err(TrySendError::Disconnected(_)) => {
+                            accepting.queued.fetch_sub(1, Ordering::Relaxed);
+                            break;
+                        }
                     }
                 }
                 // Dropping `tx` ends the workers once the queue is empty.
