@@ -1,6 +1,9 @@
 //! `neuraloc serve scene.nlmap --addr 127.0.0.1:PORT`: the localization HTTP service (see
 //! `neuraloc::serve` for the endpoints and limits). Loads the map and the networks once, then
-//! serves until killed. The limits come from the config's `[serve]` section; flags win.
+//! serves until SIGTERM or Ctrl-C, on which it stops accepting connections, answers the ones
+//! it holds and exits 0. The limits come from the config's `[serve]` section; flags win. One
+//! log line per request on stderr (`tracing`), as text or, with `--log-format json`, as JSON
+//! lines for a log collector.
 
 use anyhow::Context;
 use clap::Args;
@@ -39,6 +42,29 @@ pub struct ServeArgs {
     /// shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
+    /// The request log on stderr: `text` (one readable line per request) or `json` (one JSON
+    /// object per line: time, level, request id, method, endpoint, status, milliseconds).
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// Sends the service's events to stderr in `format`.
+fn init_log(format: LogFormat) -> anyhow::Result<()> {
+    let builder = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(tracing::Level::INFO)
+        .with_target(false);
+    let set = match format {
+        LogFormat::Text => builder.with_ansi(false).try_init(),
+        LogFormat::Json => builder.json().flatten_event(true).try_init(),
+    };
+    set.map_err(|e| anyhow::anyhow!("cannot start the request log: {e}"))
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -81,12 +107,24 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         config,
         effective_config,
     };
+    init_log(args.log_format)?;
+    // Set before the server starts, so that a signal in between is not lost.
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    ctrlc::set_handler(move || {
+        let _ = stop_tx.send(());
+    })
+    .context("cannot install the SIGTERM / Ctrl-C handler")?;
     let server = Server::start(service, &cfg.serve.addr, cfg.serve.limits())?;
-    eprintln!(
-        "neuraloc serve: {} on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET /health, GET /map, GET /config, GET /metrics)",
-        args.map.display(),
+    tracing::info!(
+        map = %args.map.display(),
+        addr = %server.addr(),
+        "neuraloc serve: listening on http://{} (POST /localize?fx=..&fy=..&cx=..&cy=.., GET \
+         /health, GET /map, GET /config, GET /metrics)",
         server.addr()
     );
-    server.wait();
+    let _ = stop_rx.recv();
+    tracing::info!("stopping: no new connections; finishing the requests in progress");
+    server.stop();
+    tracing::info!("stopped");
     Ok(())
 }

@@ -131,9 +131,10 @@ fn client_request_id(head: &Head) -> Option<String> {
     ok.then(|| id.to_string())
 }
 
-/// What routing learnt of the request, for its metrics and id.
+/// What routing learnt of the request, for its metrics, log line and id.
 struct Seen {
     endpoint: &'static str,
+    method: String,
     request_id: Option<String>,
 }
 
@@ -152,6 +153,7 @@ pub(super) fn handle(shared: &Shared, stream: TcpStream) {
     );
     let mut seen = Seen {
         endpoint: "other",
+        method: String::new(),
         request_id: None,
     };
     let outcome = catch_unwind(AssertUnwindSafe(|| route(shared, &mut conn, &mut seen)))
@@ -174,7 +176,27 @@ pub(super) fn handle(shared: &Shared, stream: TcpStream) {
     };
     shared.served.fetch_add(1, Ordering::Relaxed);
     let id = seen.request_id.unwrap_or_else(|| shared.request_id());
-    let response = shared.finish(seen.endpoint, id, answer, started);
+    let status = answer.0;
+    let error = match &answer.1 {
+        Body::Json(v) if status >= 400 => v["error"].as_str().map(str::to_string),
+        _ => None,
+    };
+    let response = shared.finish(seen.endpoint, id.clone(), answer, started);
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    match error {
+        Some(error) if status >= 500 => tracing::warn!(
+            request_id = %id, method = %seen.method, endpoint = seen.endpoint, status, ms,
+            error = %error, "request failed"
+        ),
+        Some(error) => tracing::info!(
+            request_id = %id, method = %seen.method, endpoint = seen.endpoint, status, ms,
+            error = %error, "request refused"
+        ),
+        None => tracing::info!(
+            request_id = %id, method = %seen.method, endpoint = seen.endpoint, status, ms,
+            "request"
+        ),
+    }
     conn.respond_with(&response, drain);
 }
 
@@ -185,6 +207,7 @@ fn route(shared: &Shared, conn: &mut Conn, seen: &mut Seen) -> Outcome {
         Err(ReadFailure::Reject(r)) => return Some((reject(r), true)),
     };
     seen.request_id = client_request_id(&head);
+    seen.method = head.method.clone();
     let path = url_path(&head.target).to_string();
     seen.endpoint = endpoint_of(&path);
     let unread = head.content_length > 0;
