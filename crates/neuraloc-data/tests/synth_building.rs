@@ -208,7 +208,7 @@ fn cameras_keep_clearance_and_sit_in_the_room_their_metadata_names() {
 }
 
 #[test]
-fn duplicated_rooms_have_the_same_layout_and_look() {
+fn duplicated_rooms_have_the_same_layout_and_walls_and_furniture_of_their_own() {
     let mut pairs = 0;
     for seed in [1, 8] {
         let scene = building(seed, 5, 2);
@@ -235,8 +235,9 @@ fn duplicated_rooms_have_the_same_layout_and_look() {
                     assert!((p - q).abs() < 1e-9);
                 }
             }
-            // The same view in both rooms shows the same picture (looking away from the door,
-            // so that the corridor does not show).
+            // The same view in both rooms shows the same walls, floor and ceiling and the
+            // same furniture boxes textured differently (looking away from the door, so that
+            // the corridor does not show).
             let info = scene.mapping()[0].clone();
             let k = info.k_colour;
             let look = |r: &neuraloc_data::synth::BuildingRoom| {
@@ -268,9 +269,16 @@ fn duplicated_rooms_have_the_same_layout_and_look() {
                 .map(|(p, q)| (*p as f64 - *q as f64).abs())
                 .sum::<f64>()
                 / a.as_raw().len() as f64;
+            let changed = a
+                .pixels()
+                .zip(twin.pixels())
+                .filter(|(p, q)| p.0.iter().zip(q.0).any(|(x, y)| x.abs_diff(y) > 2))
+                .count() as f64
+                / (a.width() * a.height()) as f64;
+            // Walls, floor and ceiling (most of the view) agree; the furniture does not.
             assert!(
-                diff < 0.5,
-                "seed {seed}: rooms {o} and {c} differ by {diff} levels"
+                (0.05..0.6).contains(&changed),
+                "seed {seed}: rooms {o} and {c} differ in {changed} of the pixels"
             );
             // While two rooms that are not duplicates look different.
             let other = b.rooms.iter().find(|r| r.id != o && r.id != c).unwrap();
@@ -283,6 +291,10 @@ fn duplicated_rooms_have_the_same_layout_and_look() {
                 .sum::<f64>()
                 / a.as_raw().len() as f64;
             assert!(diff_other > 10.0, "{diff_other}");
+            assert!(
+                diff < 0.5 * diff_other,
+                "twins {diff}, other rooms {diff_other}"
+            );
         }
     }
     assert_eq!(pairs, 2);

@@ -15,8 +15,8 @@
 //! Each visible surface belongs to the room or the corridor whose free space it faces: its
 //! [`SurfaceId`] says which, and which of that space's surfaces it is, numbered as in the
 //! single [`super::geometry::Room`] (walls, floor and ceiling 0..6, then six per furniture
-//! box), so that a room's textures are a function of its own frame and a duplicated room looks
-//! the same as its original.
+//! box), so that a room's textures are a function of its own frame and a duplicated room's walls
+//! look the same as its original's.
 //!
 //! World axes: z up, floor at z = 0, the corridor along x from x = 0, centred on y = 0; rooms
 //! north of it have y > 0.

@@ -2,8 +2,10 @@
 //! walls' thickness, and per room its size, its door, its furniture and its look (one texture
 //! seed for its wallpaper, floor, ceiling and furniture). Rooms lie along one side of the
 //! corridor (up to three rooms) or both. On purpose some rooms are near-duplicates: from four
-//! rooms on, pairs of rooms on the same side of the corridor share size, door, furniture and
-//! look, so that image retrieval can confuse them; which ones is drawn from the seed.
+//! rooms on, pairs of rooms on the same side of the corridor share size, door, furniture
+//! layout and look (the copy's furniture is textured on its own, see
+//! `building_scene`), so that image retrieval can confuse them; which ones is drawn from the
+//! seed.
 //!
 //! Everything here is in each room's own frame (centred on its z axis, floor at z = 0, x along
 //! the corridor); [`super::building::Building`] places the rooms and builds the solids.

@@ -25,7 +25,7 @@ use super::default_intrinsics;
 use super::depth_noise::DepthNoise;
 use super::geometry::Hit;
 use super::render::{self, Sampling};
-use super::texture::Textures;
+use super::texture::{derived_seed, Textures};
 use super::writer::write_own_data;
 use crate::dataset::{Dataset, Format};
 use crate::error::{DataError, Result};
@@ -242,7 +242,21 @@ impl SyntheticBuilding {
         let textures = building
             .rooms
             .iter()
-            .map(|r| Textures::new(r.plan.style_seed, 6 * (r.plan.furniture.len() + 1)))
+            .map(|r| {
+                let surfaces = 6 * (r.plan.furniture.len() + 1);
+                match r.plan.duplicate_of {
+                    // A near-duplicate: its original's walls, floor and ceiling, and furniture
+                    // laid out the same but looking its own, as two offices of one building
+                    // differ in what is in them.
+                    Some(_) => Textures::with_detail(
+                        r.plan.style_seed,
+                        surfaces,
+                        6,
+                        derived_seed(r.plan.style_seed, r.id as u64 + 1),
+                    ),
+                    None => Textures::new(r.plan.style_seed, surfaces),
+                }
+            })
             .chain(std::iter::once(Textures::new(
                 building.corridor_style_seed,
                 6,

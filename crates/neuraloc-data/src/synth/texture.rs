@@ -140,25 +140,44 @@ pub fn surface_colour(
 #[derive(Debug, Clone)]
 pub struct Textures {
     seed: u64,
-    looks: Vec<Look>,
+    /// Each surface's seed and look.
+    looks: Vec<(u64, Look)>,
 }
 
 impl Textures {
     pub fn new(seed: u64, surfaces: usize) -> Self {
-        Self {
-            seed,
-            looks: (0..surfaces as SurfaceId).map(|s| look(seed, s)).collect(),
-        }
+        Self::with_detail(seed, surfaces, surfaces, seed)
     }
 
-    /// Same value as [`surface_colour`].
+    /// Surfaces `0..first_detail` drawn from `seed`, the rest from `detail_seed` (a room with
+    /// another room's walls but furniture of its own).
+    pub fn with_detail(seed: u64, surfaces: usize, first_detail: usize, detail_seed: u64) -> Self {
+        let looks = (0..surfaces as SurfaceId)
+            .map(|s| {
+                let seed = if (s as usize) < first_detail {
+                    seed
+                } else {
+                    detail_seed
+                };
+                (seed, look(seed, s))
+            })
+            .collect();
+        Self { seed, looks }
+    }
+
+    /// Same value as [`surface_colour`] (with the surface's own seed).
     #[inline]
     pub fn colour(&self, surface: SurfaceId, p: &Point3<f64>, normal: &Vector3<f64>) -> [f32; 3] {
         match self.looks.get(surface as usize) {
-            Some(lk) => shade(self.seed, surface, lk, p, normal),
+            Some((seed, lk)) => shade(*seed, surface, lk, p, normal),
             None => surface_colour(self.seed, surface, p, normal),
         }
     }
+}
+
+/// A seed derived from `seed` and `salt` (independent of it for any salt but 0).
+pub fn derived_seed(seed: u64, salt: u64) -> u64 {
+    mix64(seed ^ salt.wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 
 fn shade(
