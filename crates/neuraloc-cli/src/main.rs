@@ -63,6 +63,18 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    // The commands that localize hold submaps and candidates in bounded caches: what they
+    // evict must leave the process (see the function). Mapping keeps glibc's default, which
+    // suits its training buffers.
+    if matches!(
+        cli.command,
+        Command::Localize(_)
+            | Command::Evaluate(_)
+            | Command::Serve(_)
+            | Command::Bench(bench::BenchCommand::Localize(_))
+    ) {
+        neuraloc_util::process::return_large_frees_promptly();
+    }
     match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Bench(command) => bench::run(command),

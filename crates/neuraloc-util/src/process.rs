@@ -82,6 +82,25 @@ pub fn peak_rss_bytes() -> u64 {
     }
 }
 
+/// Makes the allocator give large freed blocks back to the system at once, for processes that
+/// hold a bounded cache of large objects (a localizer's submaps and rendered candidates, a few
+/// MiB each, dropped and reloaded as queries move). glibc serves blocks of 128 KiB and more
+/// with their own mappings, but raises that threshold, up to 32 MiB, whenever such a block is
+/// freed; from then on the cache's blocks come from the heap, and what the cache evicts stays
+/// resident there, fragmented (measured: a 12-room map at a 64 MiB submap budget, 500 MiB
+/// resident instead of 400). Fixing the threshold at 1 MiB keeps every block that large in a
+/// mapping of its own. A no-op elsewhere than on glibc.
+pub fn return_large_frees_promptly() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only changes the allocator's parameters; M_MMAP_THRESHOLD takes a
+        // byte count. Called before other threads allocate much, as glibc recommends.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+        }
+    }
+}
+
 /// This process's resident set now, in bytes (Linux: `/proc/self/statm`; 0 elsewhere).
 pub fn resident_bytes() -> u64 {
     let Ok(text) = std::fs::read_to_string("/proc/self/statm") else {
