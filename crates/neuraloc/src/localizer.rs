@@ -9,7 +9,7 @@ use crate::geometry::Intrinsics;
 use crate::localize::maps::preload_candidates;
 use crate::localize::wire::localization_json;
 use crate::localize::{
-    localize_image, open_map, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
+    localize_image_near, open_map, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
     ModelFeaturizer, OpenedMap, QueryFeaturizer,
 };
 use crate::map::{MapFileError, MapHeader};
@@ -97,12 +97,25 @@ impl Localizer {
         image: &image::RgbImage,
         k: &Intrinsics,
     ) -> Result<Localization, LocalizeError> {
-        localize_image(
+        self.localize_near(image, k, None)
+    }
+
+    /// [`Localizer::localize`] with a prior pose (camera-to-world), e.g. the previous frame's
+    /// answer in a video: the keyframes near it are tried first, retrieval only when they do
+    /// not give a confident pose (`Localization::prior` says which).
+    pub fn localize_near(
+        &self,
+        image: &image::RgbImage,
+        k: &Intrinsics,
+        prior: Option<&crate::geometry::Pose>,
+    ) -> Result<Localization, LocalizeError> {
+        localize_image_near(
             self.opened.map.as_ref(),
             self.featurizer.as_ref(),
             image,
             k,
             &self.config,
+            prior,
         )
     }
 

@@ -206,6 +206,34 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         answers.len()
     );
 
+    // A video's next frame: the previous answer passed back as the prior.
+    let (prev, first) = answers
+        .iter()
+        .zip(&queries)
+        .find(|((_, v, _), _)| v["success"] == true)
+        .map(|((_, v, _), q)| (v["qw_qx_qy_qz_tx_ty_tz"].clone(), q))
+        .expect("one query localized");
+    let prior: Vec<String> = serde_json::from_value::<Vec<f64>>(prev)
+        .unwrap()
+        .iter()
+        .map(|x| x.to_string())
+        .collect();
+    let kf = first.k_colour;
+    let (st, v) = http(
+        addr,
+        &format!(
+            "POST /localize?fx={}&fy={}&cx={}&cy={}&prior={} HTTP/1.1",
+            kf.fx,
+            kf.fy,
+            kf.cx,
+            kf.cy,
+            prior.join(",")
+        ),
+        &png(&scene.load_colour(first).unwrap()),
+    );
+    assert_eq!(st, 200, "{v}");
+    assert!(v["success"] == true && v["prior"].is_string(), "{v}");
+
     // Bad requests: each a 4xx with a reason, none takes the service down.
     let k = queries[0].k_colour;
     let kq = format!("fx={}&fy={}&cx={}&cy={}", k.fx, k.fy, k.cx, k.cy);
@@ -240,6 +268,18 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
             img.clone(),
             400,
             "four numbers",
+        ),
+        (
+            format!("POST /localize?{kq}&prior=1,0,0,0,1,2 HTTP/1.1"),
+            img.clone(),
+            400,
+            "6 numbers, not seven",
+        ),
+        (
+            format!("POST /localize?{kq} HTTP/1.1\r\nX-Prior: 0,0,0,0,1,2,3"),
+            img.clone(),
+            400,
+            "prior=",
         ),
         (
             "POST /localize?fx=-5&fy=1&cx=1&cy=1 HTTP/1.1".to_string(),

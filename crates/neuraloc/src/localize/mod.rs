@@ -23,6 +23,7 @@ pub use graph::{build_graph, GraphError, Side, SparseGraph};
 pub use maps::{ExplicitLocalizationMap, NeuralLocalizationMap};
 pub use open::{open_map, OpenedMap};
 pub use pipeline::{
-    localize_features, localize_image, query_global, retrieve, Correspondence, Localization,
-    LocalizationMap, LocalizeError, QueryFeatures, QueryFeaturizer, Residency, SubmapAttempt,
+    keyframes_near, localize_features, localize_features_near, localize_image, localize_image_near,
+    query_global, retrieve, Correspondence, Localization, LocalizationMap, LocalizeError,
+    PriorOutcome, QueryFeatures, QueryFeaturizer, Residency, SubmapAttempt,
 };

@@ -184,6 +184,16 @@ pub struct SubmapAttempt {
     pub inliers: usize,
 }
 
+/// What a prior pose did for a query (see [`localize_features_near`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PriorOutcome {
+    /// The keyframes near the prior gave a confident pose: retrieval was skipped.
+    Kept,
+    /// They did not; retrieval over the whole map decided (the better of both is returned).
+    FellBack,
+}
+
 /// The outcome of one query.
 #[derive(Debug, Clone, Default)]
 pub struct Localization {
@@ -213,6 +223,8 @@ pub struct Localization {
     pub submap: Option<usize>,
     /// Each submap localized in, in order, with the inliers of its pose (0: none).
     pub submap_attempts: Vec<SubmapAttempt>,
+    /// With a prior pose: whether its nearby keyframes gave the answer or retrieval had to.
+    pub prior: Option<PriorOutcome>,
     /// Milliseconds per stage.
     pub stage_ms: BTreeMap<String, f64>,
     pub total_ms: f64,
@@ -238,6 +250,19 @@ pub fn localize_image(
     k: &Intrinsics,
     cfg: &LocalizeConfig,
 ) -> Result<Localization, LocalizeError> {
+    localize_image_near(map, featurizer, image, k, cfg, None)
+}
+
+/// [`localize_image`] with an optional prior pose (camera-to-world, e.g. the previous frame's
+/// answer of a video): see [`localize_features_near`].
+pub fn localize_image_near(
+    map: &dyn LocalizationMap,
+    featurizer: &dyn QueryFeaturizer,
+    image: &image::RgbImage,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    prior: Option<&Pose>,
+) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
     if image.width() != k.width || image.height() != k.height {
         return Err(LocalizeError::ImageSize {
@@ -252,7 +277,7 @@ pub fn localize_image(
     let need_context = map.context_dim() > 0 && (cfg.graph.use_context || cfg.graph.context_filter);
     let q = featurizer.featurize(image, k, need_context)?;
     let features_ms = ms_since(start);
-    let mut out = localize_features(map, &q, k, cfg)?;
+    let mut out = localize_features_near(map, &q, k, cfg, prior)?;
     out.stage_ms.insert("features".into(), features_ms);
     for (name, ms) in &q.stage_ms {
         out.stage_ms.insert(name.clone(), *ms);
@@ -264,22 +289,31 @@ pub fn localize_image(
 /// The top `k` keyframes by cosine of the global descriptors (the descriptors are compared
 /// after normalisation, so unnormalised inputs are fine).
 pub fn retrieve(map: &dyn LocalizationMap, global: &[f32], k: usize) -> Vec<(usize, f32)> {
-    let qn = global.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+    let qn = norm(global);
     let mut scored: Vec<(usize, f32)> = (0..map.num_keyframes())
         .filter_map(|i| {
-            let g = map.keyframe(i).global;
-            if g.len() != global.len() {
-                return None;
-            }
-            let gn = g.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            let dot: f32 = g.iter().zip(global).map(|(a, b)| a * b).sum();
-            let c = dot / (qn * gn);
+            let c = keyframe_cosine(map, i, global, qn)?;
             c.is_finite().then_some((i, c))
         })
         .collect();
     scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
     scored.truncate(k);
     scored
+}
+
+fn norm(v: &[f32]) -> f32 {
+    v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12)
+}
+
+/// The cosine between keyframe `i`'s global descriptor and `global` (of norm `qn`); `None`
+/// when their lengths differ.
+fn keyframe_cosine(map: &dyn LocalizationMap, i: usize, global: &[f32], qn: f32) -> Option<f32> {
+    let g = map.keyframe(i).global;
+    if g.len() != global.len() {
+        return None;
+    }
+    let dot: f32 = g.iter().zip(global).map(|(a, b)| a * b).sum();
+    Some(dot / (qn * norm(g)))
 }
 
 /// The query's global descriptor in the map's terms: VLAD of its best `m` local descriptors
@@ -303,6 +337,21 @@ pub fn localize_features(
     q: &QueryFeatures,
     k: &Intrinsics,
     cfg: &LocalizeConfig,
+) -> Result<Localization, LocalizeError> {
+    localize_features_near(map, q, k, cfg, None)
+}
+
+/// [`localize_features`] with an optional prior pose (camera-to-world). With a prior, the
+/// keyframes near it are tried first (see [`keyframes_near`]); a confident pose from them
+/// (at least `submap_confident_inliers` inliers) is the answer and retrieval is skipped,
+/// otherwise the query goes through retrieval as without a prior and the better of both
+/// poses is returned. `Localization::prior` says which happened.
+pub fn localize_features_near(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    prior: Option<&Pose>,
 ) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
     cfg.validate()
@@ -347,16 +396,41 @@ pub fn localize_features(
 
     let t = Instant::now();
     let global = query_global(map, q, m)?;
+    let mut best: Option<Localization> = None;
+    let mut tried = Vec::new();
+    if let Some((submap, near)) = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k)) {
+        out.stage_ms.insert("retrieval".into(), ms_since(t));
+        let mut attempt = out.clone();
+        attempt.retrieved = near;
+        attempt.submap = Some(submap);
+        let attempt = localize_retrieved(map, q, k, cfg, &gcfg, m, attempt)?;
+        let inliers = if attempt.pose.is_some() {
+            attempt.inliers
+        } else {
+            0
+        };
+        tried.push(SubmapAttempt { submap, inliers });
+        if inliers >= cfg.submap_confident_inliers {
+            let mut kept = attempt;
+            kept.submap_attempts = tried;
+            kept.prior = Some(PriorOutcome::Kept);
+            return Ok(finish(kept, start));
+        }
+        out.stage_ms = attempt.stage_ms.clone();
+        out.prior = Some(PriorOutcome::FellBack);
+        best = Some(attempt);
+    }
+    let t = Instant::now();
     let attempts = submap_attempts(map, &global, cfg);
-    out.stage_ms.insert("retrieval".into(), ms_since(t));
+    *out.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
     let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
         return Ok(finish(out.fail("no keyframe to retrieve"), start));
     };
-    let mut best: Option<Localization> = None;
-    let mut tried = Vec::new();
+    // The prior's attempt competes with the retrieved ones, but does not end their search.
+    let prior_attempt = best.is_some();
     let mut stage_ms = out.stage_ms.clone();
-    for (submap, retrieved) in attempts {
-        if let Some(b) = &best {
+    for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
+        if let Some(b) = best.as_ref().filter(|_| n > 0 || !prior_attempt) {
             // A confident pose ends the search unless this submap's keyframes retrieve about
             // as well as the best ones (a near-duplicate place, told apart by the pose alone).
             let close = retrieved[0].1 >= best_score - cfg.submap_retrieval_margin;
@@ -386,10 +460,53 @@ pub fn localize_features(
             best = Some(attempt);
         }
     }
+    let prior_outcome = out.prior;
     let mut out = best.expect("one submap was tried");
     out.stage_ms = stage_ms;
     out.submap_attempts = tried;
+    out.prior = prior_outcome;
     Ok(finish(out, start))
+}
+
+/// The keyframes to try first for a query near `prior` (camera-to-world): the `k` nearest,
+/// all of the submap of the nearest one, by the distance between camera centres plus half a
+/// metre per radian between the viewing directions (so that a keyframe beside the camera but
+/// looking away ranks below one a little farther that sees the same), each with its
+/// retrieval cosine. `None` for a map without keyframes or a prior that is not finite.
+pub fn keyframes_near(
+    map: &dyn LocalizationMap,
+    prior: &Pose,
+    global: &[f32],
+    k: usize,
+) -> Option<(usize, Vec<(usize, f32)>)> {
+    const METRES_PER_RADIAN: f64 = 0.5;
+    let centre = prior.translation.vector;
+    let axis = prior.rotation * nalgebra::Vector3::z();
+    if !(centre.iter().chain(axis.iter()).all(|v| v.is_finite())) {
+        return None;
+    }
+    let mut ranked: Vec<(usize, f64)> = (0..map.num_keyframes())
+        .map(|i| {
+            let kf = map.keyframe(i).t_world_cam;
+            let d = (kf.translation.vector - centre).norm();
+            let a = (kf.rotation * nalgebra::Vector3::z())
+                .dot(&axis)
+                .clamp(-1.0, 1.0)
+                .acos();
+            (i, d + METRES_PER_RADIAN * a)
+        })
+        .filter(|(_, d)| d.is_finite())
+        .collect();
+    ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    let submap = map.submap_of(ranked.first()?.0);
+    let qn = norm(global);
+    let near = ranked
+        .into_iter()
+        .filter(|&(i, _)| map.submap_of(i) == submap)
+        .take(k.max(1))
+        .map(|(i, _)| (i, keyframe_cosine(map, i, global, qn).unwrap_or(0.0)))
+        .collect();
+    Some((submap, near))
 }
 
 /// The submaps to localize a query in, best first, each with its best-retrieved keyframes

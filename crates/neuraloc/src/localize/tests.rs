@@ -876,3 +876,51 @@ fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
     assert!(more > 0, "guided matching never added an inlier");
     assert!(median(errors.clone()) < 1.5, "{errors:?}");
 }
+
+#[test]
+fn a_prior_pose_is_tried_first_and_retrieval_decides_when_its_keyframes_fail() {
+    use super::pipeline::{keyframes_near, localize_features_near, PriorOutcome};
+    let map = neural_map(5);
+    let room = Room::new(5);
+    let cfg = LocalizeConfig::default();
+    let k = intrinsics();
+    let mut kept = 0;
+    for (i, pose) in query_poses().iter().enumerate() {
+        let mut q = query(&room, pose, 300, 150, 100 + i as u64);
+        // Retrieval is fooled on purpose: the global descriptor of the opposite view.
+        let away = *pose * UnitQuaternion::from_euler_angles(0.0, std::f64::consts::PI, 0.0);
+        q.global = global_of(&away);
+        // The prior near the truth: its keyframes (those that look the same way) give the
+        // pose, and retrieval is skipped.
+        let prior = *pose * Pose::translation(0.05, 0.0, 0.03);
+        let (_, near) = keyframes_near(&map, &prior, &q.global, cfg.top_k).unwrap();
+        let out = localize_features_near(&map, &q, &k, &cfg, Some(&prior)).unwrap();
+        assert_eq!(out.retrieved.len(), near.len());
+        assert_eq!(out.retrieved[0].0, near[0].0, "the nearest keyframe first");
+        let e = pose_error(out.pose.as_ref().expect("a pose near the prior"), pose);
+        assert!(e.trans_cm < 5.0 && e.rot_deg < 2.0, "query {i}: {e:?}");
+        if out.prior == Some(PriorOutcome::Kept) {
+            kept += 1;
+            assert_eq!(out.submap_attempts.len(), 1);
+        }
+    }
+    assert!(kept >= 8, "{kept} of 10 kept the prior's keyframes");
+
+    // A prior that looks the other way: its keyframes see other walls, so retrieval (here
+    // honest) decides, and the answer is as good as without a prior.
+    for (i, pose) in query_poses().iter().enumerate().take(4) {
+        let q = query(&room, pose, 300, 150, 200 + i as u64);
+        let wrong = *pose * UnitQuaternion::from_euler_angles(0.0, std::f64::consts::PI, 0.0);
+        let out = localize_features_near(&map, &q, &k, &cfg, Some(&wrong)).unwrap();
+        assert_eq!(out.prior, Some(PriorOutcome::FellBack), "query {i}");
+        assert!(out.submap_attempts.len() >= 2);
+        let e = pose_error(out.pose.as_ref().expect("retrieval's pose"), pose);
+        assert!(e.trans_cm < 5.0 && e.rot_deg < 2.0, "query {i}: {e:?}");
+        let plain = localize_features(&map, &q, &k, &cfg).unwrap();
+        assert_eq!(plain.prior, None);
+        assert_eq!(plain.inliers, out.inliers);
+    }
+    // A prior that is not finite is ignored, not an error.
+    let nan = Pose::translation(f64::NAN, 0.0, 0.0);
+    assert!(keyframes_near(&map, &nan, &[], 4).is_none());
+}

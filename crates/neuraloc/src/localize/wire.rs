@@ -39,7 +39,8 @@ pub fn parse_number(name: &str, v: &str) -> Result<f64, String> {
 /// answers: `success`, `failure`, `t_world_cam` (4x4, camera-to-world), `qw_qx_qy_qz_tx_ty_tz`,
 /// `inliers`, `matches`, `guided_matches`, `keypoints`, `candidates`, `retrieved` (index, name, score),
 /// `submap` (the submap the answer is from) and `submap_attempts` (each submap tried, with its
-/// inliers), `stage_ms` and `total_ms`.
+/// inliers), `prior` (with a prior pose: `kept` or `fell_back`, else null), `stage_ms` and
+/// `total_ms`.
 pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
     let matrix = l.pose.map(|p| {
         let m = p.to_homogeneous();
@@ -65,6 +66,7 @@ pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
         "retrieved": retrieved,
         "submap": l.submap,
         "submap_attempts": l.submap_attempts,
+        "prior": l.prior,
         "keyframe_correction_wxyz_t": l.correction.map(|c| pose_to_wxyz_t(&c)),
         "stage_ms": l.stage_ms,
         "total_ms": l.total_ms,

@@ -6,11 +6,14 @@
 
 use super::http::{Conn, Head, ReadFailure, Response};
 use super::metrics::{endpoint_of, Gauges, Metrics};
-use super::request::{decode_image, image_and_intrinsics, query_pairs, url_path, Rejection};
+use super::request::{
+    decode_image, image_and_fields, intrinsics_from, prior_from, query_pairs, url_path, Rejection,
+};
 use super::ServeLimits;
 use crate::localize::wire::localization_json;
 use crate::localize::{
-    localize_image, Localization, LocalizationMap, LocalizeConfig, LocalizeError, QueryFeaturizer,
+    localize_image_near, Localization, LocalizationMap, LocalizeConfig, LocalizeError,
+    QueryFeaturizer,
 };
 use crate::map::MapHeader;
 use serde_json::{json, Value};
@@ -322,7 +325,9 @@ fn localize(shared: &Shared, head: &Head, body: &[u8]) -> Result<Value, Rejectio
     let start = Instant::now();
     let mut pairs = query_pairs(&head.target);
     pairs.extend(head.headers.iter().cloned());
-    let (bytes, pinhole) = image_and_intrinsics(body, head.header("content-type"), &pairs)?;
+    let (bytes, fields) = image_and_fields(body, head.header("content-type"), &pairs)?;
+    let pinhole = intrinsics_from(&fields)?;
+    let prior = prior_from(&fields)?;
     let image = decode_image(bytes)?;
     let k = pinhole.with_size(image.width(), image.height())?;
     let decode_ms = start.elapsed().as_secs_f64() * 1e3;
@@ -343,12 +348,13 @@ fn localize(shared: &Shared, head: &Head, body: &[u8]) -> Result<Value, Rejectio
         .spawn(move || {
             let _guard = guard;
             let r = catch_unwind(AssertUnwindSafe(|| {
-                localize_image(
+                localize_image_near(
                     service.map.as_ref(),
                     service.featurizer.as_ref(),
                     &image,
                     &k,
                     &service.config,
+                    prior.as_ref(),
                 )
             }));
             let _ = tx.send(r);

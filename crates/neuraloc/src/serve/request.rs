@@ -271,13 +271,24 @@ pub fn image_and_intrinsics<'a>(
     content_type: Option<&str>,
     query_and_headers: &[(String, String)],
 ) -> Result<(&'a [u8], Pinhole), Rejection> {
+    let (image, pairs) = image_and_fields(body, content_type, query_and_headers)?;
+    Ok((image, intrinsics_from(&pairs)?))
+}
+
+/// The image bytes of a POST and its fields: the query parameters and headers, plus a
+/// multipart form's text fields.
+pub fn image_and_fields<'a>(
+    body: &'a [u8],
+    content_type: Option<&str>,
+    query_and_headers: &[(String, String)],
+) -> Result<(&'a [u8], Vec<(String, String)>), Rejection> {
+    let mut pairs = query_and_headers.to_vec();
     if let Some(ct) = content_type {
         if ct.trim().to_ascii_lowercase().starts_with("multipart/") {
             let boundary = multipart_boundary(ct).ok_or_else(|| {
                 Rejection::bad("multipart body without a boundary (or not multipart/form-data)")
             })?;
             let parts = multipart_parts(body, &boundary)?;
-            let mut pairs = query_and_headers.to_vec();
             let mut image = None;
             for p in &parts {
                 match p.name.as_deref() {
@@ -294,10 +305,39 @@ pub fn image_and_intrinsics<'a>(
             let image = image.ok_or_else(|| {
                 Rejection::bad("multipart body without an `image` part (or a file part)")
             })?;
-            return Ok((image, intrinsics_from(&pairs)?));
+            return Ok((image, pairs));
         }
     }
-    Ok((body, intrinsics_from(query_and_headers)?))
+    Ok((body, pairs))
+}
+
+/// The prior pose of a query, when it gives one: `prior=qw,qx,qy,qz,tx,ty,tz`, camera to
+/// world, as the answer's `qw_qx_qy_qz_tx_ty_tz` (so that a client of a video passes back
+/// the previous answer), as a query parameter, an `X-Prior` header or a form field.
+pub fn prior_from(
+    pairs: &[(String, String)],
+) -> Result<Option<neuraloc_geometry::Pose>, Rejection> {
+    let Some(v) = pairs.iter().find_map(|(k, v)| {
+        let k = k.trim().to_ascii_lowercase();
+        (k.strip_prefix("x-").unwrap_or(&k) == "prior").then_some(v)
+    }) else {
+        return Ok(None);
+    };
+    let bad = |why: String| Rejection::bad(format!("prior={v:?}: {why}"));
+    let values: Vec<f64> = v
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad("not seven numbers qw,qx,qy,qz,tx,ty,tz".into()))?;
+    let [qw, qx, qy, qz, tx, ty, tz] = values[..] else {
+        return Err(bad(format!(
+            "{} numbers, not seven (qw,qx,qy,qz,tx,ty,tz)",
+            values.len()
+        )));
+    };
+    crate::geometry::pose::pose_from_quaternion([tx, ty, tz], [qw, qx, qy, qz])
+        .map(Some)
+        .map_err(|e| bad(e.to_string()))
 }
 
 #[cfg(test)]
@@ -308,6 +348,30 @@ mod tests {
         v.iter()
             .map(|(a, b)| (a.to_string(), b.to_string()))
             .collect()
+    }
+
+    #[test]
+    fn a_prior_is_seven_numbers_camera_to_world_or_nothing() {
+        let pairs = |k: &str, v: &str| vec![(k.to_string(), v.to_string())];
+        assert_eq!(prior_from(&pairs("fx", "1")).unwrap(), None);
+        // A quarter turn about z, not normalised on input, at (1, 2, 3).
+        let p = prior_from(&pairs("X-Prior", "2, 0, 0, 2, 1, 2, 3"))
+            .unwrap()
+            .unwrap();
+        assert_eq!(p.translation.vector, nalgebra::Vector3::new(1.0, 2.0, 3.0));
+        let x = p.rotation * nalgebra::Vector3::x();
+        assert!((x - nalgebra::Vector3::y()).norm() < 1e-12, "{x}");
+        for (v, why) in [
+            ("1,0,0,0,1,2", "6 numbers"),
+            ("1,0,0,0,1,2,3,4", "8 numbers"),
+            ("1,0,0,0,1,2,x", "not seven numbers"),
+            ("1,0,0,0,1,NaN,3", "prior="),
+            ("0,0,0,0,1,2,3", "prior="),
+        ] {
+            let e = prior_from(&pairs("prior", v)).unwrap_err();
+            assert_eq!(e.status, 400);
+            assert!(e.reason.contains(why), "{v}: {}", e.reason);
+        }
     }
 
     #[test]
