@@ -275,13 +275,16 @@ pub fn image_and_intrinsics<'a>(
     Ok((image, intrinsics_from(&pairs)?))
 }
 
+/// Named values of a request (query parameters, headers, form fields), in order.
+pub type Fields = Vec<(String, String)>;
+
 /// The image bytes of a POST and its fields: the query parameters and headers, plus a
 /// multipart form's text fields.
 pub fn image_and_fields<'a>(
     body: &'a [u8],
     content_type: Option<&str>,
     query_and_headers: &[(String, String)],
-) -> Result<(&'a [u8], Vec<(String, String)>), Rejection> {
+) -> Result<(&'a [u8], Fields), Rejection> {
     let mut pairs = query_and_headers.to_vec();
     if let Some(ct) = content_type {
         if ct.trim().to_ascii_lowercase().starts_with("multipart/") {
