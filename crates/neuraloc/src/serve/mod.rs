@@ -4,7 +4,9 @@
 //! - `POST /localize` with a PNG or JPEG body (or a `multipart/form-data` form with an `image`
 //!   part) and the intrinsics as query parameters `fx,fy,cx,cy` (or `intrinsics=fx,fy,cx,cy`,
 //!   headers `X-Fx`.. / `X-Intrinsics`, or form fields): the pose as JSON (camera-to-world 4x4
-//!   matrix, `qw qx qy qz tx ty tz`, inliers, matches, milliseconds per stage).
+//!   matrix, `qw qx qy qz tx ty tz`, inliers, matches, milliseconds per stage). A device that
+//!   sends a video passes its previous answer's `qw_qx_qy_qz_tx_ty_tz` as `prior=` (or
+//!   `X-Prior`): the keyframes near it are tried first, retrieval only when they fail.
 //! - `GET /health`: liveness, load, the candidate cache's memory and the resident submaps;
 //!   `GET /map`: the map's header, size, keyframes, points; `GET /config`: the effective
 //!   configuration with its provenance, as JSON; `GET /metrics`: requests by endpoint and
