@@ -28,7 +28,7 @@ pub struct Head {
     /// The declared body length (0 without a `Content-Length`).
     pub content_length: usize,
     /// Body bytes read together with the head.
-    early_body: Vec<u8>,
+    pub early_body: Vec<u8>,
     expect_continue: bool,
 }
 
@@ -132,28 +132,8 @@ impl Conn {
         loop {
             let n = self.read_some(&mut chunk)?;
             buf.extend_from_slice(&chunk[..n]);
-            let mut headers = [httparse::EMPTY_HEADER; MAX_HEADERS];
-            let mut req = httparse::Request::new(&mut headers);
-            match req.parse(&buf) {
-                Ok(httparse::Status::Complete(len)) => return head_of(&req, buf[len..].to_vec()),
-                Ok(httparse::Status::Partial) if buf.len() > MAX_HEAD_BYTES => {
-                    return Err(ReadFailure::Reject(Rejection::new(
-                        431,
-                        format!("request head over {MAX_HEAD_BYTES} bytes"),
-                    )))
-                }
-                Ok(httparse::Status::Partial) => {}
-                Err(httparse::Error::TooManyHeaders) => {
-                    return Err(ReadFailure::Reject(Rejection::new(
-                        431,
-                        format!("more than {MAX_HEADERS} headers"),
-                    )))
-                }
-                Err(e) => {
-                    return Err(ReadFailure::Reject(Rejection::bad(format!(
-                        "malformed request head: {e}"
-                    ))))
-                }
+            if let Some(head) = parse_head(&buf)? {
+                return Ok(head);
             }
         }
     }
@@ -226,6 +206,27 @@ impl Conn {
                 }
             }
         }
+    }
+}
+
+/// The head of a request from the bytes received so far: `None` while it is incomplete (and
+/// within [`MAX_HEAD_BYTES`]), with the body bytes that came after it.
+pub fn parse_head(buf: &[u8]) -> Result<Option<Head>, ReadFailure> {
+    let mut headers = [httparse::EMPTY_HEADER; MAX_HEADERS];
+    let mut req = httparse::Request::new(&mut headers);
+    match req.parse(buf) {
+        Ok(httparse::Status::Complete(len)) => head_of(&req, buf[len..].to_vec()).map(Some),
+        Ok(httparse::Status::Partial) if buf.len() > MAX_HEAD_BYTES => Err(ReadFailure::Reject(
+            Rejection::new(431, format!("request head over {MAX_HEAD_BYTES} bytes")),
+        )),
+        Ok(httparse::Status::Partial) => Ok(None),
+        Err(httparse::Error::TooManyHeaders) => Err(ReadFailure::Reject(Rejection::new(
+            431,
+            format!("more than {MAX_HEADERS} headers"),
+        ))),
+        Err(e) => Err(ReadFailure::Reject(Rejection::bad(format!(
+            "malformed request head: {e}"
+        )))),
     }
 }
 
