@@ -11,6 +11,8 @@
 //! mapping time and map bytes, peak mapping memory, warm latency, median error.
 //!
 //! Every size maps with its own empty feature cache, so mapping time includes the features.
+//! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier
+//! run in DIR (with its mapping figures).
 //! `--iterations` shortens training for a quick run (the ratios, not the accuracy, are then the
 //! point); the default is the mapping default.
 
@@ -59,9 +61,21 @@ pub struct ScaleBenchArgs {
     /// removed at the end.
     #[arg(long)]
     pub keep: Option<PathBuf>,
+    /// With --keep: reuse the buildings and maps a previous run left there (its mapping
+    /// figures too), and measure localization again.
+    #[arg(long, requires = "keep")]
+    pub reuse: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+}
+
+/// What mapping one building cost, kept beside its map for `--reuse`.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct MappingUsage {
+    wall_seconds: f64,
+    cpu_seconds: f64,
+    peak_rss_bytes: u64,
 }
 
 /// A scratch folder removed when dropped, unless kept.
@@ -129,7 +143,24 @@ fn measure(
             .with_frames_per_room(args.frames_per_room, args.queries_per_room),
     )?;
     let data = dir.join("building");
-    building.write(&data)?;
+    let map = dir.join("building.nlmap");
+    let usage_file = dir.join("mapping_usage.json");
+    let reused: Option<MappingUsage> = args
+        .reuse
+        .then(|| std::fs::read(&usage_file).ok())
+        .flatten()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .filter(|_| map.exists() && data.exists());
+    if reused.is_none() {
+        // A fresh building and an empty feature cache: mapping time includes the features.
+        for old in [&data, &dir.join("cache")] {
+            if old.exists() {
+                std::fs::remove_dir_all(old)
+                    .with_context(|| format!("removing {}", old.display()))?;
+            }
+        }
+        building.write(&data)?;
+    }
     let synth_s = t.elapsed().as_secs_f64();
 
     let config = dir.join("run.toml");
@@ -143,19 +174,32 @@ fn measure(
     }
     std::fs::write(&config, toml).with_context(|| format!("writing {}", config.display()))?;
 
-    let map = dir.join("building.nlmap");
-    let mapping = run_child(
-        &[
-            "map".as_ref(),
-            data.as_os_str(),
-            "--out".as_ref(),
-            map.as_os_str(),
-            "--config".as_ref(),
-            config.as_os_str(),
-        ],
-        &dir.join("map.out"),
-        &dir.join("map.log"),
-    )?;
+    let mapping = match reused {
+        Some(u) => u,
+        None => {
+            let u = run_child(
+                &[
+                    "map".as_ref(),
+                    data.as_os_str(),
+                    "--out".as_ref(),
+                    map.as_os_str(),
+                    "--config".as_ref(),
+                    config.as_os_str(),
+                    "--restart".as_ref(),
+                ],
+                &dir.join("map.out"),
+                &dir.join("map.log"),
+            )?;
+            let u = MappingUsage {
+                wall_seconds: u.wall_seconds,
+                cpu_seconds: u.cpu_seconds,
+                peak_rss_bytes: u.peak_rss_bytes,
+            };
+            std::fs::write(&usage_file, serde_json::to_vec(&u)?)
+                .with_context(|| format!("writing {}", usage_file.display()))?;
+            u
+        }
+    };
     let map_bytes = std::fs::metadata(&map)
         .with_context(|| format!("reading {}", map.display()))?
         .len();

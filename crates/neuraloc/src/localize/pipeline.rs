@@ -396,41 +396,37 @@ pub fn localize_features_near(
 
     let t = Instant::now();
     let global = query_global(map, q, m)?;
-    let mut best: Option<Localization> = None;
-    let mut tried = Vec::new();
+    let mut search = Search {
+        map,
+        q,
+        k,
+        cfg,
+        gcfg: &gcfg,
+        m,
+        template: out,
+        best: None,
+        tried: Vec::new(),
+        stage_ms: BTreeMap::new(),
+    };
     if let Some((submap, near)) = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k)) {
-        out.stage_ms.insert("retrieval".into(), ms_since(t));
-        let mut attempt = out.clone();
-        attempt.retrieved = near;
-        attempt.submap = Some(submap);
-        let attempt = localize_retrieved(map, q, k, cfg, &gcfg, m, attempt)?;
-        let inliers = if attempt.pose.is_some() {
-            attempt.inliers
-        } else {
-            0
-        };
-        tried.push(SubmapAttempt { submap, inliers });
-        if inliers >= cfg.submap_confident_inliers {
-            let mut kept = attempt;
-            kept.submap_attempts = tried;
-            kept.prior = Some(PriorOutcome::Kept);
-            return Ok(finish(kept, start));
+        search.stage_ms.insert("retrieval".into(), ms_since(t));
+        if search.attempt(submap, near)? >= cfg.submap_confident_inliers {
+            return Ok(finish(search.answer(Some(PriorOutcome::Kept)), start));
         }
-        out.stage_ms = attempt.stage_ms.clone();
-        out.prior = Some(PriorOutcome::FellBack);
-        best = Some(attempt);
     }
+    let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
     let t = Instant::now();
     let attempts = submap_attempts(map, &global, cfg);
-    *out.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
+    *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
     let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
+        let mut out = search.template;
+        out.stage_ms = search.stage_ms;
         return Ok(finish(out.fail("no keyframe to retrieve"), start));
     };
     // The prior's attempt competes with the retrieved ones, but does not end their search.
-    let prior_attempt = best.is_some();
-    let mut stage_ms = out.stage_ms.clone();
+    let prior_attempt = !search.tried.is_empty();
     for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
-        if let Some(b) = best.as_ref().filter(|_| n > 0 || !prior_attempt) {
+        if let Some(b) = search.best.as_ref().filter(|_| n > 0 || !prior_attempt) {
             // A confident pose ends the search unless this submap's keyframes retrieve about
             // as well as the best ones (a near-duplicate place, told apart by the pose alone).
             let close = retrieved[0].1 >= best_score - cfg.submap_retrieval_margin;
@@ -438,34 +434,67 @@ pub fn localize_features_near(
                 break;
             }
         }
-        let mut attempt = out.clone();
+        search.attempt(submap, retrieved)?;
+    }
+    Ok(finish(search.answer(prior_outcome), start))
+}
+
+/// The localizations of one query in one submap after another, and the best so far.
+struct Search<'a> {
+    map: &'a dyn LocalizationMap,
+    q: &'a QueryFeatures,
+    k: &'a Intrinsics,
+    cfg: &'a LocalizeConfig,
+    gcfg: &'a super::config::GraphConfig,
+    m: usize,
+    /// What every attempt starts from (keypoints, failures so far).
+    template: Localization,
+    best: Option<Localization>,
+    tried: Vec<SubmapAttempt>,
+    /// Every attempt's stage times, summed.
+    stage_ms: BTreeMap<String, f64>,
+}
+
+impl Search<'_> {
+    /// Localizes in `submap` with its keyframes `retrieved` (best first), keeps the pose when
+    /// it beats the best (a pose, then most inliers); its inliers (0 without a pose).
+    fn attempt(
+        &mut self,
+        submap: usize,
+        retrieved: Vec<(usize, f32)>,
+    ) -> Result<usize, LocalizeError> {
+        let mut attempt = self.template.clone();
         attempt.retrieved = retrieved;
         attempt.submap = Some(submap);
-        let attempt = localize_retrieved(map, q, k, cfg, &gcfg, m, attempt)?;
+        let attempt = localize_retrieved(
+            self.map, self.q, self.k, self.cfg, self.gcfg, self.m, attempt,
+        )?;
         for (stage, ms) in &attempt.stage_ms {
-            *stage_ms.entry(stage.clone()).or_default() += ms;
+            *self.stage_ms.entry(stage.clone()).or_default() += ms;
         }
-        tried.push(SubmapAttempt {
-            submap,
-            inliers: if attempt.pose.is_some() {
-                attempt.inliers
-            } else {
-                0
-            },
-        });
-        let better = best.as_ref().is_none_or(|b| {
+        let inliers = if attempt.pose.is_some() {
+            attempt.inliers
+        } else {
+            0
+        };
+        self.tried.push(SubmapAttempt { submap, inliers });
+        let better = self.best.as_ref().is_none_or(|b| {
             (attempt.pose.is_some(), attempt.inliers) > (b.pose.is_some(), b.inliers)
         });
         if better {
-            best = Some(attempt);
+            self.best = Some(attempt);
         }
+        Ok(inliers)
     }
-    let prior_outcome = out.prior;
-    let mut out = best.expect("one submap was tried");
-    out.stage_ms = stage_ms;
-    out.submap_attempts = tried;
-    out.prior = prior_outcome;
-    Ok(finish(out, start))
+
+    /// The best attempt, with every attempt's times and the list of attempts.
+    fn answer(self, prior: Option<PriorOutcome>) -> Localization {
+        let mut out = self.best.expect("one submap was tried");
+        out.stage_ms = self.stage_ms;
+        out.submap_attempts = self.tried;
+        out.prior = prior;
+        out
+    }
 }
 
 /// The keyframes to try first for a query near `prior` (camera-to-world): the `k` nearest,
