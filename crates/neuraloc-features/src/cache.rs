@@ -77,25 +77,34 @@ struct Dims {
 }
 
 impl Dims {
-    fn sections(&self) -> [usize; 5] {
-        [
-            self.n * 2 * 4,
-            self.n * 4,
-            self.n * self.dim * 2,
-            self.dense[0] * self.dense[1] * self.dim * 2,
-            self.ctx[0] * self.ctx[1] * self.ctx[2] * 2,
-        ]
+    /// Byte lengths of the five sections; `None` when a header's sizes overflow (a corrupt
+    /// file), which sizes of features in memory never do.
+    fn checked_sections(&self) -> Option<[usize; 5]> {
+        let product = |v: &[usize]| v.iter().try_fold(1usize, |a, &b| a.checked_mul(b));
+        Some([
+            product(&[self.n, 2, 4])?,
+            product(&[self.n, 4])?,
+            product(&[self.n, self.dim, 2])?,
+            product(&[self.dense[0], self.dense[1], self.dim, 2])?,
+            product(&[self.ctx[0], self.ctx[1], self.ctx[2], 2])?,
+        ])
     }
 
-    /// Section offsets from the file start, and the total file length.
-    fn layout(&self) -> ([usize; 5], usize) {
+    fn sections(&self) -> [usize; 5] {
+        self.checked_sections()
+            .expect("section sizes were checked when the header was read or the features made")
+    }
+
+    /// Section offsets from the file start, and the total file length (`None`: they
+    /// overflow).
+    fn layout(&self) -> Option<([usize; 5], usize)> {
         let mut off = [0usize; 5];
         let mut at = HEADER_LEN;
-        for (o, len) in off.iter_mut().zip(self.sections()) {
+        for (o, len) in off.iter_mut().zip(self.checked_sections()?) {
             *o = at;
-            at = (at + len).div_ceil(ALIGN) * ALIGN;
+            at = at.checked_add(len)?.checked_next_multiple_of(ALIGN)?;
         }
-        (off, at)
+        Some((off, at))
     }
 }
 
@@ -295,7 +304,9 @@ fn encode(f: &LocalFeatures, ctx: Option<&DenseMap>, hash: &[u8; 32]) -> Vec<u8>
         ctx: ctx.map_or([0; 3], |c| [c.c, c.h, c.w]),
     };
     assert_eq!(f.dense.map.c, f.dim, "dense map dimension");
-    let (offsets, total) = dims.layout();
+    let (offsets, total) = dims
+        .layout()
+        .expect("the sizes of features held in memory fit in memory");
     let mut out = vec![0u8; total];
     let sections: [Vec<u8>; 5] = [
         bytemuck::cast_slice(&f.keypoints).to_vec(),
@@ -397,7 +408,9 @@ fn open_entry(path: &Path, model: &str, hash: &[u8; 32]) -> Result<CachedFeature
         dense_stride: [strides[0], strides[1]],
         ctx: [cc, ch, cw],
     };
-    let (offsets, expect_total) = dims.layout();
+    let (offsets, expect_total) = dims
+        .layout()
+        .ok_or_else(|| corrupt("the section sizes in its header overflow"))?;
     if total != expect_total || mmap.len() != total {
         return Err(corrupt(&format!(
             "length {} does not match its header ({expect_total} expected): truncated?",
@@ -457,6 +470,26 @@ mod tests {
             data: (0..60).map(|i| i as f32 / 60.0).collect(),
         };
         (f, ctx)
+    }
+
+    /// Inputs the `feature_cache` fuzz target crashed on (fixed), replayed: each must load as
+    /// an error or a miss, never panic.
+    #[test]
+    fn fuzz_findings_are_errors() {
+        let hash = [7u8; 32];
+        for (name, bytes) in [(
+            // A header whose sizes overflow when multiplied (a panic in the size check).
+            "feature_cache-46a4fb06",
+            &include_bytes!("../tests/fixtures/fuzz/feature_cache-46a4fb06")[..],
+        )] {
+            let dir = tempfile::tempdir().unwrap();
+            let cache = FeatureCache::new(dir.path());
+            let path = cache.entry_path("xfeat", &hash);
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(&path, bytes).unwrap();
+            let r = cache.load("xfeat", &hash);
+            assert!(!matches!(r, Ok(Some(_))), "{name} loaded");
+        }
     }
 
     #[test]
