@@ -477,11 +477,13 @@ mod tests {
     #[test]
     fn fuzz_findings_are_errors() {
         let hash = [7u8; 32];
-        for (name, bytes) in [(
+        /// (name, input): each a fixed finding, with what it was.
+        const FINDINGS: &[(&str, &[u8])] = &[(
             // A header whose sizes overflow when multiplied (a panic in the size check).
             "feature_cache-46a4fb06",
-            &include_bytes!("../tests/fixtures/fuzz/feature_cache-46a4fb06")[..],
-        )] {
+            include_bytes!("../tests/fixtures/fuzz/feature_cache-46a4fb06"),
+        )];
+        for &(name, bytes) in FINDINGS {
             let dir = tempfile::tempdir().unwrap();
             let cache = FeatureCache::new(dir.path());
             let path = cache.entry_path("xfeat", &hash);
