@@ -23,23 +23,10 @@ use neuraloc::data::synth::{SynthConfig, SyntheticScene};
 use neuraloc::data::Dataset;
 use neuraloc::geometry::metrics::{pose_error, summarize};
 use neuraloc::localize::maps::preload_candidates;
-use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer};
+use neuraloc::localize::{localize_image, open_map, LocalizeConfig, ModelFeaturizer, STAGES};
 use neuraloc::mapping::{build_map, MappingJob};
 use serde_json::{json, Map, Value};
 use std::path::PathBuf;
-
-/// The stages reported, in pipeline order (`features` includes `features.local` and
-/// `features.context`).
-const STAGES: [&str; 8] = [
-    "features",
-    "features.local",
-    "features.context",
-    "retrieval",
-    "candidates",
-    "graph",
-    "assignment",
-    "pnp",
-];
 
 #[derive(Args, Debug)]
 pub struct LocalizeBenchArgs {
@@ -70,15 +57,6 @@ pub struct LocalizeBenchArgs {
     pub per_query: bool,
 }
 
-/// A scratch folder removed when dropped (the synthetic map lives there).
-struct Scratch(PathBuf);
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 /// Median and 95th percentile (nearest rank) of a sample.
 fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
@@ -87,12 +65,7 @@ fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
 }
 
 pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
-    let models = match &args.models {
-        Some(m) => m.clone(),
-        None => neuraloc::data::shared::models_dir().context(
-            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
-        )?,
-    };
+    let models = super::models_dir(args.models.as_ref())?;
     // Keeps the synthetic map's folder alive until the end.
     let mut _tmp = None;
     let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) =
@@ -109,15 +82,12 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
             (None, None) => {
                 let scene = SyntheticScene::new(SynthConfig::new(3, 640, 480).with_frames(16, 12))
                     .context("rendering the synthetic room")?;
-                let dir = Scratch(
-                    std::env::temp_dir()
-                        .join(format!("neuraloc-bench-localize-{}", std::process::id())),
-                );
-                std::fs::create_dir_all(&dir.0)
-                    .with_context(|| format!("creating {}", dir.0.display()))?;
-                let mut job = MappingJob::new(models.clone(), dir.0.join("cache"));
+                let dir = super::ScratchDir::temporary("localize");
+                std::fs::create_dir_all(&dir.path)
+                    .with_context(|| format!("creating {}", dir.path.display()))?;
+                let mut job = MappingJob::new(models.clone(), dir.path.join("cache"));
                 job.mapping.iterations = Auto::Value(args.synthetic_iterations);
-                let out = dir.0.join("synthetic.nlmap");
+                let out = dir.path.join("synthetic.nlmap");
                 eprintln!(
                     "building a synthetic neural map ({} iterations)",
                     args.synthetic_iterations
@@ -276,13 +246,7 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     if args.per_query {
         out.insert("per_query".into(), Value::Array(per_query));
     }
-    let v = Value::Object(out);
-    if args.json {
-        println!("{v}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&v)?);
-    }
-    Ok(())
+    super::print_json(&Value::Object(out), args.json)
 }
 
 #[cfg(test)]

@@ -78,20 +78,6 @@ struct MappingUsage {
     peak_rss_bytes: u64,
 }
 
-/// A scratch folder removed when dropped, unless kept.
-struct WorkDir {
-    path: PathBuf,
-    keep: bool,
-}
-
-impl Drop for WorkDir {
-    fn drop(&mut self) {
-        if !self.keep {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
 fn mib(bytes: u64) -> f64 {
     bytes as f64 / (1u64 << 20) as f64
 }
@@ -349,21 +335,10 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
     if !(args.submap_cache_mib.is_finite() && args.submap_cache_mib >= 0.0) {
         bail!("--submap-cache-mib must be a finite number of MiB, 0 or more");
     }
-    let models = match &args.models {
-        Some(m) => m.clone(),
-        None => neuraloc::data::shared::models_dir().context(
-            "no model weights folder: pass --models or set NEURALOC_MODELS (or NEURALOC_SHARED)",
-        )?,
-    };
+    let models = super::models_dir(args.models.as_ref())?;
     let work = match &args.keep {
-        Some(p) => WorkDir {
-            path: p.clone(),
-            keep: true,
-        },
-        None => WorkDir {
-            path: std::env::temp_dir().join(format!("neuraloc-bench-scale-{}", std::process::id())),
-            keep: false,
-        },
+        Some(p) => super::ScratchDir::kept(p),
+        None => super::ScratchDir::temporary("scale"),
     };
     let mut sizes = Vec::new();
     for &rooms in &args.rooms {
@@ -415,12 +390,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
         "sizes": sizes,
         "largest_over_smallest": ratios,
     });
-    if args.json {
-        println!("{v}");
-    } else {
-        println!("{}", serde_json::to_string_pretty(&v)?);
-    }
-    Ok(())
+    super::print_json(&v, args.json)
 }
 
 #[cfg(test)]

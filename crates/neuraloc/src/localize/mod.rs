@@ -25,5 +25,5 @@ pub use open::{open_map, OpenedMap};
 pub use pipeline::{
     keyframes_near, localize_features, localize_features_near, localize_image, localize_image_near,
     query_global, retrieve, Correspondence, Localization, LocalizationMap, LocalizeError,
-    PriorOutcome, QueryFeatures, QueryFeaturizer, Residency, SubmapAttempt,
+    PriorOutcome, QueryFeatures, QueryFeaturizer, Residency, SubmapAttempt, STAGES,
 };

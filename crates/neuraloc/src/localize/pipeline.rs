@@ -81,6 +81,20 @@ pub struct KeyframeView<'a> {
     pub correction: Option<&'a Pose>,
 }
 
+/// The names of the stages in `Localization::stage_ms`, in pipeline order (`features`
+/// includes `features.local` and `features.context`; `guided` runs only when enabled).
+pub const STAGES: [&str; 9] = [
+    "features",
+    "features.local",
+    "features.context",
+    "retrieval",
+    "candidates",
+    "graph",
+    "assignment",
+    "pnp",
+    "guided",
+];
+
 /// What localization needs from a map.
 pub trait LocalizationMap: Send + Sync {
     /// "neural" or "explicit", for reports.

@@ -12,6 +12,8 @@ use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
+use crate::localize::STAGES;
+
 /// Upper bounds of the latency buckets, in seconds (`+Inf` is added): from a cached health
 /// check to a localization past its time limit.
 pub const LATENCY_BUCKETS_S: [f64; 12] = [
@@ -26,19 +28,6 @@ pub const ENDPOINTS: [&str; 6] = [
     "/config",
     "/metrics",
     "other",
-];
-
-/// The localization stages with a histogram of their own (see `localize::pipeline`).
-pub const STAGES: [&str; 9] = [
-    "features",
-    "features.local",
-    "features.context",
-    "retrieval",
-    "candidates",
-    "graph",
-    "assignment",
-    "pnp",
-    "guided",
 ];
 
 /// A histogram over [`LATENCY_BUCKETS_S`]: per-bucket counts, the sum and the count, each an
