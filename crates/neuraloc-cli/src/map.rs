@@ -13,6 +13,7 @@
 //! from it and says so; `--restart` discards it; a checkpoint of other data or settings is an
 //! error that says what differs. Temporary files of a killed run are removed by the next one.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -196,6 +197,14 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
         MappingEvent::Phase { name, total } => {
             if let Some(b) = bar.take() {
                 b.finish();
+            }
+            // A job's log (a scheduler, a pipe) has no progress bar: a line per phase says
+            // where the run is and what it holds.
+            if !std::io::stderr().is_terminal() {
+                eprintln!(
+                    "{name}: {total} to do (resident {:.0} MiB)",
+                    neuraloc_util::process::resident_bytes() as f64 / (1u64 << 20) as f64
+                );
             }
             let b = ProgressBar::new(total).with_style(style.clone());
             b.set_prefix(name);

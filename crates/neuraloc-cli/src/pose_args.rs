@@ -1,5 +1,5 @@
 //! The pose-source flags that every command opening a dataset takes (`--poses`, `--pgt-dir`,
-//! `--pose-scale`, `--t-colour-depth`), over the config's `[poses]` section.
+//! `--pose-scale`, `--t-colour-depth`, `--depth-unit`), over the config's `[poses]` section.
 
 use std::path::{Path, PathBuf};
 
@@ -30,6 +30,10 @@ pub struct PoseArgs {
     /// sensor's calibration, the Kinect's for 7-Scenes).
     #[arg(long, value_name = "QW,QX,QY,QZ,TX,TY,TZ", value_parser = seven_numbers, allow_hyphen_values = true)]
     pub t_colour_depth: Option<[f64; 7]>,
+    /// Metres per raw depth unit for formats whose files do not say it (nerfstudio; config:
+    /// poses.depth_unit; default the format's convention, millimetres for nerfstudio).
+    #[arg(long, value_name = "METRES")]
+    pub depth_unit: Option<f64>,
 }
 
 /// `QW,QX,QY,QZ,TX,TY,TZ` as seven numbers (the checks of their values are the config's).
@@ -61,6 +65,9 @@ impl PoseArgs {
         }
         if let Some(e) = self.t_colour_depth {
             cfg.t_colour_depth = Auto::Value(e);
+        }
+        if let Some(u) = self.depth_unit {
+            cfg.depth_unit = Auto::Value(u);
         }
     }
 

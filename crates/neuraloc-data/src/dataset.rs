@@ -28,6 +28,10 @@ pub enum Format {
     ReplicaNiceSlam,
     /// TUM RGB-D: `rgb.txt`, `depth.txt`, `groundtruth.txt`.
     Tum,
+    /// ScanNet as exported by its SensReader: `color/`, `depth/`, `pose/`, `intrinsic/`.
+    ScanNet,
+    /// nerfstudio: `transforms.json` with `depth_file_path` per frame.
+    Nerfstudio,
     /// The user's own data: `camera.toml`, `NAME.{color,depth,pose}.*`, `mapping.txt`, `query.txt`.
     Own,
     /// An in-memory synthetic scene.
@@ -35,13 +39,15 @@ pub enum Format {
 }
 
 impl Format {
-    pub const ALL: [Format; 8] = [
+    pub const ALL: [Format; 10] = [
         Format::SevenScenes,
         Format::SevenScenesFlat,
         Format::TwelveScenes,
         Format::ReplicaSemanticNerf,
         Format::ReplicaNiceSlam,
         Format::Tum,
+        Format::ScanNet,
+        Format::Nerfstudio,
         Format::Own,
         Format::Synthetic,
     ];
@@ -55,6 +61,8 @@ impl Format {
             Format::ReplicaSemanticNerf => "replica-semnerf",
             Format::ReplicaNiceSlam => "replica-niceslam",
             Format::Tum => "tum",
+            Format::ScanNet => "scannet",
+            Format::Nerfstudio => "nerfstudio",
             Format::Own => "own",
             Format::Synthetic => "synthetic",
         }

@@ -5,6 +5,7 @@
 //! Start with [`open`] (format auto-detection) or [`synth::SyntheticScene`]; both give a
 //! [`Dataset`] whose [`FrameInfo`] lists are light and whose frames load on demand.
 
+pub mod colmap_model;
 pub mod consistency;
 pub mod dataset;
 pub mod error;
@@ -23,7 +24,7 @@ pub mod synth;
 
 pub use dataset::{Dataset, DiskDataset, Format};
 pub use error::DataError;
-pub use formats::{detect, open};
+pub use formats::{detect, open, open_with, ReadOptions};
 pub use frame::{back_project_world, DepthEncoding, Frame, FrameInfo, FrameSource, Role};
 pub use pose_list::{frame_key, PoseEntry, PoseList};
 pub use pose_provenance::{PoseProvenance, PoseSource};

@@ -52,6 +52,115 @@ pub enum TrainError {
     },
 }
 
+/// A frame's dense context features, read where a ray needs its target.
+pub trait ContextImage: Send + Sync {
+    /// Values per feature.
+    fn dim(&self) -> usize;
+    /// The (unit) feature at image pixel (u, v) into `out` (`dim()` values).
+    fn sample(&self, u: f64, v: f64, out: &mut [f32]);
+    /// Whether every stored value is finite.
+    fn all_finite(&self) -> bool;
+}
+
+/// Where the rays of a set find their context targets.
+///
+/// A context feature is 256 floats (1 KB) against a ray's 40 bytes of geometry and colour, so
+/// a frame's context rays are best kept as pixels into the frame's coarse feature map (a
+/// DeepLab map at stride 16 is a few hundred cells) and read when a batch is drawn: that keeps
+/// the training state of a frame near its geometry's size, and mapping's memory with it.
+#[derive(Clone, Default)]
+pub enum ContextTargets {
+    /// The rays carry no context.
+    #[default]
+    None,
+    /// One target per ray, stored: `len x ctx_dim` values.
+    Stored(Vec<f32>),
+    /// Ray `i`'s target is `image.sample(pixels[i])`.
+    Sampled {
+        image: std::sync::Arc<dyn ContextImage>,
+        pixels: Vec<[f32; 2]>,
+    },
+}
+
+impl std::fmt::Debug for ContextTargets {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::None => write!(f, "None"),
+            Self::Stored(v) => write!(f, "Stored({} values)", v.len()),
+            Self::Sampled { image, pixels } => {
+                write!(f, "Sampled({} rays, dim {})", pixels.len(), image.dim())
+            }
+        }
+    }
+}
+
+impl ContextTargets {
+    /// Whether the rays carry no context.
+    pub fn is_empty(&self) -> bool {
+        match self {
+            Self::None => true,
+            Self::Stored(v) => v.is_empty(),
+            Self::Sampled { pixels, .. } => pixels.is_empty(),
+        }
+    }
+
+    /// Appends stored targets (a `None` set becomes `Stored`).
+    pub fn extend_stored(&mut self, values: impl IntoIterator<Item = f32>) {
+        if matches!(self, Self::None) {
+            *self = Self::Stored(Vec::new());
+        }
+        match self {
+            Self::Stored(v) => v.extend(values),
+            _ => panic!("extend_stored on sampled context targets"),
+        }
+    }
+
+    /// Appends ray `i`'s target (`dim` values) to `out`.
+    pub fn push_target(&self, i: usize, dim: usize, out: &mut Vec<f32>) {
+        match self {
+            Self::None => {}
+            Self::Stored(v) if v.is_empty() => {}
+            Self::Stored(v) => out.extend_from_slice(&v[i * dim..(i + 1) * dim]),
+            Self::Sampled { image, pixels } => {
+                let start = out.len();
+                out.resize(start + dim, 0.0);
+                let [u, v] = pixels[i];
+                image.sample(u as f64, v as f64, &mut out[start..]);
+            }
+        }
+    }
+
+    fn validate(&self, n: usize, dim: usize) -> Result<(), String> {
+        match self {
+            Self::None => Ok(()),
+            Self::Stored(v) if v.is_empty() => Ok(()),
+            Self::Stored(v) if v.len() != n * dim => {
+                Err(format!("{} context values for {n} rays x {dim}", v.len()))
+            }
+            Self::Stored(v) if !v.iter().all(|x| x.is_finite()) => {
+                Err("non-finite context target".into())
+            }
+            Self::Stored(_) => Ok(()),
+            Self::Sampled { image, pixels } => {
+                if pixels.len() != n {
+                    Err(format!("{} context pixels for {n} rays", pixels.len()))
+                } else if image.dim() != dim {
+                    Err(format!(
+                        "context image of dim {}, expected {dim}",
+                        image.dim()
+                    ))
+                } else if !pixels.iter().flatten().all(|x| x.is_finite()) {
+                    Err("non-finite context pixel".into())
+                } else if !image.all_finite() {
+                    Err("non-finite value in the context image".into())
+                } else {
+                    Ok(())
+                }
+            }
+        }
+    }
+}
+
 /// Rays of one kind of one frame, structure of arrays. Directions are unit vectors in world
 /// coordinates; `depths` are distances along them (0: no measurement), not z-depths.
 #[derive(Clone, Debug, Default)]
@@ -61,8 +170,8 @@ pub struct RaySet {
     pub depths: Vec<f32>,
     /// Target colours in [0, 1], one per ray, or empty.
     pub colours: Vec<[f32; 3]>,
-    /// Target context features (`len x ctx_dim`), or empty.
-    pub contexts: Vec<f32>,
+    /// Target context features, or none.
+    pub contexts: ContextTargets,
     /// Target descriptors (`len x desc_dim`), or empty.
     pub descriptors: Vec<f32>,
 }
@@ -90,11 +199,8 @@ impl RaySet {
         if !self.colours.is_empty() && self.colours.len() != n {
             return bad(format!("{} colours for {n} rays", self.colours.len()));
         }
-        if !self.contexts.is_empty() && self.contexts.len() != n * ctx_dim {
-            return bad(format!(
-                "{} context values for {n} rays x {ctx_dim}",
-                self.contexts.len()
-            ));
+        if let Err(m) = self.contexts.validate(n, ctx_dim) {
+            return bad(m);
         }
         if !self.descriptors.is_empty() && self.descriptors.len() != n * desc_dim {
             return bad(format!(
@@ -118,8 +224,7 @@ impl RaySet {
                 ));
             }
         }
-        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
-        if !finite(&self.contexts) || !finite(&self.descriptors) {
+        if !self.descriptors.iter().all(|x| x.is_finite()) {
             return bad("non-finite feature target".into());
         }
         if !self.colours.iter().all(|c| c.iter().all(|v| v.is_finite())) {
@@ -438,10 +543,7 @@ impl BatchBuffers {
             self.descriptors
                 .extend_from_slice(&rays.descriptors[i * desc_dim..(i + 1) * desc_dim]);
         }
-        if !rays.contexts.is_empty() {
-            self.contexts
-                .extend_from_slice(&rays.contexts[i * ctx_dim..(i + 1) * ctx_dim]);
-        }
+        rays.contexts.push_target(i, ctx_dim, &mut self.contexts);
     }
 }
 

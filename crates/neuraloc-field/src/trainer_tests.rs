@@ -88,14 +88,14 @@ fn frame(i: usize, n: usize) -> FrameRays {
         // A few pixels without depth, as real sensors have.
         fr.pixels.depths.push(if k % 17 == 3 { 0.0 } else { t });
         fr.pixels.colours.push(colour_at(p));
-        fr.pixels.contexts.extend(feature_at(p, CTX, 0.3));
+        fr.pixels.contexts.extend_stored(feature_at(p, CTX, 0.3));
         // Every third pixel is a "keypoint".
         if k % 3 == 0 {
             fr.keypoints.origins.push(o);
             fr.keypoints.directions.push(*d);
             fr.keypoints.depths.push(t);
             fr.keypoints.descriptors.extend(feature_at(p, DESC, 0.0));
-            fr.keypoints.contexts.extend(feature_at(p, CTX, 0.3));
+            fr.keypoints.contexts.extend_stored(feature_at(p, CTX, 0.3));
         }
     }
     fr
@@ -430,4 +430,63 @@ fn mesh_lies_on_the_surface_and_writes_a_valid_ply() {
         .all(|&i| (i as usize) < mesh.vertices.len()));
     assert!(crate::mesh::extract(field, 0.0).is_err());
     assert!(crate::mesh::extract(field, 1e-5).is_err());
+}
+
+/// A context image that is a table: pixel (u, _) holds row u.
+struct Table {
+    rows: Vec<f32>,
+    dim: usize,
+}
+
+impl ContextImage for Table {
+    fn dim(&self) -> usize {
+        self.dim
+    }
+    fn sample(&self, u: f64, _v: f64, out: &mut [f32]) {
+        let i = u as usize;
+        out.copy_from_slice(&self.rows[i * self.dim..(i + 1) * self.dim]);
+    }
+    fn all_finite(&self) -> bool {
+        self.rows.iter().all(|x| x.is_finite())
+    }
+}
+
+/// The same targets, read from an image when a ray is drawn instead of stored per ray.
+fn sampled(set: &mut RaySet) {
+    let ContextTargets::Stored(rows) = std::mem::take(&mut set.contexts) else {
+        panic!("the test scene stores its contexts");
+    };
+    let pixels = (0..set.len()).map(|i| [i as f32, 0.0]).collect();
+    set.contexts = ContextTargets::Sampled {
+        image: std::sync::Arc::new(Table { rows, dim: CTX }),
+        pixels,
+    };
+}
+
+#[test]
+fn context_targets_sampled_at_draw_time_train_exactly_like_stored_ones() {
+    let (stored, mut a) = tiny_run(4);
+    let mut frames = stored.frames().to_vec();
+    for f in &mut frames {
+        sampled(&mut f.pixels);
+        sampled(&mut f.keypoints);
+    }
+    let lazy = TrainingData::new(frames, bounds(), DESC, CTX).unwrap();
+    let (_, mut b) = tiny_run(4);
+    for _ in 0..4 {
+        let (ta, tb) = (a.step(&stored).unwrap(), b.step(&lazy).unwrap());
+        assert_eq!(ta.context.total, tb.context.total);
+        assert!(ta.context.total > 0.0, "the batches train the context");
+        assert_eq!(ta.keypoints.total, tb.keypoints.total);
+    }
+    assert_eq!(a.field().blocks(), b.field().blocks());
+
+    // A sampled set is validated like a stored one.
+    let mut bad = stored.frames()[0].clone();
+    sampled(&mut bad.pixels);
+    if let ContextTargets::Sampled { pixels, .. } = &mut bad.pixels.contexts {
+        pixels.pop();
+    }
+    let err = TrainingData::new(vec![bad], bounds(), DESC, CTX).unwrap_err();
+    assert!(err.to_string().contains("context pixels"), "{err}");
 }

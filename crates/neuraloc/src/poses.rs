@@ -32,6 +32,10 @@ pub struct PosesConfig {
     /// (metres), which places the depth when the poses are the colour camera's (a pose list);
     /// "auto": the sensor's calibration (the Kinect's for 7-Scenes), else the dataset's own.
     pub t_colour_depth: Auto<[f64; 7]>,
+    /// Metres per raw depth unit, for formats whose files do not say it (nerfstudio, when its
+    /// transforms.json has no depth_unit_scale_factor); "auto": the format's convention
+    /// (nerfstudio: millimetres).
+    pub depth_unit: Auto<f64>,
 }
 
 impl Default for PosesConfig {
@@ -41,6 +45,7 @@ impl Default for PosesConfig {
             pgt_dir: Auto::Auto,
             scale: Auto::Auto,
             t_colour_depth: Auto::Auto,
+            depth_unit: Auto::Auto,
         }
     }
 }
@@ -58,6 +63,14 @@ impl PosesConfig {
         }
         if let Auto::Value(e) = self.t_colour_depth {
             extrinsic(&e).map_err(|m| InvalidValue::new("t_colour_depth", &m))?;
+        }
+        if let Auto::Value(u) = self.depth_unit {
+            if !(u.is_finite() && u > 0.0) {
+                return Err(InvalidValue::new(
+                    "depth_unit",
+                    "must be a positive number of metres per unit (0.001: millimetres)",
+                ));
+            }
         }
         Ok(())
     }
@@ -107,7 +120,10 @@ pub fn open_dataset(
     split: Option<&str>,
     poses: &PosesConfig,
 ) -> Result<DiskDataset, DataError> {
-    let dataset = neuraloc_data::open(dir, format, split)?;
+    let read = neuraloc_data::ReadOptions {
+        depth_unit_m: poses.depth_unit.get(),
+    };
+    let dataset = neuraloc_data::open_with(dir, format, split, &read)?;
     apply_pose_source(dataset, &poses.options()?)
 }
 

@@ -3,8 +3,10 @@
 //! poses of the frames kept (in parallel), checks that the files exist, and builds the
 //! [`DiskDataset`].
 
+mod nerfstudio;
 mod own;
 mod replica;
+mod scannet;
 mod seven_scenes;
 mod tum;
 mod twelve_scenes;
@@ -64,6 +66,8 @@ pub(crate) struct Candidate {
     pub pose: CandidatePose,
     /// The role in the dataset's own split; `None`: not part of it.
     pub official: Option<Role>,
+    /// The frame's own cameras, when they differ from the dataset's.
+    pub cameras: Option<Cameras>,
 }
 
 /// What a reader found.
@@ -118,11 +122,12 @@ pub(crate) fn finish(mut listing: Listing, split: &Split) -> Result<DiskDataset>
         })
         .collect();
 
-    let cameras = &listing.cameras;
+    let shared_cameras = &listing.cameras;
     let skip_inf = listing.skip_nonfinite_poses;
     let read: Vec<Option<FrameInfo>> = kept
         .par_iter()
         .map(|(c, role)| {
+            let cameras = c.cameras.as_ref().unwrap_or(shared_cameras);
             for (path, what) in [(&c.colour, "colour image"), (&c.depth, "depth image")] {
                 if !path.is_file() {
                     return Err(DataError::Missing {
@@ -196,7 +201,7 @@ pub(crate) fn finish(mut listing: Listing, split: &Split) -> Result<DiskDataset>
         mapping,
         query,
         warnings: listing.warnings,
-        poses: PoseProvenance::dataset(&cameras.t_colour_depth),
+        poses: PoseProvenance::dataset(&shared_cameras.t_colour_depth),
     })
 }
 
@@ -223,6 +228,12 @@ pub fn detect(dir: &Path) -> Result<Format> {
     if replica::is_semantic_nerf(dir) {
         return Ok(Format::ReplicaSemanticNerf);
     }
+    if nerfstudio::is_nerfstudio(dir) {
+        return Ok(Format::Nerfstudio);
+    }
+    if scannet::is_scannet(dir) {
+        return Ok(Format::ScanNet);
+    }
     if twelve_scenes::is_twelve_scenes(dir) {
         return Ok(Format::TwelveScenes);
     }
@@ -243,16 +254,34 @@ pub fn detect(dir: &Path) -> Result<Format> {
     } else {
         DataError::UnknownFormat {
             path: dir.to_path_buf(),
-            detail: "none of 7scenes, 12scenes, replica, tum, own (camera.toml) matches; \
-                     give --format"
+            detail: "none of 7scenes, 12scenes, replica, tum, scannet, nerfstudio \
+                     (transforms.json), own (camera.toml) matches; give --format"
                 .into(),
         }
     })
 }
 
+/// How a dataset folder is read, beyond its format and split.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ReadOptions {
+    /// Metres per raw depth unit, for formats that do not say (nerfstudio: its file's
+    /// `depth_unit_scale_factor` wins); `None`: the format's convention.
+    pub depth_unit_m: Option<f64>,
+}
+
 /// Opens a dataset folder: `format` auto-detected when `None`, `split` the official one when
 /// `None` (see [`crate::split`] for names and split files).
 pub fn open(dir: &Path, format: Option<Format>, split: Option<&str>) -> Result<DiskDataset> {
+    open_with(dir, format, split, &ReadOptions::default())
+}
+
+/// [`open`] with reading options.
+pub fn open_with(
+    dir: &Path,
+    format: Option<Format>,
+    split: Option<&str>,
+    options: &ReadOptions,
+) -> Result<DiskDataset> {
     let format = match format {
         Some(f) => f,
         None => detect(dir)?,
@@ -268,6 +297,8 @@ pub fn open(dir: &Path, format: Option<Format>, split: Option<&str>) -> Result<D
         Format::ReplicaSemanticNerf => replica::list_semantic_nerf(dir)?,
         Format::ReplicaNiceSlam => replica::list_nice_slam(dir)?,
         Format::Tum => tum::list(dir)?,
+        Format::ScanNet => scannet::list(dir)?,
+        Format::Nerfstudio => nerfstudio::list(dir, options.depth_unit_m)?,
         Format::Own => own::list(dir)?,
         Format::Synthetic => {
             return Err(DataError::Setting(

@@ -189,6 +189,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
             pose: CandidatePose::File(dir.join(format!("{name}.pose.txt"))),
             official,
             name,
+            cameras: None,
         })
         .collect();
     Ok(Listing {

@@ -92,6 +92,7 @@ fn sequence_candidates(
                 depth: dir.join("depth").join(format!("depth_{index}.png")),
                 pose,
                 official,
+                cameras: None,
             })
         })
         .collect()
@@ -146,6 +147,7 @@ pub(crate) fn list_nice_slam(dir: &Path) -> Result<Listing> {
             depth: results.join(format!("depth{digits}.png")),
             pose,
             official: None,
+            cameras: None,
         });
     }
     let k = Intrinsics {

@@ -122,6 +122,7 @@ fn candidates_in(dir: &Path, sequence: &str, official: Option<Role>) -> Result<V
             depth: dir.join(format!("{stem}.depth.png")),
             pose: CandidatePose::File(dir.join(format!("{stem}.pose.txt"))),
             official,
+            cameras: None,
         })
         .collect())
 }

@@ -136,6 +136,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
             depth: dir.join(&depth[d].1[0]),
             pose: CandidatePose::Given(pose_from_quaternion(tr, q), gt_path.clone(), *line),
             official: None,
+            cameras: None,
         });
     }
     let mut warnings = Vec::new();

@@ -162,6 +162,7 @@ pub(crate) fn list(dir: &Path) -> Result<Listing> {
                         Role::Mapping
                     }
                 }),
+                cameras: None,
             }
         })
         .collect();

@@ -30,8 +30,8 @@ use std::path::{Path, PathBuf};
 
 use crate::config_value::Auto;
 
-use super::rays::ContextSource;
 use crate::map::{ExtractorInfo, FeatureInfo, Keyframe, RetrievalKind, CONTEXT_NAME, GEM_P};
+use neuraloc_field::trainer::ContextImage;
 
 /// Why the features of a frame could not be had.
 #[derive(Debug, thiserror::Error)]
@@ -286,7 +286,7 @@ pub struct ContextGrid {
     pub map: DenseMap,
 }
 
-impl ContextSource for ContextGrid {
+impl ContextImage for ContextGrid {
     fn dim(&self) -> usize {
         self.map.c
     }
@@ -300,6 +300,10 @@ impl ContextSource for ContextGrid {
         if n > 0.0 {
             out.iter_mut().for_each(|v| *v /= n);
         }
+    }
+
+    fn all_finite(&self) -> bool {
+        self.map.data.iter().all(|x| x.is_finite())
     }
 }
 

@@ -158,7 +158,7 @@ pub(super) fn feature_pass(
             g.rays.extend(frame_rays(
                 &frame,
                 &targets,
-                Some(&f.context),
+                Some(std::sync::Arc::new(f.context)),
                 distortion,
                 &rays,
             ));

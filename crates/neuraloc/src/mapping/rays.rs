@@ -11,31 +11,19 @@
 //! keypoint rays go through the keypoint's pinhole pixel, and a pixel ray's colour and context
 //! are read where its point is observed (the pinhole projection, distorted).
 //!
-//! Context targets are 1 KB per ray (256 f32), so only a sparser grid of pixel rays carries
-//! them: those rays go to a second `FrameRays` of the same frame (with no keypoints), and the
-//! trainer, which draws pixel rays uniformly over all frames, finds a fixed share of context
-//! rays in every batch.
+//! Context targets are not stored per ray: a ray keeps the colour pixel where its context is
+//! read in the frame's context map, which the trainer samples when it draws the ray (1 KB per
+//! ray otherwise, most of a frame's training state). Only a sparser grid of pixel rays
+//! carries context: those rays go to a second `FrameRays` of the same frame (with no
+//! keypoints), and the trainer, which draws pixel rays uniformly over all frames, finds a
+//! fixed share of context rays in every batch.
+
+use std::sync::Arc;
 
 use nalgebra::{Point2, Point3, Vector3};
 use neuraloc_data::Frame;
-use neuraloc_field::trainer::{FrameRays, RaySet};
+use neuraloc_field::trainer::{ContextImage, ContextTargets, FrameRays, RaySet};
 use neuraloc_geometry::RadialDistortion;
-
-/// A dense context feature map over the colour image.
-pub trait ContextSource: Sync {
-    fn dim(&self) -> usize;
-    /// The (L2-normalised) feature at colour pixel (u, v) into `out` (`dim()` values).
-    fn sample(&self, u: f64, v: f64, out: &mut [f32]);
-}
-
-impl ContextSource for neuraloc_features::deeplab::ContextMap {
-    fn dim(&self) -> usize {
-        self.channels()
-    }
-    fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
-        self.sample_into(u, v, out)
-    }
-}
 
 /// Ray density.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -93,7 +81,7 @@ fn to_f32(v: &Vector3<f64>) -> [f32; 3] {
 pub fn frame_rays(
     frame: &Frame,
     targets: &KeypointTargets,
-    context: Option<&dyn ContextSource>,
+    context: Option<Arc<dyn ContextImage>>,
     distortion: &RadialDistortion,
     opts: &RayOptions,
 ) -> Vec<FrameRays> {
@@ -105,10 +93,9 @@ pub fn frame_rays(
     let t_cd = info.t_colour_depth;
     let stride = opts.pixel_stride.max(1) as usize;
     let cstride = opts.context_stride.max(1) as usize;
-    let cdim = context.map_or(0, |c| c.dim());
     let mut plain = RaySet::default();
     let mut with_ctx = RaySet::default();
-    let mut ctx_buf = vec![0.0f32; cdim];
+    let mut ctx_pixels = Vec::new();
     let (w, h) = (kd.width as usize, kd.height as usize);
     for v in (0..h).step_by(stride) {
         for u in (0..w).step_by(stride) {
@@ -139,14 +126,13 @@ pub fn frame_rays(
             set.colours
                 .push(bilinear_rgb(&frame.colour, pixel.x, pixel.y));
             if carries_ctx {
-                let c = context.expect("checked");
-                c.sample(pixel.x, pixel.y, &mut ctx_buf);
-                set.contexts.extend_from_slice(&ctx_buf);
+                ctx_pixels.push([pixel.x as f32, pixel.y as f32]);
             }
         }
     }
     // Keypoint rays from the colour camera.
     let mut kp = RaySet::default();
+    let mut kp_pixels = Vec::with_capacity(targets.keypoints.len());
     let r_wc = info.pose.rotation;
     let o_colour = to_f32(&info.pose.translation.vector);
     let dim = if targets.keypoints.is_empty() {
@@ -168,10 +154,17 @@ pub fn frame_rays(
         });
         kp.descriptors
             .extend_from_slice(&targets.descriptors[i * dim..(i + 1) * dim]);
-        if let Some(c) = context {
-            c.sample(k[0] as f64, k[1] as f64, &mut ctx_buf);
-            kp.contexts.extend_from_slice(&ctx_buf);
-        }
+        kp_pixels.push(*k);
+    }
+    if let Some(image) = &context {
+        with_ctx.contexts = ContextTargets::Sampled {
+            image: image.clone(),
+            pixels: ctx_pixels,
+        };
+        kp.contexts = ContextTargets::Sampled {
+            image: image.clone(),
+            pixels: kp_pixels,
+        };
     }
     let mut out = vec![FrameRays {
         pixels: plain,
@@ -205,7 +198,7 @@ mod tests {
 
     /// A feature map whose value encodes where it was read, to check the sampling position.
     struct Where;
-    impl ContextSource for Where {
+    impl ContextImage for Where {
         fn dim(&self) -> usize {
             2
         }
@@ -213,6 +206,22 @@ mod tests {
             out[0] = u as f32;
             out[1] = v as f32;
         }
+        fn all_finite(&self) -> bool {
+            true
+        }
+    }
+
+    fn where_() -> Option<Arc<dyn ContextImage>> {
+        Some(Arc::new(Where))
+    }
+
+    /// The context targets of a set, read as the trainer reads them.
+    fn read(set: &RaySet) -> Vec<f32> {
+        let mut out = Vec::new();
+        for i in 0..set.len() {
+            set.contexts.push_target(i, 2, &mut out);
+        }
+        out
     }
 
     fn frame() -> Frame {
@@ -255,12 +264,13 @@ mod tests {
             descriptors: &[0.6, 0.8],
             depths: &[1.5],
         };
-        let sets = frame_rays(&f, &targets, Some(&Where), &RadialDistortion::NONE, &opts);
+        let sets = frame_rays(&f, &targets, where_(), &RadialDistortion::NONE, &opts);
         assert_eq!(sets.len(), 2);
         let (plain, ctx) = (&sets[0].pixels, &sets[1].pixels);
         assert_eq!(plain.len() + ctx.len(), 16 * 12);
         assert_eq!(ctx.len(), 8 * 6 - 1); // pixel (0, 0) has no depth
-        assert_eq!(ctx.contexts.len(), ctx.len() * 2);
+        let ctx_targets = read(ctx);
+        assert_eq!(ctx_targets.len(), ctx.len() * 2);
         assert!(sets[1].keypoints.is_empty());
         // Pixel ray k of the plain set: the first is pixel (4, 0) (pixel (0, 0) carries no
         // context as it has no depth, so it is plain, with depth 0).
@@ -273,7 +283,7 @@ mod tests {
         let x = 32.0 + (4.0 - 32.0) * 52.5 / 58.5;
         assert!((plain.colours[1][0] - (x * 4.0) as f32 / 255.0).abs() < 1e-3);
         // Context rays read the context at the colour pixel of their point.
-        let (cu, cv) = (ctx.contexts[0], ctx.contexts[1]);
+        let (cu, cv) = (ctx_targets[0], ctx_targets[1]);
         assert!(
             (cu - (32.0 + (8.0 - 32.0) * 52.5 / 58.5) as f32).abs() < 1e-4,
             "{cu}"
@@ -289,7 +299,7 @@ mod tests {
         let q = ray_end(o, d, t);
         assert!((pc - q).norm() < 1e-5);
         assert_eq!(kr.descriptors, vec![0.6, 0.8]);
-        assert_eq!(kr.contexts, vec![10.0, 20.0]);
+        assert_eq!(read(kr), vec![10.0, 20.0]);
         // Every direction is a unit vector.
         for d in plain.directions.iter().chain(&kr.directions) {
             let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
@@ -332,7 +342,7 @@ mod tests {
             pixel_stride: 4,
             context_stride: 8,
         };
-        let sets = frame_rays(&f, &targets, Some(&Where), &lens, &opts);
+        let sets = frame_rays(&f, &targets, where_(), &lens, &opts);
         // The keypoint ray goes through the pinhole pixel of the observed keypoint, which
         // barrel distortion had pulled towards the centre.
         let ideal = lens.undistort(&kc, &Point2::new(60.0, 44.0));
@@ -343,7 +353,7 @@ mod tests {
         let seen = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         assert!((seen - ideal).norm() < 1e-3, "{seen} vs {ideal}");
         // Its context is read at the observed keypoint.
-        assert_eq!(kr.contexts, vec![60.0, 44.0]);
+        assert_eq!(read(kr), vec![60.0, 44.0]);
         // A context pixel ray reads the context where its point is observed: the distorted
         // pinhole projection.
         let ctx = &sets[1].pixels;
@@ -351,8 +361,9 @@ mod tests {
         let q = ray_end(o, d, t);
         let pin = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         let obs = lens.distort(&kc, &pin);
-        assert!((ctx.contexts[0] as f64 - obs.x).abs() < 1e-3);
-        assert!((ctx.contexts[1] as f64 - obs.y).abs() < 1e-3);
+        let ctx_targets = read(ctx);
+        assert!((ctx_targets[0] as f64 - obs.x).abs() < 1e-3);
+        assert!((ctx_targets[1] as f64 - obs.y).abs() < 1e-3);
         assert!((obs - pin).norm() > 0.01);
     }
 }

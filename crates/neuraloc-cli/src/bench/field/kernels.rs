@@ -270,7 +270,8 @@ pub fn synthetic_training_data(
             let c = ((h[0] * 2.0).floor() + (h[1] * 2.0).floor() + (h[2] * 2.0).floor()) as i32;
             let g = if c.rem_euclid(2) == 0 { 0.8 } else { 0.2 };
             set.colours.push([g, 0.5 + 0.4 * h[2] / 1.5, 1.0 - g]);
-            set.contexts.extend((0..ctx_dim).map(|k| feature(h, k)));
+            set.contexts
+                .extend_stored((0..ctx_dim).map(|k| feature(h, k)));
             if with_desc {
                 let desc: Vec<f32> = (0..desc_dim).map(|k| feature(h, k + 1000)).collect();
                 let n = desc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
