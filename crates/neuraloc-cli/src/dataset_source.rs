@@ -15,7 +15,7 @@ pub struct DatasetSource {
     /// The dataset folder.
     pub dir: PathBuf,
     /// The format (7scenes, 7scenes-flat, 12scenes, replica-semnerf, replica-niceslam, tum,
-    /// own); detected from the files when not given.
+    /// scannet, nerfstudio, own); detected from the files when not given.
     #[arg(long)]
     pub format: Option<String>,
     /// The split: official (default), all, blocks, blocks-quick, redkitchen-dev,

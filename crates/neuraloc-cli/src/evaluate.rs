@@ -193,6 +193,40 @@ fn write_exchange_files(
     Ok(())
 }
 
+/// The full method's localized queries as COLMAP images: the poses as in `estimates.txt` (the
+/// pose source's units), each with its camera and the lens it was localized with, named by
+/// its colour image's path in the dataset folder (so COLMAP finds the images there).
+fn colmap_images(
+    results: &Results,
+    dataset: &neuraloc::data::DiskDataset,
+    map: &dyn neuraloc::localize::pipeline::LocalizationMap,
+    cfg: &neuraloc::localize::config::LocalizeConfig,
+) -> Vec<neuraloc::data::colmap_model::ColmapImage> {
+    use neuraloc::data::{Dataset, FrameSource};
+    use neuraloc::evaluate::score::exchange_entries;
+    results
+        .records
+        .iter()
+        .filter_map(|r| {
+            let frame = dataset.frame(&r.name)?;
+            let entry = exchange_entries([(r.name.as_str(), r.estimate?)], &dataset.poses).pop()?;
+            let name = match &frame.source {
+                FrameSource::Files { colour, .. } => colour
+                    .strip_prefix(&dataset.root)
+                    .map(|p| p.to_string_lossy().replace('\\', "/"))
+                    .unwrap_or(entry.name),
+                FrameSource::Synthetic { .. } => entry.name,
+            };
+            Some(neuraloc::data::colmap_model::ColmapImage {
+                name,
+                pose: entry.pose,
+                camera: frame.k_colour,
+                distortion: neuraloc::localize::pipeline::query_lens(map, cfg, &frame.k_colour),
+            })
+        })
+        .collect()
+}
+
 pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     let mut config = crate::config::load(args.config.as_deref())?;
     args.poses.apply(&mut config.poses);
@@ -234,6 +268,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         dump_dir.as_deref(),
     )?;
     neuraloc::evaluate::results::attach_retrieval_quality(&mut all, opened.map.as_ref(), &dataset);
+    let colmap = colmap_images(&all[0], &dataset, opened.map.as_ref(), &cfg);
     drop(opened);
     if let Some(b) = &args.baseline {
         let base = open(b, &cfg)?;
@@ -287,6 +322,12 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     write_report(&main, &args.out)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;
     write_exchange_files(&main, poses, &args.out)?;
+    let colmap_dir = args.out.join("colmap");
+    neuraloc::data::colmap_model::write_colmap_model(&colmap_dir, &colmap)?;
+    eprintln!(
+        "COLMAP model of the localized queries: {} (images named as in the dataset folder)",
+        colmap_dir.display()
+    );
     crate::config::write_effective(&args.out.join("config.toml"), &config, Some(&models))?;
     print!("{}", neuraloc::evaluate::report::markdown(&main));
     eprintln!("report: {}", args.out.join("index.html").display());

@@ -29,6 +29,10 @@ pub struct LocalizeArgs {
     /// Print JSON (one array entry per image) with inliers, matches and timings.
     #[arg(long)]
     pub json: bool,
+    /// Also write the localized images as a COLMAP text model (cameras.txt, images.txt,
+    /// points3D.txt) into this folder, named by their paths as given.
+    #[arg(long, value_name = "DIR")]
+    pub colmap: Option<PathBuf>,
     /// Settings (TOML; `[localize]` and `[features]` are used here; see `neuraloc config
     /// print`). Flags given here win over the file.
     #[arg(long)]
@@ -63,6 +67,7 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let localizer = Localizer::open(&args.map, &cfg.localize, &models)
         .with_context(|| format!("cannot open the map {}", args.map.display()))?;
     let mut records = Vec::new();
+    let mut colmap = Vec::new();
     for path in &args.images {
         let image = image::open(path)
             .with_context(|| format!("cannot read the image {}", path.display()))?
@@ -87,6 +92,14 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
         let l = localizer
             .localize(&image, &k)
             .with_context(|| format!("localizing {}", path.display()))?;
+        if let Some(pose) = l.pose {
+            colmap.push(neuraloc::data::colmap_model::ColmapImage {
+                name: path.display().to_string(),
+                pose,
+                camera: k,
+                distortion: localizer.query_lens(&k),
+            });
+        }
         if args.json {
             let mut v = localizer.to_json(&l);
             v["image"] = serde_json::json!(path.display().to_string());
@@ -130,6 +143,14 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&records)?);
+    }
+    if let Some(dir) = &args.colmap {
+        neuraloc::data::colmap_model::write_colmap_model(dir, &colmap)?;
+        eprintln!(
+            "COLMAP model of {} localized image(s): {}",
+            colmap.len(),
+            dir.display()
+        );
     }
     Ok(())
 }

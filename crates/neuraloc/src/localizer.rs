@@ -125,6 +125,11 @@ impl Localizer {
         *self.opened.map.keyframe(0).intrinsics
     }
 
+    /// The radial distortion a query camera with intrinsics `k` is localized with.
+    pub fn query_lens(&self, k: &Intrinsics) -> crate::geometry::RadialDistortion {
+        crate::localize::pipeline::query_lens(self.opened.map.as_ref(), &self.config, k)
+    }
+
     /// The name of keyframe `i` (e.g. of [`Localization::retrieved`]).
     pub fn keyframe_name(&self, i: usize) -> &str {
         self.opened.map.keyframe(i).name

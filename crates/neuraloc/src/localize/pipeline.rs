@@ -145,6 +145,19 @@ pub trait LocalizationMap: Send + Sync {
     }
 }
 
+/// The lens of a query camera with intrinsics `k`: the configured `query_distortion`, else
+/// the map's guess ([`LocalizationMap::query_distortion`]).
+pub fn query_lens(
+    map: &dyn LocalizationMap,
+    cfg: &LocalizeConfig,
+    k: &Intrinsics,
+) -> RadialDistortion {
+    match cfg.query_distortion.get() {
+        Some([k1, k2]) => RadialDistortion::new(k1, k2),
+        None => map.query_distortion(k),
+    }
+}
+
 /// Features of one query image.
 #[derive(Debug, Clone, Default)]
 pub struct QueryFeatures {
@@ -673,10 +686,7 @@ fn localize_retrieved(
 
     let t = Instant::now();
     // PnP works on pinhole pixels: the keypoints are undistorted first.
-    let lens = match cfg.query_distortion.get() {
-        Some([k1, k2]) => RadialDistortion::new(k1, k2),
-        None => map.query_distortion(k),
-    };
+    let lens = query_lens(map, cfg, k);
     lens.validate(k)
         .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
     let pixels: Vec<Point2<f64>> = q.keypoints[..m]
