@@ -1,6 +1,6 @@
 //! `neuraloc evaluate scene.nlmap DIR --split S --out OUT [--ablations] [--baseline B.nlmap]`:
 //! localizes every query frame of the split, with a progress bar, and writes OUT/results.json,
-//! results.md, trajectory.png, error_cdf.png and index.html. `--ablations` adds the paper's
+//! results.md, trajectory.svg, error_cdf.svg and index.html. `--ablations` adds the paper's
 //! ablation variants as rows (one feature pass for all of them); `--baseline` adds the explicit
 //! baseline map, localized with the same extractor and PnP. The effective config, with its
 //! provenance, goes to OUT/config.toml.

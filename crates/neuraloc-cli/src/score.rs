@@ -20,7 +20,7 @@ pub struct ScoreArgs {
     /// Recall thresholds as CM,DEG pairs (default: 1,1 2,2 5,5 10,5).
     #[arg(long, num_args = 1.., value_name = "CM,DEG")]
     pub thresholds: Vec<String>,
-    /// Also write score.json, score.md and error_cdf.png (the cumulative errors) here.
+    /// Also write score.json, score.md and error_cdf.svg (the cumulative errors) here.
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print the whole score (every frame) as JSON instead of the table.
@@ -64,7 +64,7 @@ pub fn run(args: ScoreArgs) -> anyhow::Result<()> {
     }
     if let Some(out) = &args.out {
         report
-            .write(out)
+            .write(out, &args.estimates.display().to_string())
             .with_context(|| format!("writing the score to {}", out.display()))?;
         eprintln!("score: {}", out.join("score.md").display());
     }

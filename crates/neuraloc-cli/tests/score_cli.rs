@@ -40,7 +40,7 @@ fn scores_the_excerpt_and_writes_its_files() {
         stdout.contains("| 1.14 | 0.137 | 32.0 | 87.0 | 97.0 | 97.0 |"),
         "{stdout}"
     );
-    for f in ["score.json", "score.md", "error_cdf.png"] {
+    for f in ["score.json", "score.md", "error_cdf.svg"] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
 

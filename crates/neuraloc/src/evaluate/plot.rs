@@ -1,36 +1,33 @@
-//! A minimal raster plotter for the evaluation report: axes with numbered ticks, polylines,
-//! dots and crosses on an RGB image, written as PNG with the `image` crate.
+//! The report's figures as SVG, drawn with the `plotters` crate's SVG backend: text is SVG text
+//! (no font files needed), so every figure has a title, axis labels with units and a legend,
+//! and the browser renders it sharp at any size.
 //!
-//! Written by hand because the report needs only lines and markers, and the plotting crates
-//! either need system fonts for any text or pull in a large dependency tree; tick labels use a
-//! built-in 3x5 pixel font (digits, '.', '-'), and the legend lives in index.html.
+//! Two figures: the cumulative error distributions (translation and rotation side by side, one
+//! curve per variant) and the trajectory's top view (truth, estimates, large errors and
+//! failures, each in its own colour and marker).
 
-use image::{Rgb, RgbImage};
+use plotters::prelude::*;
 
-pub type Colour = Rgb<u8>;
-
-pub const BLACK: Colour = Rgb([0, 0, 0]);
-pub const GREY: Colour = Rgb([200, 200, 200]);
-pub const DARK_GREY: Colour = Rgb([110, 110, 110]);
-pub const RED: Colour = Rgb([220, 30, 30]);
-pub const GREEN: Colour = Rgb([20, 150, 60]);
-pub const BLUE: Colour = Rgb([30, 80, 220]);
-
-/// Distinct colours for one curve per variant; the html legend repeats them.
-pub const PALETTE: [Colour; 8] = [
-    Rgb([30, 80, 220]),
-    Rgb([220, 30, 30]),
-    Rgb([20, 150, 60]),
-    Rgb([230, 140, 0]),
-    Rgb([140, 50, 180]),
-    Rgb([0, 160, 170]),
-    Rgb([120, 80, 30]),
-    Rgb([230, 60, 160]),
+/// Distinct colours for one curve per variant; the html table repeats them.
+pub const PALETTE: [RGBColor; 8] = [
+    RGBColor(30, 80, 220),
+    RGBColor(220, 30, 30),
+    RGBColor(20, 150, 60),
+    RGBColor(230, 140, 0),
+    RGBColor(140, 50, 180),
+    RGBColor(0, 160, 170),
+    RGBColor(120, 80, 30),
+    RGBColor(230, 60, 160),
 ];
 
-/// CSS form of a colour, for the html legend.
-pub fn css(c: Colour) -> String {
-    format!("#{:02x}{:02x}{:02x}", c.0[0], c.0[1], c.0[2])
+const TRUTH: RGBColor = RGBColor(20, 150, 60);
+const ESTIMATE: RGBColor = RGBColor(30, 80, 220);
+const WRONG: RGBColor = RGBColor(220, 30, 30);
+const PATH: RGBColor = RGBColor(150, 150, 150);
+
+/// CSS form of a colour, for the html table.
+pub fn css(c: RGBColor) -> String {
+    format!("#{:02x}{:02x}{:02x}", c.0, c.1, c.2)
 }
 
 /// A cumulative distribution as a polyline staircase over `sorted` values out of `n` in all
@@ -39,228 +36,205 @@ pub fn css(c: Colour) -> String {
 pub fn staircase(sorted: &[f64], n: f64, x_end: f64) -> Vec<(f64, f64)> {
     let mut pts = Vec::with_capacity(2 * sorted.len() + 2);
     pts.push((0.0, 0.0));
-    for (i, v) in sorted.iter().enumerate() {
+    for (i, v) in sorted.iter().take_while(|v| **v <= x_end).enumerate() {
         pts.push((*v, i as f64 / n));
         pts.push((*v, (i + 1) as f64 / n));
     }
-    pts.push((x_end, sorted.len() as f64 / n));
+    let reached = sorted.iter().filter(|v| **v <= x_end).count();
+    pts.push((x_end, reached as f64 / n));
     pts
 }
 
-/// One plotting panel: a rectangle of the image mapped to a data range.
-pub struct Panel {
-    pub x0: u32,
-    pub y0: u32,
-    pub w: u32,
-    pub h: u32,
-    pub xmin: f64,
-    pub xmax: f64,
-    pub ymin: f64,
-    pub ymax: f64,
+/// One curve of an error CDF: the errors of the frames that have one, out of `frames` (the
+/// others are failures, which never reach the curve).
+pub struct CdfSeries<'a> {
+    pub label: &'a str,
+    pub colour: RGBColor,
+    pub t_cm: Vec<f64>,
+    pub r_deg: Vec<f64>,
+    pub frames: usize,
 }
 
-impl Panel {
-    /// Data to pixel coordinates (y up).
-    pub fn to_px(&self, x: f64, y: f64) -> (f64, f64) {
-        let fx = (x - self.xmin) / (self.xmax - self.xmin);
-        let fy = (y - self.ymin) / (self.ymax - self.ymin);
-        (
-            self.x0 as f64 + fx * self.w as f64,
-            self.y0 as f64 + (1.0 - fy) * self.h as f64,
-        )
-    }
+fn plot_error<E: std::fmt::Debug>(e: E) -> String {
+    format!("drawing the figure: {e:?}")
+}
 
-    /// A frame, grid lines and numbered ticks at "nice" steps.
-    pub fn draw_axes(&self, img: &mut RgbImage) {
-        for (t, vertical) in ticks(self.xmin, self.xmax)
-            .into_iter()
-            .map(|t| (t, true))
-            .chain(ticks(self.ymin, self.ymax).into_iter().map(|t| (t, false)))
-        {
-            let label = format_tick(t);
-            if vertical {
-                let (px, _) = self.to_px(t, self.ymin);
-                let top = self.y0 as f64;
-                let bottom = (self.y0 + self.h) as f64;
-                line(img, px, top, px, bottom, GREY, 1);
-                let tw = text_width(&label, 2) as f64;
-                text(
-                    img,
-                    (px - tw / 2.0) as i64,
-                    (bottom + 6.0) as i64,
-                    &label,
-                    2,
-                    BLACK,
-                );
-            } else {
-                let (_, py) = self.to_px(self.xmin, t);
-                let left = self.x0 as f64;
-                let right = (self.x0 + self.w) as f64;
-                line(img, left, py, right, py, GREY, 1);
-                let tw = text_width(&label, 2) as i64;
-                text(
-                    img,
-                    self.x0 as i64 - tw - 6,
-                    py as i64 - 5,
-                    &label,
-                    2,
-                    BLACK,
-                );
+/// The cumulative distributions of translation (0-10 cm) and rotation (0-5 deg) errors.
+pub fn error_cdf_svg(title: &str, series: &[CdfSeries]) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (1100, 520)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_error)?;
+        let root = root.titled(title, ("sans-serif", 22)).map_err(plot_error)?;
+        let (left, right) = root.split_horizontally(550);
+        let panels = [
+            (&left, "Translation", "translation error (cm)", 10.0),
+            (&right, "Rotation", "rotation error (deg)", 5.0),
+        ];
+        for (k, (area, caption, x_desc, x_end)) in panels.into_iter().enumerate() {
+            let mut chart = ChartBuilder::on(area)
+                .caption(caption, ("sans-serif", 18))
+                .margin(12)
+                .x_label_area_size(45)
+                .y_label_area_size(60)
+                .build_cartesian_2d(0.0..x_end, 0.0..1.0)
+                .map_err(plot_error)?;
+            chart
+                .configure_mesh()
+                .axis_desc_style(("sans-serif", 15))
+                .label_style(("sans-serif", 13))
+                .x_desc(x_desc)
+                .y_desc("fraction of queries")
+                .y_label_formatter(&|v| format!("{:.0} %", 100.0 * v))
+                .draw()
+                .map_err(plot_error)?;
+            for s in series {
+                let mut e = if k == 0 {
+                    s.t_cm.clone()
+                } else {
+                    s.r_deg.clone()
+                };
+                e.sort_by(f64::total_cmp);
+                let colour = s.colour;
+                chart
+                    .draw_series(LineSeries::new(
+                        staircase(&e, s.frames.max(1) as f64, x_end),
+                        colour.stroke_width(2),
+                    ))
+                    .map_err(plot_error)?
+                    .label(s.label)
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(3))
+                    });
             }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(plot_error)?;
         }
-        let (l, t, r, b) = (
-            self.x0 as f64,
-            self.y0 as f64,
-            (self.x0 + self.w) as f64,
-            (self.y0 + self.h) as f64,
-        );
-        line(img, l, t, r, t, BLACK, 1);
-        line(img, l, b, r, b, BLACK, 1);
-        line(img, l, t, l, b, BLACK, 1);
-        line(img, r, t, r, b, BLACK, 1);
+        root.present().map_err(plot_error)?;
     }
+    Ok(svg)
+}
 
-    /// A polyline through data points, clipped to the panel.
-    pub fn polyline(&self, img: &mut RgbImage, pts: &[(f64, f64)], c: Colour, width: u32) {
-        for w in pts.windows(2) {
-            let (ax, ay) = self.clamp(w[0]);
-            let (bx, by) = self.clamp(w[1]);
-            let (ax, ay) = self.to_px(ax, ay);
-            let (bx, by) = self.to_px(bx, by);
-            line(img, ax, ay, bx, by, c, width);
+/// A query in the top view: its true and estimated centres (in the view's plane) and whether
+/// its error is over the figure's threshold.
+pub struct TopViewQuery {
+    pub truth: (f64, f64),
+    pub estimate: Option<(f64, f64)>,
+    pub off: bool,
+}
+
+/// The trajectory's top view: the true path as a grey line, true centres green, estimates blue
+/// (clipped to the frame), a red segment from an estimate more than `off_cm` away to its
+/// truth, failures as red crosses at the truth. `axes` names the view's two directions.
+pub fn trajectory_svg(
+    title: &str,
+    queries: &[TopViewQuery],
+    axes: (&str, &str),
+    off_cm: f64,
+) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (900, 800)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_error)?;
+        // The range covers the truth with a margin, square so that the plan is not distorted.
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for q in queries {
+            x0 = x0.min(q.truth.0);
+            x1 = x1.max(q.truth.0);
+            y0 = y0.min(q.truth.1);
+            y1 = y1.max(q.truth.1);
         }
-    }
-
-    fn clamp(&self, (x, y): (f64, f64)) -> (f64, f64) {
-        (x.clamp(self.xmin, self.xmax), y.clamp(self.ymin, self.ymax))
-    }
-
-    pub fn dot(&self, img: &mut RgbImage, x: f64, y: f64, radius: f64, c: Colour) {
-        let (px, py) = self.to_px(x, y);
-        disc(img, px, py, radius, c);
-    }
-
-    pub fn cross(&self, img: &mut RgbImage, x: f64, y: f64, half: f64, c: Colour) {
-        let (px, py) = self.to_px(x, y);
-        line(img, px - half, py - half, px + half, py + half, c, 2);
-        line(img, px - half, py + half, px + half, py - half, c, 2);
-    }
-}
-
-/// A white image.
-pub fn blank(width: u32, height: u32) -> RgbImage {
-    RgbImage::from_pixel(width, height, Rgb([255, 255, 255]))
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Colour) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-/// A straight line of the given width (a square brush stepped along the longer axis).
-pub fn line(img: &mut RgbImage, ax: f64, ay: f64, bx: f64, by: f64, c: Colour, width: u32) {
-    if !(ax.is_finite() && ay.is_finite() && bx.is_finite() && by.is_finite()) {
-        return;
-    }
-    let steps = (bx - ax).abs().max((by - ay).abs()).ceil().max(1.0) as usize;
-    let lo = -((width as i64 - 1) / 2);
-    let hi = width as i64 / 2;
-    for s in 0..=steps {
-        let t = s as f64 / steps as f64;
-        let x = (ax + t * (bx - ax)).round() as i64;
-        let y = (ay + t * (by - ay)).round() as i64;
-        for dy in lo..=hi {
-            for dx in lo..=hi {
-                put(img, x + dx, y + dy, c);
-            }
+        if queries.is_empty() {
+            (x0, x1, y0, y1) = (-1.0, 1.0, -1.0, 1.0);
         }
+        let half = 0.5 * (x1 - x0).max(y1 - y0).max(0.1) * 1.15;
+        let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
+        let (xr, yr) = (cx - half..cx + half, cy - half..cy + half);
+        let clip = |(x, y): (f64, f64)| (x.clamp(xr.start, xr.end), y.clamp(yr.start, yr.end));
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(60)
+            .build_cartesian_2d(xr.clone(), yr.clone())
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .axis_desc_style(("sans-serif", 15))
+            .label_style(("sans-serif", 13))
+            .x_desc(axes.0)
+            .y_desc(axes.1)
+            .draw()
+            .map_err(plot_error)?;
+        chart
+            .draw_series(LineSeries::new(
+                queries.iter().map(|q| q.truth),
+                PATH.stroke_width(1),
+            ))
+            .map_err(plot_error)?
+            .label("ground-truth path")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], PATH.stroke_width(2)));
+        chart
+            .draw_series(
+                queries
+                    .iter()
+                    .filter(|q| q.off && q.estimate.is_some())
+                    .map(|q| {
+                        PathElement::new(
+                            vec![q.truth, clip(q.estimate.expect("filtered"))],
+                            WRONG.stroke_width(1),
+                        )
+                    }),
+            )
+            .map_err(plot_error)?
+            .label(format!("estimate more than {off_cm} cm off"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], WRONG.stroke_width(2)));
+        chart
+            .draw_series(
+                queries
+                    .iter()
+                    .map(|q| Circle::new(q.truth, 3, TRUTH.filled())),
+            )
+            .map_err(plot_error)?
+            .label("true camera centre")
+            .legend(|(x, y)| Circle::new((x + 12, y), 4, TRUTH.filled()));
+        chart
+            .draw_series(
+                queries
+                    .iter()
+                    .filter_map(|q| q.estimate)
+                    .map(|e| TriangleMarker::new(clip(e), 4, ESTIMATE.filled())),
+            )
+            .map_err(plot_error)?
+            .label("estimated camera centre")
+            .legend(|(x, y)| TriangleMarker::new((x + 12, y), 5, ESTIMATE.filled()));
+        chart
+            .draw_series(
+                queries
+                    .iter()
+                    .filter(|q| q.estimate.is_none())
+                    .map(|q| Cross::new(q.truth, 6, WRONG.stroke_width(2))),
+            )
+            .map_err(plot_error)?
+            .label("failed query (at its truth)")
+            .legend(|(x, y)| Cross::new((x + 12, y), 5, WRONG.stroke_width(2)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(plot_error)?;
+        root.present().map_err(plot_error)?;
     }
-}
-
-pub fn disc(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: Colour) {
-    if !(cx.is_finite() && cy.is_finite()) {
-        return;
-    }
-    let ri = r.ceil() as i64;
-    for dy in -ri..=ri {
-        for dx in -ri..=ri {
-            if (dx * dx + dy * dy) as f64 <= r * r {
-                put(img, cx.round() as i64 + dx, cy.round() as i64 + dy, c);
-            }
-        }
-    }
-}
-
-/// 3x5 glyphs, one row per u8 (low 3 bits, leftmost pixel in bit 2).
-fn glyph(ch: char) -> Option<[u8; 5]> {
-    Some(match ch {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        _ => return None,
-    })
-}
-
-pub fn text_width(s: &str, scale: u32) -> u32 {
-    s.chars().count() as u32 * 4 * scale
-}
-
-/// Draws digits, '.' and '-' (other characters leave a gap).
-pub fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, scale: u32, c: Colour) {
-    let sc = scale as i64;
-    for (i, ch) in s.chars().enumerate() {
-        let Some(rows) = glyph(ch) else { continue };
-        let gx = x + i as i64 * 4 * sc;
-        for (ry, bits) in rows.iter().enumerate() {
-            for rx in 0..3 {
-                if bits & (4 >> rx) != 0 {
-                    for dy in 0..sc {
-                        for dx in 0..sc {
-                            put(img, gx + rx * sc + dx, y + ry as i64 * sc + dy, c);
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// Tick positions at a 1-2-5 step giving about 5 intervals.
-pub fn ticks(lo: f64, hi: f64) -> Vec<f64> {
-    if !lo.is_finite() || !hi.is_finite() || hi <= lo {
-        return Vec::new();
-    }
-    let raw = (hi - lo) / 5.0;
-    let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .iter()
-        .map(|m| m * mag)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * mag);
-    let first = (lo / step).ceil() as i64;
-    let last = (hi / step).floor() as i64;
-    (first..=last).map(|k| k as f64 * step).collect()
-}
-
-fn format_tick(t: f64) -> String {
-    let t = if t.abs() < 1e-12 { 0.0 } else { t };
-    if (t - t.round()).abs() < 1e-9 {
-        format!("{}", t.round() as i64)
-    } else if (t * 10.0 - (t * 10.0).round()).abs() < 1e-9 {
-        format!("{t:.1}")
-    } else {
-        format!("{t:.2}")
-    }
+    Ok(svg)
 }
 
 #[cfg(test)]
@@ -268,36 +242,65 @@ mod tests {
     use super::*;
 
     #[test]
-    fn ticks_are_nice_and_inside() {
-        assert_eq!(ticks(0.0, 10.0), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
-        let t = ticks(-0.37, 1.21);
-        assert!(t.iter().all(|v| *v >= -0.37 && *v <= 1.21));
-        assert_eq!(t, vec![0.0, 0.5, 1.0]);
-        assert!(ticks(1.0, 1.0).is_empty());
-        assert!(ticks(0.0, f64::NAN).is_empty());
+    fn the_cdf_staircase_steps_once_per_frame_and_stops_at_the_axis_end() {
+        let pts = staircase(&[1.0, 2.0, 20.0], 4.0, 10.0);
+        assert_eq!(
+            pts,
+            vec![
+                (0.0, 0.0),
+                (1.0, 0.0),
+                (1.0, 0.25),
+                (2.0, 0.25),
+                (2.0, 0.5),
+                (10.0, 0.5)
+            ]
+        );
     }
 
     #[test]
-    fn drawing_marks_the_expected_pixels_and_clips() {
-        let mut img = blank(50, 40);
-        let p = Panel {
-            x0: 10,
-            y0: 10,
-            w: 30,
-            h: 20,
-            xmin: 0.0,
-            xmax: 1.0,
-            ymin: 0.0,
-            ymax: 1.0,
+    fn figures_carry_titles_axis_labels_and_legends_as_svg_text() {
+        let s = CdfSeries {
+            label: "neural/full",
+            colour: PALETTE[0],
+            t_cm: vec![0.5, 1.0, 3.0],
+            r_deg: vec![0.1, 0.2, 0.3],
+            frames: 4,
         };
-        p.dot(&mut img, 0.5, 0.5, 1.0, RED);
-        assert_eq!(*img.get_pixel(25, 20), RED);
-        // Far outside the image: no panic.
-        line(&mut img, -100.0, -100.0, 500.0, 300.0, BLUE, 3);
-        disc(&mut img, f64::NAN, 0.0, 3.0, BLUE);
-        text(&mut img, 0, 0, "1.5-x", 1, BLACK);
-        assert_eq!(*img.get_pixel(1, 0), BLACK); // the top bar of "1" is its middle pixel
-        assert_eq!(format_tick(2.0), "2");
-        assert_eq!(format_tick(0.5), "0.5");
+        let svg = error_cdf_svg("Error CDF", &[s]).unwrap();
+        for text in [
+            "Error CDF",
+            "translation error (cm)",
+            "rotation error (deg)",
+            "fraction of queries",
+            "neural/full",
+        ] {
+            assert!(svg.contains(text), "{text} missing");
+        }
+        assert!(svg.contains("<text"), "text is SVG text");
+        let q = |t, e, off| TopViewQuery {
+            truth: t,
+            estimate: e,
+            off,
+        };
+        let svg = trajectory_svg(
+            "Trajectory",
+            &[
+                q((0.0, 0.0), Some((0.01, 0.0)), false),
+                q((1.0, 0.5), Some((3.0, 0.5)), true),
+                q((2.0, 1.0), None, true),
+            ],
+            ("x (m)", "y (m)"),
+            5.0,
+        )
+        .unwrap();
+        for text in [
+            "Trajectory",
+            "x (m)",
+            "true camera centre",
+            "estimated camera centre",
+            "failed query",
+        ] {
+            assert!(svg.contains(text), "{text} missing");
+        }
     }
 }

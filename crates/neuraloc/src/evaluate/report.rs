@@ -1,10 +1,11 @@
 //! The evaluation report in an output folder: `results.json`, `results.md` (one table row per
-//! variant: the method, each ablation, the baseline map), `trajectory.png` (top view of the
+//! variant: the method, each ablation, the baseline map), `trajectory.svg` (top view of the
 //! ground-truth and estimated camera centres of the main variant, failures marked),
-//! `error_cdf.png` (cumulative translation and rotation errors, one curve per variant) and
-//! `index.html` showing the table and the plots together. Every file is written atomically.
+//! `error_cdf.svg` (cumulative translation and rotation errors, one curve per variant) and
+//! `index.html` showing the table (sortable by any column) and the figures together, the
+//! figures inline so that the page is one file. Every file is written atomically.
 
-use super::plot::{self, Panel, BLUE, DARK_GREY, GREEN, PALETTE, RED};
+use super::plot::{self, CdfSeries, TopViewQuery, PALETTE};
 use super::results::{write_atomic, Results, ResultsError};
 use crate::geometry::metrics::markdown_table;
 use nalgebra::{Matrix3, Vector3};
@@ -19,11 +20,8 @@ pub enum ReportError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{path}: could not encode the PNG: {source}")]
-    Png {
-        path: PathBuf,
-        source: image::ImageError,
-    },
+    #[error("{path}: {message}")]
+    Plot { path: PathBuf, message: String },
 }
 
 /// Writes every report file into `out` (created if missing).
@@ -35,30 +33,22 @@ pub fn write_report(results: &Results, out: &Path) -> Result<(), ReportError> {
     results.write_json(&out.join("results.json"))?;
     let md = markdown(results);
     write_text(&out.join("results.md"), &md)?;
-    write_png(&out.join("trajectory.png"), &trajectory_plot(results))?;
-    write_png(&out.join("error_cdf.png"), &cdf_plot(results))?;
-    write_text(&out.join("index.html"), &html(results))?;
+    let figure = |name: &str, svg: Result<String, String>| {
+        let path = out.join(name);
+        svg.map_err(|message| ReportError::Plot {
+            path: path.clone(),
+            message,
+        })
+        .and_then(|svg| write_text(&path, &svg).map(|()| svg))
+    };
+    let trajectory = figure("trajectory.svg", trajectory_svg(results))?;
+    let cdf = figure("error_cdf.svg", cdf_svg(results))?;
+    write_text(&out.join("index.html"), &html(results, &trajectory, &cdf))?;
     Ok(())
 }
 
 fn write_text(path: &Path, text: &str) -> Result<(), ReportError> {
     write_atomic(path, text.as_bytes()).map_err(|source| ReportError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
-}
-
-fn write_png(path: &Path, img: &image::RgbImage) -> Result<(), ReportError> {
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .map_err(|source| ReportError::Png {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    write_atomic(path, &bytes).map_err(|source| ReportError::Io {
         path: path.to_path_buf(),
         source,
     })
@@ -155,113 +145,60 @@ fn top_view_axes(centres: &[Vector3<f64>]) -> (Vector3<f64>, Vector3<f64>, Vecto
     (mean, e0, e1)
 }
 
-/// Top view of the main variant: ground truth as a grey line with green dots, estimates as
-/// blue dots joined to their truth by a red segment when off by more than 5 cm, failures as red
-/// crosses at the true position.
-pub fn trajectory_plot(results: &Results) -> image::RgbImage {
-    let (w, h) = (900u32, 760u32);
-    let mut img = plot::blank(w, h);
+/// Top view of the main variant (see [`plot::trajectory_svg`]), in the plane of the two main
+/// directions of the camera path.
+pub fn trajectory_svg(results: &Results) -> Result<String, String> {
     let centre = |q: &[f64; 7]| Vector3::new(q[4], q[5], q[6]);
     let truths: Vec<Vector3<f64>> = results.records.iter().map(|r| centre(&r.truth)).collect();
-    if truths.is_empty() {
-        return img;
-    }
     let (mean, e0, e1) = top_view_axes(&truths);
     let flat = |p: &Vector3<f64>| ((p - mean).dot(&e0), (p - mean).dot(&e1));
-    let gt2: Vec<(f64, f64)> = truths.iter().map(flat).collect();
-    let est2: Vec<Option<(f64, f64)>> = results
+    let queries: Vec<TopViewQuery> = results
         .records
         .iter()
-        .map(|r| r.estimate.as_ref().map(|q| flat(&centre(q))))
+        .zip(&truths)
+        .map(|(r, t)| TopViewQuery {
+            truth: flat(t),
+            estimate: r.estimate.as_ref().map(|q| flat(&centre(q))),
+            off: r.t_cm.unwrap_or(f64::INFINITY) > TRAJECTORY_OFF_CM,
+        })
         .collect();
-    // The range covers the ground truth with a margin; wild estimates are clipped at the border.
-    let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in &gt2 {
-        xmin = xmin.min(x);
-        xmax = xmax.max(x);
-        ymin = ymin.min(y);
-        ymax = ymax.max(y);
-    }
-    let span = (xmax - xmin).max(ymax - ymin).max(0.1) * 1.15;
-    let (cx, cy) = (0.5 * (xmin + xmax), 0.5 * (ymin + ymax));
-    let (pw, ph) = (w - 110, h - 90);
-    let aspect = pw as f64 / ph as f64;
-    let panel = Panel {
-        x0: 80,
-        y0: 30,
-        w: pw,
-        h: ph,
-        xmin: cx - 0.5 * span * aspect,
-        xmax: cx + 0.5 * span * aspect,
-        ymin: cy - 0.5 * span,
-        ymax: cy + 0.5 * span,
-    };
-    panel.draw_axes(&mut img);
-    panel.polyline(&mut img, &gt2, DARK_GREY, 1);
-    for (i, rec) in results.records.iter().enumerate() {
-        let (gx, gy) = gt2[i];
-        match est2[i] {
-            Some((ex, ey)) => {
-                if rec.t_cm.unwrap_or(f64::INFINITY) > 5.0 {
-                    panel.polyline(&mut img, &[(gx, gy), (ex, ey)], RED, 1);
-                }
-                panel.dot(&mut img, gx, gy, 2.0, GREEN);
-                let (ex, ey) = (
-                    ex.clamp(panel.xmin, panel.xmax),
-                    ey.clamp(panel.ymin, panel.ymax),
-                );
-                panel.dot(&mut img, ex, ey, 2.0, BLUE);
-            }
-            None => panel.cross(&mut img, gx, gy, 6.0, RED),
-        }
-    }
-    img
+    plot::trajectory_svg(
+        &format!("Trajectory, top view: {}", results.variant),
+        &queries,
+        (
+            "metres along the path's main direction",
+            "metres along its second direction",
+        ),
+        TRAJECTORY_OFF_CM,
+    )
 }
 
-/// Cumulative distribution of translation (left, 0-10 cm) and rotation (right, 0-5 deg)
-/// errors, one curve per variant in [`PALETTE`] order; failures never reach the curve.
-pub fn cdf_plot(results: &Results) -> image::RgbImage {
-    let (w, h) = (1100u32, 480u32);
-    let mut img = plot::blank(w, h);
-    let panels = [
-        Panel {
-            x0: 70,
-            y0: 20,
-            w: 450,
-            h: 400,
-            xmin: 0.0,
-            xmax: 10.0,
-            ymin: 0.0,
-            ymax: 1.0,
-        },
-        Panel {
-            x0: 620,
-            y0: 20,
-            w: 450,
-            h: 400,
-            xmin: 0.0,
-            xmax: 5.0,
-            ymin: 0.0,
-            ymax: 1.0,
-        },
-    ];
-    for p in &panels {
-        p.draw_axes(&mut img);
-    }
-    for (k, r) in results.all_variants().iter().enumerate() {
-        let colour = PALETTE[k % PALETTE.len()];
-        let n = r.records.len().max(1) as f64;
-        for (p, pick) in panels.iter().zip([0usize, 1]) {
-            let mut e: Vec<f64> = r
-                .records
-                .iter()
-                .filter_map(|q| if pick == 0 { q.t_cm } else { q.r_deg })
-                .collect();
-            e.sort_by(|a, b| a.total_cmp(b));
-            p.polyline(&mut img, &plot::staircase(&e, n, p.xmax), colour, 2);
-        }
-    }
-    img
+/// An estimate further than this from its truth is joined to it in the top view.
+const TRAJECTORY_OFF_CM: f64 = 5.0;
+
+/// Cumulative translation and rotation errors, one curve per variant in [`PALETTE`] order.
+pub fn cdf_svg(results: &Results) -> Result<String, String> {
+    let variants = results.all_variants();
+    let series: Vec<CdfSeries> = variants
+        .iter()
+        .enumerate()
+        .map(|(k, r)| CdfSeries {
+            label: &r.variant,
+            colour: PALETTE[k % PALETTE.len()],
+            t_cm: r.records.iter().filter_map(|q| q.t_cm).collect(),
+            r_deg: r.records.iter().filter_map(|q| q.r_deg).collect(),
+            frames: r.records.len(),
+        })
+        .collect();
+    plot::error_cdf_svg(
+        &format!("Cumulative localization error, split {}", results.split),
+        &series,
+    )
+}
+
+/// An SVG document without its XML prolog, to inline it into html.
+fn inline_svg(svg: &str) -> &str {
+    svg.find("<svg").map_or(svg, |i| &svg[i..])
 }
 
 fn escape(s: &str) -> String {
@@ -271,15 +208,15 @@ fn escape(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// index.html: the tables as html, the legend, and both plots.
-pub fn html(results: &Results) -> String {
+/// index.html: the table (click a header to sort by it) and both figures, inline.
+pub fn html(results: &Results, trajectory_svg: &str, cdf_svg: &str) -> String {
     let variants = results.all_variants();
     let fmt = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or("inf".into());
     let pct = |v: f64| format!("{:.1}", 100.0 * v);
     let mut rows = String::new();
     for (k, r) in variants.iter().enumerate() {
         rows.push_str(&format!(
-            "<tr><td><span style=\"color:{}\">&#9632;</span> {}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.1}</td><td>{:.1}</td></tr>\n",
+            "<tr><td data-v=\"{k}\"><span style=\"color:{}\">&#9632;</span> {}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.1}</td><td>{:.1}</td></tr>\n",
             plot::css(PALETTE[k % PALETTE.len()]),
             escape(&r.variant),
             r.summary.queries,
@@ -296,25 +233,42 @@ pub fn html(results: &Results) -> String {
         ));
     }
     format!(
-        r#"<!doctype html>
+        r##"<!doctype html>
 <html><head><meta charset="utf-8"><title>neuraloc results: {split}</title>
-<style>body{{font-family:sans-serif;margin:2em}} table{{border-collapse:collapse}} td,th{{border:1px solid #bbb;padding:4px 8px;text-align:right}} td:first-child{{text-align:left}}</style>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1150px}} table{{border-collapse:collapse}} td,th{{border:1px solid #bbb;padding:4px 8px;text-align:right}} td:first-child,th:first-child{{text-align:left}} th{{cursor:pointer;background:#f2f2f2;user-select:none}} th[aria-sort]::after{{content:" \25B4"}} th[aria-sort=descending]::after{{content:" \25BE"}} figure{{margin:1em 0}} svg{{max-width:100%;height:auto}}</style>
 </head><body>
 <h1>Localization results: split <code>{split}</code></h1>
-<p>Map: <code>{map}</code>. Medians count failed queries as infinite (inf). Recalls in %.</p>
-<table><tr><th>variant</th><th>queries</th><th>failures</th><th>median t (cm)</th><th>median R (deg)</th><th>1cm/1deg</th><th>2cm/2deg</th><th>5cm/5deg</th><th>10cm/5deg</th><th>map (MB)</th><th>ms median</th><th>ms p95</th></tr>
-{rows}</table>
-<h2>Trajectory (top view, variant <code>{main}</code>)</h2>
-<p>Grey line and green dots: ground truth; blue dots: estimates (a red segment joins an estimate more than 5 cm off to its truth); red crosses: failed queries. Axes in metres, in the plane of the two main directions of the camera path.</p>
-<img src="trajectory.png" alt="trajectory top view">
+<p>Map: <code>{map}</code>. Medians count failed queries as infinite (inf). Recalls in %. Click a column header to sort.</p>
+<table id="results"><thead><tr><th>variant</th><th>queries</th><th>failures</th><th>median t (cm)</th><th>median R (deg)</th><th>1cm/1deg</th><th>2cm/2deg</th><th>5cm/5deg</th><th>10cm/5deg</th><th>map (MB)</th><th>ms median</th><th>ms p95</th></tr></thead>
+<tbody>
+{rows}</tbody></table>
 <h2>Error CDF</h2>
-<p>Fraction of queries with translation error (left, cm) and rotation error (right, degrees) below the value; one curve per variant, coloured as in the table.</p>
-<img src="error_cdf.png" alt="error CDF">
+<figure id="error-cdf">{cdf}</figure>
+<h2>Trajectory</h2>
+<figure id="trajectory">{trajectory}</figure>
+<script>
+// Sorts the table by a column: numbers as numbers ("inf" last), text as text; a second click
+// reverses the order.
+document.querySelectorAll("#results th").forEach((th, col) => th.addEventListener("click", () => {{
+  const body = document.querySelector("#results tbody");
+  const down = th.getAttribute("aria-sort") === "ascending";
+  document.querySelectorAll("#results th").forEach(h => h.removeAttribute("aria-sort"));
+  th.setAttribute("aria-sort", down ? "descending" : "ascending");
+  const key = td => {{ const t = td.dataset.v ?? td.textContent.trim(); const n = t === "inf" ? Infinity : parseFloat(t); return isNaN(n) ? t : n; }};
+  const rows = [...body.rows].sort((a, b) => {{
+    const x = key(a.cells[col]), y = key(b.cells[col]);
+    const c = typeof x === "number" && typeof y === "number" ? x - y : String(x).localeCompare(String(y));
+    return down ? -c : c;
+  }});
+  rows.forEach(r => body.appendChild(r));
+}}));
+</script>
 </body></html>
-"#,
+"##,
         split = escape(&results.split),
         map = escape(&results.map),
-        main = escape(&results.variant),
+        cdf = inline_svg(cdf_svg),
+        trajectory = inline_svg(trajectory_svg),
     )
 }
 
@@ -365,8 +319,8 @@ mod tests {
         for f in [
             "results.json",
             "results.md",
-            "trajectory.png",
-            "error_cdf.png",
+            "trajectory.svg",
+            "error_cdf.svg",
             "index.html",
         ] {
             assert!(dir.path().join(f).is_file(), "{f} missing");
@@ -377,22 +331,26 @@ mod tests {
             "{md}"
         );
         let html = std::fs::read_to_string(dir.path().join("index.html")).unwrap();
-        assert!(html.contains("trajectory.png") && html.contains("descriptors_nn"));
-        let traj = image::open(dir.path().join("trajectory.png"))
-            .unwrap()
-            .to_rgb8();
-        let count = |img: &image::RgbImage, c| img.pixels().filter(|p| **p == c).count();
-        // Failures are drawn as red crosses, estimates as blue dots.
+        assert!(html.contains("descriptors_nn") && html.contains("aria-sort"));
+        // Both figures are inline, with their legends: a curve per variant, and in the top
+        // view a marker per failure (6 of 60) and per estimate (54).
+        assert_eq!(html.matches("<svg").count(), 2);
+        let traj = std::fs::read_to_string(dir.path().join("trajectory.svg")).unwrap();
+        assert!(traj.contains("failed query") && traj.contains("estimated camera centre"));
+        let cdf = std::fs::read_to_string(dir.path().join("error_cdf.svg")).unwrap();
+        for (k, name) in ["full", "descriptors_nn"].iter().enumerate() {
+            assert!(cdf.contains(name), "{name} not in the legend");
+            let stroke = plot::css(PALETTE[k]).to_uppercase();
+            assert!(
+                cdf.to_uppercase().matches(&stroke).count() >= 3,
+                "no curve in {stroke}"
+            );
+        }
+        // A marker per estimate: 54 triangles (the legend's own is one more).
         assert!(
-            count(&traj, RED) > 6 * 10,
-            "red pixels {}",
-            count(&traj, RED)
+            traj.matches("<polygon").count() >= 54,
+            "estimates not drawn"
         );
-        assert!(count(&traj, BLUE) > 50);
-        let cdf = image::open(dir.path().join("error_cdf.png"))
-            .unwrap()
-            .to_rgb8();
-        assert!(count(&cdf, PALETTE[0]) > 100 && count(&cdf, PALETTE[1]) > 100);
     }
 
     #[test]

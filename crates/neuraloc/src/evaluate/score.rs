@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use neuraloc_data::{frame_key, PoseEntry, PoseList, PoseProvenance};
 use serde::Serialize;
 
-use crate::evaluate::plot::{self, Panel, PALETTE};
+use crate::evaluate::plot;
 use crate::evaluate::record::QueryRecord;
 use crate::geometry::metrics::{median_with_failures, pose_error, RECALL_THRESHOLDS};
 use crate::geometry::pose::pose_from_quaternion;
@@ -176,43 +176,29 @@ impl ScoreReport {
         s
     }
 
-    /// The cumulative distribution of the translation (0-10 cm) and rotation (0-5 deg) errors.
-    pub fn cdf_plot(&self) -> image::RgbImage {
-        let mut img = plot::blank(1100, 480);
-        let panel = |x0, xmax| Panel {
-            x0,
-            y0: 20,
-            w: 450,
-            h: 400,
-            xmin: 0.0,
-            xmax,
-            ymin: 0.0,
-            ymax: 1.0,
-        };
-        let n = self.per_frame.len().max(1) as f64;
-        for (p, pick) in [(panel(70, 10.0), 0), (panel(620, 5.0), 1)] {
-            p.draw_axes(&mut img);
-            let mut e: Vec<f64> = self
-                .per_frame
-                .iter()
-                .filter_map(|f| if pick == 0 { f.t_cm } else { f.r_deg })
-                .collect();
-            e.sort_by(f64::total_cmp);
-            p.polyline(&mut img, &plot::staircase(&e, n, p.xmax), PALETTE[0], 2);
-        }
-        img
+    /// The cumulative distribution of the translation (0-10 cm) and rotation (0-5 deg) errors,
+    /// as SVG.
+    pub fn cdf_svg(&self, label: &str) -> Result<String, String> {
+        plot::error_cdf_svg(
+            "Cumulative localization error",
+            &[plot::CdfSeries {
+                label,
+                colour: plot::PALETTE[0],
+                t_cm: self.per_frame.iter().filter_map(|f| f.t_cm).collect(),
+                r_deg: self.per_frame.iter().filter_map(|f| f.r_deg).collect(),
+                frames: self.per_frame.len(),
+            }],
+        )
     }
 
-    /// Writes `score.json`, `score.md` and `error_cdf.png` into `out` (created).
-    pub fn write(&self, out: &Path) -> std::io::Result<()> {
+    /// Writes `score.json`, `score.md` and `error_cdf.svg` (its curve labelled `label`) into
+    /// `out` (created).
+    pub fn write(&self, out: &Path, label: &str) -> std::io::Result<()> {
         std::fs::create_dir_all(out)?;
         let json = serde_json::to_vec_pretty(self).expect("the score serialises");
         neuraloc_util::fs::write_atomically(&out.join("score.json"), &json)?;
         neuraloc_util::fs::write_atomically(&out.join("score.md"), self.markdown().as_bytes())?;
-        let mut png = Vec::new();
-        self.cdf_plot()
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-            .map_err(std::io::Error::other)?;
-        neuraloc_util::fs::write_atomically(&out.join("error_cdf.png"), &png)
+        let svg = self.cdf_svg(label).map_err(std::io::Error::other)?;
+        neuraloc_util::fs::write_atomically(&out.join("error_cdf.svg"), svg.as_bytes())
     }
 }
