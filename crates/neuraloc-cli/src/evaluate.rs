@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use neuraloc::evaluate::matches::MatchDump;
-use neuraloc::evaluate::{run_queries, write_report, Results, RunEvent};
+use neuraloc::evaluate::{evaluate_variants, write_report, Results, RunEvent};
 use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
 use std::path::{Path, PathBuf};
@@ -105,12 +105,14 @@ fn evaluate_one(
         .transpose()
         .context("starting the match dump")?;
     let mut dump_error = None;
-    let records = run_queries(
-        opened.map.as_ref(),
+    let results = evaluate_variants(
+        opened,
         &featurizer,
         dataset,
         cfg,
         variants,
+        names,
+        split,
         limit,
         &mut |event| match event {
             RunEvent::QueryDone { done, query } => {
@@ -137,41 +139,21 @@ fn evaluate_one(
             eprintln!("matches: {}", p.display());
         }
     }
-    let map_name = opened.path.display().to_string();
-    records
-        .into_iter()
-        .zip(names)
-        .map(|(recs, name)| {
-            Results::from_records(
-                name.clone(),
-                map_name.clone(),
-                split,
-                opened.bytes,
-                opened.mapping_seconds,
-                recs,
-            )
-            .map_err(anyhow::Error::from)
-        })
-        .collect()
+    Ok(results)
 }
 
 /// Writes OUT/estimates.txt (the full method's estimates) and OUT/truth.txt (the queries'
 /// ground truth) in the exchange format, in the pose source's own units and names, so that
 /// `neuraloc score` or anyone's tool scores them; when the source's units are not metres, says
 /// the score in those units too.
-fn write_exchange_files(
+fn write_and_score_exchange_files(
     results: &Results,
     poses: &neuraloc::data::PoseProvenance,
     out: &Path,
 ) -> anyhow::Result<()> {
-    use neuraloc::data::pose_list::write_pose_list;
     use neuraloc::data::{PoseEntry, PoseList};
-    use neuraloc::evaluate::score::{default_thresholds, estimates_of, score, truths_of};
-    let estimates = estimates_of(&results.records, poses);
-    let truth = truths_of(&results.records, poses);
-    let (est_path, truth_path) = (out.join("estimates.txt"), out.join("truth.txt"));
-    write_pose_list(&est_path, &estimates)?;
-    write_pose_list(&truth_path, &truth)?;
+    use neuraloc::evaluate::score::{default_thresholds, score, write_exchange_files};
+    let [(est_path, estimates), (truth_path, truth)] = write_exchange_files(results, poses, out)?;
     eprintln!(
         "estimates: {} (truth: {}; world to camera, `neuraloc score` scores them)",
         est_path.display(),
@@ -267,7 +249,6 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         args.limit,
         dump_dir.as_deref(),
     )?;
-    neuraloc::evaluate::results::attach_retrieval_quality(&mut all, opened.map.as_ref(), &dataset);
     let colmap = colmap_images(&all[0], &dataset, opened.map.as_ref(), &cfg);
     drop(opened);
     if let Some(b) = &args.baseline {
@@ -321,7 +302,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     }
     write_report(&main, &args.out)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;
-    write_exchange_files(&main, poses, &args.out)?;
+    write_and_score_exchange_files(&main, poses, &args.out)?;
     let colmap_dir = args.out.join("colmap");
     neuraloc::data::colmap_model::write_colmap_model(&colmap_dir, &colmap)?;
     eprintln!(

@@ -135,6 +135,16 @@ impl Localizer {
         self.opened.map.keyframe(i).name
     }
 
+    /// The opened map: its file, header and the map itself.
+    pub fn opened(&self) -> &OpenedMap {
+        &self.opened
+    }
+
+    /// The query networks, for the map's features.
+    pub fn featurizer(&self) -> &dyn QueryFeaturizer {
+        self.featurizer.as_ref()
+    }
+
     pub fn map(&self) -> &dyn LocalizationMap {
         self.opened.map.as_ref()
     }

@@ -18,4 +18,4 @@ pub mod truth;
 
 pub use report::{write_report, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};
-pub use run::{run_queries, EvalError, RunEvent};
+pub use run::{evaluate_variants, run_queries, EvalError, RunEvent};

@@ -21,6 +21,8 @@ pub enum EvalError {
     NoQueries,
     #[error(transparent)]
     Localize(#[from] LocalizeError),
+    #[error(transparent)]
+    Results(#[from] super::results::ResultsError),
 }
 
 /// What [`run_queries`] reports as it goes.
@@ -172,4 +174,49 @@ pub fn run_queries(
         });
     }
     Ok(out)
+}
+
+/// [`run_queries`] on an opened map, each variant's records gathered into [`Results`] named by
+/// `names` (one per variant), with the retrieval quality attached: an evaluation as the CLI
+/// and the Python package report it.
+///
+/// [`Results`]: super::results::Results
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_variants(
+    opened: &crate::localize::OpenedMap,
+    featurizer: &dyn QueryFeaturizer,
+    dataset: &dyn Dataset,
+    cfg: &LocalizeConfig,
+    variants: &[Variant],
+    names: &[String],
+    split: &str,
+    limit: Option<usize>,
+    on_event: &mut dyn FnMut(RunEvent),
+) -> Result<Vec<super::results::Results>, EvalError> {
+    let records = run_queries(
+        opened.map.as_ref(),
+        featurizer,
+        dataset,
+        cfg,
+        variants,
+        limit,
+        on_event,
+    )?;
+    let map_name = opened.path.display().to_string();
+    let mut results = records
+        .into_iter()
+        .zip(names)
+        .map(|(recs, name)| {
+            super::results::Results::from_records(
+                name.clone(),
+                map_name.clone(),
+                split,
+                opened.bytes,
+                opened.mapping_seconds,
+                recs,
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    super::results::attach_retrieval_quality(&mut results, opened.map.as_ref(), dataset);
+    Ok(results)
 }

@@ -86,6 +86,29 @@ pub fn estimates_of(records: &[QueryRecord], provenance: &PoseProvenance) -> Vec
     )
 }
 
+/// Writes `out/estimates.txt` (the estimates of `results`) and `out/truth.txt` (its queries'
+/// ground truth) in the exchange format, each atomically; gives each path with its entries.
+pub fn write_exchange_files(
+    results: &super::Results,
+    provenance: &PoseProvenance,
+    out: &Path,
+) -> Result<[(std::path::PathBuf, Vec<PoseEntry>); 2], neuraloc_data::DataError> {
+    let files = [
+        (
+            out.join("estimates.txt"),
+            estimates_of(&results.records, provenance),
+        ),
+        (
+            out.join("truth.txt"),
+            truths_of(&results.records, provenance),
+        ),
+    ];
+    for (path, entries) in &files {
+        neuraloc_data::pose_list::write_pose_list(path, entries)?;
+    }
+    Ok(files)
+}
+
 /// An evaluation's ground truth as a pose list ([`exchange_entries`]).
 pub fn truths_of(records: &[QueryRecord], provenance: &PoseProvenance) -> Vec<PoseEntry> {
     exchange_entries(
