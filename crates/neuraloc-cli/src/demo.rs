@@ -154,6 +154,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         limit: None,
         models: Some(models),
         dump_matches: false,
+        show_worst: 6,
+        show_query: Vec::new(),
     })?;
     Ok(())
 }

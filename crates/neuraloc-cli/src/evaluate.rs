@@ -8,10 +8,12 @@
 use anyhow::{bail, Context};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use neuraloc::evaluate::match_view::{chosen_queries, write_query_views, KeptMatches};
 use neuraloc::evaluate::matches::MatchDump;
-use neuraloc::evaluate::{evaluate_variants, write_report, Results, RunEvent};
+use neuraloc::evaluate::{evaluate_variants, write_report_with, Results, RunEvent};
 use neuraloc::localize::maps::preload_candidates;
 use neuraloc::localize::{open_map, LocalizeConfig, ModelFeaturizer, OpenedMap, Variant};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use crate::pose_args::PoseArgs;
@@ -61,6 +63,13 @@ pub struct EvaluateArgs {
     /// intrinsics, truth and estimate to OUT/matches/<variant>.jsonl.
     #[arg(long)]
     pub dump_matches: bool,
+    /// Draw this many of the worst queries (failures first, then by translation error) in
+    /// the report: matches on the query, lines into the retrieved keyframe.
+    #[arg(long, default_value_t = 6, value_name = "N")]
+    pub show_worst: usize,
+    /// Also draw this query (a frame name; repeatable).
+    #[arg(long, value_name = "NAME")]
+    pub show_query: Vec<String>,
 }
 
 fn open(path: &Path, cfg: &LocalizeConfig) -> anyhow::Result<OpenedMap> {
@@ -84,6 +93,7 @@ fn evaluate_one(
     models: &Path,
     limit: Option<usize>,
     dump_dir: Option<&Path>,
+    mut keep: Option<&mut HashMap<String, KeptMatches>>,
 ) -> anyhow::Result<Vec<Results>> {
     let featurizer = ModelFeaturizer::for_map(
         &opened.header.features,
@@ -126,6 +136,15 @@ fn evaluate_one(
             } => {
                 if let (Some(d), None) = (dump.as_mut(), &dump_error) {
                     dump_error = d.record(variant, query, localization).err();
+                }
+                if let (Some(kept), 0) = (keep.as_deref_mut(), variant) {
+                    kept.insert(
+                        query.name.clone(),
+                        KeptMatches {
+                            correspondences: localization.correspondences.clone(),
+                            keyframe: localization.retrieved.first().map(|&(i, _)| i),
+                        },
+                    );
                 }
             }
         },
@@ -238,6 +257,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         .iter()
         .map(|v| format!("{kind}/{}", v.name()))
         .collect();
+    let mut kept = HashMap::new();
     let mut all = evaluate_one(
         &opened,
         &dataset,
@@ -248,8 +268,20 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         &models,
         args.limit,
         dump_dir.as_deref(),
+        Some(&mut kept),
     )?;
     let colmap = colmap_images(&all[0], &dataset, opened.map.as_ref(), &cfg);
+    let shown = chosen_queries(&all[0].records, args.show_worst, &args.show_query);
+    let figures = write_query_views(
+        &args.out,
+        &all[0],
+        &kept,
+        &shown,
+        &dataset,
+        opened.map.as_ref(),
+    )
+    .map_err(|e| anyhow::anyhow!("drawing the queries: {e}"))?;
+    drop(kept);
     drop(opened);
     if let Some(b) = &args.baseline {
         let base = open(b, &cfg)?;
@@ -264,6 +296,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             &models,
             args.limit,
             dump_dir.as_deref(),
+            None,
         )?);
     }
     if let Some(p) = &args.ablation_map_no_kl {
@@ -279,6 +312,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             &models,
             args.limit,
             dump_dir.as_deref(),
+            None,
         )?);
     }
     let mut main = all.remove(0);
@@ -300,7 +334,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("--truth {source}: {e}"))?;
         main.other_truths.push(scored);
     }
-    write_report(&main, &args.out)
+    write_report_with(&main, &args.out, &figures)
         .with_context(|| format!("writing the report to {}", args.out.display()))?;
     write_and_score_exchange_files(&main, poses, &args.out)?;
     let colmap_dir = args.out.join("colmap");

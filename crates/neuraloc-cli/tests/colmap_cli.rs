@@ -122,6 +122,15 @@ fn evaluate_and_localize_write_the_same_poses_as_a_colmap_model() {
         )
     );
     assert!(out.join("colmap/points3D.txt").is_file());
+    // The report draws its worst queries (all two here): matches and keyframe beside.
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    for q in neuraloc::data::Dataset::query(&ds) {
+        let stem = q.name.replace('/', "_");
+        let svg = std::fs::read_to_string(out.join(format!("queries/{stem}.svg"))).unwrap();
+        assert!(svg.contains("inliers (green)") && svg.contains("<line"), "{svg:.300}");
+        assert!(out.join(format!("queries/{stem}.keyframe.jpg")).is_file());
+        assert!(html.contains(&format!("queries/{stem}.svg")));
+    }
 
     // `localize --colmap` gives the same poses for the same images.
     let queries: Vec<std::path::PathBuf> = neuraloc::data::Dataset::query(&ds)

@@ -6,6 +6,7 @@
 //! ([`truth`]).
 
 pub mod ablation;
+pub mod match_view;
 pub mod matches;
 pub mod plot;
 pub mod record;
@@ -16,6 +17,6 @@ pub mod run;
 pub mod score;
 pub mod truth;
 
-pub use report::{write_report, ReportError};
+pub use report::{write_report, write_report_with, ReportError};
 pub use results::{QueryRecord, Results, ResultsError};
 pub use run::{evaluate_variants, run_queries, EvalError, RunEvent};

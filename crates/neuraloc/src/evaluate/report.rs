@@ -5,6 +5,7 @@
 //! `index.html` showing the table (sortable by any column) and the figures together, the
 //! figures inline so that the page is one file. Every file is written atomically.
 
+use super::match_view::QueryFigure;
 use super::plot::{self, CdfSeries, TopViewQuery, PALETTE};
 use super::results::{write_atomic, Results, ResultsError};
 use crate::geometry::metrics::markdown_table;
@@ -26,6 +27,16 @@ pub enum ReportError {
 
 /// Writes every report file into `out` (created if missing).
 pub fn write_report(results: &Results, out: &Path) -> Result<(), ReportError> {
+    write_report_with(results, out, &[])
+}
+
+/// [`write_report`], with `index.html` also showing the given query figures (written before,
+/// see [`super::match_view::write_query_views`]).
+pub fn write_report_with(
+    results: &Results,
+    out: &Path,
+    queries: &[QueryFigure],
+) -> Result<(), ReportError> {
     std::fs::create_dir_all(out).map_err(|source| ReportError::Io {
         path: out.to_path_buf(),
         source,
@@ -43,7 +54,10 @@ pub fn write_report(results: &Results, out: &Path) -> Result<(), ReportError> {
     };
     let trajectory = figure("trajectory.svg", trajectory_svg(results))?;
     let cdf = figure("error_cdf.svg", cdf_svg(results))?;
-    write_text(&out.join("index.html"), &html(results, &trajectory, &cdf))?;
+    write_text(
+        &out.join("index.html"),
+        &html(results, &trajectory, &cdf, queries),
+    )?;
     Ok(())
 }
 
@@ -209,7 +223,12 @@ fn escape(s: &str) -> String {
 }
 
 /// index.html: the table (click a header to sort by it) and both figures, inline.
-pub fn html(results: &Results, trajectory_svg: &str, cdf_svg: &str) -> String {
+pub fn html(
+    results: &Results,
+    trajectory_svg: &str,
+    cdf_svg: &str,
+    queries: &[QueryFigure],
+) -> String {
     let variants = results.all_variants();
     let fmt = |v: Option<f64>, d: usize| v.map(|v| format!("{v:.d$}")).unwrap_or("inf".into());
     let pct = |v: f64| format!("{:.1}", 100.0 * v);
@@ -232,6 +251,24 @@ pub fn html(results: &Results, trajectory_svg: &str, cdf_svg: &str) -> String {
             r.localize_ms_p95,
         ));
     }
+    let query_section = if queries.is_empty() {
+        String::new()
+    } else {
+        let figures: String = queries
+            .iter()
+            .map(|q| {
+                format!(
+                    "<figure><object data=\"{href}\" type=\"image/svg+xml\" style=\"max-width:100%\">{name}</object></figure>\n",
+                    href = escape(&q.href),
+                    name = escape(&q.name)
+                )
+            })
+            .collect();
+        format!(
+            "<h2>Queries</h2>\n<p>The worst queries of <code>{}</code> (and those asked for with <code>--show-query</code>): inlier matches green, outliers red, each inlier joined to where its map point lands in the retrieved keyframe (right).</p>\n{figures}",
+            escape(&results.variant)
+        )
+    };
     format!(
         r##"<!doctype html>
 <html><head><meta charset="utf-8"><title>neuraloc results: {split}</title>
@@ -246,6 +283,7 @@ pub fn html(results: &Results, trajectory_svg: &str, cdf_svg: &str) -> String {
 <figure id="error-cdf">{cdf}</figure>
 <h2>Trajectory</h2>
 <figure id="trajectory">{trajectory}</figure>
+{query_section}
 <script>
 // Sorts the table by a column: numbers as numbers ("inf" last), text as text; a second click
 // reverses the order.
