@@ -13,7 +13,9 @@
 use std::path::{Path, PathBuf};
 
 use neuraloc::config::{map_config_path, write_config, Auto};
+use neuraloc::data::colmap_model::write_colmap_model;
 use neuraloc::data::synth::{SynthConfig, SyntheticScene};
+use neuraloc::evaluate::colmap::colmap_images;
 use neuraloc::evaluate::score::write_exchange_files;
 use neuraloc::evaluate::{evaluate_variants, write_report};
 use neuraloc::geometry::pose::{pose_from_matrix, pose_to_wxyz_t};
@@ -161,6 +163,8 @@ fn evaluate(
         if let Some(out) = &out {
             write_report(&results, out)?;
             write_exchange_files(&results, poses, out)?;
+            let colmap = colmap_images(&results, &dataset, localizer.map(), &cfg.localize);
+            write_colmap_model(&out.join("colmap"), &colmap)?;
         }
         Ok(serde_json::to_string(&results)?)
     })

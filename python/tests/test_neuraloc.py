@@ -2,6 +2,7 @@
 answers' conventions against the ground truth, the same poses by every path, the errors, and
 the GIL released while Rust works."""
 
+import os
 import re
 import threading
 import time
@@ -110,6 +111,29 @@ def test_every_path_gives_the_same_pose(room):
     assert np.allclose([tx, ty, tz], from_path.T_world_cam[:3, 3], atol=1e-9)
     assert (d / "eval" / "index.html").is_file() and (d / "eval" / "estimates.txt").is_file()
     assert results["median_t_cm"] < 2.0
+
+
+def test_the_colmap_export_loads_in_pycolmap(room):
+    try:
+        import pycolmap
+    except ImportError:
+        assert os.environ.get("CI") != "true", "CI=true but pycolmap is not installed"
+        pytest.skip("pycolmap is not installed")
+    d, _, _ = room
+    results = neuraloc.evaluate(d / "room.nlmap", d / "room", out=d / "eval_colmap")
+    model = pycolmap.Reconstruction(str(d / "eval_colmap" / "colmap"))
+    by_name = {im.name: im for im in model.images.values()}
+    fx, fy, cx, cy, w, h = neuraloc.Localizer(d / "room.nlmap").camera
+    assert len(by_name) == results["queries"] - results["failures"] == 3
+    for r in results["records"]:
+        im = by_name[r["name"] + ".color.png"]
+        assert (d / "room" / im.name).is_file()
+        centre = np.asarray(im.projection_center())
+        assert np.allclose(centre, r["estimate"][4:7], atol=1e-9)
+        camera = model.cameras[im.camera_id]
+        assert (camera.width, camera.height) == (w, h)
+        # COLMAP's pixel centres are half a pixel off neuraloc's.
+        assert np.allclose(camera.params[2:4], [cx + 0.5, cy + 0.5])
 
 
 def test_errors_are_neuraloc_errors_with_the_reason(room, tmp_path):

@@ -8,6 +8,7 @@
 use anyhow::{bail, Context};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use neuraloc::evaluate::colmap::colmap_images;
 use neuraloc::evaluate::match_view::{chosen_queries, write_query_views, KeptMatches};
 use neuraloc::evaluate::matches::MatchDump;
 use neuraloc::evaluate::{evaluate_variants, write_report_with, Results, RunEvent};
@@ -192,40 +193,6 @@ fn write_and_score_exchange_files(
         );
     }
     Ok(())
-}
-
-/// The full method's localized queries as COLMAP images: the poses as in `estimates.txt` (the
-/// pose source's units), each with its camera and the lens it was localized with, named by
-/// its colour image's path in the dataset folder (so COLMAP finds the images there).
-fn colmap_images(
-    results: &Results,
-    dataset: &neuraloc::data::DiskDataset,
-    map: &dyn neuraloc::localize::pipeline::LocalizationMap,
-    cfg: &neuraloc::localize::config::LocalizeConfig,
-) -> Vec<neuraloc::data::colmap_model::ColmapImage> {
-    use neuraloc::data::{Dataset, FrameSource};
-    use neuraloc::evaluate::score::exchange_entries;
-    results
-        .records
-        .iter()
-        .filter_map(|r| {
-            let frame = dataset.frame(&r.name)?;
-            let entry = exchange_entries([(r.name.as_str(), r.estimate?)], &dataset.poses).pop()?;
-            let name = match &frame.source {
-                FrameSource::Files { colour, .. } => colour
-                    .strip_prefix(&dataset.root)
-                    .map(|p| p.to_string_lossy().replace('\\', "/"))
-                    .unwrap_or(entry.name),
-                FrameSource::Synthetic { .. } => entry.name,
-            };
-            Some(neuraloc::data::colmap_model::ColmapImage {
-                name,
-                pose: entry.pose,
-                camera: frame.k_colour,
-                distortion: neuraloc::localize::pipeline::query_lens(map, cfg, &frame.k_colour),
-            })
-        })
-        .collect()
 }
 
 pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {

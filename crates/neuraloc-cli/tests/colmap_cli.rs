@@ -127,7 +127,10 @@ fn evaluate_and_localize_write_the_same_poses_as_a_colmap_model() {
     for q in neuraloc::data::Dataset::query(&ds) {
         let stem = q.name.replace('/', "_");
         let svg = std::fs::read_to_string(out.join(format!("queries/{stem}.svg"))).unwrap();
-        assert!(svg.contains("inliers (green)") && svg.contains("<line"), "{svg:.300}");
+        assert!(
+            svg.contains("inliers (green)") && svg.contains("<line"),
+            "{svg:.300}"
+        );
         assert!(out.join(format!("queries/{stem}.keyframe.jpg")).is_file());
         assert!(html.contains(&format!("queries/{stem}.svg")));
     }

@@ -6,6 +6,7 @@
 //! ([`truth`]).
 
 pub mod ablation;
+pub mod colmap;
 pub mod match_view;
 pub mod matches;
 pub mod plot;
