@@ -52,6 +52,9 @@ pub struct LocalizeBenchArgs {
     /// The budget of resident submaps, in MiB (default: localize.submap_cache_mib's).
     #[arg(long, value_name = "MIB")]
     pub submap_cache_mib: Option<f64>,
+    /// The budget of rendered candidates, in MiB (default: localize.candidate_cache_mib's).
+    #[arg(long, value_name = "MIB")]
+    pub candidate_cache_mib: Option<f64>,
     /// Add every query's name, submap, error and milliseconds to the JSON.
     #[arg(long)]
     pub per_query: bool,
@@ -101,11 +104,24 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         };
 
     let mut cfg = LocalizeConfig::default();
-    if let Some(mib) = args.submap_cache_mib {
-        if !(mib.is_finite() && mib >= 0.0) {
-            bail!("--submap-cache-mib must be a finite number of MiB, 0 or more, not {mib}");
+    for (flag, value, slot) in [
+        (
+            "--submap-cache-mib",
+            args.submap_cache_mib,
+            &mut cfg.submap_cache_mib,
+        ),
+        (
+            "--candidate-cache-mib",
+            args.candidate_cache_mib,
+            &mut cfg.candidate_cache_mib,
+        ),
+    ] {
+        if let Some(mib) = value {
+            if !(mib.is_finite() && mib >= 0.0) {
+                bail!("{flag} must be a finite number of MiB, 0 or more, not {mib}");
+            }
+            *slot = mib;
         }
-        cfg.submap_cache_mib = mib;
     }
     let opened = open_map(&map_path, cfg.candidate_settings())
         .with_context(|| format!("cannot open the map {}", map_path.display()))?;

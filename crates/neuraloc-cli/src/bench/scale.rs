@@ -54,6 +54,10 @@ pub struct ScaleBenchArgs {
     /// The localizer's budget of resident submaps, in MiB (localize.submap_cache_mib).
     #[arg(long, default_value_t = 64.0)]
     pub submap_cache_mib: f64,
+    /// The localizer's budget of rendered candidates, in MiB (localize.candidate_cache_mib;
+    /// default: its default).
+    #[arg(long)]
+    pub candidate_cache_mib: Option<f64>,
     /// Model weights folder (default: NEURALOC_MODELS or shared/models).
     #[arg(long)]
     pub models: Option<PathBuf>,
@@ -193,24 +197,28 @@ fn measure(
 
     let loc_json = dir.join("localize.json");
     let budget = args.submap_cache_mib.to_string();
-    let localization = run_child(
-        &[
-            "bench".as_ref(),
-            "localize".as_ref(),
-            map.as_os_str(),
-            data.as_os_str(),
-            "--queries".as_ref(),
-            "100000".as_ref(),
-            "--models".as_ref(),
-            models.as_os_str(),
-            "--submap-cache-mib".as_ref(),
-            budget.as_ref(),
-            "--per-query".as_ref(),
-            "--json".as_ref(),
-        ],
-        &loc_json,
-        &dir.join("localize.log"),
-    )?;
+    let mut child_args: Vec<std::ffi::OsString> = [
+        "bench".as_ref(),
+        "localize".as_ref(),
+        map.as_os_str(),
+        data.as_os_str(),
+        "--queries".as_ref(),
+        "100000".as_ref(),
+        "--models".as_ref(),
+        models.as_os_str(),
+        "--submap-cache-mib".as_ref(),
+        budget.as_ref(),
+        "--per-query".as_ref(),
+        "--json".as_ref(),
+    ]
+    .iter()
+    .map(|a: &&std::ffi::OsStr| a.to_os_string())
+    .collect();
+    if let Some(mib) = args.candidate_cache_mib {
+        child_args.extend(["--candidate-cache-mib".into(), mib.to_string().into()]);
+    }
+    let child_refs: Vec<&std::ffi::OsStr> = child_args.iter().map(|a| a.as_os_str()).collect();
+    let localization = run_child(&child_refs, &loc_json, &dir.join("localize.log"))?;
     let loc: Value = serde_json::from_slice(
         &std::fs::read(&loc_json).with_context(|| format!("reading {}", loc_json.display()))?,
     )
@@ -387,6 +395,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
         "seed": args.seed,
         "iterations": args.iterations,
         "submap_cache_mib": args.submap_cache_mib,
+        "candidate_cache_mib": args.candidate_cache_mib,
         "sizes": sizes,
         "largest_over_smallest": ratios,
     });
