@@ -4,6 +4,7 @@ the GIL released while Rust works."""
 
 import os
 import re
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -14,6 +15,9 @@ import pytest
 import neuraloc
 
 REPO = Path(__file__).resolve().parents[2]
+
+# The feature cache of these tests' maps goes to a folder of their own, not the user's.
+os.environ.setdefault("NEURALOC_CACHE", tempfile.mkdtemp(prefix="neuraloc-test-cache-"))
 
 
 def python_blocks(readme: Path):
