@@ -97,22 +97,6 @@ fn camera(path: &Path, top: &Value, frame: &Value, at: &str) -> Result<Intrinsic
     })
 }
 
-/// The colour camera scaled onto an image of `width x height` (pixel centres kept).
-fn scaled(k: &Intrinsics, width: u32, height: u32) -> Intrinsics {
-    let (sx, sy) = (
-        width as f64 / k.width as f64,
-        height as f64 / k.height as f64,
-    );
-    Intrinsics {
-        fx: k.fx * sx,
-        fy: k.fy * sy,
-        cx: (k.cx + 0.5) * sx - 0.5,
-        cy: (k.cy + 0.5) * sy - 0.5,
-        width,
-        height,
-    }
-}
-
 fn matrix(path: &Path, v: Option<&Value>, at: &str) -> Result<Matrix4<f64>> {
     let bad = |m: &str| DataError::config(path, format!("{at}transform_matrix: {m}"));
     let rows = v
@@ -261,7 +245,7 @@ pub(crate) fn list(dir: &Path, depth_unit_m: Option<f64>) -> Result<Listing> {
         })?;
         Ok(Cameras {
             k_colour: k,
-            k_depth: scaled(&k, dw, dh),
+            k_depth: k.resized(dw, dh),
             t_colour_depth: nalgebra::Isometry3::identity(),
             depth_encoding: DepthEncoding::new(1.0 / unit, vec![]),
         })

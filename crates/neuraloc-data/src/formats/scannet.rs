@@ -15,7 +15,7 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 use neuraloc_geometry::pose::pose_from_matrix;
-use neuraloc_geometry::Intrinsics;
+use neuraloc_geometry::{Intrinsics, Pose};
 
 use super::{sorted_files, Cameras, Candidate, CandidatePose, Listing};
 use crate::dataset::Format;
@@ -57,26 +57,16 @@ pub(super) fn intrinsics(path: &Path, image: &Path) -> Result<Intrinsics> {
 }
 
 /// The depth camera's pose in the colour camera's frame.
-fn colour_from_depth(dir: &Path) -> Result<neuraloc_geometry::Pose> {
-    let read = |name: &str| -> Result<Matrix4<f64>> {
-        let p = dir.join("intrinsic").join(name);
-        if p.is_file() {
-            matrix(&p)
-        } else {
-            Ok(Matrix4::identity())
+fn colour_from_depth(dir: &Path) -> Result<Pose> {
+    // A camera's pose on the device; identity when the export has no file for it.
+    let on_device = |name: &str| -> Result<Pose> {
+        let path = dir.join("intrinsic").join(name);
+        if !path.is_file() {
+            return Ok(Pose::identity());
         }
+        pose_from_matrix(&matrix(&path)?).map_err(|source| DataError::Pose { path, source })
     };
-    let (colour, depth) = (read("extrinsic_color.txt")?, read("extrinsic_depth.txt")?);
-    let path = dir.join("intrinsic").join("extrinsic_color.txt");
-    let t_device_colour = pose_from_matrix(&colour).map_err(|source| DataError::Pose {
-        path: path.clone(),
-        source,
-    })?;
-    let t_device_depth = pose_from_matrix(&depth).map_err(|source| DataError::Pose {
-        path: dir.join("intrinsic").join("extrinsic_depth.txt"),
-        source,
-    })?;
-    Ok(t_device_colour.inverse() * t_device_depth)
+    Ok(on_device("extrinsic_color.txt")?.inverse() * on_device("extrinsic_depth.txt")?)
 }
 
 /// The frame numbers of the colour folder: `N.jpg` (or `.png`), sorted by number.

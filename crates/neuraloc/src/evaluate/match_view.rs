@@ -141,19 +141,14 @@ pub fn match_view_svg(v: &MatchView) -> String {
         }
         s.push_str("</g>");
     }
-    let second = match &v.keyframe {
-        Some(k) => format!(
-            "{} inliers (green) and {outliers} outliers (red) of {} matches; right: retrieved keyframe {}",
-            inliers.len(),
-            v.correspondences.len(),
-            k.name
-        ),
-        None => format!(
-            "{} inliers (green) and {outliers} outliers (red) of {} matches",
-            inliers.len(),
-            v.correspondences.len()
-        ),
-    };
+    let mut second = format!(
+        "{} inliers (green) and {outliers} outliers (red) of {} matches",
+        inliers.len(),
+        v.correspondences.len()
+    );
+    if let Some(k) = &v.keyframe {
+        let _ = write!(second, "; right: retrieved keyframe {}", k.name);
+    }
     let _ = write!(
         s,
         r#"<text x="4" y="{}" font-size="15">{}: {}</text><text x="4" y="{}" font-size="13">{}</text></svg>"#,

@@ -45,6 +45,24 @@ pub fn staircase(sorted: &[f64], n: f64, x_end: f64) -> Vec<(f64, f64)> {
     pts
 }
 
+/// The legend of a chart's labelled series, boxed, at `position`.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(plot_error)
+}
+
 /// One curve of an error CDF: the errors of the frames that have one, out of `frames` (the
 /// others are failures, which never reach the curve).
 pub struct CdfSeries<'a> {
@@ -107,14 +125,7 @@ pub fn error_cdf_svg(title: &str, series: &[CdfSeries]) -> Result<String, String
                         PathElement::new(vec![(x, y), (x + 24, y)], colour.stroke_width(3))
                     });
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         root.present().map_err(plot_error)?;
     }
@@ -224,14 +235,7 @@ pub fn trajectory_svg(
             .map_err(plot_error)?
             .label("failed query (at its truth)")
             .legend(|(x, y)| Cross::new((x + 12, y), 5, WRONG.stroke_width(2)));
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         root.present().map_err(plot_error)?;
     }
     Ok(svg)
