@@ -1,30 +1,30 @@
 #![no_main]
-//! One HTTP request as the service reads it, from raw bytes: the head (httparse and the
-//! checks on it), the target's path and query parameters, then the POST's image and fields
-//! (raw or multipart), the intrinsics, the prior pose and the image decoding, each on whatever
-//! the earlier step left. Errors are expected; only panics and crashes are findings.
+//! One localization request as the service reads it, from raw bytes: the head split with
+//! httparse (the HTTP framing itself is hyper's, fuzzed upstream), then everything of ours on
+//! the parts: the target's path and query parameters, the image and fields of the body (raw
+//! or multipart), the intrinsics, the prior pose, and the image decoding. Errors are expected;
+//! only panics and crashes are findings.
 use libfuzzer_sys::fuzz_target;
-use neuraloc::serve::http::{parse_head, ReadFailure};
-use neuraloc::serve::request::{
-    decode_image, image_and_fields, intrinsics_from, prior_from, query_pairs, url_path,
-};
+use neuraloc::serve::request::{decode_image, localize_inputs, url_path};
 
 fuzz_target!(|data: &[u8]| {
-    let head = match parse_head(data) {
-        Ok(Some(h)) => h,
-        Ok(None) | Err(ReadFailure::Gone) | Err(ReadFailure::Reject(_)) => return,
-    };
-    let _ = url_path(&head.target);
-    let mut pairs = query_pairs(&head.target);
-    pairs.extend(head.headers.iter().cloned());
-    let Ok((image, fields)) =
-        image_and_fields(&head.early_body, head.header("content-type"), &pairs)
-    else {
+    let mut headers = [httparse::EMPTY_HEADER; 64];
+    let mut req = httparse::Request::new(&mut headers);
+    let Ok(httparse::Status::Complete(len)) = req.parse(data) else {
         return;
     };
-    if let Ok(p) = intrinsics_from(&fields) {
-        let _ = p.with_size(640, 480);
-    }
-    let _ = prior_from(&fields);
-    let _ = decode_image(image);
+    let Some(target) = req.path else {
+        return;
+    };
+    let _ = url_path(target);
+    let pairs: Vec<(String, String)> = req
+        .headers
+        .iter()
+        .filter_map(|h| Some((h.name.to_string(), std::str::from_utf8(h.value).ok()?.to_string())))
+        .collect();
+    let Ok(inputs) = localize_inputs(target, &pairs, &data[len..]) else {
+        return;
+    };
+    let _ = inputs.pinhole.with_size(640, 480);
+    let _ = decode_image(inputs.image);
 });

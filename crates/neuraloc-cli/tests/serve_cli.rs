@@ -20,7 +20,7 @@ fn exchange(addr: SocketAddr, head: &str, body: &[u8]) -> String {
     let mut s = TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
     let req = format!(
-        "{head}\r\nHost: localhost\r\nContent-Length: {}\r\n\r\n",
+        "{head}\r\nHost: localhost\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
         body.len()
     );
     s.write_all(req.as_bytes()).unwrap();

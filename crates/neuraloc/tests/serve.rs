@@ -52,6 +52,36 @@ fn png(img: &image::RgbImage) -> Vec<u8> {
     v
 }
 
+/// The service of the map at `map_path`, with the default localization settings.
+fn service(map_path: &std::path::Path, models: &std::path::Path) -> Service {
+    let opened = open_map(map_path, CandidateSettings::default()).unwrap();
+    let cfg = LocalizeConfig::default();
+    let featurizer = ModelFeaturizer::for_map(
+        &opened.header.features,
+        models,
+        cfg.max_keypoints,
+        cfg.context_scale,
+    )
+    .unwrap();
+    let points = count_points(map_path, &opened.header).unwrap();
+    Service {
+        summary: MapSummary {
+            path: map_path.display().to_string(),
+            header: opened.header.clone(),
+            bytes: opened.bytes,
+            points,
+        },
+        map: opened.map,
+        featurizer: Box::new(featurizer),
+        effective_config: serde_json::to_value(neuraloc::config::Config {
+            localize: cfg.clone(),
+            ..Default::default()
+        })
+        .unwrap(),
+        config: cfg,
+    }
+}
+
 #[test]
 fn service_localizes_concurrently_and_refuses_bad_requests() {
     let Some(models) = require_shared("models") else {
@@ -71,39 +101,16 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
         &mut |_| {},
     )
     .unwrap();
-    let opened = open_map(&map_path, CandidateSettings::default()).unwrap();
-    let cfg = LocalizeConfig::default();
-    let featurizer = ModelFeaturizer::for_map(
-        &opened.header.features,
-        &models,
-        cfg.max_keypoints,
-        cfg.context_scale,
-    )
-    .unwrap();
-    let points = count_points(&map_path, &opened.header).unwrap();
+    let service = service(&map_path, &models);
+    let points = service.summary.points;
     assert!(points > 0);
-    let service = Service {
-        summary: MapSummary {
-            path: map_path.display().to_string(),
-            header: opened.header.clone(),
-            bytes: opened.bytes,
-            points,
-        },
-        map: opened.map,
-        featurizer: Box::new(featurizer),
-        effective_config: serde_json::to_value(neuraloc::config::Config {
-            localize: cfg.clone(),
-            ..Default::default()
-        })
-        .unwrap(),
-        config: cfg,
-    };
     let max_body = 2 << 20;
     let opts = ServeLimits {
         threads: 4,
         max_body_bytes: max_body,
         time_limit: Duration::from_secs(60),
         max_in_flight: 8,
+        max_connections: 64,
         read_timeout: Duration::from_millis(800),
         request_read_limit: Duration::from_secs(3),
     };
@@ -330,7 +337,177 @@ fn service_localizes_concurrently_and_refuses_bad_requests() {
     );
 
     metrics_and_request_ids(addr, answers.len());
+    keep_alive_and_chunked(addr, &img, &kq, max_body);
     slow_clients(addr, 4);
+    // An idle keep-alive connection does not hold the stop up.
+    let mut idle = TcpStream::connect(addr).unwrap();
+    idle.write_all(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut first = [0u8; 12];
+    idle.read_exact(&mut first).unwrap();
+    assert_eq!(&first, b"HTTP/1.1 200");
+    let t = std::time::Instant::now();
+    server.stop();
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+
+    overload_and_time_limit(&map_path, &models, &scene);
+}
+
+/// Reads one response from a keep-alive connection (by its `Content-Length`): the status, the
+/// head and the body.
+fn read_response(s: &mut TcpStream) -> (u16, String, Vec<u8>) {
+    let mut buf = Vec::new();
+    let mut byte = [0u8; 1];
+    while !buf.ends_with(b"\r\n\r\n") {
+        assert_eq!(s.read(&mut byte).unwrap(), 1, "closed mid-head: {buf:?}");
+        buf.push(byte[0]);
+    }
+    let head = String::from_utf8(buf).unwrap();
+    let len: usize = header(&head, "content-length").unwrap().parse().unwrap();
+    let mut body = vec![0u8; len];
+    s.read_exact(&mut body).unwrap();
+    let status = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+    (status, head, body)
+}
+
+/// HTTP/1.1 keep-alive: several requests, a localization among them, on one connection; and
+/// chunked uploads, answered like a body with a length, or refused past the size limit.
+fn keep_alive_and_chunked(addr: SocketAddr, img: &[u8], kq: &str, max_body: usize) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    for i in 0..3 {
+        s.write_all(format!("GET /health HTTP/1.1\r\nX-Request-Id: ka-{i}\r\n\r\n").as_bytes())
+            .unwrap();
+        let (st, head, body) = read_response(&mut s);
+        assert_eq!(st, 200, "{head}");
+        assert_eq!(
+            header(&head, "x-request-id"),
+            Some(format!("ka-{i}").as_str())
+        );
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(v["status"], "ok");
+    }
+    let chunked = |data: &[u8], piece: usize| {
+        let mut out = Vec::new();
+        for c in data.chunks(piece) {
+            out.extend_from_slice(format!("{:x}\r\n", c.len()).as_bytes());
+            out.extend_from_slice(c);
+            out.extend_from_slice(b"\r\n");
+        }
+        out.extend_from_slice(b"0\r\n\r\n");
+        out
+    };
+    // The same connection: a chunked localization, then a health check.
+    let mut req = format!(
+        "POST /localize?{kq} HTTP/1.1\r\nContent-Type: image/png\r\nTransfer-Encoding: chunked\r\n\r\n"
+    )
+    .into_bytes();
+    req.extend_from_slice(&chunked(img, 7000));
+    s.write_all(&req).unwrap();
+    let (st, head, body) = read_response(&mut s);
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(st, 200, "{head}{v}");
+    assert!(v["inliers"].is_u64(), "{v}");
+    s.write_all(b"GET /map HTTP/1.1\r\n\r\n").unwrap();
+    let (st, _, _) = read_response(&mut s);
+    assert_eq!(st, 200);
+
+    // A chunked body past the limit: a 413 once it passes, and the connection closes.
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let mut req =
+        format!("POST /localize?{kq} HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n").into_bytes();
+    req.extend_from_slice(&chunked(&vec![0u8; max_body + 10], 1 << 16));
+    let _ = s.write_all(&req);
+    let (st, text) = status_of(&mut s);
+    assert_eq!(st, 413, "{text}");
+    assert!(text.contains("over the limit"), "{text}");
+    assert_eq!(header(&text, "connection"), Some("close"), "{text}");
+}
+
+/// A localization that takes long (a large image on one worker): past its time limit it is
+/// answered 503, and while it still runs, admission refuses new ones at once with a 503 and
+/// `Retry-After`, until it is done.
+fn overload_and_time_limit(
+    map_path: &std::path::Path,
+    models: &std::path::Path,
+    scene: &SyntheticScene,
+) {
+    let opts = ServeLimits {
+        threads: 1,
+        max_body_bytes: 64 << 20,
+        time_limit: Duration::from_millis(300),
+        max_in_flight: 1,
+        max_connections: 8,
+        read_timeout: Duration::from_secs(5),
+        request_read_limit: Duration::from_secs(10),
+    };
+    let server = Server::start(service(map_path, models), "127.0.0.1:0", opts).unwrap();
+    let addr = server.addr();
+    // A query frame scaled up 16x (2560x1920): about a second of feature extraction on one
+    // worker.
+    let q = &scene.query()[0];
+    let small = scene.load_colour(q).unwrap();
+    let big = image::imageops::resize(
+        &small,
+        small.width() * 16,
+        small.height() * 16,
+        image::imageops::FilterType::Triangle,
+    );
+    let k = q.k_colour;
+    let kq = format!(
+        "fx={}&fy={}&cx={}&cy={}",
+        16.0 * k.fx,
+        16.0 * k.fy,
+        16.0 * k.cx,
+        16.0 * k.cy
+    );
+    let body = png(&big);
+    let head = format!("POST /localize?{kq} HTTP/1.1");
+    let slow = {
+        let (head, body) = (head.clone(), body.clone());
+        std::thread::spawn(move || http(addr, &head, &body))
+    };
+    let in_flight = |addr| {
+        let m = raw(addr, "GET /metrics HTTP/1.1\r\nConnection: close\r\n\r\n");
+        m.lines().any(|l| l == "neuraloc_in_flight 1")
+    };
+    let t = std::time::Instant::now();
+    while !in_flight(addr) {
+        assert!(t.elapsed() < Duration::from_secs(30), "never in flight");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (st, v) = slow.join().unwrap();
+    assert_eq!(st, 503, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("time limit"), "{v}");
+    // It still runs (admitted, past its limit): the next one is refused at once, with when
+    // to retry.
+    assert!(
+        in_flight(addr),
+        "the slow localization ended before its time limit"
+    );
+    let mut c = TcpStream::connect(addr).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    c.write_all(
+        format!(
+            "{head}\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
+            body.len()
+        )
+        .as_bytes(),
+    )
+    .unwrap();
+    c.write_all(&body).unwrap();
+    let (st, text) = status_of(&mut c);
+    assert_eq!(st, 503, "{text}");
+    assert!(text.contains("busy"), "{text}");
+    assert_eq!(header(&text, "retry-after"), Some("1"), "{text}");
+    let t = std::time::Instant::now();
+    while in_flight(addr) {
+        assert!(t.elapsed() < Duration::from_secs(60), "never finished");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (st, health) = http(addr, "GET /health HTTP/1.1", b"");
+    assert_eq!((st, &health["in_flight"]), (200, &serde_json::json!(0)));
     server.stop();
 }
 
@@ -357,7 +534,7 @@ fn header<'a>(response: &'a str, name: &str) -> Option<&'a str> {
 fn metrics_and_request_ids(addr: SocketAddr, localized: usize) {
     let r = raw(
         addr,
-        "GET /metrics HTTP/1.1\r\nX-Request-Id: probe-1.a_b:c\r\n\r\n",
+        "GET /metrics HTTP/1.1\r\nX-Request-Id: probe-1.a_b:c\r\nConnection: close\r\n\r\n",
     );
     assert!(r.starts_with("HTTP/1.1 200"), "{r}");
     assert_eq!(header(&r, "x-request-id"), Some("probe-1.a_b:c"));
@@ -391,9 +568,9 @@ fn metrics_and_request_ids(addr: SocketAddr, localized: usize) {
     // A malformed id (spaces) is replaced; two fresh ids differ.
     let a = raw(
         addr,
-        "GET /health HTTP/1.1\r\nX-Request-Id: has spaces\r\n\r\n",
+        "GET /health HTTP/1.1\r\nX-Request-Id: has spaces\r\nConnection: close\r\n\r\n",
     );
-    let b = raw(addr, "GET /nowhere HTTP/1.1\r\n\r\n");
+    let b = raw(addr, "GET /nowhere HTTP/1.1\r\nConnection: close\r\n\r\n");
     let (ia, ib) = (
         header(&a, "x-request-id").unwrap(),
         header(&b, "x-request-id").unwrap(),

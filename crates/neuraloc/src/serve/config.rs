@@ -1,5 +1,6 @@
 //! The `[serve]` section ([`ServeConfig`]) and the limits it resolves to ([`ServeLimits`]):
-//! the worker threads, the body size and the time limits of the HTTP service.
+//! the localization workers, the admission and connection limits, the body size and the time
+//! limits of the HTTP service.
 
 use std::time::Duration;
 
@@ -14,17 +15,22 @@ use crate::config_value::{first_failure, Auto, InvalidValue};
 pub struct ServeConfig {
     /// Address to listen on (port 0: any free port, printed at start).
     pub addr: String,
-    /// HTTP worker threads; "auto": the number of cores, 2 to 16.
+    /// Localization workers (localizations that run at once); "auto": the number of cores, 2
+    /// to 16.
     pub threads: Auto<usize>,
-    /// Localizations running at once (timed-out ones included) beyond which requests get a
-    /// 503; "auto": twice the threads.
+    /// Localizations admitted at once (waiting for a worker, running, or past their time
+    /// limit and still finishing) beyond which a new one gets an immediate 503 with
+    /// `Retry-After`; "auto": twice the threads.
     pub max_in_flight: Auto<usize>,
+    /// Client connections open at once (idle keep-alive ones included) beyond which a new
+    /// connection is answered 503 and closed.
+    pub max_connections: usize,
     /// Largest accepted request body, in MiB (larger ones get a 413 before they are read).
     pub max_body_mib: usize,
     /// Longest a localization may take before the client gets a 503, in seconds.
     pub time_limit_s: f64,
     /// Longest silence of a client while it sends its request before it gets a 408, in
-    /// seconds.
+    /// seconds; also how long a keep-alive connection may sit idle between requests.
     pub read_timeout_s: f64,
     /// Longest a client may take to send its whole request (head and body) before it gets a
     /// 408, in seconds: a slow trickle cannot hold a worker.
@@ -37,6 +43,7 @@ impl Default for ServeConfig {
             addr: "127.0.0.1:8080".into(),
             threads: Auto::Auto,
             max_in_flight: Auto::Auto,
+            max_connections: 1024,
             max_body_mib: 32,
             time_limit_s: 30.0,
             read_timeout_s: 10.0,
@@ -59,6 +66,7 @@ impl ServeConfig {
             max_body_bytes: self.max_body_mib << 20,
             time_limit: Duration::from_secs_f64(self.time_limit_s),
             max_in_flight: self.max_in_flight.get().unwrap_or(2 * threads),
+            max_connections: self.max_connections,
             read_timeout: Duration::from_secs_f64(self.read_timeout_s),
             request_read_limit: Duration::from_secs_f64(self.request_read_limit_s),
         }
@@ -76,6 +84,11 @@ impl ServeConfig {
             (
                 self.max_in_flight != Auto::Value(0),
                 "max_in_flight",
+                "must be at least 1",
+            ),
+            (
+                self.max_connections >= 1,
+                "max_connections",
                 "must be at least 1",
             ),
             (self.max_body_mib >= 1, "max_body_mib", "must be at least 1"),
@@ -101,7 +114,7 @@ impl ServeConfig {
 /// The service's limits and pool size, resolved from a [`ServeConfig`].
 #[derive(Debug, Clone)]
 pub struct ServeLimits {
-    /// HTTP worker threads (requests read and answered concurrently).
+    /// Localization workers (localizations that run at once).
     pub threads: usize,
     /// Largest accepted request body.
     pub max_body_bytes: usize,
@@ -110,6 +123,8 @@ pub struct ServeLimits {
     /// Localizations running at once (including timed-out ones still finishing) beyond which a
     /// new one is refused with a 503.
     pub max_in_flight: usize,
+    /// Client connections open at once beyond which a new one gets a 503.
+    pub max_connections: usize,
     /// Longest silence of a client while it sends its request (then a 408).
     pub read_timeout: Duration,
     /// Longest a client may take to send its whole request, head and body (then a 408).

@@ -97,6 +97,7 @@ pub struct Gauges {
     pub in_flight: usize,
     pub queued: usize,
     pub threads: usize,
+    pub connections: usize,
     pub uptime_s: f64,
     pub candidate_keyframes: usize,
     pub candidate_bytes: usize,
@@ -239,21 +240,27 @@ impl Metrics {
                 c.load(Ordering::Relaxed)
             );
         }
-        let gauges: [(&str, &str, f64); 11] = [
+        let gauges: [(&str, &str, f64); 12] = [
             (
                 "neuraloc_in_flight",
-                "Localizations running (timed-out ones still finishing included).",
+                "Localizations admitted and not finished: waiting for a worker, running, or \
+                 past their time limit and still finishing.",
                 g.in_flight as f64,
             ),
             (
                 "neuraloc_queue_depth",
-                "Connections accepted and waiting for a worker.",
+                "Admitted localizations waiting for a worker.",
                 g.queued as f64,
             ),
             (
                 "neuraloc_worker_threads",
-                "HTTP worker threads.",
+                "Localization workers (localizations that run at once).",
                 g.threads as f64,
+            ),
+            (
+                "neuraloc_open_connections",
+                "Client connections open now.",
+                g.connections as f64,
             ),
             (
                 "neuraloc_uptime_seconds",

@@ -343,6 +343,36 @@ pub fn prior_from(
         .map_err(|e| bad(e.to_string()))
 }
 
+/// What a `POST /localize` carries, read from its parts: the encoded image (a slice of the
+/// body) and the query's camera and prior.
+#[derive(Debug)]
+pub struct LocalizeInputs<'a> {
+    pub image: &'a [u8],
+    pub pinhole: Pinhole,
+    pub prior: Option<neuraloc_geometry::Pose>,
+}
+
+/// Reads a `POST /localize` from its target (path and query), its headers, and its body: the
+/// fields come from the query parameters, then the headers, then a multipart form.
+pub fn localize_inputs<'a>(
+    target: &str,
+    headers: &[(String, String)],
+    body: &'a [u8],
+) -> Result<LocalizeInputs<'a>, Rejection> {
+    let mut pairs = query_pairs(target);
+    pairs.extend(headers.iter().cloned());
+    let content_type = headers
+        .iter()
+        .find(|(k, _)| k.eq_ignore_ascii_case("content-type"))
+        .map(|(_, v)| v.as_str());
+    let (image, fields) = image_and_fields(body, content_type, &pairs)?;
+    Ok(LocalizeInputs {
+        image,
+        pinhole: intrinsics_from(&fields)?,
+        prior: prior_from(&fields)?,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
