@@ -83,36 +83,16 @@ impl ModelFeaturizer {
     }
 }
 
-impl QueryFeaturizer for ModelFeaturizer {
-    fn featurize(
-        &self,
-        image: &image::RgbImage,
-        _k: &Intrinsics,
-        need_context: bool,
-    ) -> Result<QueryFeatures, LocalizeError> {
-        let mut stage_ms = BTreeMap::new();
-        let t = Instant::now();
-        let img = neuraloc_features::image_input::RgbImage::from_image(image, "query")
-            .map_err(|e| LocalizeError::Features(e.to_string()))?;
-        let local = self.local.extract(&img);
-        stage_ms.insert("features.local".into(), t.elapsed().as_secs_f64() * 1e3);
+/// A context map, the size of the image it was computed on, and its milliseconds.
+type ContextRun = (neuraloc_features::deeplab::ContextMap, (u32, u32), f64);
 
-        // With GeM retrieval the context network runs for every query: the global descriptor
-        // comes from it.
-        let want_gem = self.retrieval == RetrievalKind::Gem;
-        if !need_context && !want_gem {
-            return Ok(QueryFeatures {
-                keypoints: local.keypoints,
-                desc: local.descriptors,
-                desc_dim: local.dim,
-                stage_ms,
-                ..Default::default()
-            });
-        }
+impl ModelFeaturizer {
+    /// DeepLab's context map of `image`, at `context_scale` of its resolution.
+    fn context_map(&self, image: &image::RgbImage) -> Result<ContextRun, LocalizeError> {
         let t = Instant::now();
         let s = self.context_scale;
         let small;
-        let ctx_input = if s < 1.0 {
+        let input = if s < 1.0 {
             let w = ((image.width() as f32 * s).round() as u32).max(32);
             let h = ((image.height() as f32 * s).round() as u32).max(32);
             small = image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle);
@@ -122,17 +102,59 @@ impl QueryFeaturizer for ModelFeaturizer {
         };
         let cmap = self
             .context
-            .encode(ctx_input)
+            .encode(input)
             .map_err(|e| LocalizeError::Features(e.to_string()))?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok((cmap, (input.width(), input.height()), ms))
+    }
+}
+
+impl QueryFeaturizer for ModelFeaturizer {
+    fn featurize(
+        &self,
+        image: &image::RgbImage,
+        _k: &Intrinsics,
+        need_context: bool,
+    ) -> Result<QueryFeatures, LocalizeError> {
+        let mut stage_ms = BTreeMap::new();
+        // With GeM retrieval the context network runs for every query: the global descriptor
+        // comes from it.
+        let want_gem = self.retrieval == RetrievalKind::Gem;
+        let run_context = need_context || want_gem;
+        // The two networks are independent: run side by side, each one's kernels fill the
+        // cores the other leaves idle (its serial parts, the ends of its parallel loops).
+        let (local, context) = rayon::join(
+            || {
+                let t = Instant::now();
+                let img = neuraloc_features::image_input::RgbImage::from_image(image, "query")
+                    .map_err(|e| LocalizeError::Features(e.to_string()))?;
+                let local = self.local.extract(&img);
+                Ok::<_, LocalizeError>((local, t.elapsed().as_secs_f64() * 1e3))
+            },
+            || run_context.then(|| self.context_map(image)),
+        );
+        let (local, local_ms) = local?;
+        stage_ms.insert("features.local".into(), local_ms);
+        let Some(context) = context else {
+            return Ok(QueryFeatures {
+                keypoints: local.keypoints,
+                desc: local.descriptors,
+                desc_dim: local.dim,
+                stage_ms,
+                ..Default::default()
+            });
+        };
+        let (cmap, ctx_input, t) = context?;
         let global = if want_gem {
             gem(cmap.map(), GEM_P).map_err(|e| LocalizeError::Features(e.to_string()))?
         } else {
             Vec::new()
         };
         let (sx, sy) = (
-            ctx_input.width() as f64 / image.width() as f64,
-            ctx_input.height() as f64 / image.height() as f64,
+            ctx_input.0 as f64 / image.width() as f64,
+            ctx_input.1 as f64 / image.height() as f64,
         );
+        let sampled = Instant::now();
         let dc = cmap.channels();
         let mut ctx = Vec::new();
         if need_context {
@@ -144,7 +166,11 @@ impl QueryFeaturizer for ModelFeaturizer {
                 cmap.sample_into(u, v, out);
             }
         }
-        stage_ms.insert("features.context".into(), t.elapsed().as_secs_f64() * 1e3);
+        // The context's own time plus sampling it at the keypoints.
+        stage_ms.insert(
+            "features.context".into(),
+            t + sampled.elapsed().as_secs_f64() * 1e3,
+        );
         Ok(QueryFeatures {
             keypoints: local.keypoints,
             desc: local.descriptors,
