@@ -12,10 +12,10 @@ Start the service first (`neuraloc serve MAP --addr 127.0.0.1:8080`), then e.g.
 2. Soak: requests arrive open-loop (a Poisson process, seeded) at `--overload` times that rate
    for `--duration` seconds; each is valid (a query image), malformed (a body that is no
    image), oversized (a Content-Length over the service's body limit) or slow (the head, then
-   the body a byte every 0.5 s: a slow client the read timeout must cut), by `--mix`.
+   the body a byte every 0.5 s: a slow client that must not hold a worker), by `--mix`.
 3. Report: answers by kind and status, connections closed without an answer, latency
-   percentiles of admitted valid requests and of the 503s, other 5xx, and the service's
-   resident memory (`/metrics`) after the warm-up and at the end.
+   percentiles of admitted valid requests and of the 503s (from the request's last byte), other
+   5xx, and the service's resident memory (`/metrics`) after the warm-up and at the end.
 
 Loopback only; it stops by itself. Standard library only.
 """
@@ -49,8 +49,10 @@ def metric(base, name):
 
 
 def exchange(host, port, head, body, slow=False, timeout=120.0):
-    """Sends one request on its own connection; (status or 0 when closed unanswered, ms)."""
+    """Sends one request on its own connection: (status or 0 when closed unanswered, ms from
+    the first byte sent to the answer, ms from the last byte sent to the answer)."""
     t = time.perf_counter()
+    sent = t
     try:
         with socket.create_connection((host, port), timeout=timeout) as s:
             s.sendall(head)
@@ -60,11 +62,13 @@ def exchange(host, port, head, body, slow=False, timeout=120.0):
                     if select.select([s], [], [], 0.5)[0]:
                         break
                     s.sendall(bytes([b]))
+                    sent = time.perf_counter()
             elif body:
                 try:
                     s.sendall(body)
                 except OSError:
                     pass  # the service may answer (413) and close before the body is sent
+            sent = time.perf_counter()
             data = b""
             while b"\r\n" not in data:
                 chunk = s.recv(65536)
@@ -72,14 +76,15 @@ def exchange(host, port, head, body, slow=False, timeout=120.0):
                     break
                 data += chunk
             status = int(data.split(b" ", 2)[1]) if data.startswith(b"HTTP/") else 0
+            answered = time.perf_counter()
             # Read the rest so that the answer is complete.
             while True:
                 chunk = s.recv(65536)
                 if not chunk:
                     break
     except (OSError, ValueError, IndexError):
-        status = 0
-    return status, (time.perf_counter() - t) * 1e3
+        status, answered = 0, time.perf_counter()
+    return status, (answered - t) * 1e3, (answered - sent) * 1e3
 
 
 def main():
@@ -143,9 +148,9 @@ def main():
 
     def run(kind):
         try:
-            status, ms = requests[kind]()
+            status, ms, after_sent_ms = requests[kind]()
             with lock:
-                results.append((kind, status, ms))
+                results.append((kind, status, ms, after_sent_ms))
         finally:
             slots.release()
 
@@ -168,23 +173,24 @@ def main():
     rss_end = metric(base, "neuraloc_resident_memory_bytes")
 
     by_kind = {}
-    for kind, status, _ in results:
+    for kind, status, _, _ in results:
         d = by_kind.setdefault(kind, {})
         d[str(status)] = d.get(str(status), 0) + 1
-    admitted = [ms for k, st, ms in results if k == "valid" and st == 200]
-    busy = [ms for _, st, ms in results if st == 503]
+    admitted = [ms for k, st, ms, _ in results if k == "valid" and st == 200]
+    # From the request's last byte: a slow client's 503 comes once its (legal, slow) body is in.
+    busy = [after for _, st, _, after in results if st == 503]
     out = {
         "duration_s": round(soak_s, 1),
         "sustainable_requests_per_s": round(sustainable, 2),
         "offered_requests_per_s": round(rate, 2),
-        "calibration_statuses": sorted({str(st) for st, _ in calib}),
+        "calibration_statuses": sorted({str(st) for st, _, _ in calib}),
         "requests": len(results),
         "not_sent_client_limit": skipped,
         "answers_by_kind_and_status": by_kind,
         "served_valid_per_s": round(len(admitted) / soak_s, 2),
-        "unanswered_connections": sum(1 for _, st, _ in results if st == 0),
+        "unanswered_connections": sum(1 for _, st, _, _ in results if st == 0),
         "server_errors_other_than_503": sum(
-            1 for _, st, _ in results if st >= 500 and st != 503
+            1 for _, st, _, _ in results if st >= 500 and st != 503
         ),
         "admitted_valid_latency_ms": {
             "p50": pct(admitted, 50),
@@ -192,7 +198,8 @@ def main():
             "p99": pct(admitted, 99),
             "max": pct(admitted, 100),
         },
-        "busy_503_latency_ms": {"p50": pct(busy, 50), "p99": pct(busy, 99)},
+        "busy_503_after_request_ms": {"p50": pct(busy, 50), "p99": pct(busy, 99),
+                                      "max": pct(busy, 100)},
         "resident_mib_after_warmup": rss_start and round(rss_start / 2**20, 1),
         "resident_mib_at_end": rss_end and round(rss_end / 2**20, 1),
         "resident_end_over_start": rss_start and rss_end and round(rss_end / rss_start, 3),

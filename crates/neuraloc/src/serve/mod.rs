@@ -15,7 +15,9 @@
 //! - Every answer carries an `X-Request-Id` header (the client's own when it sent a
 //!   well-formed one); a 503 carries `Retry-After`.
 //!
-//! A malformed request gets a 4xx with `{"error": reason}`; the service keeps running whatever
+//! A malformed request gets a 4xx with `{"error": reason}` (but a request head that hyper
+//! cannot parse, or one over [`MAX_HEAD_BYTES`] or [`MAX_HEADERS`], gets hyper's own 400 or
+//! 431 with an empty body: the head is hyper's to read); the service keeps running whatever
 //! a request holds (a panic in a handler is caught and answered with a 500). Limits: bodies over
 //! `max_body_bytes` get a 413 (before they are read when their length is declared, as soon as
 //! they pass it when chunked); a client silent for `read_timeout`, or not done sending its
