@@ -15,7 +15,8 @@ Start the service first (`neuraloc serve MAP --addr 127.0.0.1:8080`), then e.g.
    the body a byte every 0.5 s: a slow client that must not hold a worker), by `--mix`.
 3. Report: answers by kind and status, connections closed without an answer, latency
    percentiles of admitted valid requests and of the 503s (from the request's last byte), other
-   5xx, and the service's resident memory (`/metrics`) after the warm-up and at the end.
+   5xx, and the service's resident memory (`/metrics`) after the warm-up (the sequential
+   requests and the calibration at the service's concurrency) and at the end.
 
 Loopback only; it stops by itself. Standard library only.
 """
@@ -130,11 +131,14 @@ def main():
 
     for _ in range(a.warmup):
         requests["valid"]()
-    rss_start = metric(base, "neuraloc_resident_memory_bytes")
+    rss_warm = metric(base, "neuraloc_resident_memory_bytes")
     t0 = time.perf_counter()
     with cf.ThreadPoolExecutor(threads) as ex:
         calib = list(ex.map(lambda _: requests["valid"](), range(a.calibrate)))
     sustainable = a.calibrate / (time.perf_counter() - t0)
+    # The reference for the end: after the calibration, the first time `threads` localizations
+    # ran at once (each worker's allocations reach their working size then).
+    rss_start = metric(base, "neuraloc_resident_memory_bytes")
     rate = a.overload * sustainable
 
     kinds = list(requests)
@@ -200,6 +204,7 @@ def main():
         },
         "busy_503_after_request_ms": {"p50": pct(busy, 50), "p99": pct(busy, 99),
                                       "max": pct(busy, 100)},
+        "resident_mib_after_sequential_warmup": rss_warm and round(rss_warm / 2**20, 1),
         "resident_mib_after_warmup": rss_start and round(rss_start / 2**20, 1),
         "resident_mib_at_end": rss_end and round(rss_end / 2**20, 1),
         "resident_end_over_start": rss_start and rss_end and round(rss_end / rss_start, 3),
