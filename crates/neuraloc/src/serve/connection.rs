@@ -10,9 +10,9 @@
 //!   for a moment, so that a client still sending a refused body (a 413) reads the answer
 //!   instead of a reset.
 //!
-//! The keeper can answer after hyper is gone because the socket is shared ([`SharedSocket`]):
+//! The keeper can answer after hyper is gone because the socket is shared (`SharedSocket`):
 //! hyper reads and writes through one handle, the keeper keeps another, and both record what
-//! they see in [`Activity`]. Time limits on the body are the handler's (`body.rs`): there the
+//! they see in `Activity`. Time limits on the body are the handler's (`body.rs`): there the
 //! request is known, and the answer goes through hyper.
 
 use std::io;

@@ -1,6 +1,6 @@
 //! Routing and answering requests: the axum router of the endpoints, the localization run on
 //! the bounded worker pool within its time limit, and the one place every answer passes
-//! through ([`answer`]): it gives it its `X-Request-Id` (the client's, when it sent a
+//! through (`answer`): it gives it its `X-Request-Id` (the client's, when it sent a
 //! well-formed one), `Retry-After` on a 503, counts it in the metrics, logs it (`tracing`)
 //! and turns a panic in a handler into a 500.
 //!

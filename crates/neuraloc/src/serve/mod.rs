@@ -32,14 +32,14 @@
 //! On [`Server::stop`] (the CLI: SIGTERM or Ctrl-C) the service stops accepting, lets every
 //! connection finish the request it is serving, closes the idle ones, and returns.
 //!
-//! Layout: [`connection`] (one client connection under hyper, with the keeper of its time
+//! Layout: `connection` (one client connection under hyper, with the keeper of its time
 //! limits), `body` (a request body within its limits), [`handler`] (routes, admission, the
 //! workers, request ids, logs), [`request`] (the pure parsing of a localization request),
 //! [`metrics`].
 
 mod body;
 mod config;
-pub mod connection;
+mod connection;
 pub mod handler;
 pub mod metrics;
 pub mod request;
@@ -195,7 +195,7 @@ async fn accept_loop(
     }
 }
 
-/// Serves one connection with hyper under its keeper (see [`connection`]); `refuse`: answer
+/// Serves one connection with hyper under its keeper (see `connection`); `refuse`: answer
 /// its request with a 503 (too many connections) and close.
 async fn serve_connection(
     shared: &Arc<Shared>,
