@@ -385,10 +385,24 @@ async fn config(State(shared): State<Arc<Shared>>) -> Answer {
     Answer::Json(200, shared.service.effective_config.clone())
 }
 
-/// Decrements a counter when dropped: an admitted localization (wherever it ends: refused
-/// while waiting, finished, or finished after its time limit), or a running one.
-struct Counted<'a>(&'a AtomicUsize);
-impl Drop for Counted<'_> {
+/// One admitted localization: counted in `in_flight` from admission until dropped, wherever
+/// it ends (refused while waiting for a worker, finished, or finished after its time limit).
+struct Admitted(Arc<Shared>);
+impl Drop for Admitted {
+    fn drop(&mut self) {
+        self.0.in_flight.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// A localization on a worker: counted in `running` while it lives.
+struct Running<'a>(&'a AtomicUsize);
+impl<'a> Running<'a> {
+    fn enter(count: &'a AtomicUsize) -> Self {
+        count.fetch_add(1, Ordering::Relaxed);
+        Self(count)
+    }
+}
+impl Drop for Running<'_> {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::Relaxed);
     }
@@ -482,52 +496,46 @@ async fn run_localization(
             "busy: too many localizations running; retry later",
         ));
     }
-    let work = {
-        let shared = shared.clone();
-        async move {
-            // Dropped here if the time limit passes while it waits for a worker.
-            let admitted = Counted(&shared.in_flight);
-            let permit = shared
-                .workers
-                .clone()
-                .acquire_owned()
-                .await
-                .map_err(|_| Rejection::new(503, "the service is stopping"))?;
-            std::mem::forget(admitted);
-            let worker = shared.clone();
-            let run = move || {
-                let _admitted = Counted(&worker.in_flight);
-                worker.running.fetch_add(1, Ordering::Relaxed);
-                let _running = Counted(&worker.running);
-                let _permit = permit;
-                catch_unwind(AssertUnwindSafe(|| {
-                    let t = Instant::now();
-                    let image = decode_image(&image)?;
-                    let k = pinhole.with_size(image.width(), image.height())?;
-                    let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-                    let s = &worker.service;
-                    localize_image_near(
-                        s.map.as_ref(),
-                        s.featurizer.as_ref(),
-                        &image,
-                        &k,
-                        &s.config,
-                        prior.as_ref(),
-                    )
-                    .map(|l| (l, decode_ms))
-                    .map_err(localize_rejection)
-                }))
-                .unwrap_or_else(|_| {
-                    Err(Rejection::new(
-                        500,
-                        "internal error: the localization panicked",
-                    ))
-                })
-            };
-            tokio::task::spawn_blocking(run)
-                .await
-                .unwrap_or_else(|e| Err(Rejection::new(500, format!("internal error: {e}"))))
-        }
+    // From here the count is the guard's: it moves with the localization onto its worker.
+    let admitted = Admitted(shared.clone());
+    let work = async move {
+        let shared = admitted.0.clone();
+        let permit = shared
+            .workers
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| Rejection::new(503, "the service is stopping"))?;
+        let run = move || {
+            let (_admitted, _permit) = (admitted, permit);
+            let _running = Running::enter(&shared.running);
+            catch_unwind(AssertUnwindSafe(|| {
+                let t = Instant::now();
+                let image = decode_image(&image)?;
+                let k = pinhole.with_size(image.width(), image.height())?;
+                let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+                let s = &shared.service;
+                localize_image_near(
+                    s.map.as_ref(),
+                    s.featurizer.as_ref(),
+                    &image,
+                    &k,
+                    &s.config,
+                    prior.as_ref(),
+                )
+                .map(|l| (l, decode_ms))
+                .map_err(localize_rejection)
+            }))
+            .unwrap_or_else(|_| {
+                Err(Rejection::new(
+                    500,
+                    "internal error: the localization panicked",
+                ))
+            })
+        };
+        tokio::task::spawn_blocking(run)
+            .await
+            .unwrap_or_else(|e| Err(Rejection::new(500, format!("internal error: {e}"))))
     };
     tokio::time::timeout(opts.time_limit, work)
         .await
