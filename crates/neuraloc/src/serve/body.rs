@@ -35,6 +35,23 @@ pub fn check_declared(content_length: Option<&str>, max: usize) -> Result<(), Re
     }
 }
 
+/// Which of a request's two deadlines comes first, with the reason a 408 gives for it: the
+/// silence limit (`silent`: the last byte plus `read_timeout`) or the whole request's
+/// (`whole`: its first byte plus `request_read_limit`). The connection's keeper (a head)
+/// and [`read_body`] (a body) both answer by it.
+pub(super) fn first_deadline(silent: Instant, whole: Instant) -> (Instant, &'static str) {
+    if whole <= silent {
+        (whole, "the request did not arrive within the time limit")
+    } else {
+        (silent, "the client went silent")
+    }
+}
+
+/// The 408 of a request that did not arrive in time, for `why` (see [`first_deadline`]).
+pub(super) fn request_timeout(why: &str) -> Rejection {
+    Rejection::new(408, format!("request timeout: {why}"))
+}
+
 fn too_large(size: &str, max: usize) -> Rejection {
     Rejection::new(
         413,
@@ -46,19 +63,13 @@ fn too_large(size: &str, max: usize) -> Rejection {
 pub async fn read_body(mut body: Body, limits: BodyLimits) -> Result<Vec<u8>, Rejection> {
     let mut out = Vec::new();
     loop {
-        let left = limits.deadline.saturating_duration_since(Instant::now());
-        let wait = left.min(limits.read_timeout);
-        let why = if wait < limits.read_timeout {
-            "the request did not arrive within the time limit"
-        } else {
-            "the client went silent"
-        };
-        let timeout = || Rejection::new(408, format!("request timeout: {why}"));
-        if wait.is_zero() {
-            return Err(timeout());
+        let now = Instant::now();
+        let (until, why) = first_deadline(now + limits.read_timeout, limits.deadline);
+        if until <= now {
+            return Err(request_timeout(why));
         }
-        let frame = match tokio::time::timeout(wait, body.frame()).await {
-            Err(_) => return Err(timeout()),
+        let frame = match tokio::time::timeout_at(until.into(), body.frame()).await {
+            Err(_) => return Err(request_timeout(why)),
             Ok(None) => return Ok(out),
             Ok(Some(Err(e))) => {
                 return Err(Rejection::bad(format!(

@@ -25,6 +25,8 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::TcpStream;
 
+use super::body::first_deadline;
+
 /// Milliseconds-since-the-connection-opened value meaning "not yet".
 const NEVER: u64 = u64::MAX;
 
@@ -112,26 +114,39 @@ impl SharedSocket {
     }
 }
 
+/// Runs `op` on the socket once `poll_ready` says it is ready, and again whenever it would
+/// block (the readiness was stale): the shared handle's reads and writes.
+fn when_ready<T>(
+    cx: &mut Context<'_>,
+    mut poll_ready: impl FnMut(&mut Context<'_>) -> Poll<io::Result<()>>,
+    mut op: impl FnMut() -> io::Result<T>,
+) -> Poll<io::Result<T>> {
+    loop {
+        ready!(poll_ready(cx))?;
+        match op() {
+            Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
+            r => return Poll::Ready(r),
+        }
+    }
+}
+
 impl AsyncRead for SharedSocket {
     fn poll_read(
         self: Pin<&mut Self>,
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<io::Result<()>> {
-        loop {
-            ready!(self.stream.poll_read_ready(cx))?;
-            match self.stream.try_read(buf.initialize_unfilled()) {
-                Ok(n) => {
-                    if n > 0 {
-                        self.activity.saw_bytes();
-                    }
-                    buf.advance(n);
-                    return Poll::Ready(Ok(()));
-                }
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
-                Err(e) => return Poll::Ready(Err(e)),
-            }
+        let s = &self.stream;
+        let n = ready!(when_ready(
+            cx,
+            |cx| s.poll_read_ready(cx),
+            || s.try_read(buf.initialize_unfilled())
+        ))?;
+        if n > 0 {
+            self.activity.saw_bytes();
         }
+        buf.advance(n);
+        Poll::Ready(Ok(()))
     }
 }
 
@@ -141,13 +156,8 @@ impl AsyncWrite for SharedSocket {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<io::Result<usize>> {
-        loop {
-            ready!(self.stream.poll_write_ready(cx))?;
-            match self.stream.try_write(buf) {
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
-                r => return Poll::Ready(r),
-            }
-        }
+        let s = &self.stream;
+        when_ready(cx, |cx| s.poll_write_ready(cx), || s.try_write(buf))
     }
 
     fn poll_write_vectored(
@@ -155,13 +165,12 @@ impl AsyncWrite for SharedSocket {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        loop {
-            ready!(self.stream.poll_write_ready(cx))?;
-            match self.stream.try_write_vectored(bufs) {
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
-                r => return Poll::Ready(r),
-            }
-        }
+        let s = &self.stream;
+        when_ready(
+            cx,
+            |cx| s.poll_write_ready(cx),
+            || s.try_write_vectored(bufs),
+        )
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -209,14 +218,8 @@ fn next_check(a: &Activity, limits: Limits) -> (Instant, Verdict) {
     }
     let silent = a.at(a.last_read_ms.load(Ordering::Relaxed)) + limits.read_timeout;
     let whole = a.at(pending) + limits.request_read_limit;
-    if whole <= silent {
-        (
-            whole,
-            Verdict::Stalled("the request did not arrive within the time limit"),
-        )
-    } else {
-        (silent, Verdict::Stalled("the client went silent"))
-    }
+    let (when, why) = first_deadline(silent, whole);
+    (when, Verdict::Stalled(why))
 }
 
 /// Runs hyper's connection future `conn` to its end under the keeper: returns what ended it.
@@ -240,9 +243,8 @@ where
         let (when, verdict) = next_check(activity, limits);
         tokio::select! {
             _ = conn.as_mut() => return Verdict::Done,
-            changed = shutdown.changed(), if !shutting_down => {
+            _ = shutdown.changed(), if !shutting_down => {
                 shutting_down = true;
-                let _ = changed;
                 graceful(conn.as_mut());
             }
             _ = tokio::time::sleep_until(when.into()) => {
@@ -256,12 +258,16 @@ where
     }
 }
 
-/// Shuts the socket's write side, then reads and discards what the client still sends for up
-/// to `linger` (a client that sent a refused body reads the answer instead of a reset).
-pub(super) async fn close_gently(stream: Arc<TcpStream>, linger: Duration) {
+/// Writes `last` (a final answer of the keeper's, or nothing), shuts the socket's write side,
+/// then reads and discards what the client still sends for up to `linger` (a client that sent
+/// a refused body reads the answer instead of a reset). The socket must be hyper's no longer.
+pub(super) async fn close_gently(stream: Arc<TcpStream>, last: &[u8], linger: Duration) {
     let Ok(mut stream) = Arc::try_unwrap(stream) else {
         return;
     };
+    if stream.write_all(last).await.is_err() {
+        return;
+    }
     let _ = stream.shutdown().await;
     let mut sink = vec![0u8; 16 << 10];
     let _ = tokio::time::timeout(linger, async {
@@ -273,19 +279,4 @@ pub(super) async fn close_gently(stream: Arc<TcpStream>, linger: Duration) {
         }
     })
     .await;
-}
-
-/// Writes a whole, final response on a socket hyper no longer serves.
-pub(super) async fn write_final(stream: &TcpStream, bytes: &[u8]) {
-    let mut written = 0;
-    while written < bytes.len() {
-        if stream.writable().await.is_err() {
-            return;
-        }
-        match stream.try_write(&bytes[written..]) {
-            Ok(n) => written += n,
-            Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
-            Err(_) => return,
-        }
-    }
 }

@@ -50,7 +50,7 @@ pub use handler::{MapSummary, Service};
 pub use request::Rejection;
 
 use axum::response::IntoResponse;
-use connection::{close_gently, keep, write_final, Activity, Limits, SharedSocket, Verdict};
+use connection::{close_gently, keep, Activity, Limits, SharedSocket, Verdict};
 use handler::{error_body, RequestStart, Shared};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use std::net::SocketAddr;
@@ -249,18 +249,18 @@ async fn serve_connection(
         })
         .await
     };
+    let mut last = String::new();
     if let Verdict::Stalled(why) = verdict {
         let started = Instant::now();
         let id = shared.request_id();
-        let r = Rejection::new(408, format!("request timeout: {why}"));
+        let r = body::request_timeout(why);
         let body = error_body(&r);
-        let response = format!(
+        last = format!(
             "HTTP/1.1 408 Request Timeout\r\nContent-Type: application/json\r\nContent-Length: \
              {}\r\nX-Request-Id: {id}\r\nConnection: close\r\n\r\n{body}",
             body.len()
         );
-        write_final(&stream, response.as_bytes()).await;
         shared.count_refusal(408, &r.reason, &id, started.elapsed().as_secs_f64() * 1e3);
     }
-    close_gently(stream, LINGER).await;
+    close_gently(stream, last.as_bytes(), LINGER).await;
 }
