@@ -462,8 +462,14 @@ pub struct RenderedRays {
 /// would move the rendered colour by less than 1e-4 of its range).
 const COLOUR_MIN_WEIGHT: f32 = 1e-4;
 
-/// Rays rendered per chunk: bounds the memory of the search samples.
+/// Rays rendered per chunk: bounds the memory of the fine and semantic samples.
 const RENDER_CHUNK: usize = 1024;
+
+/// Surface-search samples per chunk: bounds the memory of the coarse search, whose samples per
+/// ray grow with the depth range over the truncation. Counted in samples, not rays, so that a
+/// deep scene (a submap of two rooms and a corridor, 11 m deep) does not need twice the working
+/// memory of a room: at about 600 bytes of activations a sample, 64 Ki samples are 40 MB.
+const SEARCH_CHUNK_SAMPLES: usize = 64 * 1024;
 
 impl NeuralField {
     /// A freshly initialised field over `bounds`, seeded.
@@ -1107,8 +1113,9 @@ impl NeuralField {
         let mut ws = FieldWorkspace::new();
         let mut z = Vec::new();
         let mut points = Vec::new();
-        for c0 in (0..n_rays).step_by(RENDER_CHUNK) {
-            let c1 = (c0 + RENDER_CHUNK).min(n_rays);
+        let chunk = (SEARCH_CHUNK_SAMPLES / coarse).clamp(1, RENDER_CHUNK);
+        for c0 in (0..n_rays).step_by(chunk) {
+            let c1 = (c0 + chunk).min(n_rays);
             let (o, d) = (&origins[c0..c1], &directions[c0..c1]);
             let m = c1 - c0;
             // Surface search.

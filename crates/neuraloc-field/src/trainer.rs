@@ -11,10 +11,11 @@
 //! Defaults derive from the data (bounds give the truncation distance, the depth range the
 //! sampling range), not from any one scene.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use neuraloc_util::fs::write_atomically;
+use neuraloc_util::fs::AtomicWriter;
 use rand::seq::index::sample as sample_indices;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -161,40 +162,115 @@ impl ContextTargets {
     }
 }
 
-/// Rays of one kind of one frame, structure of arrays. Directions are unit vectors in world
-/// coordinates; `depths` are distances along them (0: no measurement), not z-depths.
+/// Rays of one kind of one frame, cast from one camera centre, structure of arrays. Directions
+/// are unit vectors in world coordinates; `depths` are distances along them (0: no
+/// measurement), not z-depths.
+///
+/// A frame's rays are most of mapping's memory (the peak follows the frames a submap trains
+/// on), so each value is kept at the precision of its source and no finer: one origin per set
+/// instead of one per ray, colours in 16-bit fixed point (the images are 8-bit; the rounding is
+/// 1/256 of an image level), descriptors in f16 (the precision of the feature cache they are
+/// read from, so nothing is lost).
 #[derive(Clone, Debug, Default)]
 pub struct RaySet {
-    pub origins: Vec<[f32; 3]>,
+    /// The camera centre every ray starts from.
+    pub origin: [f32; 3],
     pub directions: Vec<[f32; 3]>,
     pub depths: Vec<f32>,
-    /// Target colours in [0, 1], one per ray, or empty.
-    pub colours: Vec<[f32; 3]>,
+    /// Target colours, one per ray or none: [0, 1] in 16-bit fixed point
+    /// ([`RaySet::push_colour`], [`RaySet::colour`]).
+    pub colours: Vec<[u16; 3]>,
     /// Target context features, or none.
     pub contexts: ContextTargets,
     /// Target descriptors (`len x desc_dim`), or empty.
-    pub descriptors: Vec<f32>,
+    pub descriptors: Vec<half::f16>,
 }
 
+/// One unit of the colours' fixed point.
+const COLOUR_SCALE: f32 = u16::MAX as f32;
+
 impl RaySet {
+    /// An empty set of rays from `origin`.
+    pub fn from_origin(origin: [f32; 3]) -> Self {
+        Self {
+            origin,
+            ..Default::default()
+        }
+    }
+
     pub fn len(&self) -> usize {
-        self.origins.len()
+        self.directions.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.origins.is_empty()
+        self.directions.is_empty()
+    }
+
+    /// Appends a ray: its unit direction and its depth along it (0: none).
+    pub fn push(&mut self, direction: [f32; 3], depth: f32) {
+        self.directions.push(direction);
+        self.depths.push(depth);
+    }
+
+    /// Appends a colour target, clamped to [0, 1] (NaN reads as 0).
+    pub fn push_colour(&mut self, rgb: [f32; 3]) {
+        self.colours
+            .push(rgb.map(|v| (v.clamp(0.0, 1.0) * COLOUR_SCALE).round() as u16));
+    }
+
+    /// Ray `i`'s colour target in [0, 1].
+    pub fn colour(&self, i: usize) -> [f32; 3] {
+        self.colours[i].map(|v| v as f32 / COLOUR_SCALE)
+    }
+
+    /// Appends a descriptor target (rounded to f16).
+    pub fn push_descriptor(&mut self, values: &[f32]) {
+        self.descriptors
+            .extend(values.iter().map(|&v| half::f16::from_f32(v)));
+    }
+
+    /// Appends ray `i`'s descriptor (`dim` values) to `out`.
+    pub fn descriptor_into(&self, i: usize, dim: usize, out: &mut Vec<f32>) {
+        out.extend(self.descriptors[i * dim..(i + 1) * dim].iter().map(|v| v.to_f32()));
+    }
+
+    /// Drops the spare capacity the pushes left (up to half of each buffer).
+    pub fn shrink_to_fit(&mut self) {
+        self.directions.shrink_to_fit();
+        self.depths.shrink_to_fit();
+        self.colours.shrink_to_fit();
+        self.descriptors.shrink_to_fit();
+        if let ContextTargets::Stored(v) = &mut self.contexts {
+            v.shrink_to_fit();
+        }
+        if let ContextTargets::Sampled { pixels, .. } = &mut self.contexts {
+            pixels.shrink_to_fit();
+        }
+    }
+
+    /// Heap bytes held by the rays' own buffers (not by a shared context image).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of_val;
+        let ctx = match &self.contexts {
+            ContextTargets::None => 0,
+            ContextTargets::Stored(v) => v.capacity() * 4,
+            ContextTargets::Sampled { pixels, .. } => pixels.capacity() * 8,
+        };
+        self.directions.capacity() * size_of_val(&[0f32; 3])
+            + self.depths.capacity() * 4
+            + self.colours.capacity() * size_of_val(&[0u16; 3])
+            + self.descriptors.capacity() * 2
+            + ctx
     }
 
     fn validate(&self, what: &str, desc_dim: usize, ctx_dim: usize) -> Result<(), TrainError> {
         let n = self.len();
         let bad = |m: String| Err(TrainError::BadData(format!("{what}: {m}")));
-        if self.directions.len() != n || self.depths.len() != n {
-            return bad(format!(
-                "{} origins, {} directions, {} depths",
-                n,
-                self.directions.len(),
-                self.depths.len()
-            ));
+        if self.depths.len() != n {
+            return bad(format!("{n} directions, {} depths", self.depths.len()));
+        }
+        if self.origin.iter().any(|v| !v.is_finite()) {
+            return bad(format!("non-finite origin {:?}", self.origin));
         }
         if !self.colours.is_empty() && self.colours.len() != n {
             return bad(format!("{} colours for {n} rays", self.colours.len()));
@@ -209,9 +285,9 @@ impl RaySet {
             ));
         }
         for i in 0..n {
-            let (o, d) = (self.origins[i], self.directions[i]);
-            if o.iter().chain(&d).any(|v| !v.is_finite()) {
-                return bad(format!("ray {i} has a non-finite origin or direction"));
+            let d = self.directions[i];
+            if d.iter().any(|v| !v.is_finite()) {
+                return bad(format!("ray {i} has a non-finite direction"));
             }
             let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             if (norm - 1.0).abs() > 1e-3 {
@@ -226,9 +302,6 @@ impl RaySet {
         }
         if !self.descriptors.iter().all(|x| x.is_finite()) {
             return bad("non-finite feature target".into());
-        }
-        if !self.colours.iter().all(|c| c.iter().all(|v| v.is_finite())) {
-            return bad("non-finite colour".into());
         }
         Ok(())
     }
@@ -536,12 +609,11 @@ impl BatchBuffers {
     /// Appends ray `i` of `rays` for a semantic step: its geometry, its descriptor when
     /// `desc_dim > 0`, and its context when the set carries contexts.
     fn push_semantic_ray(&mut self, rays: &RaySet, i: usize, desc_dim: usize, ctx_dim: usize) {
-        self.origins.push(rays.origins[i]);
+        self.origins.push(rays.origin);
         self.directions.push(rays.directions[i]);
         self.depths.push(rays.depths[i]);
         if desc_dim > 0 {
-            self.descriptors
-                .extend_from_slice(&rays.descriptors[i * desc_dim..(i + 1) * desc_dim]);
+            rays.descriptor_into(i, desc_dim, &mut self.descriptors);
         }
         rays.contexts.push_target(i, ctx_dim, &mut self.contexts);
     }
@@ -727,11 +799,11 @@ impl Trainer {
             .all(|&(f, _)| !data.frames[f].pixels.colours.is_empty());
         for (k, &(f, i)) in picks.iter().enumerate() {
             let p = &data.frames[f].pixels;
-            g.origins.push(p.origins[i]);
+            g.origins.push(p.origin);
             g.directions.push(p.directions[i]);
             g.depths.push(p.depths[i]);
             if all_colour {
-                g.colours.push(p.colours[i]);
+                g.colours.push(p.colour(i));
             }
             if !p.contexts.is_empty() && is_valid_depth(p.depths[i]) {
                 ctx_candidates.push(k);
@@ -918,25 +990,100 @@ struct CheckpointHeader {
 }
 
 /// FNV-1a over 8-byte words: fast enough for tens of megabytes, catches truncation and
-/// corruption (not an adversary).
-fn checksum(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut chunks = bytes.chunks_exact(8);
-    for c in &mut chunks {
-        h ^= u64::from_le_bytes(c.try_into().expect("8 bytes"));
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    for &b in chunks.remainder() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
+/// corruption (not an adversary). Fed piece by piece, so that a checkpoint is hashed as it is
+/// written instead of assembled in memory first (45 MB for a room's field and its Adam state,
+/// most of mapping's peak otherwise); pieces need not be whole words.
+struct Checksum {
+    h: u64,
+    pending: [u8; 8],
+    filled: usize,
 }
 
-fn push_f32s(out: &mut Vec<u8>, v: &[f32]) {
-    out.reserve(v.len() * 4);
-    for x in v {
-        out.extend_from_slice(&x.to_le_bytes());
+impl Checksum {
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+
+    fn new() -> Self {
+        Self {
+            h: 0xcbf2_9ce4_8422_2325,
+            pending: [0; 8],
+            filled: 0,
+        }
+    }
+
+    fn word(&mut self, w: [u8; 8]) {
+        self.h ^= u64::from_le_bytes(w);
+        self.h = self.h.wrapping_mul(Self::PRIME);
+    }
+
+    fn update(&mut self, mut bytes: &[u8]) {
+        if self.filled > 0 {
+            let take = (8 - self.filled).min(bytes.len());
+            self.pending[self.filled..self.filled + take].copy_from_slice(&bytes[..take]);
+            self.filled += take;
+            bytes = &bytes[take..];
+            if self.filled < 8 {
+                return;
+            }
+            self.word(self.pending);
+            self.filled = 0;
+        }
+        let mut chunks = bytes.chunks_exact(8);
+        for c in &mut chunks {
+            self.word(c.try_into().expect("8 bytes"));
+        }
+        let rest = chunks.remainder();
+        self.pending[..rest.len()].copy_from_slice(rest);
+        self.filled = rest.len();
+    }
+
+    /// The hash, the bytes of an unfinished last word folded in one by one.
+    fn finish(mut self) -> u64 {
+        for &b in &self.pending[..self.filled] {
+            self.h ^= u64::from(b);
+            self.h = self.h.wrapping_mul(Self::PRIME);
+        }
+        self.h
+    }
+}
+
+fn checksum(bytes: &[u8]) -> u64 {
+    let mut c = Checksum::new();
+    c.update(bytes);
+    c.finish()
+}
+
+/// A checkpoint file being written: every byte goes to the file and into its checksum.
+struct CheckpointWriter {
+    file: AtomicWriter,
+    sum: Checksum,
+    /// Reused to turn f32 values into their little-endian bytes a block at a time.
+    scratch: Vec<u8>,
+}
+
+impl CheckpointWriter {
+    fn put(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.sum.update(bytes);
+        self.file.write_all(bytes)
+    }
+
+    fn put_f32s(&mut self, v: &[f32]) -> std::io::Result<()> {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        for block in v.chunks(1 << 14) {
+            scratch.clear();
+            for x in block {
+                scratch.extend_from_slice(&x.to_le_bytes());
+            }
+            self.put(&scratch)?;
+        }
+        self.scratch = scratch;
+        Ok(())
+    }
+
+    /// Appends the checksum and publishes the file.
+    fn finish(mut self) -> std::io::Result<()> {
+        let sum = std::mem::replace(&mut self.sum, Checksum::new()).finish();
+        self.file.write_all(&sum.to_le_bytes())?;
+        self.file.commit()
     }
 }
 
@@ -960,19 +1107,24 @@ impl Trainer {
             path: path.into(),
             problem: format!("cannot encode the header: {e}"),
         })?;
-        let mut out = Vec::new();
-        out.extend_from_slice(CHECKPOINT_MAGIC);
-        out.extend_from_slice(&CHECKPOINT_VERSION.to_le_bytes());
-        out.extend_from_slice(&(json.len() as u64).to_le_bytes());
-        out.extend_from_slice(&json);
-        for (b, o) in blocks.iter().zip(&self.optimisers) {
-            push_f32s(&mut out, b);
-            push_f32s(&mut out, o.first_moments());
-            push_f32s(&mut out, o.second_moments());
-        }
-        let sum = checksum(&out);
-        out.extend_from_slice(&sum.to_le_bytes());
-        write_atomically(path, &out).map_err(|source| TrainError::Io {
+        let write = || -> std::io::Result<()> {
+            let mut w = CheckpointWriter {
+                file: AtomicWriter::create(path)?,
+                sum: Checksum::new(),
+                scratch: Vec::new(),
+            };
+            w.put(CHECKPOINT_MAGIC)?;
+            w.put(&CHECKPOINT_VERSION.to_le_bytes())?;
+            w.put(&(json.len() as u64).to_le_bytes())?;
+            w.put(&json)?;
+            for (b, o) in blocks.iter().zip(&self.optimisers) {
+                w.put_f32s(b)?;
+                w.put_f32s(o.first_moments())?;
+                w.put_f32s(o.second_moments())?;
+            }
+            w.finish()
+        };
+        write().map_err(|source| TrainError::Io {
             path: path.into(),
             source,
         })

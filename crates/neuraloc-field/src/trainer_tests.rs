@@ -79,22 +79,21 @@ fn camera(i: usize, n: usize) -> ([f32; 3], f32) {
 fn frame(i: usize, n: usize) -> FrameRays {
     let (o, yaw) = camera(i, n);
     let dirs = camera_rays(yaw);
-    let mut fr = FrameRays::default();
+    let mut fr = FrameRays {
+        pixels: RaySet::from_origin(o),
+        keypoints: RaySet::from_origin(o),
+    };
     for (k, d) in dirs.iter().enumerate() {
         let t = ROOM.cast(o, *d);
         let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-        fr.pixels.origins.push(o);
-        fr.pixels.directions.push(*d);
         // A few pixels without depth, as real sensors have.
-        fr.pixels.depths.push(if k % 17 == 3 { 0.0 } else { t });
-        fr.pixels.colours.push(colour_at(p));
+        fr.pixels.push(*d, if k % 17 == 3 { 0.0 } else { t });
+        fr.pixels.push_colour(colour_at(p));
         fr.pixels.contexts.extend_stored(feature_at(p, CTX, 0.3));
         // Every third pixel is a "keypoint".
         if k % 3 == 0 {
-            fr.keypoints.origins.push(o);
-            fr.keypoints.directions.push(*d);
-            fr.keypoints.depths.push(t);
-            fr.keypoints.descriptors.extend(feature_at(p, DESC, 0.0));
+            fr.keypoints.push(*d, t);
+            fr.keypoints.push_descriptor(&feature_at(p, DESC, 0.0));
             fr.keypoints.contexts.extend_stored(feature_at(p, CTX, 0.3));
         }
     }
@@ -489,4 +488,23 @@ fn context_targets_sampled_at_draw_time_train_exactly_like_stored_ones() {
     }
     let err = TrainingData::new(vec![bad], bounds(), DESC, CTX).unwrap_err();
     assert!(err.to_string().contains("context pixels"), "{err}");
+}
+
+#[test]
+fn the_checksum_fed_in_pieces_is_the_checksum_of_the_whole() {
+    let bytes: Vec<u8> = (0..1000u32).map(|i| (i * 7919 % 251) as u8).collect();
+    let whole = checksum(&bytes);
+    for cuts in [vec![], vec![3], vec![1, 2, 3, 4, 13], vec![8, 16, 999], vec![500, 501, 502]] {
+        let mut c = Checksum::new();
+        let mut start = 0;
+        for &cut in cuts.iter().chain([&bytes.len()]) {
+            c.update(&bytes[start..cut]);
+            start = cut;
+        }
+        assert_eq!(c.finish(), whole, "cut at {cuts:?}");
+    }
+    // A changed byte changes it.
+    let mut other = bytes.clone();
+    other[997] ^= 1;
+    assert_ne!(checksum(&other), whole);
 }

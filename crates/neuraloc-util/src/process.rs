@@ -101,6 +101,23 @@ pub fn return_large_frees_promptly() {
     }
 }
 
+/// Gives the system back the memory the allocator holds freed, for a process that moves from
+/// one phase to the next (mapping: the feature pass, training, the keyframe corrections). glibc
+/// keeps what is freed inside its heaps for reuse, one heap per thread that allocated, and a
+/// phase whose work runs on other threads than the last one's finds none of it; the process's
+/// resident memory then adds up the phases instead of following the largest (measured: a
+/// submap's corrections raised it by 50 MiB while the heap was smaller than in training).
+/// `malloc_trim` releases the free pages of every heap. A no-op elsewhere than on glibc.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: malloc_trim only returns free pages to the system; 0 keeps no padding.
+        unsafe {
+            libc::malloc_trim(0);
+        }
+    }
+}
+
 /// This process's resident set now, in bytes (Linux: `/proc/self/statm`; 0 elsewhere).
 pub fn resident_bytes() -> u64 {
     let Ok(text) = std::fs::read_to_string("/proc/self/statm") else {

@@ -50,6 +50,12 @@ impl Candidates {
             + (self.desc.len() + self.ctx.len()) * size_of::<f32>()
     }
 
+    /// What `heap_bytes` counts for `n` candidates of these feature dimensions.
+    pub fn bytes_for(n: usize, desc_dim: usize, ctx_dim: usize) -> usize {
+        use std::mem::size_of;
+        n * (size_of::<u32>() + size_of::<Point3<f64>>() + (desc_dim + ctx_dim) * size_of::<f32>())
+    }
+
     /// The union of several keyframes' candidates, each map point once (first occurrence).
     pub fn merge(sets: &[Arc<Candidates>]) -> Candidates {
         let Some(first) = sets.first() else {

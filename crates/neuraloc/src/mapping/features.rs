@@ -18,7 +18,7 @@ use neuraloc_features::extractor::{
 };
 use neuraloc_features::global::{gem, KMeansOptions, Vlad};
 use neuraloc_features::image_input::{check_image, RgbImage};
-use neuraloc_features::keypoints::{DenseMap, Interp};
+use neuraloc_features::keypoints::DenseMap;
 
 use half::f16;
 use rand::seq::index::sample;
@@ -281,21 +281,58 @@ pub fn encode_frame(
         .map_err(|e| FeatureError::Codebook(e.to_string()))
 }
 
-/// A DeepLab context map at stride 16 (cell (i, j) centred on pixel (16 j, 16 i)).
+/// A DeepLab context map at stride 16 (cell (i, j) centred on pixel (16 j, 16 i)), kept in
+/// f16 (the feature cache's precision, so the values are the cached ones exactly) for the
+/// trainer, which holds one per training frame.
 pub struct ContextGrid {
-    pub map: DenseMap,
+    /// `h x w x c`, pixel-major.
+    data: Vec<f16>,
+    c: usize,
+    h: usize,
+    w: usize,
+}
+
+impl ContextGrid {
+    /// The grid of a context map (its values rounded to f16).
+    pub fn new(map: &DenseMap) -> Self {
+        Self {
+            data: map.data.iter().map(|&v| f16::from_f32(v)).collect(),
+            c: map.c,
+            h: map.h,
+            w: map.w,
+        }
+    }
+
+    /// Adds `weight` times cell (x, y) to `out`; cells outside the grid read as zero (the
+    /// padding of `DenseMap::sample`, whose bilinear sums this reproduces term by term).
+    fn accumulate(&self, x: isize, y: isize, weight: f32, out: &mut [f32]) {
+        if x < 0 || y < 0 || x >= self.w as isize || y >= self.h as isize || weight == 0.0 {
+            return;
+        }
+        let at = (y as usize * self.w + x as usize) * self.c;
+        for (o, v) in out.iter_mut().zip(&self.data[at..at + self.c]) {
+            *o += weight * v.to_f32();
+        }
+    }
 }
 
 impl ContextImage for ContextGrid {
     fn dim(&self) -> usize {
-        self.map.c
+        self.c
     }
 
     fn sample(&self, u: f64, v: f64, out: &mut [f32]) {
         let s = STRIDE as f64;
-        let x = (u / s).clamp(0.0, (self.map.w - 1) as f64) as f32;
-        let y = (v / s).clamp(0.0, (self.map.h - 1) as f64) as f32;
-        self.map.sample(x, y, Interp::Bilinear, out);
+        let x = (u / s).clamp(0.0, (self.w - 1) as f64) as f32;
+        let y = (v / s).clamp(0.0, (self.h - 1) as f64) as f32;
+        out.fill(0.0);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (x0, y0) = (x0 as isize, y0 as isize);
+        self.accumulate(x0, y0, (1.0 - fx) * (1.0 - fy), out);
+        self.accumulate(x0 + 1, y0, fx * (1.0 - fy), out);
+        self.accumulate(x0, y0 + 1, (1.0 - fx) * fy, out);
+        self.accumulate(x0 + 1, y0 + 1, fx * fy, out);
         let n = out.iter().map(|v| v * v).sum::<f32>().sqrt();
         if n > 0.0 {
             out.iter_mut().for_each(|v| *v /= n);
@@ -303,7 +340,7 @@ impl ContextImage for ContextGrid {
     }
 
     fn all_finite(&self) -> bool {
-        self.map.data.iter().all(|x| x.is_finite())
+        self.data.iter().all(|x| x.is_finite())
     }
 }
 
@@ -400,17 +437,49 @@ impl FeaturePipeline {
         if map.c != self.context.context_channels() || map.w == 0 || map.h == 0 {
             return Err(bad(format!("context map of {}x{}x{}", map.c, map.h, map.w)));
         }
+        let context = ContextGrid::new(&map);
         let hwc = Hwc {
             height: map.h,
             width: map.w,
             channels: map.c,
-            data: map.data.clone(),
+            data: map.data,
         };
         let global = gem(&hwc, GEM_P).map_err(|e| bad(e.to_string()))?;
         Ok(FrameFeatures {
             local,
-            context: ContextGrid { map },
+            context,
             global,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use neuraloc_features::keypoints::Interp;
+
+    #[test]
+    fn the_f16_context_grid_reads_what_the_f32_map_reads() {
+        // Values that f16 holds exactly, as the cache's are.
+        let (c, h, w) = (5, 4, 6);
+        let data: Vec<f32> = (0..c * h * w)
+            .map(|i| f16::from_f32(((i * 37 % 23) as f32 - 11.0) / 8.0).to_f32())
+            .collect();
+        let map = DenseMap { c, h, w, data };
+        let grid = ContextGrid::new(&map);
+        let s = STRIDE as f64;
+        for (u, v) in [(0.0, 0.0), (7.5, 3.2), (40.0, 30.0), (95.0, 60.0), (200.0, -5.0)] {
+            let mut got = vec![0.0; c];
+            grid.sample(u, v, &mut got);
+            let x = (u / s).clamp(0.0, (w - 1) as f64) as f32;
+            let y = (v / s).clamp(0.0, (h - 1) as f64) as f32;
+            let mut want = vec![0.0; c];
+            map.sample(x, y, Interp::Bilinear, &mut want);
+            let n = want.iter().map(|v| v * v).sum::<f32>().sqrt();
+            want.iter_mut().for_each(|v| *v /= n);
+            assert_eq!(got, want, "at ({u}, {v})");
+        }
+        assert_eq!(grid.dim(), c);
+        assert!(grid.all_finite());
     }
 }

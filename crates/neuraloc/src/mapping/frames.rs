@@ -199,6 +199,9 @@ pub(super) fn feature_pass(
             g.vlad = vlad.cloned();
         }
     }
+    // The frames' images, decoded features and network activations are freed; what training
+    // allocates next must not stack on top of them (see the function).
+    neuraloc_util::process::release_freed_memory();
     Ok(g)
 }
 

@@ -35,6 +35,7 @@ use crate::localize::{
     localize_image, LocalizationMap, LocalizeConfig, ModelFeaturizer, NeuralLocalizationMap,
     QueryFeaturizer,
 };
+use crate::localize::candidates::Candidates;
 use crate::map::NeuralMap;
 
 /// Corrections rotating more than this are refused (a wrong self-localization, not a bias).
@@ -183,10 +184,14 @@ pub(super) fn correct_keyframes(
     let cfg = &job.localize;
     cfg.validate()
         .map_err(|e| MappingError::KeyframeCorrections(e.in_section("localize").to_string()))?;
+    let mut settings = cfg.candidate_settings();
+    settings.cache_bytes = settings
+        .cache_bytes
+        .min(correction_cache_bytes(map, cfg.top_k));
     let loc_map = NeuralLocalizationMap::from_map(
         map.as_stored(),
         Path::new("(the map being built)"),
-        cfg.candidate_settings(),
+        settings,
     )?;
     let featurizer = ModelFeaturizer::for_map(
         &map.header.features,
@@ -201,6 +206,9 @@ pub(super) fn correct_keyframes(
     });
     let names: Vec<String> = map.keyframes.iter().map(|k| k.name.clone()).collect();
     let image = |i: usize| keyframe_image(dataset, &names[i]);
+    // What the training freed, and after each keyframe what its localization freed on the
+    // worker threads, leaves the process (see the function).
+    neuraloc_util::process::release_freed_memory();
     let (corrections, report) = measure_corrections(
         &loc_map,
         &featurizer,
@@ -208,6 +216,7 @@ pub(super) fn correct_keyframes(
         cfg,
         max_translation_m,
         &mut |i| {
+            neuraloc_util::process::release_freed_memory();
             on_event(MappingEvent::Progress {
                 done: i as u64 + 1,
                 message: names[i].clone(),
@@ -218,6 +227,23 @@ pub(super) fn correct_keyframes(
         kf.correction = c;
     }
     Ok(report)
+}
+
+/// The candidate cache the corrections need: the keyframes are localized in their recorded
+/// order, and consecutive ones retrieve mostly the same neighbours, so the candidates of twice
+/// the keyframes one localization reads (`top_k`, the largest keyframes') are enough. Without
+/// the bound the cache would end up holding every keyframe's candidates, and mapping's peak
+/// memory would grow with the submap's keyframes (1.6 MB a keyframe at 320x240).
+fn correction_cache_bytes(map: &NeuralMap, top_k: usize) -> usize {
+    let mut sizes: Vec<usize> = map
+        .submaps
+        .iter()
+        .flat_map(|s| s.keyframe_start.windows(2).map(|w| (w[1] - w[0]) as usize))
+        .collect();
+    sizes.sort_unstable_by(|a, b| b.cmp(a));
+    let largest: usize = sizes.iter().take(2 * top_k.max(1)).sum();
+    let f = &map.header.features;
+    Candidates::bytes_for(largest, f.local.dim, f.context.dim)
 }
 
 #[cfg(test)]

@@ -93,8 +93,8 @@ pub fn frame_rays(
     let t_cd = info.t_colour_depth;
     let stride = opts.pixel_stride.max(1) as usize;
     let cstride = opts.context_stride.max(1) as usize;
-    let mut plain = RaySet::default();
-    let mut with_ctx = RaySet::default();
+    let mut plain = RaySet::from_origin(o_depth);
+    let mut with_ctx = RaySet::from_origin(o_depth);
     let mut ctx_pixels = Vec::new();
     let (w, h) = (kd.width as usize, kd.height as usize);
     for v in (0..h).step_by(stride) {
@@ -120,21 +120,17 @@ pub fn frame_rays(
             } else {
                 &mut plain
             };
-            set.origins.push(o_depth);
-            set.directions.push(to_f32(&(r_wd * (d_cam / n))));
-            set.depths.push(z * n as f32);
-            set.colours
-                .push(bilinear_rgb(&frame.colour, pixel.x, pixel.y));
+            set.push(to_f32(&(r_wd * (d_cam / n))), z * n as f32);
+            set.push_colour(bilinear_rgb(&frame.colour, pixel.x, pixel.y));
             if carries_ctx {
                 ctx_pixels.push([pixel.x as f32, pixel.y as f32]);
             }
         }
     }
     // Keypoint rays from the colour camera.
-    let mut kp = RaySet::default();
-    let mut kp_pixels = Vec::with_capacity(targets.keypoints.len());
     let r_wc = info.pose.rotation;
-    let o_colour = to_f32(&info.pose.translation.vector);
+    let mut kp = RaySet::from_origin(to_f32(&info.pose.translation.vector));
+    let mut kp_pixels = Vec::with_capacity(targets.keypoints.len());
     let dim = if targets.keypoints.is_empty() {
         0
     } else {
@@ -144,16 +140,14 @@ pub fn frame_rays(
         let ideal = distortion.undistort_keypoint(kc, *k);
         let d_cam = kc.ray_direction(&Point2::new(ideal[0] as f64, ideal[1] as f64));
         let n = d_cam.norm();
-        kp.origins.push(o_colour);
-        kp.directions.push(to_f32(&(r_wc * (d_cam / n))));
         let z = targets.depths[i];
-        kp.depths.push(if z.is_finite() && z > 0.0 {
+        let depth = if z.is_finite() && z > 0.0 {
             z * n as f32
         } else {
             0.0
-        });
-        kp.descriptors
-            .extend_from_slice(&targets.descriptors[i * dim..(i + 1) * dim]);
+        };
+        kp.push(to_f32(&(r_wc * (d_cam / n))), depth);
+        kp.push_descriptor(&targets.descriptors[i * dim..(i + 1) * dim]);
         kp_pixels.push(*k);
     }
     if let Some(image) = &context {
@@ -165,6 +159,9 @@ pub fn frame_rays(
             image: image.clone(),
             pixels: kp_pixels,
         };
+    }
+    for set in [&mut plain, &mut with_ctx, &mut kp] {
+        set.shrink_to_fit();
     }
     let mut out = vec![FrameRays {
         pixels: plain,
@@ -276,12 +273,12 @@ mod tests {
         // context as it has no depth, so it is plain, with depth 0).
         assert_eq!(plain.depths[0], 0.0);
         let p = f.world_point(4, 0).unwrap();
-        let (o, d, t) = (plain.origins[1], plain.directions[1], plain.depths[1]);
+        let (o, d, t) = (plain.origin, plain.directions[1], plain.depths[1]);
         let q = ray_end(o, d, t);
         assert!((p - q).norm() < 1e-5, "{p} vs {q}");
         // Its colour comes from colour pixel 32 + (4 - 32) * 52.5 / 58.5 = 6.87 in x.
         let x = 32.0 + (4.0 - 32.0) * 52.5 / 58.5;
-        assert!((plain.colours[1][0] - (x * 4.0) as f32 / 255.0).abs() < 1e-3);
+        assert!((plain.colour(1)[0] - (x * 4.0) as f32 / 255.0).abs() < 1e-3);
         // Context rays read the context at the colour pixel of their point.
         let (cu, cv) = (ctx_targets[0], ctx_targets[1]);
         assert!(
@@ -295,10 +292,12 @@ mod tests {
         // The keypoint ray: colour camera, depth along the ray, descriptor and context.
         let kr = &sets[0].keypoints;
         let pc = f.info.pose * f.info.k_colour.unproject(&Point2::new(10.0, 20.0), 1.5);
-        let (o, d, t) = (kr.origins[0], kr.directions[0], kr.depths[0]);
+        let (o, d, t) = (kr.origin, kr.directions[0], kr.depths[0]);
         let q = ray_end(o, d, t);
         assert!((pc - q).norm() < 1e-5);
-        assert_eq!(kr.descriptors, vec![0.6, 0.8]);
+        let mut desc = Vec::new();
+        kr.descriptor_into(0, 2, &mut desc);
+        assert_eq!(desc, vec![0.6f32, 0.8].map(|v| half::f16::from_f32(v).to_f32()));
         assert_eq!(read(kr), vec![10.0, 20.0]);
         // Every direction is a unit vector.
         for d in plain.directions.iter().chain(&kr.directions) {
@@ -348,7 +347,7 @@ mod tests {
         let ideal = lens.undistort(&kc, &Point2::new(60.0, 44.0));
         assert!(ideal.x > 60.0 && ideal.y > 44.0);
         let kr = &sets[0].keypoints;
-        let (o, d, t) = (kr.origins[0], kr.directions[0], kr.depths[0]);
+        let (o, d, t) = (kr.origin, kr.directions[0], kr.depths[0]);
         let q = ray_end(o, d, t);
         let seen = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         assert!((seen - ideal).norm() < 1e-3, "{seen} vs {ideal}");
@@ -357,7 +356,7 @@ mod tests {
         // A context pixel ray reads the context where its point is observed: the distorted
         // pinhole projection.
         let ctx = &sets[1].pixels;
-        let (o, d, t) = (ctx.origins[0], ctx.directions[0], ctx.depths[0]);
+        let (o, d, t) = (ctx.origin, ctx.directions[0], ctx.depths[0]);
         let q = ray_end(o, d, t);
         let pin = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         let obs = lens.distort(&kc, &pin);

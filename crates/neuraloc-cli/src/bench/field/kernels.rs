@@ -257,25 +257,24 @@ pub fn synthetic_training_data(
     let rays = |n: usize, f: usize, stream: u64, with_desc: bool| -> RaySet {
         let r = test_weights(n * 3 + 3, seed ^ (stream << 20) ^ f as u64);
         let cam = [r[0] * 2.0, r[1] * 1.2, r[2] * 0.8];
-        let mut set = RaySet::default();
+        let mut set = RaySet::from_origin(cam);
         for i in 0..n {
             let v = [r[3 + 3 * i], r[4 + 3 * i], r[5 + 3 * i] + 1e-3];
             let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-3);
             let d = [v[0] / norm, v[1] / norm, v[2] / norm];
             let t = room.cast(cam, d);
             let h = [cam[0] + t * d[0], cam[1] + t * d[1], cam[2] + t * d[2]];
-            set.origins.push(cam);
-            set.directions.push(d);
-            set.depths.push(t);
+            set.push(d, t);
             let c = ((h[0] * 2.0).floor() + (h[1] * 2.0).floor() + (h[2] * 2.0).floor()) as i32;
             let g = if c.rem_euclid(2) == 0 { 0.8 } else { 0.2 };
-            set.colours.push([g, 0.5 + 0.4 * h[2] / 1.5, 1.0 - g]);
+            set.push_colour([g, 0.5 + 0.4 * h[2] / 1.5, 1.0 - g]);
             set.contexts
                 .extend_stored((0..ctx_dim).map(|k| feature(h, k)));
             if with_desc {
                 let desc: Vec<f32> = (0..desc_dim).map(|k| feature(h, k + 1000)).collect();
                 let n = desc.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
-                set.descriptors.extend(desc.iter().map(|x| x / n));
+                let unit: Vec<f32> = desc.iter().map(|x| x / n).collect();
+                set.push_descriptor(&unit);
             }
         }
         set
