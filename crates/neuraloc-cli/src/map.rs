@@ -161,6 +161,12 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
     for w in &dataset.warnings {
         eprintln!("warning: {w}");
     }
+    // The map's folder is made here, as `evaluate` makes its output folder: the checkpoint,
+    // the parts and the map itself are written beside `out`.
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the map's folder {}", dir.display()))?;
+    }
     remove_stale_temp_files(&args.out);
     let ckpt = checkpoint_path(&args.out);
     if args.restart {

@@ -111,8 +111,8 @@ fn killed_and_interrupted_mapping_resumes_to_a_complete_map() {
         .status()
         .unwrap();
     assert!(st.success());
+    // The map's folder does not exist yet: `map` makes it.
     let maps = tmp.path().join("maps");
-    std::fs::create_dir(&maps).unwrap();
     let out: PathBuf = maps.join("room.nlmap");
     let ckpt = checkpoint_path(&out);
     let config = tmp.path().join("run.toml");

@@ -231,7 +231,11 @@ impl RaySet {
 
     /// Appends ray `i`'s descriptor (`dim` values) to `out`.
     pub fn descriptor_into(&self, i: usize, dim: usize, out: &mut Vec<f32>) {
-        out.extend(self.descriptors[i * dim..(i + 1) * dim].iter().map(|v| v.to_f32()));
+        out.extend(
+            self.descriptors[i * dim..(i + 1) * dim]
+                .iter()
+                .map(|v| v.to_f32()),
+        );
     }
 
     /// Drops the spare capacity the pushes left (up to half of each buffer).

@@ -494,7 +494,13 @@ fn context_targets_sampled_at_draw_time_train_exactly_like_stored_ones() {
 fn the_checksum_fed_in_pieces_is_the_checksum_of_the_whole() {
     let bytes: Vec<u8> = (0..1000u32).map(|i| (i * 7919 % 251) as u8).collect();
     let whole = checksum(&bytes);
-    for cuts in [vec![], vec![3], vec![1, 2, 3, 4, 13], vec![8, 16, 999], vec![500, 501, 502]] {
+    for cuts in [
+        vec![],
+        vec![3],
+        vec![1, 2, 3, 4, 13],
+        vec![8, 16, 999],
+        vec![500, 501, 502],
+    ] {
         let mut c = Checksum::new();
         let mut start = 0;
         for &cut in cuts.iter().chain([&bytes.len()]) {

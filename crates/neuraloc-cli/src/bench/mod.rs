@@ -5,6 +5,7 @@ mod data;
 mod features;
 mod field;
 mod geometry;
+mod graph;
 mod localize;
 mod scale;
 
@@ -23,6 +24,8 @@ pub enum BenchCommand {
     Features(features::FeaturesBenchArgs),
     /// Field kernels: hash encoding and MLP forward + backward, GFLOP/s against sgemm.
     Field(field::FieldBenchArgs),
+    /// The matching graph's scoring on seeded random features at a query's sizes.
+    Graph(graph::GraphBenchArgs),
     /// Localization of query frames, every stage: medians and p95 in milliseconds.
     Localize(localize::LocalizeBenchArgs),
     /// Buildings of growing size mapped and localized: time, bytes, memory, latency, accuracy
@@ -36,6 +39,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Data(args) => data::run(args),
         BenchCommand::Features(args) => features::run(args),
         BenchCommand::Field(args) => field::run(args),
+        BenchCommand::Graph(args) => graph::run(args),
         BenchCommand::Localize(args) => localize::run(args),
         BenchCommand::Scale(args) => scale::run(args),
     }

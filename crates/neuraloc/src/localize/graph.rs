@@ -4,9 +4,9 @@
 //! assignment solver.
 //!
 //! This is a hot loop (thousands of keypoints against thousands of candidates per query).
-//! Descriptor cosines come from a matrix product per block of 64 rows (the `gemm` crate,
+//! Descriptor cosines come from a matrix product per block of rows (the `gemm` crate,
 //! single-threaded inside, rayon over blocks, one scratch block per thread); each row keeps a
-//! shortlist of its best columns by descriptor; the 256-d context cosine is computed only on
+//! shortlist of its best columns by descriptor (most of a row is skipped a chunk at a time); the 256-d context cosine is computed only on
 //! that shortlist, so the dense context product (4x the descriptor one) never happens. All
 //! inputs are L2-normalised row-major f32 slices, so dot products are cosines.
 //!
@@ -21,9 +21,12 @@
 use super::config::GraphConfig;
 use rayon::prelude::*;
 
-/// Rows of keypoints processed together: a 64 x n score block stays in L2 for n of a few
-/// thousand and is large enough for the matrix product to run at full speed.
-const BLOCK_ROWS: usize = 64;
+/// Rows of keypoints processed together, at most and at least. The matrix product packs the
+/// candidates anew for every block (a fifth of the stage's time at 64-row blocks, 2048 x 4500
+/// on 2 cores), so blocks are as large as keeping every thread busy allows: two blocks a
+/// thread, within these bounds (a 256-row block of 4,500 scores is 4.6 MB).
+const MIN_BLOCK_ROWS: usize = 64;
+const MAX_BLOCK_ROWS: usize = 256;
 
 /// Why a graph could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -146,29 +149,33 @@ pub fn build_graph(
     let shortlist = cfg.shortlist.max(cfg.edges_per_keypoint).min(n);
     let keep = cfg.edges_per_keypoint.min(shortlist);
     let d = query.desc_dim;
+    let block_rows = m
+        .div_ceil(2 * rayon::current_num_threads())
+        .clamp(MIN_BLOCK_ROWS, MAX_BLOCK_ROWS);
 
     // Each block returns its rows' edges, `keep` slots per row (unused slots have col u32::MAX),
     // so blocks can be stitched without knowing their counts in advance.
     let blocks: Vec<(Vec<u32>, Vec<f32>)> = query
         .desc
-        .par_chunks(BLOCK_ROWS * d)
+        .par_chunks(block_rows * d)
         .enumerate()
         .map_init(
             || {
                 (
-                    vec![0f32; BLOCK_ROWS * n],
+                    vec![0f32; block_rows * n],
                     Vec::with_capacity(shortlist + 1),
+                    ShortlistScratch::default(),
                 )
             },
-            |(scratch, top), (b, qblk)| {
+            |(scratch, top, short), (b, qblk)| {
                 let rows = qblk.len() / d;
                 let sims = &mut scratch[..rows * n];
                 dot_block(qblk, map.desc, rows, n, d, sims);
                 let mut cols = vec![u32::MAX; rows * keep];
                 let mut scores = vec![f32::NEG_INFINITY; rows * keep];
                 for r in 0..rows {
-                    let i = b * BLOCK_ROWS + r;
-                    shortlist_row(&sims[r * n..(r + 1) * n], shortlist, top);
+                    let i = b * block_rows + r;
+                    shortlist_row(&sims[r * n..(r + 1) * n], shortlist, top, short);
                     // Re-score the shortlist with the context, filter, keep the best `keep`.
                     let mut k = 0;
                     let (rc, rs) = (&mut cols[r * keep..], &mut scores[r * keep..]);
@@ -263,28 +270,83 @@ pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// Buffers [`shortlist_row`] reuses from row to row.
+#[derive(Default)]
+struct ShortlistScratch {
+    /// The maximum of each chunk of the row.
+    maxima: Vec<f32>,
+    /// The same, reordered to find their k-th largest.
+    selected: Vec<f32>,
+}
+
 /// The `k` largest values of a row with their columns, sorted descending, into `top`.
-fn shortlist_row(row: &[f32], k: usize, top: &mut Vec<(f32, u32)>) {
+///
+/// Scanning a row of thousands of scores value by value against the running k-th best costs
+/// as much as the matrix product that made it (random-looking scores enter the list about
+/// k ln(n / k) times, spread over the row). Instead the row's chunk maxima are taken first (a
+/// vectorised pass), and their k-th largest, T, bounds the answer from below: k chunks reach
+/// T, so k values do. A chunk whose maximum is below T holds none of the k best and is
+/// skipped; the at most k chunks left (plus ties) are read value by value, in column order.
+fn shortlist_row(row: &[f32], k: usize, top: &mut Vec<(f32, u32)>, scratch: &mut ShortlistScratch) {
+    const CHUNK: usize = 32;
     top.clear();
+    let k = k.min(row.len());
+    if k == 0 {
+        return;
+    }
+    let ShortlistScratch { maxima, selected } = scratch;
+    maxima.clear();
+    maxima.extend(row.chunks(CHUNK).map(chunk_max));
+    let bound = if maxima.len() > k {
+        selected.clone_from(maxima);
+        let (_, kth, _) = selected.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+        *kth
+    } else {
+        f32::NEG_INFINITY
+    };
     let mut floor = f32::NEG_INFINITY;
-    for (j, &s) in row.iter().enumerate() {
-        if top.len() < k {
-            top.push((s, j as u32));
-            if top.len() == k {
-                top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
+    for (c, chunk) in row.chunks(CHUNK).enumerate() {
+        if maxima[c] < bound {
+            continue;
+        }
+        for (o, &s) in chunk.iter().enumerate() {
+            let j = (c * CHUNK + o) as u32;
+            if top.len() < k {
+                top.push((s, j));
+                if top.len() == k {
+                    top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
+                    floor = top[k - 1].0;
+                }
+            } else if s > floor {
+                // Insert into the sorted list, dropping the smallest.
+                let pos = top.partition_point(|e| e.0 >= s);
+                top.insert(pos, (s, j));
+                top.pop();
                 floor = top[k - 1].0;
             }
-        } else if s > floor {
-            // Insert into the sorted list, dropping the smallest.
-            let pos = top.partition_point(|e| e.0 >= s);
-            top.insert(pos, (s, j as u32));
-            top.pop();
-            floor = top[k - 1].0;
         }
     }
     if top.len() < k {
         top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
     }
+}
+
+/// The largest value of a short slice (finite values), in eight lanes the compiler keeps in
+/// one vector register.
+#[inline]
+fn chunk_max(v: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let mut chunks = v.chunks_exact(8);
+    for c in &mut chunks {
+        for l in 0..8 {
+            lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
+        }
+    }
+    let mut m = f32::NEG_INFINITY;
+    for &x in lanes.iter().chain(chunks.remainder()) {
+        m = if x > m { x } else { m };
+    }
+    m
 }
 
 /// Inserts (j, s) into the descending lists of capacity `cols.len()` holding `*k` entries.
@@ -491,15 +553,42 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let row: Vec<f32> = (0..1000).map(|_| rng.gen()).collect();
         let mut top = Vec::new();
-        shortlist_row(&row, 10, &mut top);
+        shortlist_row(&row, 10, &mut top, &mut ShortlistScratch::default());
         let mut sorted = row.clone();
         sorted.sort_by(|a, b| b.total_cmp(a));
         assert_eq!(
             top.iter().map(|t| t.0).collect::<Vec<_>>(),
             sorted[..10].to_vec()
         );
-        shortlist_row(&row[..3], 10, &mut top);
+        shortlist_row(&row[..3], 10, &mut top, &mut ShortlistScratch::default());
         assert_eq!(top.len(), 3);
         assert!(top[0].0 >= top[1].0 && top[1].0 >= top[2].0);
+    }
+
+    #[test]
+    fn shortlist_skipping_chunks_is_the_sorted_top_k() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut top = Vec::new();
+        for (n, k) in [(4500, 16), (100, 16), (33, 5), (31, 1), (7, 16), (1000, 64)] {
+            // Distinct values: the columns are determined too.
+            let row: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect();
+            let mut want: Vec<(f32, u32)> = row
+                .iter()
+                .enumerate()
+                .map(|(j, &s)| (s, j as u32))
+                .collect();
+            want.sort_by(|a, b| b.0.total_cmp(&a.0));
+            want.truncate(k);
+            shortlist_row(&row, k, &mut top, &mut ShortlistScratch::default());
+            assert_eq!(top, want, "n {n}, k {k}");
+            // Coarse values with many ties: the same values, whichever tied column is kept.
+            let coarse: Vec<f32> = row.iter().map(|v| (v * 4.0).round() / 4.0).collect();
+            let mut want: Vec<f32> = coarse.clone();
+            want.sort_by(|a, b| b.total_cmp(a));
+            want.truncate(k);
+            shortlist_row(&coarse, k, &mut top, &mut ShortlistScratch::default());
+            assert_eq!(top.iter().map(|e| e.0).collect::<Vec<_>>(), want);
+            assert!(top.iter().all(|&(s, j)| coarse[j as usize] == s));
+        }
     }
 }

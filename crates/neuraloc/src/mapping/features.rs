@@ -468,7 +468,13 @@ mod tests {
         let map = DenseMap { c, h, w, data };
         let grid = ContextGrid::new(&map);
         let s = STRIDE as f64;
-        for (u, v) in [(0.0, 0.0), (7.5, 3.2), (40.0, 30.0), (95.0, 60.0), (200.0, -5.0)] {
+        for (u, v) in [
+            (0.0, 0.0),
+            (7.5, 3.2),
+            (40.0, 30.0),
+            (95.0, 60.0),
+            (200.0, -5.0),
+        ] {
             let mut got = vec![0.0; c];
             grid.sample(u, v, &mut got);
             let x = (u / s).clamp(0.0, (w - 1) as f64) as f32;

@@ -31,11 +31,11 @@ use std::path::Path;
 use super::{MappingError, MappingEvent, MappingJob};
 use crate::geometry::metrics::nearest_rank;
 use crate::geometry::Pose;
+use crate::localize::candidates::Candidates;
 use crate::localize::{
     localize_image, LocalizationMap, LocalizeConfig, ModelFeaturizer, NeuralLocalizationMap,
     QueryFeaturizer,
 };
-use crate::localize::candidates::Candidates;
 use crate::map::NeuralMap;
 
 /// Corrections rotating more than this are refused (a wrong self-localization, not a bias).

@@ -297,7 +297,7 @@ mod tests {
         assert!((pc - q).norm() < 1e-5);
         let mut desc = Vec::new();
         kr.descriptor_into(0, 2, &mut desc);
-        assert_eq!(desc, vec![0.6f32, 0.8].map(|v| half::f16::from_f32(v).to_f32()));
+        assert_eq!(desc, [0.6f32, 0.8].map(|v| half::f16::from_f32(v).to_f32()));
         assert_eq!(read(kr), vec![10.0, 20.0]);
         // Every direction is a unit vector.
         for d in plain.directions.iter().chain(&kr.directions) {
