@@ -47,20 +47,8 @@ fn config_and_models(
     models: Option<PathBuf>,
 ) -> anyhow::Result<(Config, PathBuf)> {
     let mut cfg = Config::load_or_default(config)?;
-    if let Some(m) = models {
-        cfg.features.models_dir = Auto::Value(m);
-    }
-    let models = cfg.models_dir().ok_or_else(|| {
-        anyhow::anyhow!(
-            "no model weights folder: pass models=..., set features.models_dir in the config, \
-             or set NEURALOC_MODELS (or NEURALOC_SHARED)"
-        )
-    })?;
-    let origin = match config {
-        Some(p) => format!("{} with the arguments", p.display()),
-        None => "the arguments".to_string(),
-    };
-    cfg.validate(&origin)?;
+    let models = cfg.resolve_models_dir(models, "models=...")?;
+    cfg.validate_with_overrides(config, "the arguments")?;
     Ok((cfg, models))
 }
 

@@ -7,9 +7,8 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use clap::{Args, Subcommand};
-use neuraloc::config::{render, write_config, Auto, Config, Provenance};
+use neuraloc::config::{render, write_config, Config, Provenance};
 
 #[derive(Subcommand)]
 pub enum ConfigCommand {
@@ -39,26 +38,15 @@ pub fn load(path: Option<&Path>) -> anyhow::Result<Config> {
     Ok(Config::load_or_default(path)?)
 }
 
-/// Checks the config after the command-line flags went into it.
+/// Checks the config read from `path` (or the defaults) with the command-line flags applied.
 pub fn validate(cfg: &Config, path: Option<&Path>) -> anyhow::Result<()> {
-    let origin = match path {
-        Some(p) => format!("{} with the command-line flags", p.display()),
-        None => "the command-line flags".to_string(),
-    };
-    Ok(cfg.validate(&origin)?)
+    Ok(cfg.validate_with_overrides(path, "the command-line flags")?)
 }
 
 /// The weights folder: `--models`, else the config's `features.models_dir`, else
-/// `NEURALOC_MODELS` or `shared/models`. The flag goes into the config, so that the effective
-/// config says where the weights came from.
+/// `NEURALOC_MODELS` or `shared/models` (see `Config::resolve_models_dir`).
 pub fn models_dir(cfg: &mut Config, flag: Option<&PathBuf>) -> anyhow::Result<PathBuf> {
-    if let Some(m) = flag {
-        cfg.features.models_dir = Auto::Value(m.clone());
-    }
-    cfg.models_dir().context(
-        "no model weights folder: pass --models, set features.models_dir in the config, or set \
-         NEURALOC_MODELS (or NEURALOC_SHARED)",
-    )
+    Ok(cfg.resolve_models_dir(flag.cloned(), "--models")?)
 }
 
 /// The run's effective config with its provenance (command line, version, weights, seeds).

@@ -53,6 +53,11 @@ pub enum ConfigError {
     },
     #[error("cannot write the config {path}: {message}")]
     Write { path: PathBuf, message: String },
+    #[error(
+        "no model weights folder: pass {flag}, set features.models_dir in the config, or set \
+         NEURALOC_MODELS (or NEURALOC_SHARED)"
+    )]
+    NoModels { flag: String },
 }
 
 /// neuraloc configuration. Every section and key is optional in a file: what is left out
@@ -130,6 +135,37 @@ impl Config {
             }
         }
         Ok(())
+    }
+
+    /// [`Config::validate`] for a config read from `file` (or the defaults) and changed by
+    /// `overrides` (say "the command-line flags"): the error names both.
+    pub fn validate_with_overrides(
+        &self,
+        file: Option<&Path>,
+        overrides: &str,
+    ) -> Result<(), ConfigError> {
+        let origin = match file {
+            Some(p) => format!("{} with {overrides}", p.display()),
+            None => overrides.to_string(),
+        };
+        self.validate(&origin)
+    }
+
+    /// The weights folder with an override (the flag or argument named `flag` in the error):
+    /// the override goes into the config, so that the effective config says where the weights
+    /// came from; else the config's `features.models_dir`, `NEURALOC_MODELS` or
+    /// `shared/models`.
+    pub fn resolve_models_dir(
+        &mut self,
+        over: Option<PathBuf>,
+        flag: &str,
+    ) -> Result<PathBuf, ConfigError> {
+        if let Some(m) = over {
+            self.features.models_dir = Auto::Value(m);
+        }
+        self.models_dir().ok_or_else(|| ConfigError::NoModels {
+            flag: flag.to_string(),
+        })
     }
 
     /// A mapping run with this config's sections (`models_dir` and `cache_dir` resolved).

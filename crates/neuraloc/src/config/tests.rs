@@ -197,3 +197,34 @@ fn the_mapping_job_and_the_service_limits_follow_the_config() {
     assert_eq!((s.threads, s.max_in_flight), (3, 6));
     assert_eq!(s.read_timeout, std::time::Duration::from_millis(1500));
 }
+
+#[test]
+fn an_override_of_the_weights_folder_goes_into_the_config_and_errors_name_the_file_and_the_flags()
+{
+    let mut cfg = Config::default();
+    let dir = cfg
+        .resolve_models_dir(Some(PathBuf::from("/weights")), "--models")
+        .unwrap();
+    assert_eq!(dir, PathBuf::from("/weights"));
+    assert_eq!(cfg.features.models_dir, Auto::Value(PathBuf::from("/weights")));
+    let e = ConfigError::NoModels {
+        flag: "models=...".into(),
+    }
+    .to_string();
+    assert!(e.contains("pass models=..."), "{e}");
+
+    cfg.localize.top_k = 0;
+    let e = cfg
+        .validate_with_overrides(Some(Path::new("run.toml")), "the command-line flags")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("run.toml with the command-line flags: localize.top_k"),
+        "{e}"
+    );
+    let e = cfg
+        .validate_with_overrides(None, "the arguments")
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("the arguments: localize.top_k"), "{e}");
+}

@@ -307,6 +307,29 @@ mod tests {
     }
 
     #[test]
+    fn a_frame_keeps_22_bytes_a_pixel_ray_and_no_spare_capacity() {
+        // Mapping's peak memory follows the frames' rays: a direction (12 bytes), a depth (4)
+        // and a 16-bit colour (6) a pixel ray, one origin a set; a keypoint ray adds its f16
+        // descriptor and its context pixel.
+        let f = frame();
+        let kps = [[10.0f32, 20.0], [30.0, 30.0]];
+        let targets = KeypointTargets {
+            keypoints: &kps,
+            descriptors: &[0.6, 0.8, 1.0, 0.0],
+            depths: &[1.5, 2.0],
+        };
+        let opts = RayOptions {
+            pixel_stride: 4,
+            context_stride: 8,
+        };
+        let sets = frame_rays(&f, &targets, where_(), &RadialDistortion::NONE, &opts);
+        let (plain, ctx, kp) = (&sets[0].pixels, &sets[1].pixels, &sets[0].keypoints);
+        assert_eq!(plain.heap_bytes(), plain.len() * 22);
+        assert_eq!(ctx.heap_bytes(), ctx.len() * (22 + 8));
+        assert_eq!(kp.heap_bytes(), kp.len() * (12 + 4 + 2 * 2 + 8));
+    }
+
+    #[test]
     fn without_context_there_is_one_set() {
         let f = frame();
         let targets = KeypointTargets {

@@ -245,6 +245,9 @@ pub fn build_submap(
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<SubmapReport, MappingError> {
     let t = Instant::now();
+    // A building's submaps are built one after the other in one process: what the previous
+    // one's training and corrections freed leaves before this one allocates its own.
+    neuraloc_util::process::release_freed_memory();
     let sub = plan.partition.submaps.get(i).ok_or_else(|| {
         MappingError::Plan(format!(
             "there is no submap {i}: the plan has {}",

@@ -509,7 +509,7 @@ async fn run_localization(
         let run = move || {
             let (_admitted, _permit) = (admitted, permit);
             let _running = Running::enter(&shared.running);
-            catch_unwind(AssertUnwindSafe(|| {
+            let result = catch_unwind(AssertUnwindSafe(|| {
                 let t = Instant::now();
                 let image = decode_image(&image)?;
                 let k = pinhole.with_size(image.width(), image.height())?;
@@ -531,7 +531,12 @@ async fn run_localization(
                     500,
                     "internal error: the localization panicked",
                 ))
-            })
+            });
+            // The query's working memory (its image, the networks' activations, candidates
+            // past the cache) is freed by now: give it back, so that the resident memory
+            // follows the caches and not the largest query each worker thread has seen.
+            neuraloc_util::process::release_freed_memory();
+            result
         };
         tokio::task::spawn_blocking(run)
             .await
