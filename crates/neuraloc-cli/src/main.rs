@@ -72,6 +72,7 @@ fn main() -> anyhow::Result<()> {
             | Command::Evaluate(_)
             | Command::Serve(_)
             | Command::Bench(bench::BenchCommand::Localize(_))
+            | Command::Bench(bench::BenchCommand::Graph(_))
     ) {
         neuraloc_util::process::return_large_frees_promptly();
     }

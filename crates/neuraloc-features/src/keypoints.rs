@@ -268,13 +268,9 @@ impl DenseMap {
                 self.accumulate(x, y, 1.0, out);
             }
             Interp::Bilinear => {
-                let (x0, y0) = (u.floor(), v.floor());
-                let (fx, fy) = (u - x0, v - y0);
-                let (x0, y0) = (x0 as isize, y0 as isize);
-                self.accumulate(x0, y0, (1.0 - fx) * (1.0 - fy), out);
-                self.accumulate(x0 + 1, y0, fx * (1.0 - fy), out);
-                self.accumulate(x0, y0 + 1, (1.0 - fx) * fy, out);
-                self.accumulate(x0 + 1, y0 + 1, fx * fy, out);
+                for (x, y, w) in bilinear_taps(u, v) {
+                    self.accumulate(x, y, w, out);
+                }
             }
             Interp::Bicubic => {
                 let (x0, y0) = (u.floor(), v.floor());
@@ -289,6 +285,20 @@ impl DenseMap {
             }
         }
     }
+}
+
+/// The four pixels bilinear sampling at `(u, v)` reads (pixel centres at integers) with their
+/// weights, in the order the sums take them (maps of other element types sample alike).
+pub fn bilinear_taps(u: f32, v: f32) -> [(isize, isize, f32); 4] {
+    let (x0, y0) = (u.floor(), v.floor());
+    let (fx, fy) = (u - x0, v - y0);
+    let (x0, y0) = (x0 as isize, y0 as isize);
+    [
+        (x0, y0, (1.0 - fx) * (1.0 - fy)),
+        (x0 + 1, y0, fx * (1.0 - fy)),
+        (x0, y0 + 1, (1.0 - fx) * fy),
+        (x0 + 1, y0 + 1, fx * fy),
+    ]
 }
 
 /// Keys' cubic convolution weights with A = -0.75 (PyTorch's bicubic) for taps -1, 0, 1, 2.

@@ -199,14 +199,16 @@ fn the_mapping_job_and_the_service_limits_follow_the_config() {
 }
 
 #[test]
-fn an_override_of_the_weights_folder_goes_into_the_config_and_errors_name_the_file_and_the_flags()
-{
+fn an_override_of_the_weights_folder_goes_into_the_config_and_errors_name_the_file_and_the_flags() {
     let mut cfg = Config::default();
     let dir = cfg
         .resolve_models_dir(Some(PathBuf::from("/weights")), "--models")
         .unwrap();
     assert_eq!(dir, PathBuf::from("/weights"));
-    assert_eq!(cfg.features.models_dir, Auto::Value(PathBuf::from("/weights")));
+    assert_eq!(
+        cfg.features.models_dir,
+        Auto::Value(PathBuf::from("/weights"))
+    );
     let e = ConfigError::NoModels {
         flag: "models=...".into(),
     }

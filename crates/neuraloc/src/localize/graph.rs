@@ -26,6 +26,15 @@ use rayon::prelude::*;
 /// on 2 cores), so blocks are as large as keeping every thread busy allows: two blocks a
 /// thread, within these bounds (a 256-row block of 4,500 scores is 4.6 MB).
 const MIN_BLOCK_ROWS: usize = 64;
+
+thread_local! {
+    /// A worker thread's block of scores, kept from query to query: allocated anew, a block
+    /// of a few MB was mapped, faulted in and zeroed per block and query (the localizing
+    /// commands give such blocks back to the system at once, see
+    /// `neuraloc_util::process::return_large_frees_promptly`), which cost the stage more
+    /// than the larger blocks saved.
+    static SCORES: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
 const MAX_BLOCK_ROWS: usize = 256;
 
 /// Why a graph could not be built.
@@ -162,14 +171,17 @@ pub fn build_graph(
         .map_init(
             || {
                 (
-                    vec![0f32; block_rows * n],
                     Vec::with_capacity(shortlist + 1),
                     ShortlistScratch::default(),
                 )
             },
-            |(scratch, top, short), (b, qblk)| {
+            |(top, short), (b, qblk)| {
                 let rows = qblk.len() / d;
-                let sims = &mut scratch[..rows * n];
+                let mut block = SCORES.take();
+                if block.len() < rows * n {
+                    block.resize(rows * n, 0.0);
+                }
+                let sims = &mut block[..rows * n];
                 dot_block(qblk, map.desc, rows, n, d, sims);
                 let mut cols = vec![u32::MAX; rows * keep];
                 let mut scores = vec![f32::NEG_INFINITY; rows * keep];
@@ -199,6 +211,7 @@ pub fn build_graph(
                         }
                     }
                 }
+                SCORES.set(block);
                 (cols, scores)
             },
         )

@@ -18,7 +18,7 @@ use neuraloc_features::extractor::{
 };
 use neuraloc_features::global::{gem, KMeansOptions, Vlad};
 use neuraloc_features::image_input::{check_image, RgbImage};
-use neuraloc_features::keypoints::DenseMap;
+use neuraloc_features::keypoints::{bilinear_taps, DenseMap};
 
 use half::f16;
 use rand::seq::index::sample;
@@ -326,13 +326,9 @@ impl ContextImage for ContextGrid {
         let x = (u / s).clamp(0.0, (self.w - 1) as f64) as f32;
         let y = (v / s).clamp(0.0, (self.h - 1) as f64) as f32;
         out.fill(0.0);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let (x0, y0) = (x0 as isize, y0 as isize);
-        self.accumulate(x0, y0, (1.0 - fx) * (1.0 - fy), out);
-        self.accumulate(x0 + 1, y0, fx * (1.0 - fy), out);
-        self.accumulate(x0, y0 + 1, (1.0 - fx) * fy, out);
-        self.accumulate(x0 + 1, y0 + 1, fx * fy, out);
+        for (x, y, w) in bilinear_taps(x, y) {
+            self.accumulate(x, y, w, out);
+        }
         let n = out.iter().map(|v| v * v).sum::<f32>().sqrt();
         if n > 0.0 {
             out.iter_mut().for_each(|v| *v /= n);
