@@ -2,7 +2,10 @@
 //! time, CPU time and peak memory together. Benchmarks that compare the memory of runs of different sizes run
 //! each as a child process, since a process's peak only grows and its allocator keeps what an
 //! earlier run freed. std reports a child's exit status but not its resource use; `wait4`
-//! (and `getrusage` for the process itself) do, so they are read here.
+//! (and `getrusage` for the process itself) do, so they are read here. Also what the
+//! allocator does with freed memory: large blocks handed back at once for processes with
+//! bounded caches ([`return_large_frees_promptly`]), and what a phase freed handed back before
+//! the next ([`release_freed_memory`]).
 
 use std::io;
 use std::process::{Child, ExitStatus};
