@@ -244,26 +244,25 @@ impl RaySet {
         self.depths.shrink_to_fit();
         self.colours.shrink_to_fit();
         self.descriptors.shrink_to_fit();
-        if let ContextTargets::Stored(v) = &mut self.contexts {
-            v.shrink_to_fit();
-        }
-        if let ContextTargets::Sampled { pixels, .. } = &mut self.contexts {
-            pixels.shrink_to_fit();
+        match &mut self.contexts {
+            ContextTargets::None => {}
+            ContextTargets::Stored(v) => v.shrink_to_fit(),
+            ContextTargets::Sampled { pixels, .. } => pixels.shrink_to_fit(),
         }
     }
 
     /// Heap bytes held by the rays' own buffers (not by a shared context image).
     pub fn heap_bytes(&self) -> usize {
-        use std::mem::size_of_val;
+        use std::mem::size_of;
         let ctx = match &self.contexts {
             ContextTargets::None => 0,
-            ContextTargets::Stored(v) => v.capacity() * 4,
-            ContextTargets::Sampled { pixels, .. } => pixels.capacity() * 8,
+            ContextTargets::Stored(v) => v.capacity() * size_of::<f32>(),
+            ContextTargets::Sampled { pixels, .. } => pixels.capacity() * size_of::<[f32; 2]>(),
         };
-        self.directions.capacity() * size_of_val(&[0f32; 3])
-            + self.depths.capacity() * 4
-            + self.colours.capacity() * size_of_val(&[0u16; 3])
-            + self.descriptors.capacity() * 2
+        self.directions.capacity() * size_of::<[f32; 3]>()
+            + self.depths.capacity() * size_of::<f32>()
+            + self.colours.capacity() * size_of::<[u16; 3]>()
+            + self.descriptors.capacity() * size_of::<half::f16>()
             + ctx
     }
 
@@ -1014,9 +1013,13 @@ impl Checksum {
         }
     }
 
-    fn word(&mut self, w: [u8; 8]) {
-        self.h ^= u64::from_le_bytes(w);
+    fn mix(&mut self, v: u64) {
+        self.h ^= v;
         self.h = self.h.wrapping_mul(Self::PRIME);
+    }
+
+    fn word(&mut self, w: [u8; 8]) {
+        self.mix(u64::from_le_bytes(w));
     }
 
     fn update(&mut self, mut bytes: &[u8]) {
@@ -1042,9 +1045,8 @@ impl Checksum {
 
     /// The hash, the bytes of an unfinished last word folded in one by one.
     fn finish(mut self) -> u64 {
-        for &b in &self.pending[..self.filled] {
-            self.h ^= u64::from(b);
-            self.h = self.h.wrapping_mul(Self::PRIME);
+        for i in 0..self.filled {
+            self.mix(u64::from(self.pending[i]));
         }
         self.h
     }
@@ -1084,10 +1086,10 @@ impl CheckpointWriter {
     }
 
     /// Appends the checksum and publishes the file.
-    fn finish(mut self) -> std::io::Result<()> {
-        let sum = std::mem::replace(&mut self.sum, Checksum::new()).finish();
-        self.file.write_all(&sum.to_le_bytes())?;
-        self.file.commit()
+    fn finish(self) -> std::io::Result<()> {
+        let Self { mut file, sum, .. } = self;
+        file.write_all(&sum.finish().to_le_bytes())?;
+        file.commit()
     }
 }
 

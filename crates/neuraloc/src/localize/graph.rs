@@ -6,9 +6,10 @@
 //! This is a hot loop (thousands of keypoints against thousands of candidates per query).
 //! Descriptor cosines come from a matrix product per block of rows (the `gemm` crate,
 //! single-threaded inside, rayon over blocks, one scratch block per thread); each row keeps a
-//! shortlist of its best columns by descriptor (most of a row is skipped a chunk at a time); the 256-d context cosine is computed only on
-//! that shortlist, so the dense context product (4x the descriptor one) never happens. All
-//! inputs are L2-normalised row-major f32 slices, so dot products are cosines.
+//! shortlist of its best columns by descriptor (most of a row is skipped a chunk at a time);
+//! the 256-d context cosine is computed only on that shortlist, so the dense context product
+//! (4x the descriptor one) never happens. All inputs are L2-normalised row-major f32 slices,
+//! so dot products are cosines.
 //!
 //! The shortlist is measured, not only cheaper: on the redkitchen quick split (50 queries, a
 //! 1,500-iteration VLAD map, 2026-12-14, under heavy machine load) the default 16 gave
@@ -26,6 +27,7 @@ use rayon::prelude::*;
 /// on 2 cores), so blocks are as large as keeping every thread busy allows: two blocks a
 /// thread, within these bounds (a 256-row block of 4,500 scores is 4.6 MB).
 const MIN_BLOCK_ROWS: usize = 64;
+const MAX_BLOCK_ROWS: usize = 256;
 
 thread_local! {
     /// A worker thread's block of scores, kept from query to query: allocated anew, a block
@@ -35,7 +37,6 @@ thread_local! {
     /// than the larger blocks saved.
     static SCORES: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
-const MAX_BLOCK_ROWS: usize = 256;
 
 /// Why a graph could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -339,9 +340,9 @@ fn shortlist_row(row: &[f32], k: usize, top: &mut Vec<(f32, u32)>, scratch: &mut
             }
         }
     }
-    if top.len() < k {
-        top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
-    }
+    // At least k values were read (k chunks, or the whole row when it has no more), so the
+    // list filled and was sorted in the loop.
+    debug_assert_eq!(top.len(), k);
 }
 
 /// The largest value of a short slice (finite values), in eight lanes the compiler keeps in
