@@ -1197,20 +1197,25 @@ impl NeuralField {
         samples: usize,
         half_width: f32,
     ) -> Result<(Vec<f32>, Vec<f32>), FieldError> {
-        check_len("ray directions", directions.len(), origins.len())?;
-        check_len("ray distances", distances.len(), origins.len())?;
-        if samples == 0 || !(half_width.is_finite() && half_width > 0.0) {
-            return Err(FieldError::BadConfig(format!(
-                "semantic band of {samples} samples, half width {half_width}"
-            )));
-        }
-        for (i, ((o, d), t)) in origins.iter().zip(directions).zip(distances).enumerate() {
-            if o.iter().chain(d).chain([t]).any(|v| !v.is_finite()) {
-                return Err(FieldError::NonFinite(format!("ray {i}")));
-            }
-        }
+        let all = self.heads.each_ref().map(Option::is_some);
+        self.render_heads_at(origins, directions, distances, samples, half_width, all)
+    }
+
+    /// [`Self::render_semantics_at`] for the heads `wanted` only (descriptor, context); the
+    /// other's output is empty. Pose verification renders descriptors alone.
+    pub fn render_heads_at(
+        &self,
+        origins: &[[f32; 3]],
+        directions: &[[f32; 3]],
+        distances: &[f32],
+        samples: usize,
+        half_width: f32,
+        wanted: [bool; 2],
+    ) -> Result<(Vec<f32>, Vec<f32>), FieldError> {
+        check_band_rays(origins, directions, distances, samples, half_width)?;
         let n = origins.len();
-        let mut outs = self.head_outputs(n, self.heads.each_ref().map(Option::is_some));
+        let wanted = [0, 1].map(|h| wanted[h] && self.heads[h].is_some());
+        let mut outs = self.head_outputs(n, wanted);
         let mut ws = FieldWorkspace::new();
         let (mut z, mut points) = (Vec::new(), Vec::new());
         for c0 in (0..n).step_by(RENDER_CHUNK) {
@@ -1229,7 +1234,7 @@ impl NeuralField {
             self.band_weights(&points, &z, samples, &mut ws)?;
             self.semantic_encode(&points, &mut ws)?;
             for (h, (head, dst)) in self.heads.iter().zip(outs.iter_mut()).enumerate() {
-                if let Some(head) = head {
+                if let (true, Some(head)) = (wanted[h], head) {
                     let dim = self.config.head_dim(h);
                     let out = Self::semantic_forward(head, h, samples, &mut ws)?;
                     dst[c0 * dim..c1 * dim].copy_from_slice(out);
@@ -1239,6 +1244,30 @@ impl NeuralField {
         let [desc, ctx] = outs;
         Ok((desc, ctx))
     }
+}
+
+/// Checks the rays of a band rendering: as many directions and distances as origins, all
+/// finite, and a band of at least one sample and a positive width.
+fn check_band_rays(
+    origins: &[[f32; 3]],
+    directions: &[[f32; 3]],
+    distances: &[f32],
+    samples: usize,
+    half_width: f32,
+) -> Result<(), FieldError> {
+    check_len("ray directions", directions.len(), origins.len())?;
+    check_len("ray distances", distances.len(), origins.len())?;
+    if samples == 0 || !(half_width.is_finite() && half_width > 0.0) {
+        return Err(FieldError::BadConfig(format!(
+            "band of {samples} samples, half width {half_width}"
+        )));
+    }
+    for (i, ((o, d), t)) in origins.iter().zip(directions).zip(distances).enumerate() {
+        if o.iter().chain(d).chain([t]).any(|v| !v.is_finite()) {
+            return Err(FieldError::NonFinite(format!("ray {i}")));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -114,6 +114,18 @@ pub trait RayRenderer: Send + Sync {
         near: f32,
         far: f32,
     ) -> Result<RenderedRays, String>;
+
+    /// Descriptors (`rays x descriptor_dim`, not normalised) rendered along unit rays `dirs`
+    /// from `origin` around the distances where the surface is expected; `Ok(None)` when this
+    /// renderer cannot render at given distances. Pose verification uses them (see `verify`).
+    fn descriptors_at(
+        &self,
+        _origin: [f32; 3],
+        _dirs: &[[f32; 3]],
+        _distances: &[f32],
+    ) -> Result<Option<Vec<f32>>, String> {
+        Ok(None)
+    }
 }
 
 /// Settings of candidate selection.

@@ -176,14 +176,16 @@ pub struct LocalizeConfig {
     /// a flat latency for a longer start.
     pub preload_candidates: bool,
     /// Maps of several submaps: the most submaps a query is localized in (the best-retrieved
-    /// first; see `submap_confident_inliers`), the pose with most inliers winning.
+    /// first; see `submap_confident_inliers`). Among poses from several submaps, the one whose
+    /// submap best explains the query's keypoints wins (descriptors the field renders along
+    /// their rays, against the query's).
     pub submaps_tried: usize,
     /// Maps of several submaps: a pose with at least this many inliers ends the search across
     /// submaps, unless the next submap retrieves within `submap_retrieval_margin`.
     pub submap_confident_inliers: usize,
     /// Maps of several submaps: the next submap is also tried, whatever the pose, when its best
-    /// keyframe's retrieval cosine is within this of the best one's (near-duplicate places,
-    /// which retrieval cannot tell apart).
+    /// keyframe's retrieval cosine is within this fraction of the best one's below it
+    /// (near-duplicate places, which retrieval cannot tell apart).
     pub submap_retrieval_margin: f32,
     /// Memory budget of the submaps (fields and surface points) held at once, in MiB; beyond
     /// it the least recently used are dropped and read back from the memory-mapped map file
@@ -239,14 +241,17 @@ impl Default for LocalizeConfig {
             // redkitchen dev split under the SfM truth, recall (1 cm, 1 deg) 73.8 -> 77.8 %
             // (explicit baseline 84.6 -> 86.4 %), medians within 0.01 cm.
             guided_matching: true,
-            // Two: a query retrieved into the wrong room is usually rescued by the runner-up;
-            // a third attempt rarely changes the answer and costs a whole localization.
-            submaps_tried: 2,
+            // A query retrieved into the wrong room is usually rescued by the runner-up. With
+            // the poses verified, a third candidate helps too, and it is tried only when the
+            // poses so far are weak or it retrieves as well: on the 12-room synthetic building,
+            // 2 -> 3 gave (5 cm, 5 deg) 89.3 -> 90.3 % and wrong submaps 3.9 -> 2.0 %.
+            submaps_tried: 3,
             // Four times the failure bound: a pose that many points agree on is not chance.
             submap_confident_inliers: 48,
-            // Cosines of VLAD descriptors of one place differ by a few hundredths between
-            // viewpoints; look-alike rooms fall within that.
-            submap_retrieval_margin: 0.05,
+            // Look-alike rooms retrieve alike: on the 12-room synthetic building, the right
+            // room's best keyframe scored at least 0.75 of the wrong twin's for every query
+            // that went to the twin. A third of the queries try a second submap at this margin.
+            submap_retrieval_margin: 0.25,
             // A room's field at the default map budget takes about 16 MB as f32 in memory:
             // this holds a floor of dozens of rooms.
             submap_cache_mib: (super::candidates::DEFAULT_SUBMAP_CACHE_BYTES >> 20) as f64,
@@ -309,9 +314,9 @@ impl LocalizeConfig {
                 "must be at least 1",
             ),
             (
-                self.submap_retrieval_margin.is_finite() && self.submap_retrieval_margin >= 0.0,
+                (0.0..=1.0).contains(&self.submap_retrieval_margin),
                 "submap_retrieval_margin",
-                "must be a finite cosine difference, 0 or more",
+                "must be a fraction of the best cosine, from 0 to 1",
             ),
             (
                 self.context_scale > 0.05 && self.context_scale <= 1.0,

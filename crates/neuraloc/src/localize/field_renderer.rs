@@ -6,7 +6,8 @@ use neuraloc_field::field::{FieldError, NeuralField, RenderOptions};
 /// The trained field as a [`RayRenderer`]: depth from the first-surface search (for the
 /// visibility test), descriptor and context in the band around each candidate point's own
 /// distance, as semantic training renders a keypoint ray around its measured depth (no
-/// colour: localization does not use it). Centring the band on the field's surface instead
+/// colour: matching does not use it; pose verification renders descriptors on its own,
+/// see [`RayRenderer::descriptors_at`]). Centring the band on the field's surface instead
 /// moves it by the field's depth error (about 1 cm median on 7-Scenes) and renders what no
 /// training ray saw.
 pub struct FieldRenderer {
@@ -55,5 +56,27 @@ impl RayRenderer for FieldRenderer {
             )
             .map_err(fail)?;
         Ok(RenderedRays { depth, desc, ctx })
+    }
+
+    fn descriptors_at(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        distances: &[f32],
+    ) -> Result<Option<Vec<f32>>, String> {
+        let opts = RenderOptions::for_field(&self.field, 0.0, 1.0);
+        let origins = vec![origin; dirs.len()];
+        let (desc, _) = self
+            .field
+            .render_heads_at(
+                &origins,
+                dirs,
+                distances,
+                opts.fine_samples,
+                opts.fine_half_width,
+                [true, false],
+            )
+            .map_err(|e| format!("rendering descriptors to verify a pose: {e}"))?;
+        Ok(Some(desc))
     }
 }

@@ -10,10 +10,11 @@ use super::candidates::{
 use super::field_renderer::FieldRenderer;
 use super::lru::{LruCache, Weighed};
 use super::pipeline::{KeyframeView, LocalizationMap, Residency};
-use crate::geometry::RadialDistortion;
+use super::verify::{self, RenderedKeypoints};
+use crate::geometry::{Intrinsics, Pose, RadialDistortion};
 use crate::map::{check_keyframe_start, keyframe_slice, Keyframe};
 use crate::map::{ExplicitMap, MapFileError, NeuralMap, NeuralMapFile};
-use nalgebra::Point3;
+use nalgebra::{Point2, Point3};
 use neuraloc_features::global::Vlad;
 use std::sync::Arc;
 
@@ -433,6 +434,28 @@ impl LocalizationMap for NeuralLocalizationMap {
             c.ids.iter_mut().for_each(|id| *id += first);
             Ok(c)
         })
+    }
+    fn render_keypoints(
+        &self,
+        submap: usize,
+        pose: &Pose,
+        k: &Intrinsics,
+        pixels: &[Point2<f64>],
+    ) -> Result<Option<RenderedKeypoints>, String> {
+        let sub = self.submap(submap)?;
+        let grid = verify::DepthGrid::new(&sub.surface, pose, k);
+        let rays = verify::surface_rays(&grid, pose, k, pixels);
+        let (dirs, distances): (Vec<[f32; 3]>, Vec<f32>) =
+            rays.iter().flatten().map(|r| (r.dir, r.distance)).unzip();
+        let c = pose.translation.vector;
+        let origin = [c.x as f32, c.y as f32, c.z as f32];
+        let Some(desc) = sub.renderer.descriptors_at(origin, &dirs, &distances)? else {
+            return Ok(None);
+        };
+        Ok(Some(RenderedKeypoints {
+            seen: rays.iter().map(Option::is_some).collect(),
+            desc,
+        }))
     }
     fn vlad(&self) -> Option<&Vlad> {
         self.vlad.as_ref()

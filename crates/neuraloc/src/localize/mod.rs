@@ -14,6 +14,7 @@ pub mod open;
 pub mod pipeline;
 #[cfg(test)]
 mod tests;
+pub mod verify;
 pub mod wire;
 
 pub use config::{CandidateDepth, GraphConfig, LocalizeConfig, Matcher, Variant};

@@ -22,6 +22,7 @@ use super::candidates::Candidates;
 use super::config::{LocalizeConfig, Matcher};
 use super::graph::{build_graph, GraphError, Side};
 use super::guided::guided_pairs;
+use super::verify::{self, RenderedKeypoints};
 use crate::geometry::assignment::{max_weight_matching_sparse, AssignmentError};
 use crate::geometry::{
     estimate_absolute_pose, Intrinsics, PnpError, Pose, RadialDistortion, RansacConfig,
@@ -82,8 +83,9 @@ pub struct KeyframeView<'a> {
 }
 
 /// The names of the stages in `Localization::stage_ms`, in pipeline order (`features`
-/// includes `features.local` and `features.context`; `guided` runs only when enabled).
-pub const STAGES: [&str; 9] = [
+/// includes `features.local` and `features.context`; `guided` runs only when enabled,
+/// `verification` only when poses from several submaps compete).
+pub const STAGES: [&str; 10] = [
     "features",
     "features.local",
     "features.context",
@@ -93,6 +95,7 @@ pub const STAGES: [&str; 9] = [
     "assignment",
     "pnp",
     "guided",
+    "verification",
 ];
 
 /// What localization needs from a map.
@@ -119,6 +122,19 @@ pub trait LocalizationMap: Send + Sync {
     }
     /// Candidate points of keyframe `i`, computed on first use and cached.
     fn candidates(&self, i: usize) -> Result<Arc<Candidates>, String>;
+    /// The descriptors submap `submap` renders for a camera at `pose` (camera-to-world) with
+    /// intrinsics `k` along the rays through `pixels` (pinhole pixels), at the surface it has
+    /// there: what pose verification compares with the query's (see `verify`). `Ok(None)` for
+    /// a map that cannot render (the explicit baseline).
+    fn render_keypoints(
+        &self,
+        _submap: usize,
+        _pose: &Pose,
+        _k: &Intrinsics,
+        _pixels: &[Point2<f64>],
+    ) -> Result<Option<RenderedKeypoints>, String> {
+        Ok(None)
+    }
     /// Keyframes whose candidates the cache holds, and the memory they take (bytes).
     fn cached_candidates(&self) -> (usize, usize) {
         (0, 0)
@@ -204,11 +220,15 @@ pub struct Correspondence {
 }
 
 /// One submap a query was localized in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct SubmapAttempt {
     pub submap: usize,
     /// Inliers of its pose; 0 when it gave none.
     pub inliers: usize,
+    /// How well the submap seen from its pose explains the query's keypoints (mean cosine,
+    /// -1..1), when poses from several submaps were compared (see `verify`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub agreement: Option<f32>,
 }
 
 /// What a prior pose did for a query (see [`localize_features_near`]).
@@ -431,14 +451,15 @@ pub fn localize_features_near(
         gcfg: &gcfg,
         m,
         template: out,
-        best: None,
+        posed: Vec::new(),
+        unposed: None,
         tried: Vec::new(),
         stage_ms: BTreeMap::new(),
     };
     if let Some((submap, near)) = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k)) {
         search.stage_ms.insert("retrieval".into(), ms_since(t));
         if search.attempt(submap, near)? >= cfg.submap_confident_inliers {
-            return Ok(finish(search.answer(Some(PriorOutcome::Kept)), start));
+            return Ok(finish(search.answer(Some(PriorOutcome::Kept))?, start));
         }
     }
     let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
@@ -453,20 +474,24 @@ pub fn localize_features_near(
     // The prior's attempt competes with the retrieved ones, but does not end their search.
     let prior_attempt = !search.tried.is_empty();
     for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
-        if let Some(b) = search.best.as_ref().filter(|_| n > 0 || !prior_attempt) {
-            // A confident pose ends the search unless this submap's keyframes retrieve about
-            // as well as the best ones (a near-duplicate place, told apart by the pose alone).
-            let close = retrieved[0].1 >= best_score - cfg.submap_retrieval_margin;
-            if b.inliers >= cfg.submap_confident_inliers && !close {
-                break;
+        if n > 0 || !prior_attempt {
+            if let Some(inliers) = search.most_inliers() {
+                // A confident pose ends the search unless this submap's keyframes retrieve
+                // about as well as the best ones (a near-duplicate place: the poses are then
+                // told apart by the views they render).
+                let close =
+                    retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
+                if inliers >= cfg.submap_confident_inliers && !close {
+                    break;
+                }
             }
         }
         search.attempt(submap, retrieved)?;
     }
-    Ok(finish(search.answer(prior_outcome), start))
+    Ok(finish(search.answer(prior_outcome)?, start))
 }
 
-/// The localizations of one query in one submap after another, and the best so far.
+/// The localizations of one query in one submap after another.
 struct Search<'a> {
     map: &'a dyn LocalizationMap,
     q: &'a QueryFeatures,
@@ -476,15 +501,19 @@ struct Search<'a> {
     m: usize,
     /// What every attempt starts from (keypoints, failures so far).
     template: Localization,
-    best: Option<Localization>,
+    /// The attempts that gave a pose, in order, each with its index in `tried`.
+    posed: Vec<(usize, Localization)>,
+    /// The attempt without a pose that came closest (most inliers), for the answer when no
+    /// attempt gives one.
+    unposed: Option<Localization>,
     tried: Vec<SubmapAttempt>,
     /// Every attempt's stage times, summed.
     stage_ms: BTreeMap<String, f64>,
 }
 
 impl Search<'_> {
-    /// Localizes in `submap` with its keyframes `retrieved` (best first), keeps the pose when
-    /// it beats the best (a pose, then most inliers); its inliers (0 without a pose).
+    /// Localizes in `submap` with its keyframes `retrieved` (best first); the inliers of its
+    /// pose (0 without one).
     fn attempt(
         &mut self,
         submap: usize,
@@ -504,23 +533,93 @@ impl Search<'_> {
         } else {
             0
         };
-        self.tried.push(SubmapAttempt { submap, inliers });
-        let better = self.best.as_ref().is_none_or(|b| {
-            (attempt.pose.is_some(), attempt.inliers) > (b.pose.is_some(), b.inliers)
+        self.tried.push(SubmapAttempt {
+            submap,
+            inliers,
+            agreement: None,
         });
-        if better {
-            self.best = Some(attempt);
+        if attempt.pose.is_some() {
+            self.posed.push((self.tried.len() - 1, attempt));
+        } else if self
+            .unposed
+            .as_ref()
+            .is_none_or(|b| attempt.inliers > b.inliers)
+        {
+            self.unposed = Some(attempt);
         }
         Ok(inliers)
     }
 
-    /// The best attempt, with every attempt's times and the list of attempts.
-    fn answer(self, prior: Option<PriorOutcome>) -> Localization {
-        let mut out = self.best.expect("one submap was tried");
+    /// The most inliers of a pose so far (`None`: no pose yet).
+    fn most_inliers(&self) -> Option<usize> {
+        self.posed.iter().map(|(_, l)| l.inliers).max()
+    }
+
+    /// The answer: the one pose found, or among poses from several submaps the one whose
+    /// submap best explains the query's keypoints (see `verify`), or the most inliers when the
+    /// map cannot render; with every attempt's times and the list of attempts.
+    fn answer(mut self, prior: Option<PriorOutcome>) -> Result<Localization, LocalizeError> {
+        let chosen = if self.posed.len() >= 2 {
+            self.verified()?
+        } else {
+            None
+        };
+        let most_inliers = || {
+            self.posed
+                .iter()
+                .enumerate()
+                .max_by(|(i, a), (j, b)| a.1.inliers.cmp(&b.1.inliers).then(j.cmp(i)))
+                .map(|(i, _)| i)
+        };
+        let mut out = match chosen.or_else(most_inliers) {
+            Some(i) => self.posed.swap_remove(i).1,
+            None => self.unposed.expect("one submap was tried"),
+        };
         out.stage_ms = self.stage_ms;
         out.submap_attempts = self.tried;
         out.prior = prior;
-        out
+        Ok(out)
+    }
+
+    /// Scores every pose by how well its submap, seen from it, explains the query's strongest
+    /// keypoints (see `verify`); the index in `posed` of the best, `None` when there is nothing
+    /// to compare (a map that cannot render, or no keypoints).
+    fn verified(&mut self) -> Result<Option<usize>, LocalizeError> {
+        let t = Instant::now();
+        let n = self.m.min(verify::VERIFIED_KEYPOINTS);
+        let lens = query_lens(self.map, self.cfg, self.k);
+        let pixels: Vec<Point2<f64>> = self.q.keypoints[..n]
+            .iter()
+            .map(|kp| lens.undistort(self.k, &Point2::new(kp[0] as f64, kp[1] as f64)))
+            .collect();
+        let dim = self.q.desc_dim;
+        let query = &self.q.desc[..n * dim];
+        let mut best: Option<(usize, f32)> = None;
+        for (i, (tried, l)) in self.posed.iter().enumerate() {
+            let pose = l.pose.as_ref().expect("posed");
+            let submap = self.tried[*tried].submap;
+            let Some(rendered) = self
+                .map
+                .render_keypoints(submap, pose, self.k, &pixels)
+                .map_err(LocalizeError::Map)?
+            else {
+                return Ok(None);
+            };
+            let rows = rendered.rows(dim).ok_or_else(|| {
+                LocalizeError::Map(format!(
+                    "submap {submap} rendered {} descriptor values for {} keypoints",
+                    rendered.desc.len(),
+                    rendered.seen.len()
+                ))
+            })?;
+            let agreement = verify::descriptor_agreement(query, &rows, dim);
+            self.tried[*tried].agreement = agreement;
+            if let Some(a) = agreement.filter(|a| best.is_none_or(|b| *a > b.1)) {
+                best = Some((i, a));
+            }
+        }
+        *self.stage_ms.entry("verification".into()).or_default() += ms_since(t);
+        Ok(best.map(|b| b.0))
     }
 }
 

@@ -110,6 +110,66 @@ impl RayRenderer for Room {
         }
         Ok(r)
     }
+    fn descriptors_at(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        distances: &[f32],
+    ) -> Result<Option<Vec<f32>>, String> {
+        let mut out = Vec::with_capacity(dirs.len() * DG);
+        for (d, &t) in dirs.iter().zip(distances) {
+            let p = ray_point(origin, d, t);
+            self.desc.eval(&p, &mut out);
+        }
+        Ok(Some(out))
+    }
+}
+
+/// The point at distance `t` along the ray `d` from `origin`.
+fn ray_point(origin: [f32; 3], d: &[f32; 3], t: f32) -> Point3<f64> {
+    Point3::from(std::array::from_fn(|a| (origin[a] + t * d[a]) as f64))
+}
+
+/// A look-alike of a room: the same walls, and the same points and descriptors where its
+/// keyframes' candidates lie (so matching finds the same inliers as in the room itself), but
+/// where `x > 0` its surface looks like another room's (other furniture, in the building's
+/// terms) to anyone rendering it from elsewhere.
+struct LookAlike {
+    room: Room,
+    other: Room,
+}
+
+impl RayRenderer for LookAlike {
+    fn descriptor_dim(&self) -> usize {
+        DG
+    }
+    fn context_dim(&self) -> usize {
+        DC
+    }
+    fn render_rays(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        distances: &[f32],
+        near: f32,
+        far: f32,
+    ) -> Result<RenderedRays, String> {
+        self.room.render_rays(origin, dirs, distances, near, far)
+    }
+    fn descriptors_at(
+        &self,
+        origin: [f32; 3],
+        dirs: &[[f32; 3]],
+        distances: &[f32],
+    ) -> Result<Option<Vec<f32>>, String> {
+        let mut out = Vec::with_capacity(dirs.len() * DG);
+        for (d, &t) in dirs.iter().zip(distances) {
+            let p = ray_point(origin, d, t);
+            let room = if p.x > 0.0 { &self.other } else { &self.room };
+            room.desc.eval(&p, &mut out);
+        }
+        Ok(Some(out))
+    }
 }
 
 fn intrinsics() -> Intrinsics {
@@ -923,4 +983,99 @@ fn a_prior_pose_is_tried_first_and_retrieval_decides_when_its_keyframes_fail() {
     // A prior that is not finite is ignored, not an error.
     let nan = Pose::translation(f64::NAN, 0.0, 0.0);
     assert!(keyframes_near(&map, &nan, &[], 4).is_none());
+}
+
+#[test]
+fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
+    use super::maps::ResidentSubmap;
+    // Submap 0 looks like the room where matching looks (the same candidates, so the same
+    // inliers, and it is retrieved first: a tie goes to it) but not elsewhere; submap 1 is
+    // the room itself.
+    let kfs = keyframes(8);
+    let (points, start) = points_per_keyframe(&kfs);
+    let submap = |renderer: Box<dyn RayRenderer>, first: usize| {
+        ResidentSubmap::new(
+            renderer,
+            points.clone(),
+            start.clone(),
+            first..first + 8,
+            0,
+            0,
+        )
+        .unwrap()
+    };
+    let look_alike = LookAlike {
+        room: Room::new(5),
+        other: Room::new(6),
+    };
+    let held = |twin: Box<dyn RayRenderer>| {
+        let keyframes: Vec<Keyframe> = kfs.iter().chain(&kfs).cloned().collect();
+        let submaps = vec![submap(twin, 0), submap(Box::new(Room::new(5)), 8)];
+        let settings = CandidateSettings {
+            max_candidates: 2500,
+            ..Default::default()
+        };
+        NeuralLocalizationMap::held(keyframes, submaps, settings).unwrap()
+    };
+    let map = held(Box::new(look_alike));
+    let room = Room::new(5);
+    let cfg = LocalizeConfig::default();
+    let mut checked = 0;
+    for (i, pose) in query_poses().iter().enumerate() {
+        let q = query(&room, pose, 300, 150, 300 + i as u64);
+        let out = localize_features(&map, &q, &intrinsics(), &cfg).unwrap();
+        let [a, b] = out.submap_attempts[..] else {
+            panic!(
+                "query {i}: both submaps retrieve alike, so both are tried: {:?}",
+                out.submap_attempts
+            );
+        };
+        assert_eq!((a.submap, b.submap), (0, 1), "query {i}");
+        assert_eq!(a.inliers, b.inliers, "query {i}: the same matches in both");
+        let (ga, gb) = (a.agreement.unwrap(), b.agreement.unwrap());
+        // A query that sees only the part where the two are the same cannot tell them apart.
+        let sees_the_difference = (gb - ga) > 0.05;
+        if sees_the_difference {
+            assert_eq!(out.submap, Some(1), "query {i}: {ga} vs {gb}");
+            checked += 1;
+        }
+        assert!(
+            gb >= ga - 1e-3,
+            "query {i}: the room agrees at least as well, {ga} vs {gb}"
+        );
+        let e = pose_error(out.pose.as_ref().unwrap(), pose);
+        assert!(e.trans_cm < 5.0 && e.rot_deg < 2.0, "query {i}: {e:?}");
+        assert!(out.stage_ms.contains_key("verification"));
+    }
+    assert!(
+        checked >= 4,
+        "{checked} of 10 queries see where the look-alike differs"
+    );
+
+    // A renderer that cannot render at given distances leaves the choice to the inliers: the
+    // tie goes to the submap retrieved first.
+    struct Plain(Room);
+    impl RayRenderer for Plain {
+        fn descriptor_dim(&self) -> usize {
+            DG
+        }
+        fn context_dim(&self) -> usize {
+            DC
+        }
+        fn render_rays(
+            &self,
+            origin: [f32; 3],
+            dirs: &[[f32; 3]],
+            distances: &[f32],
+            near: f32,
+            far: f32,
+        ) -> Result<RenderedRays, String> {
+            self.0.render_rays(origin, dirs, distances, near, far)
+        }
+    }
+    let map = held(Box::new(Plain(Room::new(5))));
+    let q = query(&room, &query_poses()[0], 300, 150, 300);
+    let out = localize_features(&map, &q, &intrinsics(), &cfg).unwrap();
+    assert_eq!(out.submap, Some(0));
+    assert!(out.submap_attempts.iter().all(|a| a.agreement.is_none()));
 }
