@@ -8,15 +8,20 @@ Start the service first (`neuraloc serve MAP --addr 127.0.0.1:8080`), then e.g.
 
 1. Warm-up: `--warmup` valid requests (they fill the candidate cache), then the sustainable
    rate is measured: `--calibrate` valid requests at the service's concurrency (`/health`'s
-   threads), rate = requests / wall time.
+   threads), rate = requests / wall time. Then `--warmup-load` seconds of the soak's own
+   traffic (below), whose answers are not counted: the service's memory reaches its working
+   size under that load (connection buffers, the allocator's per-thread heaps), and the
+   memory after it is the reference for the end.
 2. Soak: requests arrive open-loop (a Poisson process, seeded) at `--overload` times that rate
    for `--duration` seconds; each is valid (a query image), malformed (a body that is no
    image), oversized (a Content-Length over the service's body limit) or slow (the head, then
    the body a byte every 0.5 s: a slow client that must not hold a worker), by `--mix`.
 3. Report: answers by kind and status, connections closed without an answer, latency
    percentiles of admitted valid requests and of the 503s (from the request's last byte), other
-   5xx, and the service's resident memory (`/metrics`) after the warm-up (the sequential
-   requests and the calibration at the service's concurrency) and at the end.
+   5xx, and the service's resident memory (`/metrics`): after the sequential requests, after
+   the calibration, after the warm-up load, every `--memory-every` seconds of the soak, and at
+   the end. A leak shows as growth through the soak; a plateau reached in the warm-up does
+   not.
 
 Loopback only; it stops by itself. Standard library only.
 """
@@ -97,6 +102,10 @@ def main():
     ap.add_argument("--overload", type=float, default=4.0, help="times the sustainable rate")
     ap.add_argument("--mix", default="0.7,0.1,0.1,0.1", help="valid,malformed,oversized,slow")
     ap.add_argument("--warmup", type=int, default=8)
+    ap.add_argument("--warmup-load", type=float, default=60.0,
+                    help="seconds of the soak's traffic before the memory reference")
+    ap.add_argument("--memory-every", type=float, default=30.0,
+                    help="seconds between memory readings during the soak")
     ap.add_argument("--calibrate", type=int, default=16)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--max-clients", type=int, default=256, help="concurrent client sockets")
@@ -136,44 +145,60 @@ def main():
     with cf.ThreadPoolExecutor(threads) as ex:
         calib = list(ex.map(lambda _: requests["valid"](), range(a.calibrate)))
     sustainable = a.calibrate / (time.perf_counter() - t0)
-    # The reference for the end: after the calibration, the first time `threads` localizations
-    # ran at once (each worker's allocations reach their working size then).
-    rss_start = metric(base, "neuraloc_resident_memory_bytes")
+    rss_calibrated = metric(base, "neuraloc_resident_memory_bytes")
     rate = a.overload * sustainable
 
     kinds = list(requests)
     weights = [float(w) for w in a.mix.split(",")]
     rng = random.Random(a.seed)
-    results = []
-    lock = threading.Lock()
-    pool = cf.ThreadPoolExecutor(a.max_clients)
-    slots = threading.BoundedSemaphore(a.max_clients)
-    skipped = 0
 
-    def run(kind):
-        try:
-            status, ms, after_sent_ms = requests[kind]()
-            with lock:
-                results.append((kind, status, ms, after_sent_ms))
-        finally:
-            slots.release()
+    def offer(duration, on_tick=None):
+        """The open-loop traffic for `duration` seconds: (results, requests not sent because
+        every client socket was busy, seconds until every answer was in)."""
+        results = []
+        lock = threading.Lock()
+        pool = cf.ThreadPoolExecutor(a.max_clients)
+        slots = threading.BoundedSemaphore(a.max_clients)
+        skipped = 0
 
-    start = time.perf_counter()
-    next_t = start
-    while True:
-        next_t += rng.expovariate(rate)
-        if next_t - start > a.duration:
-            break
-        delay = next_t - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        kind = rng.choices(kinds, weights)[0]
-        if not slots.acquire(blocking=False):
-            skipped += 1  # every client socket busy: the generator cannot keep the rate
-            continue
-        pool.submit(run, kind)
-    pool.shutdown(wait=True)
-    soak_s = time.perf_counter() - start
+        def run(kind):
+            try:
+                status, ms, after_sent_ms = requests[kind]()
+                with lock:
+                    results.append((kind, status, ms, after_sent_ms))
+            finally:
+                slots.release()
+
+        start = time.perf_counter()
+        next_t, next_tick = start, start + a.memory_every
+        while True:
+            next_t += rng.expovariate(rate)
+            if next_t - start > duration:
+                break
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            if on_tick and time.perf_counter() >= next_tick:
+                on_tick(time.perf_counter() - start)
+                next_tick += a.memory_every
+            kind = rng.choices(kinds, weights)[0]
+            if not slots.acquire(blocking=False):
+                skipped += 1  # every client socket busy: the generator cannot keep the rate
+                continue
+            pool.submit(run, kind)
+        pool.shutdown(wait=True)
+        return results, skipped, time.perf_counter() - start
+
+    offer(a.warmup_load)
+    # The reference for the end: the memory once the soak's own traffic has run for a while.
+    rss_start = metric(base, "neuraloc_resident_memory_bytes")
+    readings = []
+
+    def reading(t):
+        rss = metric(base, "neuraloc_resident_memory_bytes")
+        readings.append([round(t), rss and round(rss / 2**20, 1)])
+
+    results, skipped, soak_s = offer(a.duration, reading)
     rss_end = metric(base, "neuraloc_resident_memory_bytes")
 
     by_kind = {}
@@ -205,7 +230,10 @@ def main():
         "busy_503_after_request_ms": {"p50": pct(busy, 50), "p99": pct(busy, 99),
                                       "max": pct(busy, 100)},
         "resident_mib_after_sequential_warmup": rss_warm and round(rss_warm / 2**20, 1),
+        "resident_mib_after_calibration": rss_calibrated and round(rss_calibrated / 2**20, 1),
+        "warmup_load_s": a.warmup_load,
         "resident_mib_after_warmup": rss_start and round(rss_start / 2**20, 1),
+        "resident_mib_during_soak": readings,
         "resident_mib_at_end": rss_end and round(rss_end / 2**20, 1),
         "resident_end_over_start": rss_start and rss_end and round(rss_end / rss_start, 3),
     }

@@ -184,6 +184,12 @@ pub(super) fn correct_keyframes(
     let cfg = &job.localize;
     cfg.validate()
         .map_err(|e| MappingError::KeyframeCorrections(e.in_section("localize").to_string()))?;
+    // What the training freed leaves the process before the query networks and the map's
+    // fields are loaded on top of it, and after each keyframe what its localization freed on
+    // the worker threads (see the function). Trimmed only after loading, the training's freed
+    // memory and the networks were resident together: the largest submap of the 12-room
+    // synthetic building started its corrections at 160 MiB, now at 89 MiB.
+    neuraloc_util::process::release_freed_memory();
     let mut settings = cfg.candidate_settings();
     settings.cache_bytes = settings
         .cache_bytes
@@ -206,9 +212,6 @@ pub(super) fn correct_keyframes(
     });
     let names: Vec<String> = map.keyframes.iter().map(|k| k.name.clone()).collect();
     let image = |i: usize| keyframe_image(dataset, &names[i]);
-    // What the training freed, and after each keyframe what its localization freed on the
-    // worker threads, leaves the process (see the function).
-    neuraloc_util::process::release_freed_memory();
     let (corrections, report) = measure_corrections(
         &loc_map,
         &featurizer,
