@@ -413,6 +413,14 @@ mod tests {
         let mut c = LocalizeConfig::default();
         c.graph.alpha = f32::NAN;
         assert_eq!(c.validate().unwrap_err().key, "graph.alpha");
+        // The near-duplicate margin is a fraction of the best cosine.
+        for bad in [-0.1, 1.5, f32::NAN] {
+            let c = LocalizeConfig {
+                submap_retrieval_margin: bad,
+                ..LocalizeConfig::default()
+            };
+            assert_eq!(c.validate().unwrap_err().key, "submap_retrieval_margin");
+        }
         let c: LocalizeConfig = toml::from_str("top_k = 5\n[graph]\nalpha = 0.25\n").unwrap();
         assert_eq!(c.top_k, 5);
         assert_eq!(c.graph.alpha, 0.25);

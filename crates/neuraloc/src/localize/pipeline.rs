@@ -7,7 +7,9 @@
 //! keyframe, the submaps are ranked by their best keyframe, and the query is localized with the
 //! best submap's top-k keyframes; the next submap is tried while the pose is weak (fewer than
 //! `submap_confident_inliers`) or while its keyframes retrieve about as well (within
-//! `submap_retrieval_margin`: a near-duplicate room), and the pose with most inliers wins.
+//! `submap_retrieval_margin` of the best: a near-duplicate room). When several submaps give a
+//! pose, the one whose submap best explains the query's keypoints wins (`verify`); a map that
+//! cannot render keeps the pose with most inliers.
 //!
 //! The map is seen through [`LocalizationMap`], which the neural map and the explicit baseline
 //! both implement (`maps.rs`), and the query image through [`QueryFeaturizer`], so the same
@@ -478,7 +480,7 @@ pub fn localize_features_near(
             if let Some(inliers) = search.most_inliers() {
                 // A confident pose ends the search unless this submap's keyframes retrieve
                 // about as well as the best ones (a near-duplicate place: the poses are then
-                // told apart by the views they render).
+                // told apart by what each submap shows along the query's keypoints).
                 let close =
                     retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
                 if inliers >= cfg.submap_confident_inliers && !close {
