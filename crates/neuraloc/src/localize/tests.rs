@@ -137,6 +137,8 @@ fn ray_point(origin: [f32; 3], d: &[f32; 3], t: f32) -> Point3<f64> {
 struct LookAlike {
     room: Room,
     other: Room,
+    /// Whether it renders descriptors at given distances (pose verification can use it).
+    renders_at_distances: bool,
 }
 
 impl RayRenderer for LookAlike {
@@ -162,6 +164,9 @@ impl RayRenderer for LookAlike {
         dirs: &[[f32; 3]],
         distances: &[f32],
     ) -> Result<Option<Vec<f32>>, String> {
+        if !self.renders_at_distances {
+            return Ok(None);
+        }
         let mut out = Vec::with_capacity(dirs.len() * DG);
         for (d, &t) in dirs.iter().zip(distances) {
             let p = ray_point(origin, d, t);
@@ -1004,9 +1009,10 @@ fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
         )
         .unwrap()
     };
-    let look_alike = LookAlike {
+    let look_alike = |renders_at_distances| LookAlike {
         room: Room::new(5),
         other: Room::new(6),
+        renders_at_distances,
     };
     let held = |twin: Box<dyn RayRenderer>| {
         let keyframes: Vec<Keyframe> = kfs.iter().chain(&kfs).cloned().collect();
@@ -1017,7 +1023,7 @@ fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
         };
         NeuralLocalizationMap::held(keyframes, submaps, settings).unwrap()
     };
-    let map = held(Box::new(look_alike));
+    let map = held(Box::new(look_alike(true)));
     let room = Room::new(5);
     let cfg = LocalizeConfig::default();
     let mut checked = 0;
@@ -1054,26 +1060,7 @@ fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
 
     // A renderer that cannot render at given distances leaves the choice to the inliers: the
     // tie goes to the submap retrieved first.
-    struct Plain(Room);
-    impl RayRenderer for Plain {
-        fn descriptor_dim(&self) -> usize {
-            DG
-        }
-        fn context_dim(&self) -> usize {
-            DC
-        }
-        fn render_rays(
-            &self,
-            origin: [f32; 3],
-            dirs: &[[f32; 3]],
-            distances: &[f32],
-            near: f32,
-            far: f32,
-        ) -> Result<RenderedRays, String> {
-            self.0.render_rays(origin, dirs, distances, near, far)
-        }
-    }
-    let map = held(Box::new(Plain(Room::new(5))));
+    let map = held(Box::new(look_alike(false)));
     let q = query(&room, &query_poses()[0], 300, 150, 300);
     let out = localize_features(&map, &q, &intrinsics(), &cfg).unwrap();
     assert_eq!(out.submap, Some(0));
