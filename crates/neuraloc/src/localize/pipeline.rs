@@ -590,10 +590,7 @@ impl Search<'_> {
         let t = Instant::now();
         let n = self.m.min(verify::VERIFIED_KEYPOINTS);
         let lens = query_lens(self.map, self.cfg, self.k);
-        let pixels: Vec<Point2<f64>> = self.q.keypoints[..n]
-            .iter()
-            .map(|kp| lens.undistort(self.k, &Point2::new(kp[0] as f64, kp[1] as f64)))
-            .collect();
+        let pixels = pinhole_pixels(&lens, self.k, &self.q.keypoints[..n]);
         let dim = self.q.desc_dim;
         let query = &self.q.desc[..n * dim];
         let mut best: Option<(usize, f32)> = None;
@@ -790,10 +787,7 @@ fn localize_retrieved(
     let lens = query_lens(map, cfg, k);
     lens.validate(k)
         .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
-    let pixels: Vec<Point2<f64>> = q.keypoints[..m]
-        .iter()
-        .map(|kp| lens.undistort(k, &Point2::new(kp[0] as f64, kp[1] as f64)))
-        .collect();
+    let pixels = pinhole_pixels(&lens, k, &q.keypoints[..m]);
     let rcfg = RansacConfig {
         threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
         final_loss_px: Some(cfg.refine_loss_px),
@@ -931,6 +925,19 @@ fn blend(parts: &[(Pose, f64)]) -> Option<Pose> {
 }
 
 /// Image diagonal in pixels (800 for 640x480, the reference of `ransac_threshold_px`).
+/// The pinhole pixels of observed keypoints of a camera `k` with lens `lens`: what PnP and
+/// pose verification work on.
+fn pinhole_pixels(
+    lens: &RadialDistortion,
+    k: &Intrinsics,
+    keypoints: &[[f32; 2]],
+) -> Vec<Point2<f64>> {
+    keypoints
+        .iter()
+        .map(|kp| lens.undistort(k, &Point2::new(kp[0] as f64, kp[1] as f64)))
+        .collect()
+}
+
 fn image_diagonal(k: &Intrinsics) -> f64 {
     (k.width as f64).hypot(k.height as f64)
 }

@@ -116,18 +116,24 @@ impl RayRenderer for Room {
         dirs: &[[f32; 3]],
         distances: &[f32],
     ) -> Result<Option<Vec<f32>>, String> {
-        let mut out = Vec::with_capacity(dirs.len() * DG);
-        for (d, &t) in dirs.iter().zip(distances) {
-            let p = ray_point(origin, d, t);
-            self.desc.eval(&p, &mut out);
-        }
-        Ok(Some(out))
+        Ok(Some(descriptors_along(origin, dirs, distances, |_| self)))
     }
 }
 
-/// The point at distance `t` along the ray `d` from `origin`.
-fn ray_point(origin: [f32; 3], d: &[f32; 3], t: f32) -> Point3<f64> {
-    Point3::from(std::array::from_fn(|a| (origin[a] + t * d[a]) as f64))
+/// The descriptors at distance `distances[i]` along each ray `dirs[i]` from `origin`, each
+/// from the room `room_at` names for that point.
+fn descriptors_along<'r>(
+    origin: [f32; 3],
+    dirs: &[[f32; 3]],
+    distances: &[f32],
+    room_at: impl Fn(&Point3<f64>) -> &'r Room,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(dirs.len() * DG);
+    for (d, &t) in dirs.iter().zip(distances) {
+        let p = Point3::from(std::array::from_fn(|a| (origin[a] + t * d[a]) as f64));
+        room_at(&p).desc.eval(&p, &mut out);
+    }
+    out
 }
 
 /// A look-alike of a room: the same walls, and the same points and descriptors where its
@@ -167,13 +173,8 @@ impl RayRenderer for LookAlike {
         if !self.renders_at_distances {
             return Ok(None);
         }
-        let mut out = Vec::with_capacity(dirs.len() * DG);
-        for (d, &t) in dirs.iter().zip(distances) {
-            let p = ray_point(origin, d, t);
-            let room = if p.x > 0.0 { &self.other } else { &self.room };
-            room.desc.eval(&p, &mut out);
-        }
-        Ok(Some(out))
+        let room_at = |p: &Point3<f64>| if p.x > 0.0 { &self.other } else { &self.room };
+        Ok(Some(descriptors_along(origin, dirs, distances, room_at)))
     }
 }
 
