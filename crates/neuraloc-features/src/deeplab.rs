@@ -23,6 +23,7 @@ use image::RgbImage;
 use rayon::prelude::*;
 use serde::Deserialize;
 
+use crate::buffer_pool::BufferPool;
 use crate::conv::{Activation, ConvError, DenseConv, DepthwiseConv, Hwc, Padding, PointwiseConv};
 
 /// File names inside the models folder.
@@ -164,6 +165,19 @@ enum Layer {
     Pointwise(PointwiseConv),
 }
 
+impl Layer {
+    /// Values in the layer's output for input `x` (0 where the shapes do not fit: the layer
+    /// then reports that itself).
+    fn output_len(&self, x: &Hwc) -> usize {
+        let (size, channels) = match self {
+            Layer::Dense(l) => (l.output_size(x.height, x.width), l.out_channels()),
+            Layer::Depthwise(l) => (l.output_size(x.height, x.width), l.channels()),
+            Layer::Pointwise(l) => (Ok((x.height, x.width)), l.out_channels()),
+        };
+        size.map_or(0, |(h, w)| h * w * channels)
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Step {
     Conv {
@@ -303,17 +317,28 @@ impl ContextEncoder {
 
     /// The context map of an image.
     pub fn encode(&self, image: &RgbImage) -> Result<ContextMap, DeeplabError> {
-        let slots = self.run(image, self.context_step)?;
-        Ok(self.context_from(image, slots))
+        self.encode_with(image, &BufferPool::none())
+    }
+
+    /// [`encode`](Self::encode), with the intermediate maps taken from `pool` and given back
+    /// to it: a caller that encodes frame after frame keeps one pool for them all.
+    pub fn encode_with(
+        &self,
+        image: &RgbImage,
+        pool: &BufferPool,
+    ) -> Result<ContextMap, DeeplabError> {
+        let slots = self.run(image, self.context_step, pool)?;
+        Ok(self.context_from(image, slots, pool))
     }
 
     /// The context map and the raw logits (`classes` channels at the same stride, HWC).
     pub fn encode_with_logits(&self, image: &RgbImage) -> Result<(ContextMap, Hwc), DeeplabError> {
-        let mut slots = self.run(image, self.logits_step)?;
+        let pool = BufferPool::none();
+        let mut slots = self.run(image, self.logits_step, &pool)?;
         let logits = slots[self.steps[self.logits_step].output()]
             .take()
             .expect("logits computed");
-        Ok((self.context_from(image, slots), logits))
+        Ok((self.context_from(image, slots, &pool), logits))
     }
 
     /// The 21-class segmentation at full image size: logits upsampled bilinearly (the pixel
@@ -323,10 +348,19 @@ impl ContextEncoder {
         Ok(upsample_argmax(&logits, image.width(), image.height()))
     }
 
-    fn context_from(&self, image: &RgbImage, mut slots: Vec<Option<Hwc>>) -> ContextMap {
+    /// The context map out of `slots`; the other maps left in them go back to `pool`.
+    fn context_from(
+        &self,
+        image: &RgbImage,
+        mut slots: Vec<Option<Hwc>>,
+        pool: &BufferPool,
+    ) -> ContextMap {
         let map = slots[self.steps[self.context_step].output()]
             .take()
             .expect("context computed");
+        for m in slots.into_iter().flatten() {
+            pool.give(m.data);
+        }
         ContextMap {
             map,
             image_width: image.width(),
@@ -335,9 +369,15 @@ impl ContextEncoder {
     }
 
     /// Runs the steps `0..=last`; a slot is dropped after its last reader, except the outputs
-    /// of the context and logits steps.
-    fn run(&self, image: &RgbImage, last: usize) -> Result<Vec<Option<Hwc>>, DeeplabError> {
-        let input = self.prepare_input(image)?;
+    /// of the context and logits steps. Every map's storage comes from `pool`, and a dropped
+    /// map's goes back to it.
+    fn run(
+        &self,
+        image: &RgbImage,
+        last: usize,
+        pool: &BufferPool,
+    ) -> Result<Vec<Option<Hwc>>, DeeplabError> {
+        let input = self.prepare_input(image, pool)?;
         let mut last_use = vec![0usize; self.n_slots];
         for (i, s) in self.steps[..=last].iter().enumerate() {
             for slot in s.inputs() {
@@ -365,11 +405,12 @@ impl ContextEncoder {
                     ..
                 } => {
                     let x = get(&slots, *input);
+                    let buf = pool.take(layer.output_len(x));
                     let r = match layer {
-                        Layer::Dense(l) => l.forward(x),
-                        Layer::Depthwise(l) => l.forward(x),
+                        Layer::Dense(l) => l.forward_in(x, buf),
+                        Layer::Depthwise(l) => l.forward_in(x, buf),
                         Layer::Pointwise(l) => {
-                            l.forward_residual(x, residual.map(|r| get(&slots, r)))
+                            l.forward_residual_in(x, residual.map(|r| get(&slots, r)), buf)
                         }
                     };
                     r.map_err(|source| DeeplabError::Layer {
@@ -378,7 +419,12 @@ impl ContextEncoder {
                     })?
                 }
                 Step::Add { a, b, .. } => {
-                    let mut out = get(&slots, *a).clone();
+                    let am = get(&slots, *a);
+                    let mut data = pool.take(am.data.len());
+                    data.clear();
+                    data.extend_from_slice(&am.data);
+                    let mut out = Hwc::from_vec(am.height, am.width, am.channels, data)
+                        .expect("a copy has the same size");
                     let bm = get(&slots, *b);
                     if bm.shape() != out.shape() {
                         return Err(DeeplabError::Layer {
@@ -395,17 +441,22 @@ impl ContextEncoder {
                 Step::GlobalAverage { input, .. } => global_average(get(&slots, *input)),
                 Step::ResizeLike { input, like, .. } => {
                     let l = get(&slots, *like);
-                    resize_bilinear_align_corners(get(&slots, *input), l.height, l.width)
+                    let x = get(&slots, *input);
+                    let buf = pool.take(l.height * l.width * x.channels);
+                    resize_bilinear_align_corners(x, l.height, l.width, buf)
                 }
                 Step::Concat { inputs, .. } => {
                     let maps: Vec<&Hwc> = inputs.iter().map(|&s| get(&slots, s)).collect();
-                    concat_channels(&maps)
+                    let n = maps.iter().map(|m| m.data.len()).sum();
+                    concat_channels(&maps, pool.take(n))
                 }
             };
             slots[step.output()] = Some(out);
             for slot in step.inputs() {
                 if last_use[slot] == i && !keep.contains(&slot) {
-                    slots[slot] = None;
+                    if let Some(m) = slots[slot].take() {
+                        pool.give(m.data);
+                    }
                 }
             }
         }
@@ -413,7 +464,7 @@ impl ContextEncoder {
     }
 
     /// `(u8 - zero) * scale`, padded by edge replication to `16 k + 1` on each axis.
-    fn prepare_input(&self, image: &RgbImage) -> Result<Hwc, DeeplabError> {
+    fn prepare_input(&self, image: &RgbImage, pool: &BufferPool) -> Result<Hwc, DeeplabError> {
         let (w, h) = image.dimensions();
         if w < MIN_SIDE || h < MIN_SIDE {
             return Err(DeeplabError::ImageTooSmall {
@@ -423,7 +474,7 @@ impl ContextEncoder {
         }
         let nw = network_side(w as usize);
         let nh = network_side(h as usize);
-        let mut x = Hwc::zeros(nh, nw, 3);
+        let mut x = Hwc::zeros_in(nh, nw, 3, pool.take(nh * nw * 3));
         let raw = image.as_raw();
         let (scale, zero) = (self.input_scale, self.input_zero);
         x.data
@@ -472,6 +523,11 @@ impl ContextMap {
     /// The raw (not normalised) map, HWC.
     pub fn map(&self) -> &Hwc {
         &self.map
+    }
+
+    /// The raw map, taken out (to give its storage back to the pool it came from).
+    pub fn into_map(self) -> Hwc {
+        self.map
     }
 
     /// The raw map in CHW order (`[256, H', W']`, as the reference fixture stores it).
@@ -567,11 +623,11 @@ fn align_corners_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
         .collect()
 }
 
-fn resize_bilinear_align_corners(x: &Hwc, oh: usize, ow: usize) -> Hwc {
+fn resize_bilinear_align_corners(x: &Hwc, oh: usize, ow: usize, buf: Vec<f32>) -> Hwc {
     let c = x.channels;
     let ty = align_corners_taps(x.height, oh);
     let tx = align_corners_taps(x.width, ow);
-    let mut out = Hwc::zeros(oh, ow, c);
+    let mut out = Hwc::zeros_in(oh, ow, c, buf);
     out.data
         .par_chunks_mut(ow * c)
         .zip(ty.par_iter())
@@ -593,10 +649,10 @@ fn resize_bilinear_align_corners(x: &Hwc, oh: usize, ow: usize) -> Hwc {
     out
 }
 
-fn concat_channels(maps: &[&Hwc]) -> Hwc {
+fn concat_channels(maps: &[&Hwc], buf: Vec<f32>) -> Hwc {
     let (h, w) = (maps[0].height, maps[0].width);
     let c: usize = maps.iter().map(|m| m.channels).sum();
-    let mut out = Hwc::zeros(h, w, c);
+    let mut out = Hwc::zeros_in(h, w, c, buf);
     for (p, px) in out.data.chunks_exact_mut(c).enumerate() {
         let mut off = 0;
         for m in maps {

@@ -152,12 +152,18 @@ impl RgbPixels for image::RgbImage {
 /// largest multiples of 32, and the factors `(sx, sy)` mapping network pixels back to image
 /// pixels (`x_image = x_net * sx`).
 pub fn xfeat_input(img: &RgbImage) -> (FeatureMap, f32, f32) {
+    xfeat_input_in(img, Vec::new())
+}
+
+/// [`xfeat_input`], the grey image written into `buf`'s storage (contents overwritten).
+pub fn xfeat_input_in(img: &RgbImage, mut grey: Vec<f32>) -> (FeatureMap, f32, f32) {
     let (w, h) = (img.width as usize, img.height as usize);
-    let grey: Vec<f32> = img
-        .data
-        .chunks_exact(3)
-        .map(|p| (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0)
-        .collect();
+    grey.clear();
+    grey.extend(
+        img.data
+            .chunks_exact(3)
+            .map(|p| (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0),
+    );
     let grey = FeatureMap::from_vec(1, h, w, grey);
     let (hn, wn) = (h / 32 * 32, w / 32 * 32);
     let (sx, sy) = (w as f32 / wn as f32, h as f32 / hn as f32);

@@ -73,9 +73,11 @@ pub fn heatmap_from_pixel_logits(
     h: usize,
     w: usize,
     offset: impl Fn(usize, usize) -> usize + Sync,
+    mut out: Vec<f32>,
 ) -> Vec<f32> {
     let big_w = w * 8;
-    let mut out = vec![0.0f32; h * 8 * big_w];
+    out.clear();
+    out.resize(h * 8 * big_w, 0.0);
     out.par_chunks_mut(8 * big_w)
         .enumerate()
         .for_each(|(cy, rows)| {
@@ -415,7 +417,7 @@ mod tests {
             }
         }
         let a = heatmap_from_logits(&chw);
-        let b = heatmap_from_pixel_logits(&hwc, h, w, |x, y| (y * w + x) * 72);
+        let b = heatmap_from_pixel_logits(&hwc, h, w, |x, y| (y * w + x) * 72, vec![1.0; 3]);
         assert_eq!(a.len(), b.len());
         assert!(a.iter().zip(&b).all(|(a, b)| (a - b).abs() < 1e-7));
     }

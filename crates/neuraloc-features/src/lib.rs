@@ -3,6 +3,7 @@
 //! on-disk feature cache.
 
 pub mod alike;
+pub mod buffer_pool;
 pub mod cache;
 pub mod conv;
 pub mod deeplab;

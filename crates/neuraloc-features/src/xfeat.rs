@@ -10,9 +10,10 @@ use std::path::Path;
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 
+use crate::buffer_pool::BufferPool;
 use crate::conv::{BorderedActivation, BorderedConv, BorderedMap};
 use crate::gemm_conv::FeatureMap;
-use crate::image_input::{xfeat_input, RgbImage};
+use crate::image_input::{xfeat_input_in, RgbImage};
 use crate::keypoints::DenseMap;
 use crate::local::{DenseDescriptors, LocalFeatureExtractor, LocalFeatures};
 use crate::weights::{WeightTensor, Weights, WeightsError};
@@ -73,39 +74,8 @@ pub struct XFeatNet {
     pool: BufferPool,
 }
 
-/// Feature-map buffers kept between forward passes: fresh multi-megabyte allocations are
-/// page-faulted in on every frame, which cost about a sixth of XFeat's CPU time.
-#[derive(Debug, Default)]
-struct BufferPool(std::sync::Mutex<Vec<Vec<f32>>>);
-
-impl BufferPool {
-    /// Buffers kept at most (a forward pass has fewer than this alive at once).
-    const MAX: usize = 16;
-
-    /// A buffer for `n` values: the smallest kept one that fits, else the largest (grown).
-    fn take(&self, n: usize) -> Vec<f32> {
-        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        let fit = (0..kept.len())
-            .filter(|&i| kept[i].capacity() >= n)
-            .min_by_key(|&i| kept[i].capacity())
-            .or_else(|| (0..kept.len()).max_by_key(|&i| kept[i].capacity()));
-        fit.map(|i| kept.swap_remove(i)).unwrap_or_default()
-    }
-
-    fn give(&self, map: BorderedMap) {
-        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        if kept.len() < Self::MAX {
-            kept.push(map.data);
-        }
-    }
-}
-
-impl Clone for BufferPool {
-    /// A clone starts with no buffers of its own.
-    fn clone(&self) -> Self {
-        Self::default()
-    }
-}
+/// Maps an XFeat pass keeps between frames: a forward pass has fewer than this alive at once.
+const POOLED_MAPS: usize = 16;
 
 /// The network outputs as bordered HWC maps (the extraction path reads them directly).
 struct BorderedOutput {
@@ -157,7 +127,7 @@ impl XFeatNet {
         }
         Ok(Self {
             layers,
-            pool: BufferPool::default(),
+            pool: BufferPool::new(POOLED_MAPS),
         })
     }
 
@@ -222,7 +192,7 @@ impl XFeatNet {
         let mut y = self.run(names[0], x, None);
         for n in &names[1..] {
             let next = self.run(n, &y, None);
-            self.pool.give(std::mem::replace(&mut y, next));
+            self.pool.give(std::mem::replace(&mut y, next).data);
         }
         y
     }
@@ -242,9 +212,9 @@ impl XFeatNet {
     }
 
     fn recycle(&self, out: BorderedOutput) {
-        self.pool.give(out.feats);
-        self.pool.give(out.logits);
-        self.pool.give(out.heatmap);
+        self.pool.give(out.feats.data);
+        self.pool.give(out.logits.data);
+        self.pool.give(out.heatmap.data);
     }
 
     fn forward_bordered(&self, grey: &FeatureMap) -> BorderedOutput {
@@ -266,24 +236,24 @@ impl XFeatNet {
         // x2 = block2(block1(x) + skip1(x)): the skip is added after block1.3's ReLU.
         let x1b = self.run("block1.3", &x1, Some(&skip));
         for m in [x, pooled, skip, x1] {
-            self.pool.give(m);
+            self.pool.give(m.data);
         }
         let x2 = self.run_seq(&["block2.0", "block2.1"], &x1b);
-        self.pool.give(x1b);
+        self.pool.give(x1b.data);
         let x3 = self.run_seq(&["block3.0", "block3.1", "block3.2"], &x2);
-        self.pool.give(x2);
+        self.pool.give(x2.data);
         let x4 = self.run_seq(&["block4.0", "block4.1", "block4.2"], &x3);
         let x5 = self.run_seq(&["block5.0", "block5.1", "block5.2", "block5.3"], &x4);
         let mut fused = x3;
         ops::add_upsampled(&mut fused, &x4);
         ops::add_upsampled(&mut fused, &x5);
-        self.pool.give(x4);
-        self.pool.give(x5);
+        self.pool.give(x4.data);
+        self.pool.give(x5.data);
         let feats = self.run_seq(
             &["block_fusion.0", "block_fusion.1", "block_fusion.2"],
             &fused,
         );
-        self.pool.give(fused);
+        self.pool.give(fused.data);
         let heatmap = self.run_seq(
             &["heatmap_head.0", "heatmap_head.1", "heatmap_head.2"],
             &feats,
@@ -297,7 +267,7 @@ impl XFeatNet {
             ],
             &unfolded,
         );
-        self.pool.give(unfolded);
+        self.pool.give(unfolded.data);
         BorderedOutput {
             feats,
             logits,
@@ -412,6 +382,8 @@ impl XFeat {
             .into_iter()
             .filter(|&i| scores[i] > 0.0)
             .collect();
+        // Its storage serves the next frame's probability map.
+        self.net.pool.give(prob_map.data);
         l2_normalize_rows(&mut dense.data, dense.c);
         let dim = dense.c;
         let mut descriptors = vec![0.0f32; order.len() * dim];
@@ -458,17 +430,25 @@ impl LocalFeatureExtractor for XFeat {
     }
 
     fn extract(&self, image: &RgbImage) -> LocalFeatures {
-        let (x, sx, sy) = xfeat_input(image);
+        let grey = self
+            .net
+            .pool
+            .take(image.width as usize * image.height as usize);
+        let (x, sx, sy) = xfeat_input_in(image, grey);
         let out = self.net.forward_bordered(&x);
         let (hf, wf) = (out.feats.h, out.feats.w);
-        let kp_prob =
-            crate::keypoints::heatmap_from_pixel_logits(&out.logits.data, hf, wf, |cx, cy| {
-                out.logits.offset(cx, cy)
-            });
+        let kp_prob = crate::keypoints::heatmap_from_pixel_logits(
+            &out.logits.data,
+            hf,
+            wf,
+            |cx, cy| out.logits.offset(cx, cy),
+            self.net.pool.take(hf * wf * 64),
+        );
         let reliability = dense_from_bordered(&out.heatmap, 1);
         let dense = dense_from_bordered(&out.feats, 64);
         self.net.recycle(out);
         let mut f = self.detect_maps(kp_prob, &reliability, dense, x.w, x.h, sx, sy);
+        self.net.pool.give(x.data);
         f.image_width = image.width;
         f.image_height = image.height;
         f

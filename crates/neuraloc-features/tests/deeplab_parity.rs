@@ -226,3 +226,20 @@ fn tiny_image_is_an_error() {
     let e = enc.encode(&RgbImage::new(20, 200)).unwrap_err().to_string();
     assert!(e.contains("20x200"), "{e}");
 }
+
+#[test]
+fn pooled_buffers_give_the_same_context_frame_after_frame() {
+    let Some(dir) = models() else { return };
+    let enc = ContextEncoder::load(&dir).unwrap();
+    let frame = require_shared("data/7scenes-redkitchen/frame-000000.color.jpg").unwrap();
+    let full = image::open(frame).unwrap().to_rgb8();
+    let half = image::imageops::resize(&full, 320, 240, image::imageops::FilterType::Triangle);
+    let pool = neuraloc_features::buffer_pool::BufferPool::new(24);
+    // Sizes alternate, so buffers kept from a larger pass serve a smaller one and back.
+    for img in [&half, &full, &half, &full] {
+        let fresh = enc.encode(img).unwrap();
+        let pooled = enc.encode_with(img, &pool).unwrap();
+        assert_eq!(pooled.map(), fresh.map());
+        assert!(pool.kept_bytes() > 0, "the pass gave its maps back");
+    }
+}

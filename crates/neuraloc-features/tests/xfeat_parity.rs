@@ -35,3 +35,29 @@ fn xfeat_matches_reference_outputs() {
         assert!(err < 1e-4 * scale.max(1.0), "{name}: max abs error {err}");
     }
 }
+
+#[test]
+fn extraction_is_the_same_frame_after_frame_with_kept_buffers() {
+    use neuraloc_features::image_input::RgbImage;
+    use neuraloc_features::local::LocalFeatureExtractor;
+    let Some(models) = require_shared("models") else {
+        return;
+    };
+    let Some(frame) = require_shared("data/7scenes-redkitchen/frame-000000.color.jpg") else {
+        return;
+    };
+    let xfeat = neuraloc_features::xfeat::XFeat::load(&models.join("xfeat.pt")).unwrap();
+    let full = image::open(frame).unwrap().to_rgb8();
+    let small = image::imageops::resize(&full, 320, 256, image::imageops::FilterType::Triangle);
+    let full = RgbImage::from_image(&full, "full").unwrap();
+    let small = RgbImage::from_image(&small, "small").unwrap();
+    // The first pass of each size runs on fresh buffers; the later ones on kept ones, of the
+    // other size in between.
+    let first_full = xfeat.extract(&full);
+    let first_small = xfeat.extract(&small);
+    assert!(first_full.keypoints.len() > 1000);
+    for _ in 0..2 {
+        assert_eq!(xfeat.extract(&full), first_full);
+        assert_eq!(xfeat.extract(&small), first_small);
+    }
+}

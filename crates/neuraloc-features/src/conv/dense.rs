@@ -94,10 +94,15 @@ impl DenseConv {
     }
 
     pub fn forward(&self, input: &Hwc) -> Result<Hwc, ConvError> {
+        self.forward_in(input, Vec::new())
+    }
+
+    /// [`forward`](Self::forward) into `buf`'s storage (see [`Hwc::zeros_in`]).
+    pub fn forward_in(&self, input: &Hwc, buf: Vec<f32>) -> Result<Hwc, ConvError> {
         check_input_channels(self.cin, input.channels)?;
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
-        let mut out = Hwc::zeros(oh, ow, self.cout);
+        let mut out = Hwc::zeros_in(oh, ow, self.cout, buf);
         let (lo, hi) = self.activation.bounds();
         let w = &self.window;
         if w.kh == 3

@@ -125,6 +125,19 @@ impl Hwc {
         }
     }
 
+    /// A zero-filled map in `buf`'s storage (its contents are overwritten; its capacity is
+    /// reused, so a pooled buffer spares a fresh allocation).
+    pub fn zeros_in(height: usize, width: usize, channels: usize, mut buf: Vec<f32>) -> Self {
+        buf.clear();
+        buf.resize(height * width * channels, 0.0);
+        Self {
+            height,
+            width,
+            channels,
+            data: buf,
+        }
+    }
+
     /// Wraps `data`; `None` when its length is not `height * width * channels`.
     pub fn from_vec(height: usize, width: usize, channels: usize, data: Vec<f32>) -> Option<Self> {
         (data.len() == height * width * channels).then_some(Self {

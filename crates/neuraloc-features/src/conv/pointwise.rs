@@ -80,6 +80,16 @@ impl PointwiseConv {
     /// `act(conv(input) + residual)`: the residual (same shape as the output) is added before
     /// the activation, as in MobileNetV2's linear bottlenecks (where the activation is none).
     pub fn forward_residual(&self, input: &Hwc, residual: Option<&Hwc>) -> Result<Hwc, ConvError> {
+        self.forward_residual_in(input, residual, Vec::new())
+    }
+
+    /// [`forward_residual`](Self::forward_residual) into `buf`'s storage (see [`Hwc::zeros_in`]).
+    pub fn forward_residual_in(
+        &self,
+        input: &Hwc,
+        residual: Option<&Hwc>,
+        buf: Vec<f32>,
+    ) -> Result<Hwc, ConvError> {
         check_input_channels(self.cin, input.channels)?;
         let (h, w) = (input.height, input.width);
         if let Some(r) = residual {
@@ -90,7 +100,7 @@ impl PointwiseConv {
                 });
             }
         }
-        let mut out = Hwc::zeros(h, w, self.cout);
+        let mut out = Hwc::zeros_in(h, w, self.cout, buf);
         // gemm packs the weights once per call: with large weights give each thread one
         // block (fewer repacks), with small ones several (better balance).
         let rows = if self.cin * self.cout >= 1 << 16 {

@@ -65,12 +65,18 @@ impl Candidates {
             return (**first).clone();
         }
         let (dd, dc) = (first.desc_dim, first.ctx_dim);
+        // Room for every point at once: grown step by step, the multi-megabyte arrays were
+        // copied and page-faulted in again at every doubling.
+        let n: usize = sets.iter().map(|s| s.len()).sum();
         let mut out = Candidates {
             desc_dim: dd,
             ctx_dim: dc,
-            ..Default::default()
+            ids: Vec::with_capacity(n),
+            points: Vec::with_capacity(n),
+            desc: Vec::with_capacity(n * dd),
+            ctx: Vec::with_capacity(if dc > 0 { n * dc } else { 0 }),
         };
-        let mut seen = std::collections::HashSet::new();
+        let mut seen = std::collections::HashSet::with_capacity(n);
         for s in sets {
             for i in 0..s.len() {
                 if seen.insert(s.ids[i]) {

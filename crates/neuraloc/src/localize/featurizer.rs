@@ -14,6 +14,7 @@ use super::pipeline::{LocalizeError, QueryFeatures, QueryFeaturizer};
 use crate::geometry::Intrinsics;
 use crate::map::FeatureInfo;
 use crate::map::{RetrievalKind, CONTEXT_NAME, GEM_P};
+use neuraloc_features::buffer_pool::BufferPool;
 use neuraloc_features::deeplab::ContextEncoder;
 use neuraloc_features::extractor::{load_extractor, LocalFeatureExtractor, LocalModel};
 use neuraloc_features::global::gem;
@@ -21,10 +22,16 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
+/// DeepLab's maps kept between queries: a pass keeps at most a dozen buffers worth keeping
+/// (16 MB in all at half resolution), and two queries may run side by side.
+const CONTEXT_POOLED_MAPS: usize = 24;
+
 /// The loaded networks for query images.
 pub struct ModelFeaturizer {
     local: Box<dyn LocalFeatureExtractor>,
     context: ContextEncoder,
+    /// DeepLab's intermediate maps, kept from query to query (see `BufferPool`).
+    context_buffers: BufferPool,
     /// Resolution factor of the context network's input (1 = full resolution).
     pub context_scale: f32,
     /// What the map's keyframes store for retrieval.
@@ -77,6 +84,7 @@ impl ModelFeaturizer {
         Ok(Self {
             local,
             context,
+            context_buffers: BufferPool::new(CONTEXT_POOLED_MAPS),
             context_scale,
             retrieval,
         })
@@ -102,7 +110,7 @@ impl ModelFeaturizer {
         };
         let cmap = self
             .context
-            .encode(input)
+            .encode_with(input, &self.context_buffers)
             .map_err(|e| LocalizeError::Features(e.to_string()))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         Ok((cmap, (input.width(), input.height()), ms))
@@ -166,6 +174,7 @@ impl QueryFeaturizer for ModelFeaturizer {
                 cmap.sample_into(u, v, out);
             }
         }
+        self.context_buffers.give(cmap.into_map().data);
         // The context's own time plus sampling it at the keypoints.
         stage_ms.insert(
             "features.context".into(),
