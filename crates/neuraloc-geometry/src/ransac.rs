@@ -7,7 +7,8 @@
 //! Written for this crate rather than taken from `kornia-3d` (f32 only, heavy dependencies:
 //! see `p3p.rs`). The scoring loop, which dominates the run time, reads structure-of-arrays
 //! copies of the points without branches and stops early once a hypothesis cannot beat the
-//! best one (exact: MSAC costs only grow).
+//! best one (exact: MSAC costs only grow), or once a sequential test says it is a bad one
+//! (`Sprt`: a bad hypothesis is then scored on a few hundred matches, not all of them).
 
 // `!(x > 0.0)` is deliberate throughout: unlike `x <= 0.0` it also rejects NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
@@ -47,7 +48,15 @@ pub struct RansacConfig {
     /// otherwise). The threshold must admit every correct match; the final pose is best set by
     /// the matches that fit to about their keypoints' localization noise.
     pub final_loss_px: Option<f64>,
+    /// Reject hypotheses early with a sequential probability ratio test (see [`Sprt`]): a bad
+    /// hypothesis is scored on a few hundred matches instead of all of them.
+    #[serde(default = "default_early_rejection")]
+    pub early_rejection: bool,
     pub seed: u64,
+}
+
+fn default_early_rejection() -> bool {
+    true
 }
 
 impl Default for RansacConfig {
@@ -63,6 +72,7 @@ impl Default for RansacConfig {
             final_lm_iterations: 50,
             loss_scale: 0.5,
             final_loss_px: None,
+            early_rejection: true,
             seed: 0,
         }
     }
@@ -160,6 +170,53 @@ impl RansacOutcome {
     }
 }
 
+/// Wald's sequential probability ratio test of a hypothesis, as in Matas & Chum's randomized
+/// RANSAC (R-RANSAC with SPRT, ICCV 2005): matches are read in order, each consistent one
+/// counting for "good" (a good pose explains a fraction `epsilon` of them, the best inlier
+/// ratio so far) and each inconsistent one for "bad" (a bad pose explains a fraction
+/// `delta`); the pose is rejected once the likelihood ratio of bad to good passes
+/// `exp(log_threshold)`. A good pose is rejected with probability at most its inverse, which
+/// the adaptive iteration count does not need to make up for at the 1/1000 used here.
+#[derive(Debug, Clone, Copy)]
+struct Sprt {
+    /// ln(delta / epsilon): a consistent match's share of the evidence (negative).
+    log_consistent: f64,
+    /// ln((1 - delta) / (1 - epsilon)): an inconsistent match's (positive).
+    log_inconsistent: f64,
+    log_threshold: f64,
+}
+
+impl Sprt {
+    /// How often a bad pose explains a match. A wrong pose from three random matches puts a
+    /// match within the threshold by chance far less often (the threshold disc is well under
+    /// 0.1 % of the image); 2 % leaves room for poses near the right one, which are bad too.
+    /// (On the 12-room building, 5 %, 2 % and 1 % gave the same poses; the test then runs
+    /// whenever the best pose so far explains more than 3 % of the matches.)
+    const DELTA: f64 = 0.02;
+    /// ln(1000): one good pose in a thousand may be rejected.
+    const LOG_THRESHOLD: f64 = 6.907_755_278_982_137;
+
+    /// The test for poses that explain a fraction `epsilon` of the matches; `None` when that
+    /// is too close to a bad pose's for the test to tell them apart.
+    fn for_inlier_ratio(epsilon: f64) -> Option<Self> {
+        let delta = Self::DELTA;
+        if !(epsilon > 1.5 * delta) || epsilon >= 1.0 {
+            return None;
+        }
+        Some(Self {
+            log_consistent: (delta / epsilon).ln(),
+            log_inconsistent: ((1.0 - delta) / (1.0 - epsilon)).ln(),
+            log_threshold: Self::LOG_THRESHOLD,
+        })
+    }
+
+    /// The log-likelihood ratio (bad over good) that `consistent` and `inconsistent` matches
+    /// add.
+    fn evidence(&self, consistent: usize, inconsistent: usize) -> f64 {
+        consistent as f64 * self.log_consistent + inconsistent as f64 * self.log_inconsistent
+    }
+}
+
 /// The correspondences in the two layouts the solvers want.
 struct Problem {
     normalised: Vec<[f64; 2]>,
@@ -178,7 +235,8 @@ struct Problem {
 
 impl Problem {
     /// MSAC cost, stopping early (returning a value > `bail`) once it exceeds `bail`.
-    fn msac(&self, pose: &CamFromWorld, thr2: f64, bail: f64) -> f64 {
+    /// With `sprt`, also stops (returning infinity) as soon as the test rejects the pose.
+    fn msac(&self, pose: &CamFromWorld, thr2: f64, bail: f64, sprt: Option<&Sprt>) -> f64 {
         let r = &pose.r;
         let (r00, r01, r02) = (r[(0, 0)], r[(0, 1)], r[(0, 2)]);
         let (r10, r11, r12) = (r[(1, 0)], r[(1, 1)], r[(1, 2)]);
@@ -187,6 +245,7 @@ impl Problem {
         let n = self.u.len();
         let (fx2, fy2) = (self.fx2, self.fy2);
         let mut cost = 0.0;
+        let mut evidence = 0.0;
         const CHUNK: usize = 64;
         let mut start = 0;
         while start < n {
@@ -198,6 +257,7 @@ impl Problem {
             let us = &self.u[start..end];
             let vs = &self.v[start..end];
             let mut part = 0.0;
+            let mut consistent = 0usize;
             for i in 0..wx.len() {
                 let (x, y, z) = (wx[i], wy[i], wz[i]);
                 let px = r00 * x + r01 * y + r02 * z + t0;
@@ -208,11 +268,19 @@ impl Problem {
                 let dv = py * iz - vs[i];
                 let s = fx2 * du * du + fy2 * dv * dv;
                 // NaN fails both comparisons, so degenerate depths count as outliers.
-                part += if pz > 0.0 && s < thr2 { s } else { thr2 };
+                let inlier = pz > 0.0 && s < thr2;
+                part += if inlier { s } else { thr2 };
+                consistent += inlier as usize;
             }
             cost += part;
             if cost > bail {
                 return cost;
+            }
+            if let Some(t) = sprt {
+                evidence += t.evidence(consistent, wx.len() - consistent);
+                if evidence > t.log_threshold {
+                    return f64::INFINITY;
+                }
             }
             start = end;
         }
@@ -300,6 +368,8 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
     let mut best_cost = f64::INFINITY;
     let mut best_inliers = 0usize;
     let mut needed = cfg.max_iterations;
+    // No test before the first pose: there is no inlier ratio to test against.
+    let mut sprt: Option<Sprt> = None;
     let mut inlier_buf = Vec::with_capacity(n);
     let mut iterations = 0;
     let log_fail = (1.0 - cfg.confidence).ln();
@@ -313,7 +383,7 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
         let pts = s.map(|i| pb.world[i]);
         let sols = p3p(&bearings, &pts);
         for model in sols.as_slice() {
-            let cost = pb.msac(model, thr2, best_cost);
+            let cost = pb.msac(model, thr2, best_cost, sprt.as_ref());
             if cost >= best_cost {
                 continue;
             }
@@ -329,6 +399,9 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
             pb.inliers_into(best.as_ref().unwrap(), thr2, &mut inlier_buf);
             best_inliers = inlier_buf.len();
             needed = iterations_needed(best_inliers, n, log_fail, cfg.max_iterations);
+            if cfg.early_rejection {
+                sprt = Sprt::for_inlier_ratio(best_inliers as f64 / n as f64);
+            }
         }
     }
 
@@ -385,7 +458,7 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
             best_inliers: num_inliers,
         };
     }
-    let score = pb.msac(&pose, thr2, f64::INFINITY);
+    let score = pb.msac(&pose, thr2, f64::INFINITY, None);
     RansacOutcome::Pose(PoseEstimate {
         t_world_cam: pose.to_world_cam(),
         t_cam_world: pose,
@@ -422,7 +495,7 @@ fn local_optimisation(
         let mut improved = false;
         if round == 0 {
             if let Ok(e) = epnp_subset(&pb.normalised, &pb.world, buf) {
-                let c = pb.msac(&e, thr2, best_cost);
+                let c = pb.msac(&e, thr2, best_cost, None);
                 if c < best_cost {
                     best = e;
                     best_cost = c;
@@ -432,7 +505,7 @@ fn local_optimisation(
             }
         }
         let refined = refine_pose(&best, &pb.normalised, &pb.world, buf, pb.fx, pb.fy, &lm);
-        let c = pb.msac(&refined.pose, thr2, best_cost);
+        let c = pb.msac(&refined.pose, thr2, best_cost, None);
         if c < best_cost {
             best = refined.pose;
             best_cost = c;
@@ -443,6 +516,29 @@ fn local_optimisation(
         }
     }
     (best, best_cost)
+}
+
+impl RansacConfig {
+    /// Samples that draw an all-inlier triple, with this configuration's confidence, among
+    /// correspondences of which the fraction `inlier_ratio` are inliers; at most
+    /// `max_iterations`. A caller that only wants poses at least that well supported can cap
+    /// the iterations there.
+    pub fn iterations_for_inlier_ratio(&self, inlier_ratio: f64) -> usize {
+        let ratio = if inlier_ratio.is_finite() {
+            inlier_ratio.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        // The ratio as a count out of a large n, for the same formula as the adaptive bound.
+        const N: usize = 1 << 20;
+        let log_fail = (1.0 - self.confidence).ln();
+        iterations_needed(
+            (ratio * N as f64) as usize,
+            N,
+            log_fail,
+            self.max_iterations,
+        )
+    }
 }
 
 /// Samples needed to draw an all-inlier triple with the configured confidence.
@@ -492,6 +588,24 @@ mod tests {
             noise_px: noise,
             ..PnpProblemSpec::default()
         }
+    }
+
+    #[test]
+    fn iterations_for_an_inlier_ratio_follow_the_sampling_bound() {
+        let cfg = RansacConfig {
+            confidence: 0.9999,
+            max_iterations: 10_000,
+            ..RansacConfig::default()
+        };
+        // ln(1e-4) / ln(1 - 0.2^3) = 1146.6
+        assert_eq!(cfg.iterations_for_inlier_ratio(0.2), 1147);
+        assert_eq!(cfg.iterations_for_inlier_ratio(0.5), 69);
+        assert_eq!(cfg.iterations_for_inlier_ratio(1.0), 0);
+        // Hopeless ratios (and nonsense) stay at the cap.
+        assert_eq!(cfg.iterations_for_inlier_ratio(0.05), 10_000);
+        assert_eq!(cfg.iterations_for_inlier_ratio(0.0), 10_000);
+        assert_eq!(cfg.iterations_for_inlier_ratio(f64::NAN), 10_000);
+        assert_eq!(cfg.iterations_for_inlier_ratio(3.0), 0);
     }
 
     #[test]
@@ -550,6 +664,53 @@ mod tests {
             let again = again.pose().unwrap();
             assert_eq!(again.inliers, est.inliers);
             assert_eq!(again.t_world_cam, est.t_world_cam);
+        }
+    }
+
+    #[test]
+    fn the_sequential_test_rejects_bad_poses_early_and_keeps_good_ones() {
+        // Below 1.5x a bad pose's share of consistent matches the test cannot tell.
+        assert!(Sprt::for_inlier_ratio(0.02).is_none());
+        assert!(Sprt::for_inlier_ratio(1.0).is_none());
+        assert!(Sprt::for_inlier_ratio(f64::NAN).is_none());
+        for epsilon in [0.05, 0.1, 0.3, 0.6] {
+            let t = Sprt::for_inlier_ratio(epsilon).unwrap();
+            // A bad pose (its matches consistent at the bad rate) is rejected within a few
+            // hundred matches; at 10 % inliers within 1,000 of them.
+            let bad = Sprt::DELTA;
+            let chunks_to_reject = (1..100)
+                .find(|&c| {
+                    let consistent = (c as f64 * 64.0 * bad).round() as usize;
+                    t.evidence(consistent, c * 64 - consistent) > t.log_threshold
+                })
+                .unwrap();
+            assert!(
+                chunks_to_reject * 64 <= 1000,
+                "{epsilon}: {chunks_to_reject}"
+            );
+            // A pose as good as the best so far only ever gathers evidence for "good".
+            let consistent = (2000.0 * epsilon) as usize;
+            assert!(t.evidence(consistent, 2000 - consistent) < 0.0, "{epsilon}");
+        }
+    }
+
+    #[test]
+    fn early_rejection_gives_the_same_poses() {
+        for (seed, ratio) in [(3u64, 0.5), (4, 0.8), (5, 0.9)] {
+            let p = PnpProblem::generate(&spec(1200, ratio, 1.0), seed);
+            let with = |early_rejection| RansacConfig {
+                seed,
+                early_rejection,
+                ..RansacConfig::default()
+            };
+            let run = |cfg: RansacConfig| {
+                estimate_absolute_pose(&p.pixels, &p.world, &p.intrinsics, &cfg).unwrap()
+            };
+            let (on, off) = (run(with(true)), run(with(false)));
+            let (on, off) = (on.pose().expect("a pose"), off.pose().expect("a pose"));
+            let (rot, trans) = p.errors(&on.t_world_cam);
+            assert!(rot < 0.5 && trans < 0.01, "{ratio}: {rot} deg, {trans} rel");
+            assert_eq!(on.inliers, off.inliers, "outliers {ratio}");
         }
     }
 

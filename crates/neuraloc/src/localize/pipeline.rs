@@ -260,6 +260,9 @@ pub struct Localization {
     /// the correspondences are then these.
     pub guided_matches: usize,
     pub inliers: usize,
+    /// Inliers of the first PnP, on the matcher's matches (before the pose-guided
+    /// re-matching); 0 when it gave no pose.
+    pub matched_inliers: usize,
     pub ransac_iterations: usize,
     /// The keyframe correction applied to the pose: the retrieved keyframes' corrections
     /// weighted by their share of the inliers (a keyframe without one counts as none).
@@ -493,6 +496,26 @@ pub fn localize_features_near(
     Ok(finish(search.answer(prior_outcome)?, start))
 }
 
+/// A later submap's RANSAC looks for poses with at least this share of the best inlier ratio
+/// found so far. On the 12-room building's near-duplicate rooms the right room's pose and the
+/// twin's had inlier counts within 1.6x of each other (629-1017 against 806-973), so half keeps
+/// every rival that verification has to judge.
+const RIVAL_INLIER_SHARE: f64 = 0.5;
+
+/// The RANSAC iterations of a rival attempt once a pose explained the fraction `best_ratio` of
+/// its matches: enough to find, with the configured confidence, a pose that explains
+/// `RIVAL_INLIER_SHARE` of that fraction; at least 1, at most the configured iterations.
+fn rival_ransac_iterations(cfg: &LocalizeConfig, best_ratio: f64) -> usize {
+    let bound = RansacConfig {
+        confidence: cfg.ransac_confidence,
+        max_iterations: cfg.ransac_max_iterations,
+        ..RansacConfig::default()
+    };
+    bound
+        .iterations_for_inlier_ratio(best_ratio * RIVAL_INLIER_SHARE)
+        .max(1)
+}
+
 /// The localizations of one query in one submap after another.
 struct Search<'a> {
     map: &'a dyn LocalizationMap,
@@ -524,9 +547,24 @@ impl Search<'_> {
         let mut attempt = self.template.clone();
         attempt.retrieved = retrieved;
         attempt.submap = Some(submap);
-        let attempt = localize_retrieved(
-            self.map, self.q, self.k, self.cfg, self.gcfg, self.m, attempt,
-        )?;
+        // Once a submap gave a pose, a rival only matters if it is about as well supported:
+        // RANSAC then looks for poses down to a share of the best inlier ratio so far, not for
+        // any pose at all. A submap that cannot explain the query otherwise spends the whole
+        // iteration budget (measured on the 12-room building: 115-170 ms of PnP for a query
+        // that tries three submaps, against 4 ms for one).
+        let capped;
+        let cfg = match self.best_inlier_ratio() {
+            Some(ratio) => {
+                capped = LocalizeConfig {
+                    ransac_max_iterations: rival_ransac_iterations(self.cfg, ratio),
+                    ..self.cfg.clone()
+                };
+                &capped
+            }
+            None => self.cfg,
+        };
+        let attempt =
+            localize_retrieved(self.map, self.q, self.k, cfg, self.gcfg, self.m, attempt)?;
         for (stage, ms) in &attempt.stage_ms {
             *self.stage_ms.entry(stage.clone()).or_default() += ms;
         }
@@ -555,6 +593,16 @@ impl Search<'_> {
     /// The most inliers of a pose so far (`None`: no pose yet).
     fn most_inliers(&self) -> Option<usize> {
         self.posed.iter().map(|(_, l)| l.inliers).max()
+    }
+
+    /// The largest share of the matcher's matches that the first PnP of an attempt with a pose
+    /// explained so far (`None`: no pose yet). The first PnP's, because that is the RANSAC a
+    /// later attempt runs: the pose-guided re-matching after it finds far more inliers.
+    fn best_inlier_ratio(&self) -> Option<f64> {
+        self.posed
+            .iter()
+            .map(|(_, l)| l.matched_inliers as f64 / l.matches.max(1) as f64)
+            .max_by(f64::total_cmp)
     }
 
     /// The answer: the one pose found, or among poses from several submaps the one whose
@@ -803,6 +851,7 @@ fn localize_retrieved(
     let (mut correspondences, mut outcome) = pnp(&pairs, &pixels, q, &cand, k, &rcfg)?;
     out.stage_ms.insert("pnp".into(), ms_since(t));
     out.ransac_iterations = outcome.iterations();
+    out.matched_inliers = outcome.pose().map_or(0, |p| p.num_inliers);
     if let (true, RansacOutcome::Pose(first)) = (cfg.guided_matching, &outcome) {
         let t = Instant::now();
         let guided = guided_pairs(
@@ -973,5 +1022,32 @@ mod correction_tests {
         assert!((c.translation.vector - Vector3::new(0.01, 0.0, 0.0)).norm() < 1e-12);
         assert!((c.rotation.scaled_axis() - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12);
         assert!(blend(&[]).is_none());
+    }
+}
+
+#[cfg(test)]
+mod search_tests {
+    use super::*;
+
+    #[test]
+    fn a_rival_submaps_ransac_looks_for_half_the_best_support() {
+        let cfg = LocalizeConfig::default();
+        assert_eq!(cfg.ransac_confidence, 0.9999);
+        // A pose explaining 40 % of its matches: rivals look for 20 % (1147 samples) ...
+        assert_eq!(rival_ransac_iterations(&cfg, 0.4), 1147);
+        // ... which a rival as well supported finds with room to spare: it needs 140.
+        let at_forty = RansacConfig {
+            confidence: cfg.ransac_confidence,
+            max_iterations: cfg.ransac_max_iterations,
+            ..RansacConfig::default()
+        };
+        assert_eq!(at_forty.iterations_for_inlier_ratio(0.4), 140);
+        // A barely supported best pose leaves the rivals the whole budget; a perfect one
+        // still leaves them a few samples.
+        assert_eq!(
+            rival_ransac_iterations(&cfg, 0.01),
+            cfg.ransac_max_iterations
+        );
+        assert!((1..100).contains(&rival_ransac_iterations(&cfg, 1.0)));
     }
 }
