@@ -48,8 +48,9 @@ pub struct RansacConfig {
     /// otherwise). The threshold must admit every correct match; the final pose is best set by
     /// the matches that fit to about their keypoints' localization noise.
     pub final_loss_px: Option<f64>,
-    /// Reject hypotheses early with a sequential probability ratio test (see [`Sprt`]): a bad
-    /// hypothesis is scored on a few hundred matches instead of all of them.
+    /// Reject hypotheses early with Wald's sequential probability ratio test (Matas & Chum,
+    /// R-RANSAC with SPRT): a bad hypothesis is scored on a few hundred matches instead of
+    /// all of them.
     #[serde(default = "default_early_rejection")]
     pub early_rejection: bool,
     pub seed: u64,
