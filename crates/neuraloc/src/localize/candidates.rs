@@ -58,24 +58,27 @@ impl Candidates {
 
     /// The union of several keyframes' candidates, each map point once (first occurrence).
     pub fn merge(sets: &[Arc<Candidates>]) -> Candidates {
-        let Some(first) = sets.first() else {
-            return Candidates::default();
-        };
-        if sets.len() == 1 {
-            return (**first).clone();
-        }
-        let (dd, dc) = (first.desc_dim, first.ctx_dim);
+        let mut out = Candidates::default();
+        Self::merge_into(sets, &mut out);
+        out
+    }
+
+    /// [`merge`](Self::merge) into `out`, whose arrays' storage is reused.
+    pub fn merge_into(sets: &[Arc<Candidates>], out: &mut Candidates) {
+        let (dd, dc) = sets.first().map_or((0, 0), |f| (f.desc_dim, f.ctx_dim));
+        out.desc_dim = dd;
+        out.ctx_dim = dc;
+        out.ids.clear();
+        out.points.clear();
+        out.desc.clear();
+        out.ctx.clear();
         // Room for every point at once: grown step by step, the multi-megabyte arrays were
         // copied and page-faulted in again at every doubling.
         let n: usize = sets.iter().map(|s| s.len()).sum();
-        let mut out = Candidates {
-            desc_dim: dd,
-            ctx_dim: dc,
-            ids: Vec::with_capacity(n),
-            points: Vec::with_capacity(n),
-            desc: Vec::with_capacity(n * dd),
-            ctx: Vec::with_capacity(if dc > 0 { n * dc } else { 0 }),
-        };
+        out.ids.reserve(n);
+        out.points.reserve(n);
+        out.desc.reserve(n * dd);
+        out.ctx.reserve(n * dc);
         let mut seen = std::collections::HashSet::with_capacity(n);
         for s in sets {
             for i in 0..s.len() {
@@ -89,7 +92,56 @@ impl Candidates {
                 }
             }
         }
-        out
+    }
+}
+
+thread_local! {
+    /// The storage of this thread's last merged candidates, for its next merge: a query's
+    /// merged arrays are megabytes, which the localizing commands' allocator would otherwise
+    /// map and fault in anew for every attempt (4 of a query's 5 ms of candidates, measured).
+    static SPARE_MERGED: std::cell::RefCell<Candidates> =
+        std::cell::RefCell::new(Candidates::default());
+}
+
+/// The candidates one localization attempt matches against: one keyframe's, shared with the
+/// cache, or several keyframes' merged into storage that goes back to the thread when the
+/// attempt is done.
+pub enum AttemptCandidates {
+    Shared(Arc<Candidates>),
+    Merged(Candidates),
+}
+
+impl AttemptCandidates {
+    /// The candidates of `sets` (the retrieved keyframes', best first).
+    pub fn of(sets: &[Arc<Candidates>]) -> Self {
+        match sets {
+            [one] => Self::Shared(one.clone()),
+            _ => {
+                let mut merged = SPARE_MERGED.with(|s| std::mem::take(&mut *s.borrow_mut()));
+                Candidates::merge_into(sets, &mut merged);
+                Self::Merged(merged)
+            }
+        }
+    }
+}
+
+impl std::ops::Deref for AttemptCandidates {
+    type Target = Candidates;
+
+    fn deref(&self) -> &Candidates {
+        match self {
+            Self::Shared(c) => c,
+            Self::Merged(c) => c,
+        }
+    }
+}
+
+impl Drop for AttemptCandidates {
+    fn drop(&mut self) {
+        if let Self::Merged(c) = self {
+            let storage = std::mem::take(c);
+            SPARE_MERGED.with(|s| *s.borrow_mut() = storage);
+        }
     }
 }
 
@@ -531,9 +583,20 @@ mod tests {
         assert_eq!(c0.ids, vec![0, 3]);
         assert_eq!(c0.desc, vec![0.0, 1.0, 6.0, 7.0]);
         let c1 = explicit_candidates(&pts, &desc, 2, &kf, 1, &pose, &k);
-        let m = Candidates::merge(&[Arc::new(c0.clone()), Arc::new(c1), Arc::new(c0.clone())]);
+        let sets = [Arc::new(c0.clone()), Arc::new(c1), Arc::new(c0.clone())];
+        let m = Candidates::merge(&sets);
         assert_eq!(m.ids, vec![0, 3, 1]);
         assert_eq!(m.desc.len(), 6);
+        // An attempt's merged candidates are the same when their storage is this thread's
+        // spare, left by another merge; one keyframe's are the cache's own.
+        let other = [sets[1].clone(), sets[0].clone()];
+        for _ in 0..2 {
+            assert_eq!(AttemptCandidates::of(&other).ids, vec![1, 0, 3]);
+            assert_eq!(*AttemptCandidates::of(&sets), m);
+        }
+        assert!(
+            matches!(AttemptCandidates::of(&sets[..1]), AttemptCandidates::Shared(ref c) if Arc::ptr_eq(c, &sets[0]))
+        );
         let cache = CandidateCache::with_budget(DEFAULT_CACHE_BYTES);
         let mut calls = 0;
         for _ in 0..3 {

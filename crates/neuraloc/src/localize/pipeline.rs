@@ -20,7 +20,7 @@
 //! matches or inliers) is a [`Localization`] without a pose and with the reason, which the
 //! evaluation counts as a failure.
 
-use super::candidates::Candidates;
+use super::candidates::{AttemptCandidates, Candidates};
 use super::config::{LocalizeConfig, Matcher};
 use super::graph::{build_graph, GraphError, Side};
 use super::guided::guided_pairs;
@@ -760,11 +760,7 @@ fn localize_retrieved(
         .map(|&(i, _)| map.candidates(i))
         .collect::<Result<Vec<_>, _>>()
         .map_err(LocalizeError::Map)?;
-    let cand = if sets.len() == 1 {
-        sets[0].clone()
-    } else {
-        Arc::new(Candidates::merge(&sets))
-    };
+    let cand = AttemptCandidates::of(&sets);
     out.candidates = cand.len();
     out.stage_ms.insert("candidates".into(), ms_since(t));
     if cand.len() < 4 {
