@@ -43,14 +43,6 @@ impl BufferPool {
         fit.map(|i| kept.swap_remove(i)).unwrap_or_default()
     }
 
-    /// [`take`](Self::take), holding exactly `n` zeros.
-    pub fn take_zeroed(&self, n: usize) -> Vec<f32> {
-        let mut buf = self.take(n);
-        buf.clear();
-        buf.resize(n, 0.0);
-        buf
-    }
-
     /// Gives a buffer back. When the pool is full it replaces the smallest kept buffer if it
     /// is larger (the large ones are those worth keeping), and is dropped otherwise.
     pub fn give(&self, buf: Vec<f32>) {
@@ -100,15 +92,6 @@ mod tests {
         assert_eq!(pool.take(1000).capacity(), 0);
         assert_eq!(pool.take(1).capacity(), 100);
         assert_eq!(pool.take(1).capacity(), 0);
-    }
-
-    #[test]
-    fn zeroed_buffers_hold_zeros_whatever_was_kept() {
-        let pool = BufferPool::new(1);
-        pool.give(vec![7.0; 64]);
-        let b = pool.take_zeroed(32);
-        assert_eq!(b, vec![0.0; 32]);
-        assert!(b.capacity() >= 64, "the kept buffer was reused");
     }
 
     #[test]

@@ -399,7 +399,8 @@ fn run(pb: &Problem, cfg: &RansacConfig) -> RansacOutcome {
             }
             pb.inliers_into(best.as_ref().unwrap(), thr2, &mut inlier_buf);
             best_inliers = inlier_buf.len();
-            needed = iterations_needed(best_inliers, n, log_fail, cfg.max_iterations);
+            needed =
+                iterations_needed(best_inliers as f64 / n as f64, log_fail, cfg.max_iterations);
             if cfg.early_rejection {
                 sprt = Sprt::for_inlier_ratio(best_inliers as f64 / n as f64);
             }
@@ -525,26 +526,14 @@ impl RansacConfig {
     /// `max_iterations`. A caller that only wants poses at least that well supported can cap
     /// the iterations there.
     pub fn iterations_for_inlier_ratio(&self, inlier_ratio: f64) -> usize {
-        let ratio = if inlier_ratio.is_finite() {
-            inlier_ratio.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        // The ratio as a count out of a large n, for the same formula as the adaptive bound.
-        const N: usize = 1 << 20;
         let log_fail = (1.0 - self.confidence).ln();
-        iterations_needed(
-            (ratio * N as f64) as usize,
-            N,
-            log_fail,
-            self.max_iterations,
-        )
+        iterations_needed(inlier_ratio, log_fail, self.max_iterations)
     }
 }
 
-/// Samples needed to draw an all-inlier triple with the configured confidence.
-fn iterations_needed(inliers: usize, n: usize, log_fail: f64, max: usize) -> usize {
-    let w = inliers as f64 / n as f64;
+/// Samples needed to draw an all-inlier triple with the configured confidence when the
+/// fraction `w` of the matches are inliers (`max` for a fraction of 0 or less, or NaN).
+fn iterations_needed(w: f64, log_fail: f64, max: usize) -> usize {
     let p_good = w * w * w;
     if p_good >= 1.0 - 1e-12 {
         return 0;

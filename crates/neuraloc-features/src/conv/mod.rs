@@ -117,12 +117,7 @@ pub struct Hwc {
 impl Hwc {
     /// A zero-filled map.
     pub fn zeros(height: usize, width: usize, channels: usize) -> Self {
-        Self {
-            height,
-            width,
-            channels,
-            data: vec![0.0; height * width * channels],
-        }
+        Self::zeros_in(height, width, channels, Vec::new())
     }
 
     /// A zero-filled map in `buf`'s storage (its contents are overwritten; its capacity is

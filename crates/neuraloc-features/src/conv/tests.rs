@@ -268,3 +268,12 @@ fn hwc_chw_round_trip() {
     assert_eq!(chw[2 * 15 + 4], x.pixel(4, 0)[2]);
     assert_eq!(Hwc::from_chw(7, 3, 5, &chw).unwrap(), x);
 }
+
+#[test]
+fn a_map_in_reused_storage_holds_zeros_whatever_the_storage_held() {
+    let kept = vec![7.0f32; 64];
+    let m = Hwc::zeros_in(2, 4, 4, kept);
+    assert_eq!(m.data, vec![0.0; 32]);
+    assert!(m.data.capacity() >= 64, "the storage was reused");
+    assert_eq!(m, Hwc::zeros(2, 4, 4));
+}

@@ -56,14 +56,8 @@ impl Candidates {
         n * (size_of::<u32>() + size_of::<Point3<f64>>() + (desc_dim + ctx_dim) * size_of::<f32>())
     }
 
-    /// The union of several keyframes' candidates, each map point once (first occurrence).
-    pub fn merge(sets: &[Arc<Candidates>]) -> Candidates {
-        let mut out = Candidates::default();
-        Self::merge_into(sets, &mut out);
-        out
-    }
-
-    /// [`merge`](Self::merge) into `out`, whose arrays' storage is reused.
+    /// The union of several keyframes' candidates, each map point once (first occurrence),
+    /// written into `out`, whose arrays' storage is reused.
     pub fn merge_into(sets: &[Arc<Candidates>], out: &mut Candidates) {
         let (dd, dc) = sets.first().map_or((0, 0), |f| (f.desc_dim, f.ctx_dim));
         out.desc_dim = dd;
@@ -584,7 +578,8 @@ mod tests {
         assert_eq!(c0.desc, vec![0.0, 1.0, 6.0, 7.0]);
         let c1 = explicit_candidates(&pts, &desc, 2, &kf, 1, &pose, &k);
         let sets = [Arc::new(c0.clone()), Arc::new(c1), Arc::new(c0.clone())];
-        let m = Candidates::merge(&sets);
+        let mut m = Candidates::default();
+        Candidates::merge_into(&sets, &mut m);
         assert_eq!(m.ids, vec![0, 3, 1]);
         assert_eq!(m.desc.len(), 6);
         // An attempt's merged candidates are the same when their storage is this thread's

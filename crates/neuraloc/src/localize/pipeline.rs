@@ -969,7 +969,6 @@ fn blend(parts: &[(Pose, f64)]) -> Option<Pose> {
     ))
 }
 
-/// Image diagonal in pixels (800 for 640x480, the reference of `ransac_threshold_px`).
 /// The pinhole pixels of observed keypoints of a camera `k` with lens `lens`: what PnP and
 /// pose verification work on.
 fn pinhole_pixels(
@@ -983,6 +982,7 @@ fn pinhole_pixels(
         .collect()
 }
 
+/// Image diagonal in pixels (800 for 640x480, the reference of `ransac_threshold_px`).
 fn image_diagonal(k: &Intrinsics) -> f64 {
     (k.width as f64).hypot(k.height as f64)
 }
