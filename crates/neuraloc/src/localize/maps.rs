@@ -249,8 +249,9 @@ impl NeuralLocalizationMap {
     pub fn from_map(
         map: NeuralMap,
         path: &std::path::Path,
-        settings: CandidateSettings,
+        mut settings: CandidateSettings,
     ) -> Result<Self, MapFileError> {
+        settings.field_depth &= !map.header.points_placed;
         let mut submaps = Vec::with_capacity(map.submaps.len());
         let mut first_point = 0u32;
         for sub in map.submaps {
@@ -287,9 +288,11 @@ impl NeuralLocalizationMap {
     /// of submaps (and always the one in use).
     pub fn from_file(
         file: NeuralMapFile,
-        settings: CandidateSettings,
+        mut settings: CandidateSettings,
         submap_budget_bytes: usize,
     ) -> Result<Self, MapFileError> {
+        // Points whose depth mapping settled stay where it put them.
+        settings.field_depth &= !file.header().points_placed;
         let keyframes = file.keyframes()?;
         let infos = file.submaps();
         let first = infos.first().ok_or_else(|| MapFileError::Corrupt {

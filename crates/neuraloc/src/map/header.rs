@@ -136,6 +136,12 @@ pub struct MapHeader {
     /// camera, as in maps written before it existed.
     #[serde(default, skip_serializing_if = "RadialDistortion::is_none")]
     pub colour_distortion: RadialDistortion,
+    /// Neural maps: the surface points' depths were settled at mapping (refined by the other
+    /// mapping frames' observations where they saw them, on the field's surface elsewhere; see
+    /// `mapping::triangulate`), so localization takes them as stored. Absent (older maps):
+    /// they hold the keyframe's sensor depth, and `localize.candidate_depth` decides.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub points_placed: bool,
 }
 
 impl MapHeader {
@@ -148,7 +154,14 @@ impl MapHeader {
             hyper,
             vlad: None,
             colour_distortion: RadialDistortion::NONE,
+            points_placed: false,
         }
+    }
+
+    /// The same header with its points' placement (see [`MapHeader::points_placed`]).
+    pub fn with_points_placed(mut self, placed: bool) -> Self {
+        self.points_placed = placed;
+        self
     }
 
     /// The same header with the colour camera's distortion.

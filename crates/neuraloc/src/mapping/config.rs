@@ -68,6 +68,11 @@ pub struct MappingConfig {
     /// `mapping::partition`); "auto": four times the frames' median depth, at least 8 m, so
     /// that a room stays one submap. A smaller value splits a room.
     pub submap_extent_m: Auto<f64>,
+    /// Refine each lifted keypoint's depth along its ray with its observations in the other
+    /// mapping frames (epipolar search by descriptor, the sensor's depth as a prior; see
+    /// `mapping::triangulate`), so that the map's points sit where the posed colour images
+    /// put them rather than where the depth camera's model did.
+    pub triangulate_points: bool,
 }
 
 impl Default for MappingConfig {
@@ -88,6 +93,7 @@ impl Default for MappingConfig {
             colour_distortion: Auto::Auto,
             keyframe_corrections: true,
             submap_extent_m: Auto::Auto,
+            triangulate_points: true,
         }
     }
 }

@@ -11,6 +11,7 @@ use super::features::{encode_frame, vlad_info, FeatureError, FeaturePipeline, Re
 use super::rays::{frame_rays, KeypointTargets};
 use super::registered::RegisteredDepth;
 use super::surface::{lift_keypoints, LiftedKeypoint};
+use super::triangulate::{refine_depths, TriangulationOptions, TriangulationReport, View};
 use super::{MappingError, MappingEvent, MappingJob};
 use crate::map::{FeatureInfo, Keyframe};
 use neuraloc_features::global::Vlad;
@@ -33,6 +34,8 @@ pub(super) struct FeaturePass {
     pub features: FeatureInfo,
     /// The codebook of VLAD keyframe descriptors.
     pub vlad: Option<neuraloc_features::global::Vlad>,
+    /// What the multi-view depth refinement did (`mapping.triangulate_points`).
+    pub triangulation: Option<TriangulationReport>,
 }
 
 /// One mapping frame's lifted keypoints, kept until the point budget is known.
@@ -100,7 +103,12 @@ pub(super) fn feature_pass(
         lifted: 0,
         features,
         vlad: None,
+        triangulation: None,
     };
+    let surface = !job.explicit && outputs.rays;
+    let triangulate = job.mapping.triangulate_points && (job.explicit || surface);
+    let mut views: Vec<View> = Vec::new();
+    let mut explicit_lifted: Vec<Vec<LiftedKeypoint>> = Vec::new();
     let opts = job.mapping.retrieval_options();
     let mut retrieval = match outputs.retrieval {
         Retrieval::CodebookOnly => {
@@ -139,15 +147,35 @@ pub(super) fn feature_pass(
         }
         g.keypoints += f.local.len();
         g.lifted += lifted.len();
-        for l in &lifted {
-            if job.explicit {
-                g.explicit_points.push(l.world.cast::<f32>());
+        if triangulate {
+            let k = frame.info.k_colour;
+            let pinhole = f
+                .local
+                .keypoints
+                .iter()
+                .map(|kp| distortion.undistort_keypoint(&k, *kp))
+                .collect();
+            let cell = 8.0 * k.width as f64 / 640.0;
+            views.push(View::new(
+                frame.info.pose,
+                k,
+                pinhole,
+                &f.local.descriptors,
+                f.local.dim,
+                cell,
+            ));
+        }
+        if job.explicit {
+            for l in &lifted {
+                // With the refinement, the positions are written once it has run.
+                if !triangulate {
+                    g.explicit_points.push(l.world.cast::<f32>());
+                }
                 g.explicit_desc
                     .extend_from_slice(f.local.descriptor(l.index));
                 g.explicit_kf.push(fi as u32);
             }
         }
-        let surface = !job.explicit && outputs.rays;
         if surface {
             let rays = job.mapping.rays(frame.info.k_depth.width);
             let targets = KeypointTargets {
@@ -164,6 +192,9 @@ pub(super) fn feature_pass(
             ));
         }
         let n_lifted = lifted.len();
+        if job.explicit && triangulate {
+            explicit_lifted.push(lifted.clone());
+        }
         if surface {
             g.frame_keypoints.push(FrameKeypoints {
                 lifted,
@@ -188,6 +219,46 @@ pub(super) fn feature_pass(
                 n_lifted
             ),
         });
+    }
+    if triangulate {
+        neuraloc_util::process::release_freed_memory();
+        on_event(MappingEvent::Phase {
+            name: "triangulation",
+            total: 1,
+        });
+        let mut lists = if job.explicit {
+            explicit_lifted
+        } else {
+            g.frame_keypoints
+                .iter_mut()
+                .map(|f| std::mem::take(&mut f.lifted))
+                .collect()
+        };
+        let report = refine_depths(&views, &mut lists, &TriangulationOptions::default());
+        drop(views);
+        on_event(MappingEvent::Progress {
+            done: 1,
+            message: format!(
+                "{} of {} points refined, median change {:.2} cm, reprojection {:.2} -> {:.2} px",
+                report.refined,
+                report.points,
+                report.median_change_cm,
+                report.median_residual_before_px,
+                report.median_residual_after_px
+            ),
+        });
+        if job.explicit {
+            g.explicit_points = lists
+                .iter()
+                .flatten()
+                .map(|l| l.world.cast::<f32>())
+                .collect();
+        } else {
+            for (f, l) in g.frame_keypoints.iter_mut().zip(lists) {
+                f.lifted = l;
+            }
+        }
+        g.triangulation = Some(report);
     }
     match outputs.retrieval {
         Retrieval::Learn => g.vlad = retrieval.finish(&mut g.keyframes, &mut g.features)?,

@@ -27,6 +27,7 @@ pub mod report;
 pub mod submapped;
 pub mod surface;
 pub mod training;
+pub mod triangulate;
 
 pub use config::{MappingConfig, MappingJob};
 
@@ -291,6 +292,7 @@ fn one_submap(
 
     report.keypoints = pass.keypoints;
     report.keypoints_with_depth = pass.lifted;
+    report.triangulation = pass.triangulation.clone();
     if job.explicit {
         explicit::build(pass, scene, job, out, report, times)
     } else {

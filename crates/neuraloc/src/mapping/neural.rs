@@ -56,7 +56,8 @@ pub(super) fn build(
     };
     let header = MapHeader::new(MapKind::Neural, pass.features, scene.bounds, hyper)
         .with_vlad(pass.vlad)
-        .with_colour_distortion(scene.distortion);
+        .with_colour_distortion(scene.distortion)
+        .with_points_placed(job.mapping.triangulate_points);
     let mut map = NeuralMap {
         header,
         keyframes: pass.keyframes,
@@ -227,7 +228,13 @@ pub(super) fn train_submap(
             .filter(|l| info.bounds.contains(&l.world))
             .cloned()
             .collect();
-        surface_points.extend(keyframe_points(&inside, &f.pixels, f.width, f.height, cap));
+        let chosen = keyframe_points(&inside, &f.pixels, f.width, f.height, cap);
+        if job.mapping.triangulate_points {
+            let centre = pass.keyframes[h].pose.translation.vector;
+            surface_points.extend(place_on_field(&field, centre, &chosen)?);
+        } else {
+            surface_points.extend(chosen.iter().map(|l| l.world));
+        }
         keyframe_start.push(surface_points.len() as u32);
     }
     Ok(TrainedSubmap {
@@ -247,6 +254,65 @@ pub(super) fn train_submap(
         training_data_s,
         training_s,
     })
+}
+
+/// The relative distance within which the field's surface along a keyframe's ray replaces the
+/// sensor's depth of a point no other frame observed; the same tolerance as localization's
+/// visibility test (`localize::candidates`), beyond which the point is not the surface's.
+const FIELD_PLACEMENT_REL_TOL: f64 = 0.05;
+
+/// The keyframe's points (seen from `centre`) with their depth settled: a point other frames
+/// observed keeps its refined depth (`mapping::triangulate`), any other moves along its ray
+/// onto the surface the field renders there (the fusion of every mapping view's depth, less
+/// noisy than one keyframe's), as localization would move it in a map without refinement.
+fn place_on_field(
+    field: &NeuralField,
+    centre: nalgebra::Vector3<f64>,
+    points: &[super::surface::LiftedKeypoint],
+) -> Result<Vec<nalgebra::Point3<f64>>, MappingError> {
+    let todo: Vec<usize> = (0..points.len())
+        .filter(|&i| points[i].confirmations == 0)
+        .collect();
+    let mut out: Vec<_> = points.iter().map(|l| l.world).collect();
+    if todo.is_empty() {
+        return Ok(out);
+    }
+    let distance: Vec<f64> = todo
+        .iter()
+        .map(|&i| (points[i].world.coords - centre).norm())
+        .collect();
+    let dirs: Vec<[f32; 3]> = todo
+        .iter()
+        .zip(&distance)
+        .map(|(&i, &d)| {
+            let v = (points[i].world.coords - centre) / d.max(1e-9);
+            [v.x as f32, v.y as f32, v.z as f32]
+        })
+        .collect();
+    let far = distance.iter().fold(0.0f64, |a, &d| a.max(d))
+        * (1.0 + 2.0 * FIELD_PLACEMENT_REL_TOL)
+        + 0.05;
+    let mut opts = neuraloc_field::field::RenderOptions::for_field(field, 0.0, far as f32);
+    opts.colour = false;
+    opts.descriptor = false;
+    opts.context = false;
+    let origin = [centre.x as f32, centre.y as f32, centre.z as f32];
+    let r = field
+        .render_rays(&vec![origin; dirs.len()], &dirs, &opts)
+        .map_err(TrainError::from)?;
+    for (k, &i) in todo.iter().enumerate() {
+        let z = r.depth[k] as f64;
+        if r.hit[k]
+            && z.is_finite()
+            && (z - distance[k]).abs() <= FIELD_PLACEMENT_REL_TOL * distance[k]
+        {
+            let d = &dirs[k];
+            out[i] = nalgebra::Point3::from(
+                centre + nalgebra::Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64) * z,
+            );
+        }
+    }
+    Ok(out)
 }
 
 /// What a submap takes in a map file besides its surface points: field tensors and its

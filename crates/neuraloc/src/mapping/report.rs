@@ -60,6 +60,9 @@ pub struct MappingReport {
     /// Neural map: the keyframes' localization corrections (`None`: not measured).
     #[serde(default)]
     pub keyframe_corrections: Option<super::keyframe_corrections::CorrectionReport>,
+    /// The multi-view depth refinement of the lifted keypoints (`mapping.triangulate_points`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub triangulation: Option<super::triangulate::TriangulationReport>,
     /// The run's settings.
     pub options: MappingJob,
     /// The submaps, when the place was split into several (a building); empty for one.
@@ -115,6 +118,7 @@ impl MappingReport {
             timings_s: PhaseTimes::default(),
             lens: Default::default(),
             keyframe_corrections: None,
+            triangulation: None,
             options: job.clone(),
             submaps: Vec::new(),
         }

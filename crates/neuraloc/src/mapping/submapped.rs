@@ -153,7 +153,8 @@ impl MappingPlan {
         Ok(
             MapHeader::new(MapKind::Neural, self.features.clone(), self.bounds, hyper)
                 .with_vlad(self.vlad()?)
-                .with_colour_distortion(self.colour_distortion),
+                .with_colour_distortion(self.colour_distortion)
+                .with_points_placed(job.mapping.triangulate_points),
         )
     }
 }

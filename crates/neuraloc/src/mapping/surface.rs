@@ -21,6 +21,9 @@ pub struct LiftedKeypoint {
     /// Depth along the colour camera's axis (metres).
     pub depth: f32,
     pub world: Point3<f64>,
+    /// Other mapping frames whose observation of it placed its depth
+    /// (`mapping::triangulate`); 0: the sensor's depth alone.
+    pub confirmations: u16,
 }
 
 /// One observed keypoint of a colour camera (`k`, `pose`) lifted to the world: its depth at
@@ -65,6 +68,7 @@ pub fn lift_keypoints(
                 index,
                 depth,
                 world,
+                confirmations: 0,
             })
         })
         .collect()
@@ -80,9 +84,9 @@ pub fn keyframe_points(
     width: u32,
     height: u32,
     cap: usize,
-) -> Vec<Point3<f64>> {
+) -> Vec<LiftedKeypoint> {
     if lifted.len() <= cap {
-        return lifted.iter().map(|l| l.world).collect();
+        return lifted.to_vec();
     }
     let cell = ((width as f64 * height as f64) / cap.max(1) as f64)
         .sqrt()
@@ -115,7 +119,7 @@ pub fn keyframe_points(
         .iter()
         .zip(&chosen)
         .filter(|(_, c)| **c)
-        .map(|(l, _)| l.world)
+        .map(|(l, _)| *l)
         .collect()
 }
 
@@ -156,6 +160,7 @@ mod tests {
                 index: i,
                 depth: 1.0,
                 world: Point3::new(i as f64, 0.0, 1.0),
+                confirmations: 0,
             })
             .collect();
         (l, kps)
@@ -166,7 +171,7 @@ mod tests {
         let (l, k) = lifted(40);
         let p = keyframe_points(&l, &k, 64, 48, 40);
         assert_eq!(p.len(), 40);
-        assert_eq!(p[39].x, 39.0, "in keypoint order");
+        assert_eq!(p[39].world.x, 39.0, "in keypoint order");
     }
 
     #[test]
@@ -176,9 +181,12 @@ mod tests {
         assert_eq!(p.len(), 48);
         // The 200 best are all in a 4x4 corner: spreading keeps only one of them per cell
         // (the corner is one cell of 8x8 pixels), not the first 48 by score.
-        let corner = p.iter().filter(|q| q.x < 200.0).count();
+        let corner = p.iter().filter(|q| q.world.x < 200.0).count();
         assert!(corner <= 2, "{corner} points from the crowded corner");
-        assert!(p.iter().any(|q| q.x == 0.0), "the best keypoint is kept");
+        assert!(
+            p.iter().any(|q| q.world.x == 0.0),
+            "the best keypoint is kept"
+        );
     }
 
     #[test]
