@@ -55,7 +55,13 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
     .unwrap();
     assert_eq!(
         phases,
-        ["lens", "features", "training", "keyframe corrections"]
+        [
+            "lens",
+            "features",
+            "triangulation",
+            "training",
+            "keyframe corrections"
+        ]
     );
     assert!(
         !checkpoint_path(&out).exists(),
@@ -82,6 +88,19 @@ fn maps_a_synthetic_room_and_renders_its_depth() {
         side.lens
     );
     assert_eq!(side.lens.k1, 0.0);
+    // The depth is exact here: the other frames' observations confirm it. Refined points move
+    // by well under the prior's 2 %, and they explain those observations better than before.
+    let t = side.triangulation.clone().unwrap();
+    assert!(t.refined > 0 && t.refined <= t.points, "{t:?}");
+    assert!(t.median_relative_change < 0.01, "{t:?}");
+    assert!(
+        t.median_residual_after_px <= t.median_residual_before_px,
+        "{t:?}"
+    );
+    assert!(
+        stored.header.points_placed,
+        "the map says its points were placed"
+    );
     assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
     assert!(side.timings_s.training_s > 0.0 && side.timings_s.total_s >= side.timings_s.training_s);
     assert!(side.final_losses["total"].as_f64().unwrap().is_finite());

@@ -3,7 +3,8 @@
 //! keyframe so that the second query near the same place pays nothing.
 //!
 //! Neural map: the points are the keyframe's own (lifted from its depth with its pose at
-//! mapping, see `mapping::surface`), projected into the reference camera and thinned to the
+//! mapping, see `mapping::surface`, and refined there by the other frames' observations, see
+//! `mapping::triangulate`), projected into the reference camera and thinned to the
 //! nearest point per image cell (a z-buffer, which is also a cheap first occlusion test and caps the graph's
 //! width); the field then renders depth, descriptor and context along the ray from the
 //! reference camera centre through each point, and a point is kept only when the rendered depth

@@ -21,7 +21,9 @@ pub enum Matcher {
     NearestNeighbour,
 }
 
-/// Where a neural map's candidate points are placed along their keyframe's ray.
+/// Where a neural map's candidate points are placed along their keyframe's ray. Maps whose
+/// mapping settled the points' depth (`MapHeader::points_placed`: the multi-view refinement,
+/// the default since 2026-12-23) use them as stored, whatever this says.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CandidateDepth {
@@ -151,7 +153,8 @@ pub struct LocalizeConfig {
     pub visibility_rel_tol: f64,
     /// Where a neural map's candidate points are: "sensor" (lifted with their keyframe's own
     /// depth, as stored) or "field" (moved along the keyframe's ray to the surface the field
-    /// renders there, the consensus of every mapping view).
+    /// renders there, the consensus of every mapping view). Maps whose points mapping placed
+    /// (mapping.triangulate_points) take them as stored.
     pub candidate_depth: CandidateDepth,
     /// Seed of RANSAC's sampling.
     pub seed: u64,

@@ -155,14 +155,12 @@ pub(super) fn feature_pass(
                 .iter()
                 .map(|kp| distortion.undistort_keypoint(&k, *kp))
                 .collect();
-            let cell = 8.0 * k.width as f64 / 640.0;
             views.push(View::new(
                 frame.info.pose,
                 k,
                 pinhole,
                 &f.local.descriptors,
                 f.local.dim,
-                cell,
             ));
         }
         if job.explicit {

@@ -42,9 +42,9 @@ pub struct TriangulationOptions {
     pub max_axis_angle_deg: f64,
     /// The prior's standard deviation, as a fraction of the sensor depth.
     pub prior_relative_sigma: f64,
-    /// Standard deviation of a keypoint's position (pixels at 640 pixels of width).
+    /// Standard deviation of a keypoint's position, in pixels of its image.
     pub pixel_sigma: f64,
-    /// Search radius around the epipolar segment (pixels at 640 pixels of width).
+    /// Search radius around the epipolar segment, in pixels of the image.
     pub search_radius_px: f64,
     /// Cosine similarity a match needs, and its margin over the second best in the window.
     pub min_similarity: f32,
@@ -97,9 +97,8 @@ impl View {
         pixels: Vec<[f32; 2]>,
         descriptors: &[f32],
         dim: usize,
-        cell_px: f64,
     ) -> Self {
-        let grid = PixelGrid::new(&pixels, k.width, k.height, cell_px);
+        let grid = PixelGrid::new(&pixels, k.width, k.height, GRID_CELL_PX);
         Self {
             pose,
             k,
@@ -140,6 +139,10 @@ impl View {
         ))
     }
 }
+
+/// Side of the keypoint grid's cells (pixels): a few times the search radius, so that a
+/// short segment's window touches a handful of cells.
+const GRID_CELL_PX: f64 = 8.0;
 
 /// Keypoint indices bucketed by square image cells, for the search around a segment.
 struct PixelGrid {
@@ -214,8 +217,8 @@ pub struct TriangulationReport {
     /// Median of the signed relative change, and its quartiles: a depth scale the images
     /// disagree with shows as a shift of all of them.
     pub signed_relative_change_quartiles: [f64; 3],
-    /// Median reprojection error of the observations (pixels at 640 pixels of width) at the
-    /// sensor depth and at the refined depth.
+    /// Median reprojection error of the observations (pixels of their images) at the sensor
+    /// depth and at the refined depth.
     pub median_residual_before_px: f64,
     pub median_residual_after_px: f64,
 }
@@ -366,9 +369,10 @@ fn refine_point(
     opts: &TriangulationOptions,
 ) -> Option<PointStat> {
     let me = &views[i];
-    let scale = me.k.width as f64 / 640.0;
-    let pixel_sigma = opts.pixel_sigma * scale;
-    let radius = opts.search_radius_px * scale;
+    // Pixels of the image itself, not of a 640-wide one: a keypoint's localization noise is
+    // about a pixel at the resolution it was detected at (as `localize.refine_loss_px`).
+    let pixel_sigma = opts.pixel_sigma;
+    let radius = opts.search_radius_px;
     let ray = ray_of(me, me.pixels[p.index]);
     let c = me.centre();
     let z0 = p.depth as f64;
@@ -446,8 +450,8 @@ fn refine_point(
         observations: obs.len(),
         change_m: z - z0,
         relative_change: (z - z0) / z0,
-        residual_before: residual_before / scale,
-        residual_after: residual_after / scale,
+        residual_before,
+        residual_after,
     })
 }
 
@@ -624,7 +628,7 @@ mod tests {
                     let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
                     desc.extend(d.iter().map(|x| x / n));
                 }
-                View::new(pose, k(), pixels, &desc, 64, 8.0)
+                View::new(pose, k(), pixels, &desc, 64)
             })
             .collect();
         (views, points)
