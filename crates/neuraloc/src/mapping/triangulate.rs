@@ -334,6 +334,9 @@ fn partners_of(
             (inside as f64 >= opts.min_overlap * sample.len() as f64).then_some((j, baseline))
         })
         .collect();
+    // Far partners constrain a depth best. Nearest first observed more points (95 % against
+    // 52 % on redkitchen under the SfM poses) but localized the neural map's median 0.03 cm
+    // worse, 2.6 points fewer within (1 cm, 1 deg).
     found.sort_by(|a, b| b.1.total_cmp(&a.1));
     found.truncate(opts.max_views);
     found.into_iter().map(|(j, _)| j).collect()
