@@ -257,6 +257,18 @@ fn normalise_rows(v: &mut [f32], dim: usize) {
     }
 }
 
+/// How far along the rays to points at most `max_distance` away the surface is searched:
+/// far enough for a surface a point is still on (`visibility_rel_tol`) to be found behind it.
+pub fn surface_search_far(max_distance: f64, visibility_rel_tol: f64) -> f32 {
+    (max_distance * (1.0 + 2.0 * visibility_rel_tol)) as f32 + 0.05
+}
+
+/// Whether a point `distance` from the camera is on the surface the field renders at
+/// `rendered` along the same ray (NaN: no surface).
+pub fn on_surface(rendered: f64, distance: f64, visibility_rel_tol: f64) -> bool {
+    rendered.is_finite() && (rendered - distance).abs() <= visibility_rel_tol * distance
+}
+
 /// Candidates of one keyframe of a neural map (see the module doc).
 pub fn neural_candidates(
     surface: &[Point3<f64>],
@@ -284,7 +296,7 @@ pub fn neural_candidates(
         })
         .collect();
     let dmax = sel.iter().map(|s| s.1).fold(0.0, f64::max);
-    let far = (dmax * (1.0 + 2.0 * settings.visibility_rel_tol)) as f32 + 0.05;
+    let far = surface_search_far(dmax, settings.visibility_rel_tol);
     let origin = [c.x as f32, c.y as f32, c.z as f32];
     let distances: Vec<f32> = sel.iter().map(|s| s.1 as f32).collect();
     let r = renderer.render_rays(origin, &dirs, &distances, 0.0, far)?;
@@ -299,7 +311,7 @@ pub fn neural_candidates(
     }
     for (ray, &(i, d)) in sel.iter().enumerate() {
         let z = r.depth[ray] as f64;
-        let visible = z.is_finite() && (z - d).abs() <= settings.visibility_rel_tol * d;
+        let visible = on_surface(z, d, settings.visibility_rel_tol);
         let desc = &r.desc[ray * dd..(ray + 1) * dd];
         let ctx = &r.ctx[ray * dc..(ray + 1) * dc];
         if !visible || desc.iter().chain(ctx).any(|v| !v.is_finite()) {

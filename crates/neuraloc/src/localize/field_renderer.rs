@@ -14,6 +14,28 @@ pub struct FieldRenderer {
     pub field: NeuralField,
 }
 
+/// The distance to the field's first surface along each ray from `origin` within
+/// `near..far` (NaN where the ray meets none): the first-surface search alone, no colour,
+/// descriptor or context.
+pub fn surface_depths(
+    field: &NeuralField,
+    origin: [f32; 3],
+    dirs: &[[f32; 3]],
+    near: f32,
+    far: f32,
+) -> Result<Vec<f32>, FieldError> {
+    let mut opts = RenderOptions::for_field(field, near, far);
+    opts.colour = false;
+    opts.descriptor = false;
+    opts.context = false;
+    let r = field.render_rays(&vec![origin; dirs.len()], dirs, &opts)?;
+    Ok(r.hit
+        .iter()
+        .zip(&r.depth)
+        .map(|(&h, &d)| if h { d } else { f32::NAN })
+        .collect())
+}
+
 impl RayRenderer for FieldRenderer {
     fn descriptor_dim(&self) -> usize {
         self.field.config().desc_dim
@@ -29,22 +51,10 @@ impl RayRenderer for FieldRenderer {
         near: f32,
         far: f32,
     ) -> Result<RenderedRays, String> {
-        let mut opts = RenderOptions::for_field(&self.field, near, far);
-        opts.colour = false;
-        opts.descriptor = false;
-        opts.context = false;
-        let origins = vec![origin; dirs.len()];
         let fail = |e: FieldError| format!("rendering candidates: {e}");
-        let r = self
-            .field
-            .render_rays(&origins, dirs, &opts)
-            .map_err(fail)?;
-        let depth = r
-            .hit
-            .iter()
-            .zip(&r.depth)
-            .map(|(&h, &d)| if h { d } else { f32::NAN })
-            .collect();
+        let depth = surface_depths(&self.field, origin, dirs, near, far).map_err(fail)?;
+        let opts = RenderOptions::for_field(&self.field, near, far);
+        let origins = vec![origin; dirs.len()];
         let (desc, ctx) = self
             .field
             .render_semantics_at(

@@ -190,10 +190,10 @@ pub(super) fn feature_pass(
             ));
         }
         let n_lifted = lifted.len();
+        // An explicit map is never a surface pass: its frame's points wait for the refinement.
         if job.explicit && triangulate {
-            explicit_lifted.push(lifted.clone());
-        }
-        if surface {
+            explicit_lifted.push(lifted);
+        } else if surface {
             g.frame_keypoints.push(FrameKeypoints {
                 lifted,
                 pixels: f.local.keypoints.clone(),

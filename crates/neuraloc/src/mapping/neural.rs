@@ -17,6 +17,8 @@ use super::keyframe_corrections::correct_keyframes;
 use super::report::{MappingReport, PhaseTimes};
 use super::surface::{keyframe_points, points_per_keyframe};
 use super::{checkpoint_path, MappingError, MappingEvent, MappingJob, Scene};
+use crate::localize::candidates::{on_surface, surface_search_far};
+use crate::localize::field_renderer::surface_depths;
 use crate::map::{
     submap_info, MapHeader, MapHyper, MapKind, NeuralMap, Submap, Tensor, TrainRecord,
 };
@@ -231,7 +233,8 @@ pub(super) fn train_submap(
         let chosen = keyframe_points(&inside, &f.pixels, f.width, f.height, cap);
         if job.mapping.triangulate_points {
             let centre = pass.keyframes[h].pose.translation.vector;
-            surface_points.extend(place_on_field(&field, centre, &chosen)?);
+            let tol = job.localize.visibility_rel_tol;
+            surface_points.extend(place_on_field(&field, centre, &chosen, tol)?);
         } else {
             surface_points.extend(chosen.iter().map(|l| l.world));
         }
@@ -256,19 +259,16 @@ pub(super) fn train_submap(
     })
 }
 
-/// The relative distance within which the field's surface along a keyframe's ray replaces the
-/// sensor's depth of a point no other frame observed; the same tolerance as localization's
-/// visibility test (`localize::candidates`), beyond which the point is not the surface's.
-const FIELD_PLACEMENT_REL_TOL: f64 = 0.05;
-
 /// The keyframe's points (seen from `centre`) with their depth settled: a point other frames
 /// observed keeps its refined depth (`mapping::triangulate`), any other moves along its ray
 /// onto the surface the field renders there (the fusion of every mapping view's depth, less
-/// noisy than one keyframe's), as localization would move it in a map without refinement.
+/// noisy than one keyframe's) when it is on that surface by localization's visibility test
+/// (`visibility_rel_tol`), as localization would move it in a map without refinement.
 fn place_on_field(
     field: &NeuralField,
     centre: nalgebra::Vector3<f64>,
     points: &[super::surface::LiftedKeypoint],
+    visibility_rel_tol: f64,
 ) -> Result<Vec<nalgebra::Point3<f64>>, MappingError> {
     let todo: Vec<usize> = (0..points.len())
         .filter(|&i| points[i].confirmations == 0)
@@ -289,23 +289,15 @@ fn place_on_field(
             [v.x as f32, v.y as f32, v.z as f32]
         })
         .collect();
-    let far = distance.iter().fold(0.0f64, |a, &d| a.max(d))
-        * (1.0 + 2.0 * FIELD_PLACEMENT_REL_TOL)
-        + 0.05;
-    let mut opts = neuraloc_field::field::RenderOptions::for_field(field, 0.0, far as f32);
-    opts.colour = false;
-    opts.descriptor = false;
-    opts.context = false;
+    let far = surface_search_far(
+        distance.iter().fold(0.0, |a, &d| a.max(d)),
+        visibility_rel_tol,
+    );
     let origin = [centre.x as f32, centre.y as f32, centre.z as f32];
-    let r = field
-        .render_rays(&vec![origin; dirs.len()], &dirs, &opts)
-        .map_err(TrainError::from)?;
+    let rendered = surface_depths(field, origin, &dirs, 0.0, far).map_err(TrainError::from)?;
     for (k, &i) in todo.iter().enumerate() {
-        let z = r.depth[k] as f64;
-        if r.hit[k]
-            && z.is_finite()
-            && (z - distance[k]).abs() <= FIELD_PLACEMENT_REL_TOL * distance[k]
-        {
+        let z = rendered[k] as f64;
+        if on_surface(z, distance[k], visibility_rel_tol) {
             let d = &dirs[k];
             out[i] = nalgebra::Point3::from(
                 centre + nalgebra::Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64) * z,

@@ -21,7 +21,7 @@
 //! Written by hand: it is a one-dimensional least-squares problem per point with a search of
 //! a few pixels; no crate does the epipolar search over these keypoint lists.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -127,16 +127,22 @@ impl View {
     /// The pinhole pixel of a world point and its camera-frame position, `None` behind it.
     fn project(&self, world: &Vector3<f64>) -> Option<([f64; 2], Vector3<f64>)> {
         let pc = self.pose.rotation.inverse() * (world - self.centre());
-        if pc.z <= 1e-6 {
-            return None;
-        }
-        Some((
-            [
-                self.k.fx * pc.x / pc.z + self.k.cx,
-                self.k.fy * pc.y / pc.z + self.k.cy,
-            ],
-            pc,
-        ))
+        let px = self.k.project(&Point3::from(pc))?;
+        Some(([px.x, px.y], pc))
+    }
+
+    /// Whether a pinhole pixel lies in the image.
+    fn sees(&self, px: [f64; 2]) -> bool {
+        self.k.contains(&Point2::new(px[0], px[1]))
+    }
+
+    /// The world direction through a pinhole pixel, scaled so that a multiple `z` of it from
+    /// the centre reaches depth `z` along the camera's axis.
+    fn ray(&self, pixel: [f32; 2]) -> Vector3<f64> {
+        self.pose.rotation
+            * self
+                .k
+                .ray_direction(&Point2::new(pixel[0] as f64, pixel[1] as f64))
     }
 }
 
@@ -329,7 +335,7 @@ fn partners_of(
             }
             let inside = sample
                 .iter()
-                .filter(|w| v.project(w).is_some_and(|(px, _)| inside_image(&v.k, px)))
+                .filter(|w| v.project(w).is_some_and(|(px, _)| v.sees(px)))
                 .count();
             (inside as f64 >= opts.min_overlap * sample.len() as f64).then_some((j, baseline))
         })
@@ -340,18 +346,6 @@ fn partners_of(
     found.sort_by(|a, b| b.1.total_cmp(&a.1));
     found.truncate(opts.max_views);
     found.into_iter().map(|(j, _)| j).collect()
-}
-
-fn inside_image(k: &Intrinsics, px: [f64; 2]) -> bool {
-    px[0] >= -0.5 && px[1] >= -0.5 && px[0] < k.width as f64 - 0.5 && px[1] < k.height as f64 - 0.5
-}
-
-/// The point's ray: the world direction whose multiple `z` (depth along the camera's axis)
-/// from the centre reaches the point at depth `z`.
-fn ray_of(view: &View, pixel: [f32; 2]) -> Vector3<f64> {
-    let x = (pixel[0] as f64 - view.k.cx) / view.k.fx;
-    let y = (pixel[1] as f64 - view.k.cy) / view.k.fy;
-    view.pose.rotation * Vector3::new(x, y, 1.0)
 }
 
 /// Fixed-point scale of the stored descriptors.
@@ -376,7 +370,7 @@ fn refine_point(
     // about a pixel at the resolution it was detected at (as `localize.refine_loss_px`).
     let pixel_sigma = opts.pixel_sigma;
     let radius = opts.search_radius_px;
-    let ray = ray_of(me, me.pixels[p.index]);
+    let ray = me.ray(me.pixels[p.index]);
     let c = me.centre();
     let z0 = p.depth as f64;
     let sigma_z = opts.prior_relative_sigma * z0;
@@ -385,12 +379,12 @@ fn refine_point(
     let mut obs: Vec<Observation> = Vec::with_capacity(partners.len());
     for &j in partners {
         let v = &views[j];
-        let (Some((a, _)), Some((b, _))) =
+        let (Some((a, pa)), Some((b, pb))) =
             (v.project(&(c + ray * z_lo)), v.project(&(c + ray * z_hi)))
         else {
             continue;
         };
-        if !inside_image(&v.k, a) && !inside_image(&v.k, b) {
+        if !v.sees(a) && !v.sees(b) {
             continue;
         }
         let Some(m) = best_on_segment(v, a, b, radius, desc) else {
@@ -403,13 +397,7 @@ fn refine_point(
         if opts.mutual {
             // The match's own ray, over the same stretch of depth, seen from this frame: its
             // best match there must be the keypoint the search started from.
-            let q = v.pixels[best_i];
-            let back_ray = ray_of(v, q);
-            let (Some((_, pa)), Some((_, pb))) =
-                (v.project(&(c + ray * z_lo)), v.project(&(c + ray * z_hi)))
-            else {
-                continue;
-            };
+            let back_ray = v.ray(v.pixels[best_i]);
             let (Some((ba, _)), Some((bb, _))) = (
                 me.project(&(v.centre() + back_ray * pa.z)),
                 me.project(&(v.centre() + back_ray * pb.z)),
@@ -432,7 +420,7 @@ fn refine_point(
     }
     let residual_before = mean_residual(views, &obs, &c, &ray, z0);
     let gate = opts.gate_sigmas * pixel_sigma;
-    let mut z = solve_depth(views, &obs, &c, &ray, z0, sigma_z, pixel_sigma, z0);
+    let mut z = solve_depth(views, &obs, &c, &ray, z0, sigma_z, pixel_sigma);
     // Observations the solution does not explain are wrong matches: drop them, solve again.
     let before = obs.len();
     obs.retain(|o| residual(views, o, &c, &ray, z).is_some_and(|r| r <= gate));
@@ -440,7 +428,7 @@ fn refine_point(
         return None;
     }
     if obs.len() < before {
-        z = solve_depth(views, &obs, &c, &ray, z0, sigma_z, pixel_sigma, z0);
+        z = solve_depth(views, &obs, &c, &ray, z0, sigma_z, pixel_sigma);
     }
     if !(z.is_finite() && z > z_lo && z < z_hi) {
         return None;
@@ -537,8 +525,8 @@ fn mean_residual(
 }
 
 /// Gauss-Newton on the depth `z` along `ray` from `c`: the observations' squared reprojection
-/// errors over `pixel_sigma`^2 (Huber-weighted at 1.5 sigma) plus `((z - z0) / sigma_z)^2`.
-#[allow(clippy::too_many_arguments)]
+/// errors over `pixel_sigma`^2 (Huber-weighted at 1.5 sigma) plus `((z - z0) / sigma_z)^2`,
+/// from the prior's depth.
 fn solve_depth(
     views: &[View],
     obs: &[Observation],
@@ -547,10 +535,9 @@ fn solve_depth(
     z0: f64,
     sigma_z: f64,
     pixel_sigma: f64,
-    start: f64,
 ) -> f64 {
     let huber = 1.5 * pixel_sigma;
-    let mut z = start;
+    let mut z = z0;
     for _ in 0..8 {
         let (mut h, mut g) = (1.0 / (sigma_z * sigma_z), (z - z0) / (sigma_z * sigma_z));
         for o in obs {
@@ -651,7 +638,7 @@ mod tests {
                     .map(|(i, w)| {
                         let pc = v.pose.rotation.inverse() * (w - v.pose.translation.vector);
                         let z = pc.z * (1.0 + rel);
-                        let ray = ray_of(v, v.pixels[i]);
+                        let ray = v.ray(v.pixels[i]);
                         LiftedKeypoint {
                             index: i,
                             depth: z as f32,
