@@ -6,7 +6,7 @@
 use nalgebra::{Point2, Point3, Vector3};
 use neuraloc_data::synth::{
     Aabb, BuildingConfig, BuildingMetadata, DepthNoise, SceneGeometry, Side, Space,
-    SyntheticBuilding, METADATA_FILE,
+    SyntheticBuilding, CORRIDOR_METRES_PER_VIEW, METADATA_FILE,
 };
 use neuraloc_data::{open, DataError, Dataset, Format, Role};
 
@@ -188,12 +188,35 @@ fn cameras_keep_clearance_and_sit_in_the_room_their_metadata_names() {
         };
         assert_eq!((count(Role::Mapping), count(Role::Query)), (6, 3));
     }
-    let corridor = meta.frames.iter().filter(|f| f.room.is_none()).count();
+    // A corridor view every 0.75 m of the stretch cameras may stand in, a query for every
+    // other room.
+    let corridor = |role: Role| {
+        meta.frames
+            .iter()
+            .filter(|f| f.role == role && f.room.is_none())
+            .count()
+    };
+    let stretch = b.corridor.max[0] - b.corridor.min[0] - 2.0 * (CLEARANCE + 0.3);
     assert_eq!(
-        corridor,
-        5 + 3,
-        "rooms + 1 corridor views, half as many queries"
+        corridor(Role::Mapping),
+        (stretch / CORRIDOR_METRES_PER_VIEW).ceil() as usize
     );
+    assert_eq!(corridor(Role::Query), 3);
+    // Every corridor query has a mapping view within 0.6 m looking its way (optical axes
+    // within 45 degrees): seen from farther, the near walls change scale too much to match.
+    for q in scene.query().iter().filter(|q| scene.room_of(q).is_none()) {
+        let axis = |f: &neuraloc_data::FrameInfo| f.pose.rotation * Vector3::z();
+        let near_alike = scene.mapping().iter().any(|m| {
+            scene.room_of(m).is_none()
+                && (m.centre() - q.centre()).norm() < 0.6
+                && axis(m).dot(&axis(q)) > 45f64.to_radians().cos()
+        });
+        assert!(
+            near_alike,
+            "{}: no mapping view near it looks its way",
+            q.name
+        );
+    }
     // Queries overlap the map but do not repeat it.
     for q in scene.query() {
         let nearest = scene

@@ -20,6 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use super::building::Building;
 use super::building_metadata::{BuildingMetadata, FrameRecord, METADATA_FILE};
 use super::building_plan::{self, MAX_ROOMS};
+pub use super::building_trajectory::CORRIDOR_METRES_PER_VIEW;
 use super::building_trajectory::{self, WalkCounts, WalkFrame};
 use super::default_intrinsics;
 use super::depth_noise::DepthNoise;
@@ -56,7 +57,9 @@ pub struct BuildingConfig {
     pub rooms: usize,
     pub mapping_per_room: usize,
     pub query_per_room: usize,
-    pub corridor_mapping: usize,
+    /// Mapping views in the corridor; `None`: one per [`CORRIDOR_METRES_PER_VIEW`] of its
+    /// length.
+    pub corridor_mapping: Option<usize>,
     pub corridor_query: usize,
     pub k_colour: Intrinsics,
     pub k_depth: Intrinsics,
@@ -73,9 +76,9 @@ pub struct BuildingConfig {
 
 impl BuildingConfig {
     /// `rooms` rooms seen by registered colour and depth cameras of `width` x `height`:
-    /// [`DEFAULT_MAPPING_PER_ROOM`] mapping views per room and half as many queries, one
-    /// corridor view per room and one more (and half as many corridor queries), 2x2 samples
-    /// at surface edges ([`DEFAULT_SAMPLING`]), exact depth.
+    /// [`DEFAULT_MAPPING_PER_ROOM`] mapping views per room and half as many queries, a
+    /// corridor view every [`CORRIDOR_METRES_PER_VIEW`] and a corridor query for every other
+    /// room, 2x2 samples at surface edges ([`DEFAULT_SAMPLING`]), exact depth.
     pub fn new(seed: u64, rooms: usize, width: u32, height: u32) -> Self {
         let k = default_intrinsics(width, height);
         Self {
@@ -83,7 +86,7 @@ impl BuildingConfig {
             rooms,
             mapping_per_room: DEFAULT_MAPPING_PER_ROOM,
             query_per_room: DEFAULT_MAPPING_PER_ROOM / 2,
-            corridor_mapping: rooms + 1,
+            corridor_mapping: None,
             corridor_query: (rooms + 2) / 2,
             k_colour: k,
             k_depth: k,
@@ -101,7 +104,7 @@ impl BuildingConfig {
     }
 
     pub fn with_corridor_frames(mut self, mapping: usize, query: usize) -> Self {
-        self.corridor_mapping = mapping;
+        self.corridor_mapping = Some(mapping);
         self.corridor_query = query;
         self
     }
@@ -139,7 +142,7 @@ impl BuildingConfig {
         }
         for (what, n) in [
             ("query views per room", self.query_per_room),
-            ("corridor mapping views", self.corridor_mapping),
+            ("corridor mapping views", self.corridor_mapping.unwrap_or(0)),
             ("corridor query views", self.corridor_query),
         ] {
             if n > MAX_FRAMES_PER_ROOM {

@@ -1,10 +1,10 @@
 //! The camera walk through the synthetic building: in every room the single room's mapping
 //! loop and its query views between the mapping views (the same rules: clearance from walls
 //! and furniture, no optical axis stuck against a near wall), run on the room alone in its own
-//! frame and carried into the world; in the corridor a few stations along it looking up and
-//! down the corridor at varied headings (so the doors are seen at an angle), with query views
-//! half-way between them. The frames are ordered as a walk: along the corridor, into each room
-//! as its door comes up.
+//! frame and carried into the world; in the corridor stations along it (one every
+//! [`CORRIDOR_METRES_PER_VIEW`]) looking up and down the corridor at varied headings (so the
+//! doors are seen at an angle), with query views half-way between them. The frames are
+//! ordered as a walk: along the corridor, into each room as its door comes up.
 
 use nalgebra::{Point3, Translation3, Vector3};
 use neuraloc_geometry::Pose;
@@ -36,8 +36,24 @@ pub struct Walk {
 pub struct WalkCounts {
     pub mapping_per_room: usize,
     pub query_per_room: usize,
-    pub corridor_mapping: usize,
+    /// `None`: one per [`CORRIDOR_METRES_PER_VIEW`] of the corridor.
+    pub corridor_mapping: Option<usize>,
     pub corridor_query: usize,
+}
+
+/// Metres of corridor per mapping view unless configured. The views alternate between
+/// looking up and down the corridor, so each direction is seen every 1.5 m and a query
+/// half-way between two views stands 0.4 m from a view looking its way. With one view per room
+/// (2.3 m of corridor), every query of the 12-room benchmark building's corridor (seed 7, 2000
+/// iterations) stood 1.1 m from the nearest view looking its way, and all 7 missed 5 cm (poses
+/// up to metres off along the corridor); with one per 0.75 m, 5 of 7 are within 5 cm.
+pub const CORRIDOR_METRES_PER_VIEW: f64 = 0.75;
+
+/// The corridor's mapping views unless configured: one per [`CORRIDOR_METRES_PER_VIEW`] of the
+/// stretch the cameras may stand in, at least two (one each way).
+fn default_corridor_views(building: &Building) -> usize {
+    let (x0, x1, _) = corridor_room(building);
+    (((x1 - x0) / CORRIDOR_METRES_PER_VIEW).ceil() as usize).max(2)
 }
 
 /// A corridor view before it is turned into a pose.
@@ -201,7 +217,10 @@ pub fn generate(building: &Building, counts: WalkCounts, rng: &mut ChaCha8Rng) -
         room_map.push(to_world(map));
         room_query.push(to_world(query));
     }
-    let stations = corridor_stations(building, counts.corridor_mapping, rng);
+    let views = counts
+        .corridor_mapping
+        .unwrap_or_else(|| default_corridor_views(building));
+    let stations = corridor_stations(building, views, rng);
     let corridor_map: Vec<(f64, WalkFrame)> = stations
         .iter()
         .map(|s| {
