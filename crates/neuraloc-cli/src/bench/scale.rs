@@ -6,8 +6,8 @@
 //! wall and CPU seconds, map bytes, the peak memory of mapping and of localization, the
 //! localization latency (median and p95 warm; median and p95 of the first queries into a
 //! submap that was not resident), accuracy, and the wrong-submap rate: a localized query whose
-//! answer's submap holds no keyframe of the query's room (the corridor counts as a room).
-//! Then the ratios the scaling targets are about, largest size against smallest: per-room
+//! answer's submap holds no keyframe of the query's room (the corridor counts as a room);
+//! accuracy also for the rooms' queries and the corridor's apart. Then the ratios the scaling targets are about, largest size against smallest: per-room
 //! mapping time and map bytes, peak mapping memory, warm latency, median error.
 //!
 //! Every size maps with its own empty feature cache, so mapping time includes the features.
@@ -24,6 +24,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding};
 use neuraloc::data::Dataset;
+use neuraloc::geometry::metrics::{summarize, PoseErrorMetric};
 use neuraloc::map::NeuralMapFile;
 use neuraloc::mapping::report::MappingReport;
 use neuraloc::mapping::sidecar_path;
@@ -316,12 +317,44 @@ fn measure(
     ] {
         out.insert(format!("localize_{key}"), loc[key].clone());
     }
+    let per_query = loc["per_query"]
+        .as_array()
+        .map(Vec::as_slice)
+        .unwrap_or(&[]);
+    let in_rooms = |q: &Value| {
+        q["name"]
+            .as_str()
+            .and_then(|n| room.get(n).copied().flatten())
+            .is_some()
+    };
+    out.insert(
+        "localize_rooms_accuracy".into(),
+        space_accuracy(per_query.iter().filter(|q| in_rooms(q))),
+    );
+    out.insert(
+        "localize_corridor_accuracy".into(),
+        space_accuracy(per_query.iter().filter(|q| !in_rooms(q))),
+    );
     out.insert("wrong_submap_judged".into(), json!(judged));
     out.insert(
         "wrong_submap_rate".into(),
         json!((judged > 0).then(|| wrong as f64 / judged as f64)),
     );
     Ok(Value::Object(out))
+}
+
+/// The accuracy of some of the queries (the rooms' or the corridor's), as `bench localize`
+/// gives it for all of them: a query without a pose is a failure.
+fn space_accuracy<'a>(queries: impl Iterator<Item = &'a Value>) -> Value {
+    let errors: Vec<Option<PoseErrorMetric>> = queries
+        .map(|q| {
+            Some(PoseErrorMetric {
+                trans_cm: q["trans_cm"].as_f64()?,
+                rot_deg: q["rot_deg"].as_f64()?,
+            })
+        })
+        .collect();
+    json!(summarize(&errors))
 }
 
 /// `largest / smallest` of a per-size figure (`None` where either is missing or zero).
@@ -404,8 +437,24 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::ratio;
+    use super::{ratio, space_accuracy};
     use serde_json::json;
+
+    #[test]
+    fn a_space_s_accuracy_counts_a_query_without_a_pose_as_a_failure() {
+        let q = [
+            json!({"name": "a", "trans_cm": 1.0, "rot_deg": 0.1}),
+            json!({"name": "b", "trans_cm": 7.0, "rot_deg": 0.5}),
+            json!({"name": "c", "trans_cm": null, "rot_deg": null}),
+        ];
+        let a = space_accuracy(q.iter());
+        assert_eq!(a["queries"], json!(3));
+        assert_eq!(a["failures"], json!(1));
+        assert_eq!(a["median_t_cm"], json!(7.0), "the failure ranks last");
+        let within = a["recall_5cm_5deg"].as_f64().unwrap();
+        assert!((within - 1.0 / 3.0).abs() < 1e-12, "{within}");
+        assert_eq!(space_accuracy([].iter())["queries"], json!(0));
+    }
 
     #[test]
     fn ratios_are_largest_over_smallest_and_null_when_undefined() {
