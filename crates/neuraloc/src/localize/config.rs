@@ -183,7 +183,8 @@ pub struct LocalizeConfig {
     /// submap best explains the query's keypoints wins (descriptors the field renders along
     /// their rays, against the query's).
     pub submaps_tried: usize,
-    /// Maps of several submaps: a pose with at least this many inliers ends the search across
+    /// Maps of several submaps: a pose whose first PnP (on the matcher's matches, before the
+    /// pose-guided re-matching) has at least this many inliers ends the search across
     /// submaps, unless the next submap retrieves within `submap_retrieval_margin`.
     pub submap_confident_inliers: usize,
     /// Maps of several submaps: the next submap is also tried, whatever the pose, when its best

@@ -5,11 +5,11 @@
 //!
 //! A map of several submaps (a building) is searched submap by submap: retrieval ranks every
 //! keyframe, the submaps are ranked by their best keyframe, and the query is localized with the
-//! best submap's top-k keyframes; the next submap is tried while the pose is weak (fewer than
-//! `submap_confident_inliers`) or while its keyframes retrieve about as well (within
+//! best submap's top-k keyframes; the next submap is tried while the pose is weak (its first
+//! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`) or while its keyframes retrieve about as well (within
 //! `submap_retrieval_margin` of the best: a near-duplicate room). When several submaps give a
-//! pose, the one whose submap best explains the query's keypoints wins (`verify`); a map that
-//! cannot render keeps the pose with most inliers.
+//! pose, the one whose submap best explains the query's keypoints wins (`verify`) among those
+//! about as well supported; a map that cannot render keeps the pose with most inliers.
 //!
 //! The map is seen through [`LocalizationMap`], which the neural map and the explicit baseline
 //! both implement (`maps.rs`), and the query image through [`QueryFeaturizer`], so the same
@@ -227,6 +227,9 @@ pub struct SubmapAttempt {
     pub submap: usize,
     /// Inliers of its pose; 0 when it gave none.
     pub inliers: usize,
+    /// Inliers of its first PnP, on the matcher's matches (before the pose-guided re-matching,
+    /// which finds matches near wherever that pose projects); 0 when it gave no pose.
+    pub matched_inliers: usize,
     /// How well the submap seen from its pose explains the query's keypoints (mean cosine,
     /// -1..1), when poses from several submaps were compared (see `verify`).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -395,7 +398,7 @@ pub fn localize_features(
 
 /// [`localize_features`] with an optional prior pose (camera-to-world). With a prior, the
 /// keyframes near it are tried first (see [`keyframes_near`]); a confident pose from them
-/// (at least `submap_confident_inliers` inliers) is the answer and retrieval is skipped,
+/// (at least `submap_confident_inliers` first-PnP inliers) is the answer and retrieval is skipped,
 /// otherwise the query goes through retrieval as without a prior and the better of both
 /// poses is returned. `Localization::prior` says which happened.
 pub fn localize_features_near(
@@ -480,7 +483,7 @@ pub fn localize_features_near(
     let prior_attempt = !search.tried.is_empty();
     for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
         if n > 0 || !prior_attempt {
-            if let Some(inliers) = search.most_inliers() {
+            if let Some(inliers) = search.most_matched_inliers() {
                 // A confident pose ends the search unless this submap's keyframes retrieve
                 // about as well as the best ones (a near-duplicate place: the poses are then
                 // told apart by what each submap shows along the query's keypoints).
@@ -497,9 +500,10 @@ pub fn localize_features_near(
 }
 
 /// A later submap's RANSAC looks for poses with at least this share of the best inlier ratio
-/// found so far. On the 12-room building's near-duplicate rooms the right room's pose and the
-/// twin's had inlier counts within 1.6x of each other (629-1017 against 806-973), so half keeps
-/// every rival that verification has to judge.
+/// found so far, and only poses with this share of the most first-PnP inliers are verified
+/// against each other. On the 12-room building's near-duplicate rooms the right room's pose
+/// and the twin's had first-PnP inlier counts within 2x of each other (160-527 against
+/// 192-387), so half keeps nearly every rival that verification has to judge.
 const RIVAL_INLIER_SHARE: f64 = 0.5;
 
 /// The RANSAC iterations of a rival attempt once a pose explained the fraction `best_ratio` of
@@ -538,7 +542,11 @@ struct Search<'a> {
 
 impl Search<'_> {
     /// Localizes in `submap` with its keyframes `retrieved` (best first); the inliers of its
-    /// pose (0 without one).
+    /// first PnP (0 without a pose): the evidence that the query is in this submap. The
+    /// pose-guided re-matching after it is no such evidence: it matches each keypoint among
+    /// the points that pose projects near it, so any pose gathers hundreds of "inliers" (on
+    /// the 12-room building, wrong rooms' poses had 12-36 first-PnP inliers and 200-900
+    /// after re-matching; the right room's, 78-635 and 500-1200).
     fn attempt(
         &mut self,
         submap: usize,
@@ -568,14 +576,15 @@ impl Search<'_> {
         for (stage, ms) in &attempt.stage_ms {
             *self.stage_ms.entry(stage.clone()).or_default() += ms;
         }
-        let inliers = if attempt.pose.is_some() {
-            attempt.inliers
+        let (inliers, matched_inliers) = if attempt.pose.is_some() {
+            (attempt.inliers, attempt.matched_inliers)
         } else {
-            0
+            (0, 0)
         };
         self.tried.push(SubmapAttempt {
             submap,
             inliers,
+            matched_inliers,
             agreement: None,
         });
         if attempt.pose.is_some() {
@@ -587,12 +596,12 @@ impl Search<'_> {
         {
             self.unposed = Some(attempt);
         }
-        Ok(inliers)
+        Ok(matched_inliers)
     }
 
-    /// The most inliers of a pose so far (`None`: no pose yet).
-    fn most_inliers(&self) -> Option<usize> {
-        self.posed.iter().map(|(_, l)| l.inliers).max()
+    /// The most first-PnP inliers of a pose so far (`None`: no pose yet).
+    fn most_matched_inliers(&self) -> Option<usize> {
+        self.posed.iter().map(|(_, l)| l.matched_inliers).max()
     }
 
     /// The largest share of the matcher's matches that the first PnP of an attempt with a pose
@@ -606,9 +615,18 @@ impl Search<'_> {
     }
 
     /// The answer: the one pose found, or among poses from several submaps the one whose
-    /// submap best explains the query's keypoints (see `verify`), or the most inliers when the
-    /// map cannot render; with every attempt's times and the list of attempts.
+    /// submap best explains the query's keypoints (see `verify`), or the most first-PnP
+    /// inliers when the map cannot render; with every attempt's times and the list of
+    /// attempts. Only rivals are verified: poses with at least `RIVAL_INLIER_SHARE` of the
+    /// most first-PnP inliers (a look-alike room has about as many; a submap that merely
+    /// gave a pose has a tenth, and its rendering may still agree by chance: on the 12-room
+    /// building one such pose out-agreed the right room's 33-inlier pose).
     fn answer(mut self, prior: Option<PriorOutcome>) -> Result<Localization, LocalizeError> {
+        if let Some(best) = self.most_matched_inliers() {
+            let floor = best as f64 * RIVAL_INLIER_SHARE;
+            self.posed
+                .retain(|(_, l)| l.matched_inliers as f64 >= floor);
+        }
         let chosen = if self.posed.len() >= 2 {
             self.verified()?
         } else {
@@ -618,7 +636,9 @@ impl Search<'_> {
             self.posed
                 .iter()
                 .enumerate()
-                .max_by(|(i, a), (j, b)| a.1.inliers.cmp(&b.1.inliers).then(j.cmp(i)))
+                .max_by(|(i, a), (j, b)| {
+                    a.1.matched_inliers.cmp(&b.1.matched_inliers).then(j.cmp(i))
+                })
                 .map(|(i, _)| i)
         };
         let mut out = match chosen.or_else(most_inliers) {
