@@ -71,11 +71,13 @@ fn a_building_maps_as_plan_jobs_and_merge_and_a_killed_job_resumes() {
     let out = tmp.path().join("maps").join("building.nlmap");
     std::fs::create_dir(out.parent().unwrap()).unwrap();
     let config = tmp.path().join("run.toml");
+    // With its corridor mapped every 0.75 m this building plans as one submap under the
+    // derived extent cap (8 m); a 4 m cap keeps it at two or more.
     std::fs::write(
         &config,
         format!(
             "[features]\nmapping_keypoints = 256\nmodels_dir = {:?}\ncache_dir = {:?}\n\
-             [mapping]\niterations = 240\ncheckpoint_every = 40\n",
+             [mapping]\niterations = 240\ncheckpoint_every = 40\nsubmap_extent_m = 4.0\n",
             models.display().to_string(),
             tmp.path().join("cache").display().to_string()
         ),

@@ -36,11 +36,15 @@ fn building_is_written_and_bad_flags_are_named() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("building.json")).unwrap()).unwrap();
     assert_eq!(meta["rooms"].as_array().unwrap().len(), 2);
-    // 2 rooms x 2 mapping views + 3 corridor views; 2 x 1 queries + 2 corridor queries.
+    // 2 rooms x 2 mapping views + a corridor view every 0.75 m of the corridor (less 0.6 m
+    // of clearance at each end); 2 x 1 queries + 2 corridor queries.
+    let corridor = &meta["corridor"]["bounds"];
+    let length = corridor["max"][0].as_f64().unwrap() - corridor["min"][0].as_f64().unwrap();
+    let corridor_views = ((length - 1.2) / 0.75).ceil() as usize;
     let frames = meta["frames"].as_array().unwrap();
-    assert_eq!(frames.len(), 7 + 4);
+    assert_eq!(frames.len(), 4 + corridor_views + 4);
     let listed = std::fs::read_to_string(out.join("mapping.txt")).unwrap();
-    assert_eq!(listed.lines().count(), 7);
+    assert_eq!(listed.lines().count(), 4 + corridor_views);
     assert!(out.join("camera.toml").is_file());
 
     let other = dir.path().join("other");
