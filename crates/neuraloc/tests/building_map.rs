@@ -89,6 +89,23 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
             l.submap_attempts
         );
         errors.push(e);
+        // A pose's support is its first PnP's inliers: never more than its final inliers, and
+        // the answer is from a pose with at least half the best support.
+        let answered = l.submap_attempts.iter().find(|a| a.submap == s).unwrap();
+        let best = l.submap_attempts.iter().map(|a| a.matched_inliers).max();
+        assert!(
+            answered.matched_inliers >= cfg.min_inliers,
+            "{:?}",
+            l.submap_attempts
+        );
+        assert!(
+            2 * answered.matched_inliers >= best.unwrap(),
+            "{:?}",
+            l.submap_attempts
+        );
+        for a in &l.submap_attempts {
+            assert!(a.matched_inliers <= a.inliers, "{a:?}");
+        }
         let r = loc.map().residency().unwrap();
         assert!(r.resident.len() <= 1, "{r:?}");
     }
