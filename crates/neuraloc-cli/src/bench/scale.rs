@@ -7,8 +7,9 @@
 //! localization latency (median and p95 warm; median and p95 of the first queries into a
 //! submap that was not resident), accuracy, and the wrong-submap rate: a localized query whose
 //! answer's submap holds no keyframe of the query's room (the corridor counts as a room);
-//! accuracy also for the rooms' queries and the corridor's apart. Then the ratios the scaling targets are about, largest size against smallest: per-room
-//! mapping time and map bytes, peak mapping memory, warm latency, median error.
+//! accuracy also for the rooms' queries and the corridor's apart. Then the ratios the scaling
+//! targets are about, largest size against smallest: per-room mapping time and map bytes, peak
+//! mapping memory, warm latency, median error.
 //!
 //! Every size maps with its own empty feature cache, so mapping time includes the features.
 //! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier

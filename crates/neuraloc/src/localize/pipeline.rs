@@ -6,8 +6,9 @@
 //! A map of several submaps (a building) is searched submap by submap: retrieval ranks every
 //! keyframe, the submaps are ranked by their best keyframe, and the query is localized with the
 //! best submap's top-k keyframes; the next submap is tried while the pose is weak (its first
-//! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`) or while its keyframes retrieve about as well (within
-//! `submap_retrieval_margin` of the best: a near-duplicate room). When several submaps give a
+//! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`) or
+//! while its keyframes retrieve about as well (within `submap_retrieval_margin` of the best: a
+//! near-duplicate room). When several submaps give a
 //! pose, the one whose submap best explains the query's keypoints wins (`verify`) among those
 //! about as well supported; a map that cannot render keeps the pose with most inliers.
 //!
@@ -397,8 +398,8 @@ pub fn localize_features(
 }
 
 /// [`localize_features`] with an optional prior pose (camera-to-world). With a prior, the
-/// keyframes near it are tried first (see [`keyframes_near`]); a confident pose from them
-/// (at least `submap_confident_inliers` first-PnP inliers) is the answer and retrieval is skipped,
+/// keyframes near it are tried first (see [`keyframes_near`]); a confident pose from them (at
+/// least `submap_confident_inliers` first-PnP inliers) is the answer and retrieval is skipped,
 /// otherwise the query goes through retrieval as without a prior and the better of both
 /// poses is returned. `Localization::prior` says which happened.
 pub fn localize_features_near(
@@ -501,9 +502,9 @@ pub fn localize_features_near(
 
 /// A later submap's RANSAC looks for poses with at least this share of the best inlier ratio
 /// found so far, and only poses with this share of the most first-PnP inliers are verified
-/// against each other. On the 12-room building's near-duplicate rooms the right room's pose
-/// and the twin's had first-PnP inlier counts within 2x of each other (160-527 against
-/// 192-387), so half keeps nearly every rival that verification has to judge.
+/// against each other. On the 12-room building's near-duplicate rooms the right room's first
+/// PnP never had less than half the twin's (160-602 inliers against 192-397), so half keeps
+/// the right pose among those that verification judges.
 const RIVAL_INLIER_SHARE: f64 = 0.5;
 
 /// The RANSAC iterations of a rival attempt once a pose explained the fraction `best_ratio` of

@@ -265,10 +265,11 @@ pub(super) fn train_submap(
 /// onto the surface the field renders there (the fusion of every mapping view's depth, less
 /// noisy than one keyframe's) when that surface is within `depth_rel_tol` of its sensor depth.
 /// The caller passes the sensor's depth noise (the refinement's prior, 2 %): a larger
-/// disagreement is more than that noise explains, and the keyframe's own reading stays. Redkitchen under the SfM poses,
-/// the same trained field: with localization's visibility tolerance (5 %) instead, 0.46 cm
-/// median but one query 7 cm off (frames 129-132: points the field moved, near keyframes
-/// 75-76); with 2 %, 0.48 cm and all within 5 cm; with 1 % or no move, 0.51-0.52 cm.
+/// disagreement is more than that noise explains, and the keyframe's own reading stays.
+/// Redkitchen under the SfM poses, the same trained field: with localization's visibility
+/// tolerance (5 %) instead, 0.46 cm median but one query 7 cm off (frames 129-132: points the
+/// field moved, near keyframes 75-76); with 2 %, 0.48 cm and all within 5 cm; with 1 % or no
+/// move, 0.51-0.52 cm.
 fn place_on_field(
     field: &NeuralField,
     centre: nalgebra::Vector3<f64>,
