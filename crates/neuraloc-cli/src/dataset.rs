@@ -56,8 +56,8 @@ pub struct SynthArgs {
     /// Write a building of ROOMS rooms (4-6 m by 3-5 m, 1 to 32 rooms) along a corridor,
     /// each with a door to it, instead of one room: mapping and query views in every room, a
     /// mapping view every 0.75 m of the corridor and a query for every other room there, and
-    /// `building.json` (rooms, doors, near-duplicate rooms, the room
-    /// of every frame). From 4 rooms on, some rooms are near-duplicates on purpose.
+    /// `building.json` (rooms, doors, near-duplicate rooms, the room of every frame). From 4
+    /// rooms on, some rooms are near-duplicates on purpose.
     #[arg(long, value_name = "ROOMS", conflicts_with_all = ["frames", "queries"])]
     pub building: Option<usize>,
     /// Mapping views per room of the building.

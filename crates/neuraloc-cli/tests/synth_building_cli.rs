@@ -3,6 +3,8 @@
 
 use std::process::Command;
 
+use neuraloc::data::synth::CORRIDOR_METRES_PER_VIEW;
+
 const BIN: &str = env!("CARGO_BIN_EXE_neuraloc");
 
 fn synth(args: &[&str]) -> (bool, String) {
@@ -40,7 +42,7 @@ fn building_is_written_and_bad_flags_are_named() {
     // of clearance at each end); 2 x 1 queries + 2 corridor queries.
     let corridor = &meta["corridor"]["bounds"];
     let length = corridor["max"][0].as_f64().unwrap() - corridor["min"][0].as_f64().unwrap();
-    let corridor_views = ((length - 1.2) / 0.75).ceil() as usize;
+    let corridor_views = ((length - 1.2) / CORRIDOR_METRES_PER_VIEW).ceil() as usize;
     let frames = meta["frames"].as_array().unwrap();
     assert_eq!(frames.len(), 4 + corridor_views + 4);
     let listed = std::fs::read_to_string(out.join("mapping.txt")).unwrap();

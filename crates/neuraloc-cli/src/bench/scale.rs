@@ -249,8 +249,12 @@ fn measure(
                 .collect()
         })
         .collect();
+    let per_query = loc["per_query"]
+        .as_array()
+        .map(Vec::as_slice)
+        .unwrap_or(&[]);
     let (mut judged, mut wrong) = (0usize, 0usize);
-    for q in loc["per_query"].as_array().into_iter().flatten() {
+    for q in per_query {
         let (Some(name), Some(s)) = (q["name"].as_str(), q["submap"].as_u64()) else {
             continue;
         };
@@ -318,10 +322,6 @@ fn measure(
     ] {
         out.insert(format!("localize_{key}"), loc[key].clone());
     }
-    let per_query = loc["per_query"]
-        .as_array()
-        .map(Vec::as_slice)
-        .unwrap_or(&[]);
     let in_rooms = |q: &Value| {
         q["name"]
             .as_str()

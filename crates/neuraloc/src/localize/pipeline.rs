@@ -8,9 +8,9 @@
 //! best submap's top-k keyframes; the next submap is tried while the pose is weak (its first
 //! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`) or
 //! while its keyframes retrieve about as well (within `submap_retrieval_margin` of the best: a
-//! near-duplicate room). When several submaps give a
-//! pose, the one whose submap best explains the query's keypoints wins (`verify`) among those
-//! about as well supported; a map that cannot render keeps the pose with most inliers.
+//! near-duplicate room). When several submaps give a pose, the one whose submap best explains
+//! the query's keypoints wins (`verify`) among those about as well supported; a map that
+//! cannot render keeps the pose with most first-PnP inliers.
 //!
 //! The map is seen through [`LocalizationMap`], which the neural map and the explicit baseline
 //! both implement (`maps.rs`), and the query image through [`QueryFeaturizer`], so the same
@@ -633,7 +633,7 @@ impl Search<'_> {
         } else {
             None
         };
-        let most_inliers = || {
+        let best_supported = || {
             self.posed
                 .iter()
                 .enumerate()
@@ -642,7 +642,7 @@ impl Search<'_> {
                 })
                 .map(|(i, _)| i)
         };
-        let mut out = match chosen.or_else(most_inliers) {
+        let mut out = match chosen.or_else(best_supported) {
             Some(i) => self.posed.swap_remove(i).1,
             None => self.unposed.expect("one submap was tried"),
         };

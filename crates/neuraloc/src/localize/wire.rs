@@ -40,8 +40,8 @@ pub fn parse_number(name: &str, v: &str) -> Result<f64, String> {
 /// `inliers`, `matches`, `guided_matches`, `keypoints`, `candidates`, `retrieved` (index, name, score),
 /// `submap` (the submap the answer is from) and `submap_attempts` (each submap tried, with its
 /// `inliers`, its first PnP's `matched_inliers` and, when poses from several submaps were
-/// verified, its `agreement`), `prior` (with
-/// a prior pose: `kept` or `fell_back`, else null), `stage_ms` and `total_ms`.
+/// verified, its `agreement`), `prior` (with a prior pose: `kept` or `fell_back`, else null),
+/// `stage_ms` and `total_ms`.
 pub fn localization_json(map: &dyn LocalizationMap, l: &Localization) -> Value {
     let matrix = l.pose.map(|p| {
         let m = p.to_homogeneous();
