@@ -11,7 +11,7 @@
 //! `cold_total_ms_median`. In a map of several submaps, a first-pass query whose submaps were
 //! not resident before it (read from the file, within `--submap-cache-mib`) is a cold-submap
 //! query: `cold_submap_ms_median` / `_p95` are theirs. The image is decoded before the clock
-//! starts. Also reported: the accuracy against the frames' poses, the memory the candidate
+//! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the candidate
 //! cache and the submaps hold afterwards, the process's peak resident memory, how long
 //! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
 //! query's submap, error and times (what `bench scale` judges the submaps with).
@@ -37,6 +37,9 @@ pub struct LocalizeBenchArgs {
     /// Which frames are queries (with DIR).
     #[arg(long, default_value = "official")]
     pub split: String,
+    /// The query frames' poses, which the accuracy is scored against (with DIR).
+    #[command(flatten)]
+    pub poses: crate::pose_args::PoseArgs,
     /// At most this many query frames, spread evenly over the split.
     #[arg(long, default_value_t = 30)]
     pub queries: usize,
@@ -74,8 +77,9 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) =
         match (&args.map, &args.dir) {
             (Some(map), Some(dir)) => {
-                let ds = neuraloc::data::open(dir, None, Some(&args.split))
-                    .with_context(|| format!("cannot open the dataset {}", dir.display()))?;
+                let mut poses = neuraloc::poses::PosesConfig::default();
+                args.poses.apply(&mut poses);
+                let ds = crate::pose_args::PoseArgs::open(&poses, dir, None, Some(&args.split))?;
                 (
                     map.clone(),
                     Box::new(ds),
