@@ -71,8 +71,7 @@ pub struct MappingConfig {
     /// Refine each lifted keypoint's depth along its ray with its observations in the other
     /// mapping frames (epipolar search by descriptor, the sensor's depth as a prior; see
     /// `mapping::triangulate`), so that the map's points sit where the posed colour images
-    /// put them rather than where the depth camera's model did; a neural map's keypoint rays
-    /// then train the descriptors at the refined depths.
+    /// put them rather than where the depth camera's model did.
     pub triangulate_points: bool,
 }
 

@@ -41,9 +41,6 @@ pub(super) struct FeaturePass {
 /// One mapping frame's lifted keypoints, kept until the point budget is known.
 pub(super) struct FrameKeypoints {
     pub lifted: Vec<LiftedKeypoint>,
-    /// Index in [`FeaturePass::rays`] of the ray set holding this frame's keypoint rays (one
-    /// per keypoint, in keypoint order).
-    pub keypoint_rays: usize,
     /// Every keypoint's observed pixel (lifted or not).
     pub pixels: Vec<[f32; 2]>,
     /// The colour image's size.
@@ -177,7 +174,6 @@ pub(super) fn feature_pass(
                 g.explicit_kf.push(fi as u32);
             }
         }
-        let keypoint_rays = g.rays.len();
         if surface {
             let rays = job.mapping.rays(frame.info.k_depth.width);
             let targets = KeypointTargets {
@@ -200,7 +196,6 @@ pub(super) fn feature_pass(
         } else if surface {
             g.frame_keypoints.push(FrameKeypoints {
                 lifted,
-                keypoint_rays,
                 pixels: f.local.keypoints.clone(),
                 width: frame.info.k_colour.width,
                 height: frame.info.k_colour.height,
@@ -260,7 +255,6 @@ pub(super) fn feature_pass(
             for (f, l) in g.frame_keypoints.iter_mut().zip(lists) {
                 f.lifted = l;
             }
-            follow_refined_depths(&mut g.rays, &g.frame_keypoints);
         }
         g.triangulation = Some(report);
     }
@@ -285,68 +279,5 @@ fn frame_error(frame: &str, e: FeatureError) -> FeatureError {
     FeatureError::Frame {
         frame: frame.to_string(),
         detail: e.to_string(),
-    }
-}
-
-/// Moves each lifted keypoint's training ray to end where the refinement placed its point
-/// (`mapping::triangulate`), so that the semantic branch learns the keypoint's descriptor and
-/// context in the band around the point localization renders them at, not around the sensor's
-/// depth 2 % (median) away. Measured on redkitchen (SfM poses, dev split; three trainings
-/// against two, seeds 0 and 1): rotation median 0.129-0.135 deg against 0.137-0.145 deg,
-/// translation 0.45-0.47 cm against 0.46-0.48 cm (the seeds' own spread).
-fn follow_refined_depths(
-    rays: &mut [neuraloc_field::trainer::FrameRays],
-    frames: &[FrameKeypoints],
-) {
-    for f in frames {
-        let set = &mut rays[f.keypoint_rays].keypoints;
-        let origin = Point3::from(set.origin.map(f64::from));
-        for l in &f.lifted {
-            set.depths[l.index] = (l.world - origin).norm() as f32;
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use neuraloc_field::trainer::{FrameRays, RaySet};
-
-    #[test]
-    fn keypoint_rays_end_at_the_refined_points_and_others_stay() {
-        // One frame: three keypoint rays from (1, 2, 3), the second without depth, behind a
-        // ray set of pixel rays only (a frame's second set, which carries no keypoints).
-        let origin = [1.0f32, 2.0, 3.0];
-        let mut keypoints = RaySet::from_origin(origin);
-        for depth in [2.0, 0.0, 4.0] {
-            keypoints.push([0.0, 0.0, 1.0], depth);
-        }
-        let mut rays = vec![
-            FrameRays {
-                pixels: RaySet::from_origin(origin),
-                keypoints,
-            },
-            FrameRays::default(),
-        ];
-        let point = |index: usize, z: f64| LiftedKeypoint {
-            index,
-            depth: z as f32,
-            world: Point3::new(1.0, 2.0, 3.0 + z),
-            confirmations: 1,
-        };
-        // The refinement moved the first keypoint from 2 m to 2.05 m; the third stayed.
-        let frames = [FrameKeypoints {
-            lifted: vec![point(0, 2.05), point(2, 4.0)],
-            keypoint_rays: 0,
-            pixels: vec![[0.0, 0.0]; 3],
-            width: 4,
-            height: 4,
-        }];
-        follow_refined_depths(&mut rays, &frames);
-        let depths = &rays[0].keypoints.depths;
-        assert!((depths[0] - 2.05).abs() < 1e-6, "{depths:?}");
-        assert_eq!(depths[1], 0.0);
-        assert!((depths[2] - 4.0).abs() < 1e-6);
-        assert!(rays[1].keypoints.depths.is_empty());
     }
 }

@@ -5,9 +5,7 @@
 //!   measured depth as the distance along the ray (0 where there is none); their colour (and
 //!   context) targets are read where the ray's point lands in the COLOUR image;
 //! - keypoint rays are cast from the COLOUR camera through the 2D keypoints, with the
-//!   keypoints' descriptors (and context) as targets and the registered depth along the ray
-//!   (moved, once `mapping.triangulate_points` has refined it, to where the refinement put
-//!   the point: see `frames::follow_refined_depths`).
+//!   keypoints' descriptors (and context) as targets and the registered depth along the ray.
 //!
 //! The colour camera's radial distortion (`lens`) is applied where the colour image is touched:
 //! keypoint rays go through the keypoint's pinhole pixel, and a pixel ray's colour and context
