@@ -52,6 +52,15 @@ fn seven_numbers(s: &str) -> Result<[f64; 7], String> {
 }
 
 impl PoseArgs {
+    /// Whether any of the flags was given.
+    pub fn any_given(&self) -> bool {
+        self.poses.is_some()
+            || self.pgt_dir.is_some()
+            || self.pose_scale.is_some()
+            || self.t_colour_depth.is_some()
+            || self.depth_unit.is_some()
+    }
+
     /// The flags given, written over the config's section.
     pub fn apply(&self, cfg: &mut PosesConfig) {
         if let Some(p) = &self.poses {

@@ -1,5 +1,6 @@
 //! `neuraloc score` on the committed excerpt of hloc's published redkitchen estimates (figures
-//! from numpy), its files and threshold flags; `--poses` reaching the dataset commands.
+//! from numpy), its files and threshold flags; `--poses` reaching the dataset commands and
+//! `bench localize`.
 
 use std::path::Path;
 use std::process::Command;
@@ -90,6 +91,37 @@ fn a_pose_list_of_other_frames_is_refused_by_the_dataset_commands() {
         stderr.contains("other.txt") && stderr.contains("names none of"),
         "{stderr}"
     );
+}
+
+#[test]
+fn bench_localize_scores_against_the_given_poses_and_refuses_them_without_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = SyntheticScene::new(SynthConfig::new(2, 96, 72).with_frames(4, 2)).unwrap();
+    scene.write(dir.path()).unwrap();
+    let list = dir.path().join("other.txt");
+    std::fs::write(&list, "office/rgb_1.png 1 0 0 0 0 0 0\n").unwrap();
+    // The dataset is opened with the pose list before the map is read: its error comes first.
+    let out = Command::new(BIN)
+        .args(["bench", "localize"])
+        .arg(dir.path().join("no-map.nlmap"))
+        .arg(dir.path())
+        .arg("--poses")
+        .arg(&list)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("other.txt") && stderr.contains("names none of"),
+        "{stderr}"
+    );
+    let out = Command::new(BIN)
+        .args(["bench", "localize", "--poses", "sfm"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("need MAP and DIR"), "{stderr}");
 }
 
 #[test]

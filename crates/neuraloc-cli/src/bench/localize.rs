@@ -11,8 +11,8 @@
 //! `cold_total_ms_median`. In a map of several submaps, a first-pass query whose submaps were
 //! not resident before it (read from the file, within `--submap-cache-mib`) is a cold-submap
 //! query: `cold_submap_ms_median` / `_p95` are theirs. The image is decoded before the clock
-//! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the candidate
-//! cache and the submaps hold afterwards, the process's peak resident memory, how long
+//! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the
+//! candidate cache and the submaps hold afterwards, the process's peak resident memory, how long
 //! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
 //! query's submap, error and times (what `bench scale` judges the submaps with).
 
@@ -37,7 +37,7 @@ pub struct LocalizeBenchArgs {
     /// Which frames are queries (with DIR).
     #[arg(long, default_value = "official")]
     pub split: String,
-    /// The query frames' poses, which the accuracy is scored against (with DIR).
+    // The query frames' poses, which the accuracy is scored against (with DIR).
     #[command(flatten)]
     pub poses: crate::pose_args::PoseArgs,
     /// At most this many query frames, spread evenly over the split.
@@ -74,38 +74,42 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     let models = super::models_dir(args.models.as_ref())?;
     // Keeps the synthetic map's folder alive until the end.
     let mut _tmp = None;
-    let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) =
-        match (&args.map, &args.dir) {
-            (Some(map), Some(dir)) => {
-                let mut poses = neuraloc::poses::PosesConfig::default();
-                args.poses.apply(&mut poses);
-                let ds = crate::pose_args::PoseArgs::open(&poses, dir, None, Some(&args.split))?;
-                (
-                    map.clone(),
-                    Box::new(ds),
-                    format!("{} ({})", dir.display(), args.split),
-                )
+    let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) = match (
+        &args.map, &args.dir,
+    ) {
+        (Some(map), Some(dir)) => {
+            let mut poses = neuraloc::poses::PosesConfig::default();
+            args.poses.apply(&mut poses);
+            let ds = crate::pose_args::PoseArgs::open(&poses, dir, None, Some(&args.split))?;
+            (
+                map.clone(),
+                Box::new(ds),
+                format!("{} ({})", dir.display(), args.split),
+            )
+        }
+        (None, None) => {
+            if args.poses.any_given() {
+                bail!("the pose flags (--poses, ...) need MAP and DIR: the synthetic room has exact poses");
             }
-            (None, None) => {
-                let scene = SyntheticScene::new(SynthConfig::new(3, 640, 480).with_frames(16, 12))
-                    .context("rendering the synthetic room")?;
-                let dir = super::ScratchDir::temporary("localize");
-                std::fs::create_dir_all(&dir.path)
-                    .with_context(|| format!("creating {}", dir.path.display()))?;
-                let mut job = MappingJob::new(models.clone(), dir.path.join("cache"));
-                job.mapping.iterations = Auto::Value(args.synthetic_iterations);
-                let out = dir.path.join("synthetic.nlmap");
-                eprintln!(
-                    "building a synthetic neural map ({} iterations)",
-                    args.synthetic_iterations
-                );
-                build_map(&scene, "synthetic", "official", &job, &out, &mut |_| {})
-                    .context("mapping the synthetic room")?;
-                _tmp = Some(dir);
-                (out, Box::new(scene), "synthetic room (640x480)".into())
-            }
-            _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
-        };
+            let scene = SyntheticScene::new(SynthConfig::new(3, 640, 480).with_frames(16, 12))
+                .context("rendering the synthetic room")?;
+            let dir = super::ScratchDir::temporary("localize");
+            std::fs::create_dir_all(&dir.path)
+                .with_context(|| format!("creating {}", dir.path.display()))?;
+            let mut job = MappingJob::new(models.clone(), dir.path.join("cache"));
+            job.mapping.iterations = Auto::Value(args.synthetic_iterations);
+            let out = dir.path.join("synthetic.nlmap");
+            eprintln!(
+                "building a synthetic neural map ({} iterations)",
+                args.synthetic_iterations
+            );
+            build_map(&scene, "synthetic", "official", &job, &out, &mut |_| {})
+                .context("mapping the synthetic room")?;
+            _tmp = Some(dir);
+            (out, Box::new(scene), "synthetic room (640x480)".into())
+        }
+        _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
+    };
 
     let mut cfg = LocalizeConfig::default();
     for (flag, value, slot) in [
