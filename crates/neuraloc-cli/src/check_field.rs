@@ -63,9 +63,9 @@ pub fn run(args: CheckFieldArgs) -> anyhow::Result<()> {
     let featurizer =
         ModelFeaturizer::for_map(&map.header.features, &models, args.max_keypoints, 0.5)
             .with_context(|| format!("the feature models for {}", args.map.display()))?;
-    let mut poses = neuraloc::poses::PosesConfig::default();
-    args.poses.apply(&mut poses);
-    let mut dataset = PoseArgs::open(&poses, &args.dir, None, args.split.as_deref())?;
+    let mut dataset = args
+        .poses
+        .open_with_flags(&args.dir, None, args.split.as_deref())?;
     if let Some(n) = args.limit {
         dataset.query.truncate(n);
     }

@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use neuraloc::poses::PosesConfig;
 use neuraloc_data::{DiskDataset, Format};
 
 use crate::pose_args::PoseArgs;
@@ -34,8 +33,7 @@ impl DatasetSource {
             .as_deref()
             .map(str::parse::<Format>)
             .transpose()?;
-        let mut poses = PosesConfig::default();
-        self.poses.apply(&mut poses);
-        PoseArgs::open(&poses, &self.dir, format, self.split.as_deref())
+        self.poses
+            .open_with_flags(&self.dir, format, self.split.as_deref())
     }
 }

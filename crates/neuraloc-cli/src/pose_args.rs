@@ -96,4 +96,17 @@ impl PoseArgs {
         }
         Ok(dataset)
     }
+
+    /// [`Self::open`] with these flags over the default `[poses]` section: the commands that
+    /// read no config file.
+    pub fn open_with_flags(
+        &self,
+        dir: &Path,
+        format: Option<Format>,
+        split: Option<&str>,
+    ) -> anyhow::Result<DiskDataset> {
+        let mut cfg = PosesConfig::default();
+        self.apply(&mut cfg);
+        Self::open(&cfg, dir, format, split)
+    }
 }

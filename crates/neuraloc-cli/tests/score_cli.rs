@@ -78,43 +78,32 @@ fn a_pose_list_of_other_frames_is_refused_by_the_dataset_commands() {
     scene.write(dir.path()).unwrap();
     let list = dir.path().join("other.txt");
     std::fs::write(&list, "office/rgb_1.png 1 0 0 0 0 0 0\n").unwrap();
-    let out = Command::new(BIN)
-        .args(["dataset", "info"])
-        .arg(dir.path())
-        .arg("--poses")
-        .arg(&list)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(
-        stderr.contains("other.txt") && stderr.contains("names none of"),
-        "{stderr}"
-    );
+    // `bench localize` opens the dataset with the pose list before it reads the map: the
+    // list's error comes first.
+    let no_map = dir.path().join("no-map.nlmap");
+    let commands: [Vec<&std::ffi::OsStr>; 2] = [
+        vec!["dataset".as_ref(), "info".as_ref()],
+        vec!["bench".as_ref(), "localize".as_ref(), no_map.as_os_str()],
+    ];
+    for command in commands {
+        let out = Command::new(BIN)
+            .args(&command)
+            .arg(dir.path())
+            .arg("--poses")
+            .arg(&list)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{command:?}");
+        assert!(
+            stderr.contains("other.txt") && stderr.contains("names none of"),
+            "{command:?}: {stderr}"
+        );
+    }
 }
 
 #[test]
-fn bench_localize_scores_against_the_given_poses_and_refuses_them_without_a_dataset() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = SyntheticScene::new(SynthConfig::new(2, 96, 72).with_frames(4, 2)).unwrap();
-    scene.write(dir.path()).unwrap();
-    let list = dir.path().join("other.txt");
-    std::fs::write(&list, "office/rgb_1.png 1 0 0 0 0 0 0\n").unwrap();
-    // The dataset is opened with the pose list before the map is read: its error comes first.
-    let out = Command::new(BIN)
-        .args(["bench", "localize"])
-        .arg(dir.path().join("no-map.nlmap"))
-        .arg(dir.path())
-        .arg("--poses")
-        .arg(&list)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(
-        stderr.contains("other.txt") && stderr.contains("names none of"),
-        "{stderr}"
-    );
+fn bench_localize_refuses_the_pose_flags_without_a_dataset() {
     let out = Command::new(BIN)
         .args(["bench", "localize", "--poses", "sfm"])
         .output()

@@ -74,42 +74,39 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     let models = super::models_dir(args.models.as_ref())?;
     // Keeps the synthetic map's folder alive until the end.
     let mut _tmp = None;
-    let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) = match (
-        &args.map, &args.dir,
-    ) {
-        (Some(map), Some(dir)) => {
-            let mut poses = neuraloc::poses::PosesConfig::default();
-            args.poses.apply(&mut poses);
-            let ds = crate::pose_args::PoseArgs::open(&poses, dir, None, Some(&args.split))?;
-            (
-                map.clone(),
-                Box::new(ds),
-                format!("{} ({})", dir.display(), args.split),
-            )
-        }
-        (None, None) => {
-            if args.poses.any_given() {
-                bail!("the pose flags (--poses, ...) need MAP and DIR: the synthetic room has exact poses");
+    let (map_path, dataset, source): (PathBuf, Box<dyn Dataset>, String) =
+        match (&args.map, &args.dir) {
+            (Some(map), Some(dir)) => {
+                let ds = args.poses.open_with_flags(dir, None, Some(&args.split))?;
+                (
+                    map.clone(),
+                    Box::new(ds),
+                    format!("{} ({})", dir.display(), args.split),
+                )
             }
-            let scene = SyntheticScene::new(SynthConfig::new(3, 640, 480).with_frames(16, 12))
-                .context("rendering the synthetic room")?;
-            let dir = super::ScratchDir::temporary("localize");
-            std::fs::create_dir_all(&dir.path)
-                .with_context(|| format!("creating {}", dir.path.display()))?;
-            let mut job = MappingJob::new(models.clone(), dir.path.join("cache"));
-            job.mapping.iterations = Auto::Value(args.synthetic_iterations);
-            let out = dir.path.join("synthetic.nlmap");
-            eprintln!(
-                "building a synthetic neural map ({} iterations)",
-                args.synthetic_iterations
-            );
-            build_map(&scene, "synthetic", "official", &job, &out, &mut |_| {})
-                .context("mapping the synthetic room")?;
-            _tmp = Some(dir);
-            (out, Box::new(scene), "synthetic room (640x480)".into())
-        }
-        _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
-    };
+            (None, None) => {
+                if args.poses.any_given() {
+                    bail!("the pose flags (--poses, ...) need MAP and DIR");
+                }
+                let scene = SyntheticScene::new(SynthConfig::new(3, 640, 480).with_frames(16, 12))
+                    .context("rendering the synthetic room")?;
+                let dir = super::ScratchDir::temporary("localize");
+                std::fs::create_dir_all(&dir.path)
+                    .with_context(|| format!("creating {}", dir.path.display()))?;
+                let mut job = MappingJob::new(models.clone(), dir.path.join("cache"));
+                job.mapping.iterations = Auto::Value(args.synthetic_iterations);
+                let out = dir.path.join("synthetic.nlmap");
+                eprintln!(
+                    "building a synthetic neural map ({} iterations)",
+                    args.synthetic_iterations
+                );
+                build_map(&scene, "synthetic", "official", &job, &out, &mut |_| {})
+                    .context("mapping the synthetic room")?;
+                _tmp = Some(dir);
+                (out, Box::new(scene), "synthetic room (640x480)".into())
+            }
+            _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
+        };
 
     let mut cfg = LocalizeConfig::default();
     for (flag, value, slot) in [
