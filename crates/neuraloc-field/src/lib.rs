@@ -13,6 +13,7 @@ pub mod gemm_util;
 pub mod gradcheck;
 pub mod hash_grid;
 pub mod mlp;
+pub mod rays;
 
 pub mod field;
 pub mod losses;

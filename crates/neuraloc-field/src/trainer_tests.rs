@@ -8,6 +8,8 @@ use super::*;
 use crate::box_room::{BoxRoom, Sphere};
 use crate::field::RenderOptions;
 use crate::hash_grid::HashGridConfig;
+use crate::rays::{ContextImage, ContextTargets, RayCamera, RayDirections};
+use std::sync::Arc;
 
 /// The scene: a 3 x 2.2 x 3 m room with a sphere standing off its centre.
 const ROOM: BoxRoom = BoxRoom {
@@ -352,7 +354,10 @@ fn bad_training_data_is_refused() {
     assert!(e.contains("valid depth"), "{e}");
 
     let mut f = frame(0, 4);
-    f.pixels.directions[5] = [0.0, 0.0, 2.0];
+    let RayDirections::Stored(d) = &mut f.pixels.directions else {
+        panic!("the test scene stores its directions");
+    };
+    d[5] = [0.0, 0.0, 2.0];
     let e = TrainingData::new(vec![f], b, DESC, CTX)
         .unwrap_err()
         .to_string();
@@ -488,6 +493,67 @@ fn context_targets_sampled_at_draw_time_train_exactly_like_stored_ones() {
     }
     let err = TrainingData::new(vec![bad], bounds(), DESC, CTX).unwrap_err();
     assert!(err.to_string().contains("context pixels"), "{err}");
+}
+
+/// A camera that is a table: pixel i is ray i of a stored list.
+struct DirectionTable(Vec<[f32; 3]>);
+
+impl RayCamera for DirectionTable {
+    fn direction(&self, pixel: u32) -> [f32; 3] {
+        self.0[pixel as usize]
+    }
+}
+
+/// The same rays, their directions drawn through a camera's pixels instead of stored.
+fn through_camera(set: &RaySet) -> RaySet {
+    let RayDirections::Stored(dirs) = &set.directions else {
+        panic!("the test scene stores its directions");
+    };
+    let mut out = RaySet::through_camera(set.origin, Arc::new(DirectionTable(dirs.clone())));
+    for (i, &depth) in set.depths.iter().enumerate() {
+        out.push_pixel(i as u32, depth);
+    }
+    RaySet {
+        directions: out.directions,
+        depths: out.depths,
+        ..set.clone()
+    }
+}
+
+#[test]
+fn directions_through_a_camera_train_exactly_like_stored_ones() {
+    let (stored, mut a) = tiny_run(4);
+    let mut frames = stored.frames().to_vec();
+    for f in &mut frames {
+        f.pixels = through_camera(&f.pixels);
+        f.keypoints = through_camera(&f.keypoints);
+    }
+    let s = &frames[0].pixels;
+    assert!(s.heap_bytes() < stored.frames()[0].pixels.heap_bytes());
+    assert_eq!(s.direction(7), stored.frames()[0].pixels.direction(7));
+    let lazy = TrainingData::new(frames.clone(), bounds(), DESC, CTX).unwrap();
+    let (_, mut b) = tiny_run(4);
+    for _ in 0..4 {
+        let (ta, tb) = (a.step(&stored).unwrap(), b.step(&lazy).unwrap());
+        assert_eq!(ta.geometry.total, tb.geometry.total);
+        assert_eq!(ta.keypoints.total, tb.keypoints.total);
+    }
+    assert_eq!(a.field().blocks(), b.field().blocks());
+
+    // A camera's rays are validated like stored ones: one that is not a unit vector is named.
+    let mut bad = frames[0].clone();
+    if let RayDirections::Through { camera, pixels } = &mut bad.pixels.directions {
+        let mut dirs: Vec<[f32; 3]> = (0..pixels.len())
+            .map(|i| camera.direction(pixels[i]))
+            .collect();
+        dirs[9] = [0.0, 2.0, 0.0];
+        *camera = Arc::new(DirectionTable(dirs));
+    }
+    let err = TrainingData::new(vec![bad], bounds(), DESC, CTX).unwrap_err();
+    assert!(
+        err.to_string().contains("ray 9 direction has norm 2"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -31,7 +31,7 @@ use std::path::{Path, PathBuf};
 use crate::config_value::Auto;
 
 use crate::map::{ExtractorInfo, FeatureInfo, Keyframe, RetrievalKind, CONTEXT_NAME, GEM_P};
-use neuraloc_field::trainer::ContextImage;
+use neuraloc_field::rays::ContextImage;
 
 /// Why the features of a frame could not be had.
 #[derive(Debug, thiserror::Error)]

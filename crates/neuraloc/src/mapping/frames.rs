@@ -18,7 +18,7 @@ use neuraloc_features::global::Vlad;
 
 /// Everything the feature pass gathers from the mapping frames.
 pub(super) struct FeaturePass {
-    pub rays: Vec<neuraloc_field::trainer::FrameRays>,
+    pub rays: Vec<neuraloc_field::rays::FrameRays>,
     pub keyframes: Vec<Keyframe>,
     /// Neural map, per mapping frame: its keypoints with depth, the pixels of all its
     /// keypoints, and the colour image size (the surface points are chosen from them once the

@@ -20,10 +20,10 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Point2, Point3, Vector3};
+use nalgebra::{Point2, Point3, UnitQuaternion, Vector3};
 use neuraloc_data::Frame;
-use neuraloc_field::trainer::{ContextImage, ContextTargets, FrameRays, RaySet};
-use neuraloc_geometry::RadialDistortion;
+use neuraloc_field::rays::{ContextImage, ContextTargets, FrameRays, RayCamera, RaySet};
+use neuraloc_geometry::{Intrinsics, RadialDistortion};
 
 /// Ray density.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -76,6 +76,38 @@ fn to_f32(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
 
+/// The depth camera of one frame as the trainer sees it: the world direction of the ray
+/// through a depth pixel, computed when the ray is drawn (the pixel rays store their pixel,
+/// 4 bytes, not the direction, 12).
+struct DepthCamera {
+    k: Intrinsics,
+    /// World from depth camera.
+    rotation: UnitQuaternion<f64>,
+}
+
+impl DepthCamera {
+    /// The row-major index of pixel `(u, v)`. A depth image has far fewer than 2^32 pixels
+    /// (its depths alone would be 16 GB).
+    fn index(&self, u: usize, v: usize) -> u32 {
+        (v * self.k.width as usize + u) as u32
+    }
+
+    /// The unnormalised camera-frame direction through the pixel of row-major index `i`
+    /// (z = 1).
+    fn camera_ray(&self, i: u32) -> Vector3<f64> {
+        let w = self.k.width;
+        self.k
+            .ray_direction(&Point2::new((i % w) as f64, (i / w) as f64))
+    }
+}
+
+impl RayCamera for DepthCamera {
+    fn direction(&self, pixel: u32) -> [f32; 3] {
+        let d = self.camera_ray(pixel);
+        to_f32(&(self.rotation * (d / d.norm())))
+    }
+}
+
 /// The rays of one frame: one `FrameRays` with the pixel rays that carry no context and the
 /// keypoint rays, and (when `context` is given) a second one with the context pixel rays.
 pub fn frame_rays(
@@ -88,20 +120,24 @@ pub fn frame_rays(
     let info = &frame.info;
     let (kd, kc) = (&info.k_depth, &info.k_colour);
     let t_world_depth = info.pose_depth();
-    let r_wd = t_world_depth.rotation;
     let o_depth = to_f32(&t_world_depth.translation.vector);
     let t_cd = info.t_colour_depth;
     let stride = opts.pixel_stride.max(1) as usize;
     let cstride = opts.context_stride.max(1) as usize;
-    let mut plain = RaySet::from_origin(o_depth);
-    let mut with_ctx = RaySet::from_origin(o_depth);
+    let camera = Arc::new(DepthCamera {
+        k: *kd,
+        rotation: t_world_depth.rotation,
+    });
+    let mut plain = RaySet::through_camera(o_depth, camera.clone());
+    let mut with_ctx = RaySet::through_camera(o_depth, camera.clone());
     let mut ctx_pixels = Vec::new();
     let (w, h) = (kd.width as usize, kd.height as usize);
     for v in (0..h).step_by(stride) {
         for u in (0..w).step_by(stride) {
             let z = frame.depth[v * w + u];
             let z = if z.is_finite() && z > 0.0 { z } else { 0.0 };
-            let d_cam = kd.ray_direction(&Point2::new(u as f64, v as f64));
+            let index = camera.index(u, v);
+            let d_cam = camera.camera_ray(index);
             let n = d_cam.norm();
             // Where the ray's colour is: its measured point, or (without depth) its direction,
             // which is exact when the cameras share a centre.
@@ -120,7 +156,7 @@ pub fn frame_rays(
             } else {
                 &mut plain
             };
-            set.push(to_f32(&(r_wd * (d_cam / n))), z * n as f32);
+            set.push_pixel(index, z * n as f32);
             set.push_colour(bilinear_rgb(&frame.colour, pixel.x, pixel.y));
             if carries_ctx {
                 ctx_pixels.push([pixel.x as f32, pixel.y as f32]);
@@ -273,7 +309,7 @@ mod tests {
         // context as it has no depth, so it is plain, with depth 0).
         assert_eq!(plain.depths[0], 0.0);
         let p = f.world_point(4, 0).unwrap();
-        let (o, d, t) = (plain.origin, plain.directions[1], plain.depths[1]);
+        let (o, d, t) = (plain.origin, plain.direction(1), plain.depths[1]);
         let q = ray_end(o, d, t);
         assert!((p - q).norm() < 1e-5, "{p} vs {q}");
         // Its colour comes from colour pixel 32 + (4 - 32) * 52.5 / 58.5 = 6.87 in x.
@@ -292,7 +328,7 @@ mod tests {
         // The keypoint ray: colour camera, depth along the ray, descriptor and context.
         let kr = &sets[0].keypoints;
         let pc = f.info.pose * f.info.k_colour.unproject(&Point2::new(10.0, 20.0), 1.5);
-        let (o, d, t) = (kr.origin, kr.directions[0], kr.depths[0]);
+        let (o, d, t) = (kr.origin, kr.direction(0), kr.depths[0]);
         let q = ray_end(o, d, t);
         assert!((pc - q).norm() < 1e-5);
         let mut desc = Vec::new();
@@ -300,17 +336,19 @@ mod tests {
         assert_eq!(desc, [0.6f32, 0.8].map(|v| half::f16::from_f32(v).to_f32()));
         assert_eq!(read(kr), vec![10.0, 20.0]);
         // Every direction is a unit vector.
-        for d in plain.directions.iter().chain(&kr.directions) {
+        let directions = (0..plain.len()).map(|i| plain.direction(i));
+        for d in directions.chain((0..kr.len()).map(|i| kr.direction(i))) {
             let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             assert!((n - 1.0).abs() < 1e-5);
         }
     }
 
     #[test]
-    fn a_frame_keeps_22_bytes_a_pixel_ray_and_no_spare_capacity() {
-        // Mapping's peak memory follows the frames' rays: a direction (12 bytes), a depth (4)
-        // and a 16-bit colour (6) a pixel ray, one origin a set; a keypoint ray adds its f16
-        // descriptor and its context pixel.
+    fn a_frame_keeps_14_bytes_a_pixel_ray_and_no_spare_capacity() {
+        // Mapping's peak memory follows the frames' rays: a pixel index (4 bytes, the direction
+        // is computed from it when drawn), a depth (4) and a 16-bit colour (6) a pixel ray, one
+        // origin and camera a set; a keypoint ray has its direction (12), its f16 descriptor
+        // and its context pixel.
         let f = frame();
         let kps = [[10.0f32, 20.0], [30.0, 30.0]];
         let targets = KeypointTargets {
@@ -324,8 +362,8 @@ mod tests {
         };
         let sets = frame_rays(&f, &targets, where_(), &RadialDistortion::NONE, &opts);
         let (plain, ctx, kp) = (&sets[0].pixels, &sets[1].pixels, &sets[0].keypoints);
-        assert_eq!(plain.heap_bytes(), plain.len() * 22);
-        assert_eq!(ctx.heap_bytes(), ctx.len() * (22 + 8));
+        assert_eq!(plain.heap_bytes(), plain.len() * 14);
+        assert_eq!(ctx.heap_bytes(), ctx.len() * (14 + 8));
         assert_eq!(kp.heap_bytes(), kp.len() * (12 + 4 + 2 * 2 + 8));
     }
 
@@ -370,7 +408,7 @@ mod tests {
         let ideal = lens.undistort(&kc, &Point2::new(60.0, 44.0));
         assert!(ideal.x > 60.0 && ideal.y > 44.0);
         let kr = &sets[0].keypoints;
-        let (o, d, t) = (kr.origin, kr.directions[0], kr.depths[0]);
+        let (o, d, t) = (kr.origin, kr.direction(0), kr.depths[0]);
         let q = ray_end(o, d, t);
         let seen = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         assert!((seen - ideal).norm() < 1e-3, "{seen} vs {ideal}");
@@ -379,7 +417,7 @@ mod tests {
         // A context pixel ray reads the context where its point is observed: the distorted
         // pinhole projection.
         let ctx = &sets[1].pixels;
-        let (o, d, t) = (ctx.origin, ctx.directions[0], ctx.depths[0]);
+        let (o, d, t) = (ctx.origin, ctx.direction(0), ctx.depths[0]);
         let q = ray_end(o, d, t);
         let pin = kc.project(&(f.info.pose.inverse() * q)).unwrap();
         let obs = lens.distort(&kc, &pin);

@@ -18,9 +18,9 @@ use neuraloc_field::gemm_util::{sgemm, Strides};
 use neuraloc_field::gradcheck::test_weights;
 use neuraloc_field::hash_grid::{Aabb, HashGrid, HashGridConfig};
 use neuraloc_field::mlp::{Mlp, MlpConfig, MlpWorkspace, BLOCK_ROWS};
+use neuraloc_field::rays::{FrameRays, RaySet};
 use neuraloc_field::trainer::{
-    default_field_config, default_truncation, FrameRays, RaySet, TrainConfig, TrainError, Trainer,
-    TrainingData,
+    default_field_config, default_truncation, TrainConfig, TrainError, Trainer, TrainingData,
 };
 
 /// What to measure and how long.
