@@ -14,7 +14,10 @@
 //! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the
 //! candidate cache and the submaps hold afterwards, the process's peak resident memory, how long
 //! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
-//! query's submap, error and times (what `bench scale` judges the submaps with).
+//! query's submap, error and times (what `bench scale` judges the submaps with). With fewer
+//! queries than `--min-timed`, the timed pass is repeated (warm, the same queries) until that
+//! many localizations are timed; the accuracy and the per-query figures are the first timed
+//! pass's (a seeded localization gives the same pose every time).
 
 use anyhow::{bail, Context};
 use clap::Args;
@@ -61,6 +64,10 @@ pub struct LocalizeBenchArgs {
     /// Add every query's name, submap, error and milliseconds to the JSON.
     #[arg(long)]
     pub per_query: bool,
+    /// The timed pass is repeated over the queries until at least this many localizations are
+    /// timed: a small split's median would otherwise rest on a handful of samples.
+    #[arg(long, default_value_t = 60, value_name = "N")]
+    pub min_timed: usize,
 }
 
 /// Median and 95th percentile (nearest rank) of a sample.
@@ -171,15 +178,15 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         was_cold.push(missed);
         cold.push(l.total_ms);
     }
-    let mut stage: Vec<Vec<f64>> = vec![Vec::with_capacity(n); STAGES.len()];
-    let mut total = Vec::with_capacity(n);
+    let passes = args.min_timed.div_ceil(n).max(1);
+    let mut stage: Vec<Vec<f64>> = vec![Vec::with_capacity(n * passes); STAGES.len()];
+    let mut total = Vec::with_capacity(n * passes);
     let mut errors = Vec::with_capacity(n);
     let mut per_query = Vec::new();
     let mut max_resident_bytes = 0usize;
-    for (i, ((img, k), info)) in images.iter().zip(&picked).enumerate() {
+    let timed = images.iter().zip(&picked).enumerate().cycle();
+    for (pass_index, (i, ((img, k), info))) in timed.take(n * passes).enumerate() {
         let l = localize_image(opened.map.as_ref(), &featurizer, img, k, &cfg)?;
-        let error = l.pose.as_ref().map(|p| pose_error(p, &info.pose));
-        errors.push(error);
         total.push(l.total_ms);
         for (s, name) in stage.iter_mut().zip(STAGES) {
             // A stage a query did not reach (it failed before) costs nothing.
@@ -188,6 +195,11 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         if let Some(r) = opened.map.residency() {
             max_resident_bytes = max_resident_bytes.max(r.resident_bytes);
         }
+        if pass_index >= n {
+            continue;
+        }
+        let error = l.pose.as_ref().map(|p| pose_error(p, &info.pose));
+        errors.push(error);
         if args.per_query {
             per_query.push(json!({
                 "name": info.name,
@@ -213,6 +225,7 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
     );
     out.insert("dataset".into(), json!(source));
     out.insert("queries".into(), json!(n));
+    out.insert("timed_localizations".into(), json!(n * passes));
     out.insert("failures".into(), json!(failures));
     out.insert("threads".into(), json!(rayon::current_num_threads()));
     out.insert("context_scale".into(), json!(cfg.context_scale));

@@ -1,33 +1,29 @@
-//! Direct dense convolution (3x3 with padding 1, or 1x1; stride 1 or 2) on HWC maps that carry
-//! a one-pixel zero border: XFeat's whole backbone and heads.
+//! Dense convolution (3x3 with padding 1, or 1x1; stride 1 or 2) on HWC maps that carry a
+//! one-pixel zero border: XFeat's whole backbone and heads.
 //!
 //! Why not im2col + `gemm`: XFeat's early layers are thin (1..24 channels) at full and half
 //! resolution, where unfolding the input costs more than the product, and its 64-channel
-//! layers are small enough that `gemm`'s packing is a large share. Here a tile of `P`
-//! consecutive output pixels x one block of output channels accumulates in SIMD registers
-//! (output channels in the lanes) over the taps and input channels; every input value is one
-//! broadcast, every weight vector is loaded once per tile, and nothing is unfolded. The zero
-//! border makes every tap of every output pixel a valid read, so the inner loop has no bounds
-//! test. Eval-mode batch norm is folded into the weights; bias, activation and an optional
-//! residual added after the activation (XFeat's skip connection) happen in the tile's
-//! epilogue, while it is in registers.
+//! layers are small enough that `gemm`'s packing is a large share. Layers run on the
+//! register-tiled direct kernel of `tiles`, nothing unfolded; the zero border makes every tap
+//! of every output pixel a valid read, so the inner loop has no bounds test. Stride-1 3x3
+//! layers of 16 channels and more run as Winograd F(2x2, 3x3) (`winograd`: 2.25x fewer
+//! multiplications; XFeat at 640x480 on 2 cores, `neuraloc bench features`: 29 -> 20-22 ms).
+//! Eval-mode batch norm is folded into the weights; bias, activation and an optional residual
+//! added after the activation (XFeat's skip connection) happen in the kernels' epilogues.
 //!
 //! Output channels that are not a multiple of the vector width are stored padded (zero
 //! weights), see [`BorderedConv::out_storage`]; callers read the first `out_channels`.
 
 use rayon::prelude::*;
 
-use super::simd::{isa, Isa};
-use super::{check_channels, check_input_channels, check_length, ConvError};
+use super::tiles::{plan, run_row_dispatch, storage_channels, tile_isa, Row, SendPtr, TileIsa};
+use super::winograd::Winograd;
 
-/// The instruction set the tiles are compiled for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum TileIsa {
-    /// AVX-512 F + VL (32 vector registers) with FMA.
-    Avx512,
-    Avx2,
-    Portable,
-}
+/// Stride-1 3x3 layers with at least this many input and output channels run as Winograd
+/// F(2x2, 3x3) (`winograd`); thinner ones stay direct, where the transforms would cost more
+/// than the products they save.
+const WINOGRAD_MIN_CHANNELS: usize = 16;
+use super::{check_channels, check_input_channels, check_length, ConvError};
 
 /// A batch-1 HWC map of `h x w` pixels inside a one-pixel zero border:
 /// `data[((y + 1) * (w + 2) + x + 1) * c + ch]` is channel `ch` of pixel `(x, y)`.
@@ -123,87 +119,21 @@ impl BorderedMap {
     }
 }
 
+/// How a [`BorderedConv`] computes: the fastest kernel it has for its shape, or always the
+/// direct one (the reference the Winograd layers are tested against).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Algorithm {
+    Fastest,
+    #[cfg_attr(not(test), allow(dead_code))]
+    Direct,
+}
+
 /// The activation of a [`BorderedConv`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BorderedActivation {
     None,
     Relu,
     Sigmoid,
-}
-
-/// Which registers one tile uses: a block of output channels and the pixels per tile.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum TileShape {
-    /// 64 channels in 4 wide vectors, 6 pixels (AVX-512: 24 accumulators of 32 registers).
-    W4,
-    /// 16 channels in 1 wide vector, 8 pixels.
-    W1,
-    /// 16 channels in 2 medium (8-lane) vectors, 6 pixels (AVX2: 12 of 16 registers).
-    M2,
-    /// 24 channels in 3 medium vectors, 4 pixels.
-    M3,
-    /// 24 channels in 3 medium vectors, 8 pixels (AVX-512 VL: 24 of 32 ymm registers).
-    M3x8,
-    /// 8 channels in 1 medium vector, 8 pixels.
-    M1,
-    /// 4 channels in 1 narrow (4-lane) vector, 8 pixels.
-    N1,
-}
-
-impl TileShape {
-    fn channels(self) -> usize {
-        match self {
-            TileShape::W4 => 64,
-            TileShape::W1 | TileShape::M2 => 16,
-            TileShape::M3 | TileShape::M3x8 => 24,
-            TileShape::M1 => 8,
-            TileShape::N1 => 4,
-        }
-    }
-}
-
-/// Stored output channels: a multiple of 8 (4 for up to 4 channels), so that every block of
-/// the plan is whole.
-fn storage_channels(c: usize) -> usize {
-    if c <= 4 {
-        4
-    } else {
-        c.next_multiple_of(8)
-    }
-}
-
-/// The blocks `(first channel, kind)` covering `c` (a storage channel count) for an ISA.
-fn plan(c: usize, isa: TileIsa) -> Vec<(usize, TileShape)> {
-    let wide = isa == TileIsa::Avx512;
-    let mut out = Vec::new();
-    let mut co = 0;
-    let mut push = |kind: TileShape, co: &mut usize| {
-        out.push((*co, kind));
-        *co += kind.channels();
-    };
-    if c - co == 24 {
-        push(if wide { TileShape::M3x8 } else { TileShape::M3 }, &mut co);
-    }
-    if wide {
-        while c - co >= 64 {
-            push(TileShape::W4, &mut co);
-        }
-        while c - co >= 16 {
-            push(TileShape::W1, &mut co);
-        }
-    } else {
-        while c - co >= 16 {
-            push(TileShape::M2, &mut co);
-        }
-    }
-    if c - co >= 8 {
-        push(TileShape::M1, &mut co);
-    }
-    if c - co >= 4 {
-        push(TileShape::N1, &mut co);
-    }
-    debug_assert_eq!(co, c);
-    out
 }
 
 /// A dense convolution with a fused epilogue, for [`BorderedMap`]s.
@@ -218,6 +148,8 @@ pub struct BorderedConv {
     weight: Vec<f32>,
     bias: Vec<f32>,
     act: BorderedActivation,
+    /// The same weights transformed, for the layers that run as Winograd F(2x2, 3x3).
+    winograd: Option<Winograd>,
 }
 
 impl BorderedConv {
@@ -261,6 +193,13 @@ impl BorderedConv {
         }
         let mut bias = vec![0.0f32; cs];
         bias[..cout].copy_from_slice(shift);
+        // The sigmoid is applied after the tiles (no vector exp), so those layers stay direct.
+        let winograd = (k == 3
+            && stride == 1
+            && act != BorderedActivation::Sigmoid
+            && cin.min(cs) >= WINOGRAD_MIN_CHANNELS
+            && Winograd::fits(cin, cs))
+        .then(|| Winograd::new(&weight, cin, cs));
         Ok(Self {
             cin,
             cout,
@@ -270,6 +209,7 @@ impl BorderedConv {
             weight,
             bias,
             act,
+            winograd,
         })
     }
 
@@ -331,7 +271,7 @@ impl BorderedConv {
             }
         }
         let mut out = BorderedMap::with_buffer(oh, ow, self.cout_storage, buf);
-        self.forward_into(input, post_add, &mut out, tile_isa());
+        self.forward_into(input, post_add, &mut out, tile_isa(), Algorithm::Fastest);
         Ok(out)
     }
 
@@ -343,8 +283,30 @@ impl BorderedConv {
         post_add: Option<&BorderedMap>,
         out: &mut BorderedMap,
         isa: TileIsa,
+        algorithm: Algorithm,
     ) {
         let (oh, ow) = (out.h, out.w);
+        if let (Some(wg), Algorithm::Fastest) = (&self.winograd, algorithm) {
+            let clamp = match self.act {
+                BorderedActivation::Relu => (0.0, f32::INFINITY),
+                _ => (f32::NEG_INFINITY, f32::INFINITY),
+            };
+            // SAFETY: the maps were checked by the caller: `input` is bordered `h x w x cin`,
+            // `out` and `post_add` bordered `h x w x cout_storage` (stride 1, same size), the
+            // bias has `cout_storage` values, and `isa` was detected.
+            unsafe {
+                wg.forward(
+                    isa,
+                    &input.data,
+                    (oh, ow),
+                    &self.bias,
+                    clamp,
+                    post_add.map(|r| r.data.as_slice()),
+                    &mut out.data,
+                )
+            };
+            return;
+        }
         let plan = plan(self.cout_storage, isa);
         let sigmoid = self.act == BorderedActivation::Sigmoid;
         // Tap offsets relative to the tile's base (bordered input pixel (s*ox, s*oy)): a 3x3
@@ -538,348 +500,6 @@ pub(super) fn dense3x3_hwc(
     true
 }
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: each task writes a disjoint set of output rows.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-/// One output row's work. `input` points at bordered input row `stride * oy`, column 0, and
-/// the `k` rows from there are readable; `out` (and `residual`) at interior pixel 0 of the
-/// output row, `ow * cout_storage` values.
-struct Row<'a> {
-    /// Input channels, stored output channels, input values between consecutive output
-    /// pixels, weights `[tap][cin][cs]` and bias `[cs]`.
-    cin: usize,
-    cs: usize,
-    in_px: usize,
-    weight: &'a [f32],
-    bias: &'a [f32],
-    /// Whether the residual is added before the activation (MobileNetV2) or after (XFeat).
-    residual_first: bool,
-    plan: &'a [(usize, TileShape)],
-    taps: &'a [usize],
-    input: *const f32,
-    out: *mut f32,
-    residual: Option<*const f32>,
-    ow: usize,
-    lo: f32,
-    hi: f32,
-}
-
-/// The best tile ISA of this CPU (`NEURALOC_SIMD=baseline` forces the portable one).
-fn tile_isa() -> TileIsa {
-    static ISA: std::sync::OnceLock<TileIsa> = std::sync::OnceLock::new();
-    *ISA.get_or_init(|| match isa() {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 if is_x86_feature_detected!("avx512vl") => TileIsa::Avx512,
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 | Isa::Avx2Fma => TileIsa::Avx2,
-        Isa::Baseline => TileIsa::Portable,
-    })
-}
-
-/// # Safety
-/// `isa` must be supported by the CPU and `row` valid as documented on [`Row`].
-unsafe fn run_row_dispatch(isa: TileIsa, row: &Row<'_>) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use lanes::{F32x16, F32x4, F32x8, Pair};
-        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-        unsafe fn avx512(row: &Row<'_>) {
-            run_row::<F32x16, F32x8, F32x4>(row)
-        }
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn avx2(row: &Row<'_>) {
-            run_row::<Pair<F32x8>, F32x8, F32x4>(row)
-        }
-        match isa {
-            TileIsa::Avx512 => return avx512(row),
-            TileIsa::Avx2 => return avx2(row),
-            TileIsa::Portable => {}
-        }
-    }
-    use lanes::{Pair, Portable4};
-    let _ = isa;
-    run_row::<Pair<Pair<Portable4>>, Pair<Portable4>, Portable4>(row)
-}
-
-/// Every block of the plan over the pixels of one output row.
-#[inline(always)]
-unsafe fn run_row<W: lanes::Simd, M: lanes::Simd, N: lanes::Simd>(r: &Row<'_>) {
-    for &(co, kind) in r.plan {
-        match kind {
-            TileShape::W4 => row_block::<W, 4, 6>(r, co),
-            TileShape::W1 => row_block::<W, 1, 8>(r, co),
-            TileShape::M2 => row_block::<M, 2, 6>(r, co),
-            TileShape::M3 => row_block::<M, 3, 4>(r, co),
-            TileShape::M3x8 => row_block::<M, 3, 8>(r, co),
-            TileShape::M1 => row_block::<M, 1, 8>(r, co),
-            TileShape::N1 => row_block::<N, 1, 8>(r, co),
-        }
-    }
-}
-
-/// One block of output channels over a row: whole tiles of `P` pixels, then single pixels.
-#[inline(always)]
-unsafe fn row_block<S: lanes::Simd, const NV: usize, const P: usize>(r: &Row<'_>, co: usize) {
-    let (in_px, out_px) = (r.in_px, r.cs);
-    let mut ox = 0;
-    while ox + P <= r.ow {
-        tile::<S, NV, P>(r, co, ox, in_px, out_px);
-        ox += P;
-    }
-    while ox < r.ow {
-        tile::<S, NV, 1>(r, co, ox, in_px, out_px);
-        ox += 1;
-    }
-}
-
-/// `P` output pixels from `ox` on x `NV` vectors of channels from `co` on, in registers.
-#[inline(always)]
-unsafe fn tile<S: lanes::Simd, const NV: usize, const P: usize>(
-    r: &Row<'_>,
-    co: usize,
-    ox: usize,
-    in_px: usize,
-    out_px: usize,
-) {
-    let (cin, cs) = (r.cin, r.cs);
-    let w = r.weight.as_ptr().add(co);
-    let mut acc = [[S::zero(); NV]; P];
-    for v in 0..NV {
-        let b = S::load(r.bias.as_ptr().add(co + v * S::N));
-        for a in acc.iter_mut() {
-            a[v] = b;
-        }
-    }
-    let inp = r.input.add(ox * in_px);
-    for (t, &toff) in r.taps.iter().enumerate() {
-        let ip = inp.add(toff);
-        let wt = w.add(t * cin * cs);
-        for ci in 0..cin {
-            let mut wv = [S::zero(); NV];
-            for (v, x) in wv.iter_mut().enumerate() {
-                *x = S::load(wt.add(ci * cs + v * S::N));
-            }
-            for (p, a) in acc.iter_mut().enumerate() {
-                let x = S::splat(*ip.add(p * in_px + ci));
-                for v in 0..NV {
-                    a[v] = S::fma(x, wv[v], a[v]);
-                }
-            }
-        }
-    }
-    let (lo, hi) = (S::splat(r.lo), S::splat(r.hi));
-    for (p, a) in acc.iter().enumerate() {
-        let o = (ox + p) * out_px + co;
-        for (v, &y) in a.iter().enumerate() {
-            let mut y = y;
-            match r.residual {
-                Some(res) if r.residual_first => {
-                    y = y.add(S::load(res.add(o + v * S::N))).max(lo).min(hi);
-                }
-                Some(res) => y = y.max(lo).min(hi).add(S::load(res.add(o + v * S::N))),
-                None => y = y.max(lo).min(hi),
-            }
-            y.store(r.out.add(o + v * S::N));
-        }
-    }
-}
-
-/// Fixed-width f32 vectors for the tiles: AVX-512 / AVX / SSE registers (with FMA) on x86-64,
-/// plain arrays elsewhere, and pairs of either for wider blocks.
-mod lanes {
-    pub trait Simd: Copy {
-        const N: usize;
-        unsafe fn zero() -> Self;
-        unsafe fn splat(v: f32) -> Self;
-        unsafe fn load(p: *const f32) -> Self;
-        unsafe fn store(self, p: *mut f32);
-        unsafe fn fma(a: Self, b: Self, c: Self) -> Self;
-        unsafe fn add(self, o: Self) -> Self;
-        unsafe fn max(self, o: Self) -> Self;
-        unsafe fn min(self, o: Self) -> Self;
-    }
-
-    /// Two vectors side by side.
-    #[derive(Clone, Copy)]
-    pub struct Pair<S>(S, S);
-
-    impl<S: Simd> Simd for Pair<S> {
-        const N: usize = 2 * S::N;
-        #[inline(always)]
-        unsafe fn zero() -> Self {
-            Pair(S::zero(), S::zero())
-        }
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> Self {
-            Pair(S::splat(v), S::splat(v))
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            Pair(S::load(p), S::load(p.add(S::N)))
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            self.0.store(p);
-            self.1.store(p.add(S::N));
-        }
-        #[inline(always)]
-        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
-            Pair(S::fma(a.0, b.0, c.0), S::fma(a.1, b.1, c.1))
-        }
-        #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            Pair(self.0.add(o.0), self.1.add(o.1))
-        }
-        #[inline(always)]
-        unsafe fn max(self, o: Self) -> Self {
-            Pair(self.0.max(o.0), self.1.max(o.1))
-        }
-        #[inline(always)]
-        unsafe fn min(self, o: Self) -> Self {
-            Pair(self.0.min(o.0), self.1.min(o.1))
-        }
-    }
-
-    /// Four lanes in plain code (the fallback without x86 SIMD; LLVM vectorises it for SSE2
-    /// or NEON).
-    #[derive(Clone, Copy)]
-    pub struct Portable4([f32; 4]);
-
-    impl Simd for Portable4 {
-        const N: usize = 4;
-        #[inline(always)]
-        unsafe fn zero() -> Self {
-            Portable4([0.0; 4])
-        }
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> Self {
-            Portable4([v; 4])
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            Portable4(std::ptr::read_unaligned(p as *const [f32; 4]))
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            std::ptr::write_unaligned(p as *mut [f32; 4], self.0)
-        }
-        #[inline(always)]
-        unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
-            Portable4(std::array::from_fn(|i| a.0[i] * b.0[i] + c.0[i]))
-        }
-        #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            Portable4(std::array::from_fn(|i| self.0[i] + o.0[i]))
-        }
-        #[inline(always)]
-        unsafe fn max(self, o: Self) -> Self {
-            Portable4(std::array::from_fn(|i| self.0[i].max(o.0[i])))
-        }
-        #[inline(always)]
-        unsafe fn min(self, o: Self) -> Self {
-            Portable4(std::array::from_fn(|i| self.0[i].min(o.0[i])))
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    pub use x86::{F32x16, F32x4, F32x8};
-
-    #[cfg(target_arch = "x86_64")]
-    mod x86 {
-        use super::Simd;
-        use std::arch::x86_64::*;
-
-        macro_rules! simd_impl {
-            ($name:ident, $t:ty, $n:expr, $zero:ident, $set1:ident, $loadu:ident, $storeu:ident,
-             $fmadd:ident, $add:ident, $max:ident, $min:ident) => {
-                /// One register of the width in the name; its methods are only called from
-                /// functions compiled with the matching target features.
-                #[derive(Clone, Copy)]
-                pub struct $name($t);
-
-                impl Simd for $name {
-                    const N: usize = $n;
-                    #[inline(always)]
-                    unsafe fn zero() -> Self {
-                        $name($zero())
-                    }
-                    #[inline(always)]
-                    unsafe fn splat(v: f32) -> Self {
-                        $name($set1(v))
-                    }
-                    #[inline(always)]
-                    unsafe fn load(p: *const f32) -> Self {
-                        $name($loadu(p))
-                    }
-                    #[inline(always)]
-                    unsafe fn store(self, p: *mut f32) {
-                        $storeu(p, self.0)
-                    }
-                    #[inline(always)]
-                    unsafe fn fma(a: Self, b: Self, c: Self) -> Self {
-                        $name($fmadd(a.0, b.0, c.0))
-                    }
-                    #[inline(always)]
-                    unsafe fn add(self, o: Self) -> Self {
-                        $name($add(self.0, o.0))
-                    }
-                    #[inline(always)]
-                    unsafe fn max(self, o: Self) -> Self {
-                        $name($max(self.0, o.0))
-                    }
-                    #[inline(always)]
-                    unsafe fn min(self, o: Self) -> Self {
-                        $name($min(self.0, o.0))
-                    }
-                }
-            };
-        }
-
-        simd_impl!(
-            F32x16,
-            __m512,
-            16,
-            _mm512_setzero_ps,
-            _mm512_set1_ps,
-            _mm512_loadu_ps,
-            _mm512_storeu_ps,
-            _mm512_fmadd_ps,
-            _mm512_add_ps,
-            _mm512_max_ps,
-            _mm512_min_ps
-        );
-        simd_impl!(
-            F32x8,
-            __m256,
-            8,
-            _mm256_setzero_ps,
-            _mm256_set1_ps,
-            _mm256_loadu_ps,
-            _mm256_storeu_ps,
-            _mm256_fmadd_ps,
-            _mm256_add_ps,
-            _mm256_max_ps,
-            _mm256_min_ps
-        );
-        simd_impl!(
-            F32x4,
-            __m128,
-            4,
-            _mm_setzero_ps,
-            _mm_set1_ps,
-            _mm_loadu_ps,
-            _mm_storeu_ps,
-            _mm_fmadd_ps,
-            _mm_add_ps,
-            _mm_max_ps,
-            _mm_min_ps
-        );
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -937,7 +557,8 @@ mod tests {
     }
 
     /// Every block kind of every ISA this CPU has, odd sizes (partial tiles), both strides,
-    /// both kernels, every activation, the post-activation add, and a clean zero border.
+    /// both kernels, every activation, the post-activation add, and a clean zero border; the
+    /// Winograd layers (stride-1 3x3, 16 channels and more) also with the direct kernel.
     #[test]
     fn bordered_conv_matches_naive() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
@@ -957,6 +578,7 @@ mod tests {
             BorderedActivation::Sigmoid,
         ];
         let mut case = 0;
+        let mut winograd_layers = 0;
         for &(cin, cout) in &[
             (1, 4),
             (4, 8),
@@ -965,6 +587,8 @@ mod tests {
             (64, 65),
             (3, 1),
             (5, 144),
+            (32, 16),
+            (128, 40),
         ] {
             for &(k, s) in &[(3, 1), (3, 2), (1, 1), (1, 2)] {
                 let (h, w) = (rng.gen_range(3..12), rng.gen_range(3..20));
@@ -982,13 +606,22 @@ mod tests {
                 let cs = conv.out_storage();
                 let res_chw = random_vec(&mut rng, cout * oh * ow);
                 let res = BorderedMap::from_chw(cout, oh, ow, &res_chw, cs);
-                for &isa in &isas {
+                winograd_layers += conv.winograd.is_some() as usize;
+                let algorithms = if conv.winograd.is_some() {
+                    vec![Algorithm::Fastest, Algorithm::Direct]
+                } else {
+                    vec![Algorithm::Fastest]
+                };
+                for (&isa, &algorithm) in isas
+                    .iter()
+                    .flat_map(|i| algorithms.iter().map(move |a| (i, a)))
+                {
                     let run = |post: Option<&BorderedMap>| {
                         // A reused buffer full of garbage: the border must be re-zeroed and
                         // every interior value overwritten.
                         let junk = vec![f32::NAN; (oh + 3) * (ow + 2) * cs];
                         let mut out = BorderedMap::with_buffer(oh, ow, cs, junk);
-                        conv.forward_into(&input, post, &mut out, isa);
+                        conv.forward_into(&input, post, &mut out, isa, algorithm);
                         out
                     };
                     for post in [None, Some(&res)] {
@@ -1001,7 +634,7 @@ mod tests {
                         }
                         assert!(
                             err < 1e-4,
-                            "{isa:?} {cin}->{cout} k{k} s{s} {act:?}: max error {err}"
+                            "{isa:?} {algorithm:?} {cin}->{cout} k{k} s{s} {act:?}: max error {err}"
                         );
                         // The border stays zero, so the next layer reads zero padding.
                         let border_sum: f32 = (0..oh + 2)
@@ -1026,6 +659,10 @@ mod tests {
                 assert!(err < 1e-4, "forward {cin}->{cout} k{k} s{s}: {err}");
             }
         }
+        assert!(
+            winograd_layers >= 3,
+            "{winograd_layers} cases with Winograd layers"
+        );
     }
 
     #[test]

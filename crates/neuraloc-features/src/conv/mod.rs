@@ -13,7 +13,9 @@
 //! - [`DenseConv`]: any dense (groups = 1) convolution via im2col of a block of output rows, then
 //!   `gemm`; used for DeepLab's first 3x3 layer.
 //! - [`BorderedConv`]: XFeat's 3x3 / 1x1 dense convolutions on maps with a one-pixel zero
-//!   border ([`BorderedMap`]), direct and register-blocked, no unfolding.
+//!   border ([`BorderedMap`]), direct and register-blocked (`tiles`), no unfolding; its
+//!   stride-1 3x3 layers as Winograd F(2x2, 3x3) (`winograd`). `lanes` holds the SIMD vector
+//!   types these kernels are written over.
 //!
 //! Padding is [`Padding::Same`] (TensorFlow: output = ceil(input / stride), the odd padding pixel
 //! at the bottom/right) or [`Padding::Explicit`] (PyTorch's `padding=` and any asymmetric case).
@@ -23,8 +25,11 @@
 mod bordered;
 mod dense;
 mod depthwise;
+mod lanes;
 mod pointwise;
 mod simd;
+mod tiles;
+mod winograd;
 
 pub use bordered::{BorderedActivation, BorderedConv, BorderedMap};
 pub use dense::DenseConv;

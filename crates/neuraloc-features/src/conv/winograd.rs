@@ -1,0 +1,358 @@
+//! Winograd F(2x2, 3x3) for the stride-1 3x3 layers of [`super::BorderedConv`] (Lavin & Gray,
+//! "Fast Algorithms for Convolutional Neural Networks", 2016).
+//!
+//! Why: those layers are most of XFeat's time, and the direct kernel of `tiles` already runs
+//! them near the cores' FMA peak (about 80 % for the 64-channel layers at 1/8 resolution), so
+//! only fewer multiplications make them faster. A 2x2 block of outputs from a 4x4 block of
+//! inputs takes 16 products per input-output channel pair instead of 36 (2.25x fewer):
+//! - the input tile is transformed, `V = B^T d B` (additions only, per channel);
+//! - the 16 positions of the transformed tiles are 16 independent matrix products
+//!   `M[xi] = V[xi] x U[xi]` over the channels, `U = G g G^T` the weights transformed once
+//!   when the layer is built; they run on the register-tiled kernel of `tiles` (one tap);
+//! - the output tile is `Y = A^T M A` (additions only), then bias, activation and the residual,
+//!   as the direct kernel's epilogue does.
+//!
+//! Tiles are processed in chunks of a few dozen, whose transformed inputs and products stay in
+//! the core's L2 cache, one chunk per rayon task, with each worker thread's scratch kept from
+//! call to call. The transforms work on 8 channels at a time, so layers qualify when their
+//! input and stored output channels are multiples of 8 (XFeat's 24-, 64- and 128-channel ones).
+//! The arithmetic differs from the direct sum only by rounding: F(2x2, 3x3)'s transforms have
+//! coefficients 0, +-1/2 and +-1, so the error stays at a few f32 ulps of the sum.
+
+use rayon::prelude::*;
+
+use super::lanes::{self, Simd};
+use super::tiles::{plan, run_row_dispatch, Row, TileIsa};
+
+/// Positions of a transformed 4x4 tile.
+const XI: usize = 16;
+
+/// Lanes of the transforms (channels handled together).
+const LANES: usize = 8;
+
+/// `G` of F(2x2, 3x3): the 3x3 kernel `g` becomes `G g G^T`, 4x4.
+const G: [[f64; 3]; 4] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
+    [0.0, 0.0, 1.0],
+];
+
+thread_local! {
+    /// A worker thread's transformed inputs and products, kept from call to call (freshly
+    /// allocated, a few hundred KB would be mapped and zeroed per chunk).
+    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// The transformed weights of one layer.
+#[derive(Clone, Debug)]
+pub(super) struct Winograd {
+    cin: usize,
+    /// Stored output channels (a multiple of 8).
+    cs: usize,
+    /// `[xi][cin][cs]`, `U = G g G^T` for every input-output channel pair.
+    u: Vec<f32>,
+    /// The bias of the products: zero (the layer's bias is added after the output transform).
+    zeros: Vec<f32>,
+}
+
+impl Winograd {
+    /// Whether a layer of `cin` inputs and `cs` stored outputs can use it.
+    pub(super) fn fits(cin: usize, cs: usize) -> bool {
+        cin.is_multiple_of(LANES) && cs.is_multiple_of(LANES)
+    }
+
+    /// From the direct kernel's weights, `[tap][cin][cs]` (tap = 3 ky + kx).
+    pub(super) fn new(weight: &[f32], cin: usize, cs: usize) -> Self {
+        assert!(
+            Self::fits(cin, cs) && weight.len() == 9 * cin * cs,
+            "winograd weights"
+        );
+        let mut u = vec![0f32; XI * cin * cs];
+        for ci in 0..cin {
+            for co in 0..cs {
+                let g = |ky: usize, kx: usize| weight[((3 * ky + kx) * cin + ci) * cs + co] as f64;
+                // (G g): 4x3, then (G g) G^T: 4x4.
+                let mut gg = [[0f64; 3]; 4];
+                for (r, row) in gg.iter_mut().enumerate() {
+                    for (kx, v) in row.iter_mut().enumerate() {
+                        *v = (0..3).map(|ky| G[r][ky] * g(ky, kx)).sum();
+                    }
+                }
+                for r in 0..4 {
+                    for c in 0..4 {
+                        let v: f64 = (0..3).map(|l| gg[r][l] * G[c][l]).sum();
+                        u[((r * 4 + c) * cin + ci) * cs + co] = v as f32;
+                    }
+                }
+            }
+        }
+        Self {
+            cin,
+            cs,
+            u,
+            zeros: vec![0.0; cs],
+        }
+    }
+
+    /// Tiles per chunk: a multiple of every tile width of the product kernel (4, 6 and 8
+    /// pixels), and small enough that a chunk's transformed inputs and products (16 x tiles x
+    /// channels, twice) stay within a core's L2.
+    fn chunk_tiles(&self) -> usize {
+        if self.cin + self.cs <= 128 {
+            48
+        } else {
+            24
+        }
+    }
+
+    /// The layer over a bordered input into a bordered output of the same size: `out =
+    /// clamp(conv + bias, lo, hi) (+ residual after the clamp)`.
+    ///
+    /// # Safety
+    /// `input` is a bordered map of `h x w` pixels of `cin` channels (`(h + 2) (w + 2) cin`
+    /// values), `out` and `residual` bordered maps of `h x w` pixels of `cs` channels, `out`
+    /// not aliased, `bias` of `cs` values, and `isa` supported by this CPU.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn forward(
+        &self,
+        isa: TileIsa,
+        input: &[f32],
+        (h, w): (usize, usize),
+        bias: &[f32],
+        (lo, hi): (f32, f32),
+        residual: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let (cin, cs) = (self.cin, self.cs);
+        debug_assert!(
+            input.len() == (h + 2) * (w + 2) * cin
+                && out.len() == (h + 2) * (w + 2) * cs
+                && residual.is_none_or(|r| r.len() == out.len())
+                && bias.len() == cs
+        );
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let tiles = th * tw;
+        let chunk = self.chunk_tiles();
+        let plan = plan(cs, isa);
+        let layer = Layer {
+            wg: self,
+            plan: &plan,
+            input: input.as_ptr(),
+            h,
+            w,
+            tw,
+            chunk,
+            bias: bias.as_ptr(),
+            lo,
+            hi,
+            residual: residual.map(|r| r.as_ptr()),
+            out: out.as_mut_ptr(),
+        };
+        let layer = &layer;
+        (0..tiles.div_ceil(chunk)).into_par_iter().for_each(|c| {
+            let first = c * chunk;
+            let n = chunk.min(tiles - first);
+            let mut scratch = SCRATCH.take();
+            let need = XI * chunk * (cin + cs);
+            if scratch.len() < need {
+                scratch.resize(need, 0.0);
+            }
+            let (v, m) = scratch[..need].split_at_mut(XI * chunk * cin);
+            // SAFETY: the caller's guarantees on the maps, the chunk's tiles lie inside them,
+            // `v` and `m` hold 16 x `chunk` rows of `cin` and `cs` values, and chunks write
+            // disjoint output pixels.
+            unsafe { layer.chunk(isa, first, n, v, m) };
+            SCRATCH.set(scratch);
+        });
+    }
+}
+
+/// One call's data, shared by its chunks.
+struct Layer<'a> {
+    wg: &'a Winograd,
+    plan: &'a [(usize, super::tiles::TileShape)],
+    input: *const f32,
+    h: usize,
+    w: usize,
+    /// Tiles per row.
+    tw: usize,
+    chunk: usize,
+    bias: *const f32,
+    lo: f32,
+    hi: f32,
+    residual: Option<*const f32>,
+    out: *mut f32,
+}
+
+// SAFETY: the pointers are read (input, bias, residual) or written at pixels no two chunks
+// share (out), for the duration of one `forward` call.
+unsafe impl Sync for Layer<'_> {}
+
+impl Layer<'_> {
+    /// Tiles `first..first + n` (row-major over the tile grid): transform, multiply, transform
+    /// back.
+    unsafe fn chunk(&self, isa: TileIsa, first: usize, n: usize, v: &mut [f32], m: &mut [f32]) {
+        transforms(isa, self, first, n, v, m, Stage::Input);
+        let (cin, cs, chunk) = (self.wg.cin, self.wg.cs, self.chunk);
+        for xi in 0..XI {
+            let row = Row {
+                cin,
+                cs,
+                in_px: cin,
+                weight: &self.wg.u[xi * cin * cs..(xi + 1) * cin * cs],
+                bias: &self.wg.zeros,
+                residual_first: false,
+                plan: self.plan,
+                taps: &[0],
+                input: v[xi * chunk * cin..].as_ptr(),
+                out: m[xi * chunk * cs..].as_mut_ptr(),
+                residual: None,
+                ow: n,
+                lo: f32::NEG_INFINITY,
+                hi: f32::INFINITY,
+            };
+            // SAFETY: `n` rows of `cin` transformed inputs at `input`, `n` rows of `cs`
+            // products at `out`, the weights `[cin][cs]`.
+            run_row_dispatch(isa, &row);
+        }
+        transforms(isa, self, first, n, v, m, Stage::Output);
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Stage {
+    Input,
+    Output,
+}
+
+/// The input or output transforms of a chunk, with the 8-lane vectors of `isa`.
+unsafe fn transforms(
+    isa: TileIsa,
+    l: &Layer<'_>,
+    first: usize,
+    n: usize,
+    v: &mut [f32],
+    m: &mut [f32],
+    stage: Stage,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2(l: &Layer<'_>, f: usize, n: usize, v: &mut [f32], m: &mut [f32], s: Stage) {
+            run_transforms::<lanes::F32x8>(l, f, n, v, m, s)
+        }
+        if isa != TileIsa::Portable {
+            return avx2(l, first, n, v, m, stage);
+        }
+    }
+    let _ = isa;
+    run_transforms::<lanes::Pair<lanes::Portable4>>(l, first, n, v, m, stage)
+}
+
+#[inline(always)]
+unsafe fn run_transforms<S: Simd>(
+    l: &Layer<'_>,
+    first: usize,
+    n: usize,
+    v: &mut [f32],
+    m: &mut [f32],
+    stage: Stage,
+) {
+    debug_assert_eq!(S::N, LANES);
+    for k in 0..n {
+        let (ty, tx) = ((first + k) / l.tw, (first + k) % l.tw);
+        match stage {
+            Stage::Input => {
+                for c in (0..l.wg.cin).step_by(LANES) {
+                    input_tile::<S>(l, ty, tx, c, v.as_mut_ptr().add(k * l.wg.cin + c));
+                }
+            }
+            Stage::Output => {
+                for c in (0..l.wg.cs).step_by(LANES) {
+                    output_tile::<S>(l, ty, tx, c, m.as_ptr().add(k * l.wg.cs + c));
+                }
+            }
+        }
+    }
+}
+
+/// `V = B^T d B` of tile (tx, ty), channels `c..c + 8`, written at `v` for position 0 and
+/// `chunk * cin` values further for each next position.
+#[inline(always)]
+unsafe fn input_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, v: *mut f32) {
+    let cin = l.wg.cin;
+    let row_len = (l.w + 2) * cin;
+    // The tile reads bordered rows and columns 2 t .. 2 t + 3; past the border (the last tile
+    // of an odd side) reads as zero.
+    let (rows, cols) = ((l.h + 2 - 2 * ty).min(4), (l.w + 2 - 2 * tx).min(4));
+    let base = l.input.add(2 * ty * row_len + 2 * tx * cin + c);
+    let mut d = [[S::zero(); 4]; 4];
+    for (i, di) in d.iter_mut().enumerate().take(rows) {
+        for (j, dij) in di.iter_mut().enumerate().take(cols) {
+            *dij = S::load(base.add(i * row_len + j * cin));
+        }
+    }
+    // B^T d: rows d0 - d2, d1 + d2, d2 - d1, d1 - d3; then the same on the columns.
+    let mut t = [[S::zero(); 4]; 4];
+    for j in 0..4 {
+        t[0][j] = d[0][j].sub(d[2][j]);
+        t[1][j] = d[1][j].add(d[2][j]);
+        t[2][j] = d[2][j].sub(d[1][j]);
+        t[3][j] = d[1][j].sub(d[3][j]);
+    }
+    let step = l.chunk * cin;
+    for (i, ti) in t.iter().enumerate() {
+        let out = [
+            ti[0].sub(ti[2]),
+            ti[1].add(ti[2]),
+            ti[2].sub(ti[1]),
+            ti[1].sub(ti[3]),
+        ];
+        for (j, x) in out.iter().enumerate() {
+            x.store(v.add((i * 4 + j) * step));
+        }
+    }
+}
+
+/// `Y = A^T M A` of tile (tx, ty), channels `c..c + 8`, from the products at `m` (position 0,
+/// `chunk * cs` values further for each next position), with the epilogue, into the output.
+#[inline(always)]
+unsafe fn output_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, m: *const f32) {
+    let cs = l.wg.cs;
+    let step = l.chunk * cs;
+    let mut p = [[S::zero(); 4]; 4];
+    for (i, pi) in p.iter_mut().enumerate() {
+        for (j, pij) in pi.iter_mut().enumerate() {
+            *pij = S::load(m.add((i * 4 + j) * step));
+        }
+    }
+    // A^T p: rows p0 + p1 + p2 and p1 - p2 - p3; then the same on the columns.
+    let mut s = [[S::zero(); 4]; 2];
+    for j in 0..4 {
+        s[0][j] = p[0][j].add(p[1][j]).add(p[2][j]);
+        s[1][j] = p[1][j].sub(p[2][j]).sub(p[3][j]);
+    }
+    let bias = S::load(l.bias.add(c));
+    let (lo, hi) = (S::splat(l.lo), S::splat(l.hi));
+    let row_len = (l.w + 2) * cs;
+    for (i, si) in s.iter().enumerate() {
+        let oy = 2 * ty + i;
+        if oy >= l.h {
+            break;
+        }
+        let y = [si[0].add(si[1]).add(si[2]), si[1].sub(si[2]).sub(si[3])];
+        for (j, &yj) in y.iter().enumerate() {
+            let ox = 2 * tx + j;
+            if ox >= l.w {
+                break;
+            }
+            let o = (oy + 1) * row_len + (ox + 1) * cs + c;
+            let mut val = yj.add(bias).max(lo).min(hi);
+            if let Some(r) = l.residual {
+                val = val.add(S::load(r.add(o)));
+            }
+            val.store(l.out.add(o));
+        }
+    }
+}
