@@ -450,8 +450,11 @@ pub fn localize_features_near(
         ));
     }
 
+    // The query's global descriptor (VLAD: each descriptor's nearest centre) is part of
+    // retrieval, with or without a prior.
     let t = Instant::now();
     let global = query_global(map, q, m)?;
+    let global_ms = ms_since(t);
     let mut search = Search {
         map,
         q,
@@ -474,7 +477,8 @@ pub fn localize_features_near(
     let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
     let t = Instant::now();
     let attempts = submap_attempts(map, &global, cfg);
-    *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
+    let retrieval_ms = ms_since(t) + if prior.is_none() { global_ms } else { 0.0 };
+    *search.stage_ms.entry("retrieval".into()).or_default() += retrieval_ms;
     let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
         let mut out = search.template;
         out.stage_ms = search.stage_ms;
