@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use neuraloc::data::synth::CORRIDOR_METRES_PER_VIEW;
+use neuraloc::data::synth::{CORRIDOR_END_CLEARANCE_M, CORRIDOR_METRES_PER_VIEW};
 
 const BIN: &str = env!("CARGO_BIN_EXE_neuraloc");
 
@@ -38,11 +38,12 @@ fn building_is_written_and_bad_flags_are_named() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("building.json")).unwrap()).unwrap();
     assert_eq!(meta["rooms"].as_array().unwrap().len(), 2);
-    // 2 rooms x 2 mapping views + a corridor view every 0.75 m of the corridor (less 0.6 m
-    // of clearance at each end); 2 x 1 queries + 2 corridor queries.
+    // 2 rooms x 2 mapping views + a corridor view every 0.75 m of the corridor (less the
+    // cameras' clearance from each end); 2 x 1 queries + 2 corridor queries.
     let corridor = &meta["corridor"]["bounds"];
     let length = corridor["max"][0].as_f64().unwrap() - corridor["min"][0].as_f64().unwrap();
-    let corridor_views = ((length - 1.2) / CORRIDOR_METRES_PER_VIEW).ceil() as usize;
+    let corridor_views =
+        ((length - 2.0 * CORRIDOR_END_CLEARANCE_M) / CORRIDOR_METRES_PER_VIEW).ceil() as usize;
     let frames = meta["frames"].as_array().unwrap();
     assert_eq!(frames.len(), 4 + corridor_views + 4);
     let listed = std::fs::read_to_string(out.join("mapping.txt")).unwrap();

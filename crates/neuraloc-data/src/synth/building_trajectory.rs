@@ -49,6 +49,10 @@ pub struct WalkCounts {
 /// up to metres off along the corridor); with one per 0.75 m, 5 of 7 are within 5 cm.
 pub const CORRIDOR_METRES_PER_VIEW: f64 = 0.75;
 
+/// How far the corridor's cameras stand from its ends (metres): the cameras' clearance from any
+/// surface and as much again, so that a view at the end still sees down the corridor.
+pub const CORRIDOR_END_CLEARANCE_M: f64 = CLEARANCE + 0.3;
+
 /// The corridor's mapping views unless configured: one per [`CORRIDOR_METRES_PER_VIEW`] of the
 /// stretch the cameras may stand in, at least two (one each way).
 fn default_corridor_views(building: &Building) -> usize {
@@ -73,7 +77,7 @@ struct Station {
 /// The corridor's free stretch for camera centres (x range) and half width (|y| bound).
 fn corridor_room(building: &Building) -> (f64, f64, f64) {
     let c = &building.corridor;
-    let margin = CLEARANCE + 0.3;
+    let margin = CORRIDOR_END_CLEARANCE_M;
     let (x0, x1) = (
         c.min[0] + margin,
         (c.max[0] - margin).max(c.min[0] + margin),

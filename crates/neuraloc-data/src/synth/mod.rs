@@ -36,7 +36,8 @@ pub use building::{Building, BuildingRoom, Space};
 pub use building_metadata::{BuildingMetadata, FrameRecord, RoomRecord, METADATA_FILE};
 pub use building_plan::{Side, DOOR_HEIGHT, DOOR_WIDTH, MAX_ROOMS};
 pub use building_scene::{
-    BuildingConfig, SyntheticBuilding, CORRIDOR_METRES_PER_VIEW, MAX_FRAMES_PER_ROOM,
+    BuildingConfig, SyntheticBuilding, CORRIDOR_END_CLEARANCE_M, CORRIDOR_METRES_PER_VIEW,
+    MAX_FRAMES_PER_ROOM,
 };
 pub use depth_noise::{DepthNoise, Disparity};
 pub use geometry::{Aabb, Hit, Room, SurfaceId};
