@@ -162,7 +162,7 @@ impl Winograd {
             // SAFETY: the caller's guarantees on the maps, the chunk's tiles lie inside them,
             // `v` and `m` hold 16 x `chunk` rows of `cin` and `cs` values, and chunks write
             // disjoint output pixels.
-            unsafe { layer.chunk(isa, first, n, v, m) };
+            unsafe { layer.chunk(isa, &mut Chunk { first, n, v, m }) };
             SCRATCH.set(scratch);
         });
     }
@@ -189,11 +189,20 @@ struct Layer<'a> {
 // share (out), for the duration of one `forward` call.
 unsafe impl Sync for Layer<'_> {}
 
+/// Tiles `first..first + n` (row-major over the tile grid) and their scratch: the transformed
+/// inputs `v` (`[xi][chunk][cin]`) and the products `m` (`[xi][chunk][cs]`).
+struct Chunk<'s> {
+    first: usize,
+    n: usize,
+    v: &'s mut [f32],
+    m: &'s mut [f32],
+}
+
 impl Layer<'_> {
-    /// Tiles `first..first + n` (row-major over the tile grid): transform, multiply, transform
-    /// back.
-    unsafe fn chunk(&self, isa: TileIsa, first: usize, n: usize, v: &mut [f32], m: &mut [f32]) {
-        transforms(isa, self, first, n, v, m, Stage::Input);
+    /// One chunk of tiles: transform, multiply, transform back.
+    unsafe fn chunk(&self, isa: TileIsa, c: &mut Chunk<'_>) {
+        transforms(isa, self, c, Stage::Input);
+        let (v, m, n) = (&mut *c.v, &mut *c.m, c.n);
         let (cin, cs, chunk) = (self.wg.cin, self.wg.cs, self.chunk);
         for xi in 0..XI {
             let row = Row {
@@ -216,7 +225,7 @@ impl Layer<'_> {
             // products at `out`, the weights `[cin][cs]`.
             run_row_dispatch(isa, &row);
         }
-        transforms(isa, self, first, n, v, m, Stage::Output);
+        transforms(isa, self, c, Stage::Output);
     }
 }
 
@@ -227,50 +236,36 @@ enum Stage {
 }
 
 /// The input or output transforms of a chunk, with the 8-lane vectors of `isa`.
-unsafe fn transforms(
-    isa: TileIsa,
-    l: &Layer<'_>,
-    first: usize,
-    n: usize,
-    v: &mut [f32],
-    m: &mut [f32],
-    stage: Stage,
-) {
+unsafe fn transforms(isa: TileIsa, l: &Layer<'_>, c: &mut Chunk<'_>, stage: Stage) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]
-        unsafe fn avx2(l: &Layer<'_>, f: usize, n: usize, v: &mut [f32], m: &mut [f32], s: Stage) {
-            run_transforms::<lanes::F32x8>(l, f, n, v, m, s)
+        unsafe fn avx2(l: &Layer<'_>, c: &mut Chunk<'_>, stage: Stage) {
+            run_transforms::<lanes::F32x8>(l, c, stage)
         }
         if isa != TileIsa::Portable {
-            return avx2(l, first, n, v, m, stage);
+            return avx2(l, c, stage);
         }
     }
     let _ = isa;
-    run_transforms::<lanes::Pair<lanes::Portable4>>(l, first, n, v, m, stage)
+    run_transforms::<lanes::Pair<lanes::Portable4>>(l, c, stage)
 }
 
 #[inline(always)]
-unsafe fn run_transforms<S: Simd>(
-    l: &Layer<'_>,
-    first: usize,
-    n: usize,
-    v: &mut [f32],
-    m: &mut [f32],
-    stage: Stage,
-) {
+unsafe fn run_transforms<S: Simd>(l: &Layer<'_>, c: &mut Chunk<'_>, stage: Stage) {
     debug_assert_eq!(S::N, LANES);
-    for k in 0..n {
+    let (first, v, m) = (c.first, &mut *c.v, &*c.m);
+    for k in 0..c.n {
         let (ty, tx) = ((first + k) / l.tw, (first + k) % l.tw);
         match stage {
             Stage::Input => {
-                for c in (0..l.wg.cin).step_by(LANES) {
-                    input_tile::<S>(l, ty, tx, c, v.as_mut_ptr().add(k * l.wg.cin + c));
+                for ch in (0..l.wg.cin).step_by(LANES) {
+                    input_tile::<S>(l, ty, tx, ch, v.as_mut_ptr().add(k * l.wg.cin + ch));
                 }
             }
             Stage::Output => {
-                for c in (0..l.wg.cs).step_by(LANES) {
-                    output_tile::<S>(l, ty, tx, c, m.as_ptr().add(k * l.wg.cs + c));
+                for ch in (0..l.wg.cs).step_by(LANES) {
+                    output_tile::<S>(l, ty, tx, ch, m.as_ptr().add(k * l.wg.cs + ch));
                 }
             }
         }
