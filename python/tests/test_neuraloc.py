@@ -103,10 +103,13 @@ def test_every_path_gives_the_same_pose(room):
     array = np.frombuffer(rgb, dtype=np.uint8).reshape(h, w, 3)
     from_array = loc.localize(array)
     assert np.array_equal(from_path.T_world_cam, from_array.T_world_cam)
-    # With the previous answer as a prior.
+    # With the previous answer as a prior: the keyframes near it are searched first, so the pose
+    # may rest on other keyframes than retrieval's (this quick map: 1.9 cm apart, the prior's
+    # 0.2 cm from the truth and retrieval's 1.9), and is held to the truth instead.
     near = loc.localize(array, prior=from_path.T_world_cam)
     assert near.success and near.raw["prior"] is not None
-    assert np.linalg.norm(near.T_world_cam[:3, 3] - from_path.T_world_cam[:3, 3]) < 0.01
+    truth = truth_of(d / "room", "query/frame-000002")
+    assert np.linalg.norm(near.T_world_cam[:3, 3] - truth[:3, 3]) < 0.02
     # evaluate localizes the same way.
     results = neuraloc.evaluate(d / "room.nlmap", d / "room", out=d / "eval")
     assert results["queries"] == 3 and results["failures"] == 0
