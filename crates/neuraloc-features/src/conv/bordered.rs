@@ -270,6 +270,20 @@ impl BorderedConv {
                 });
             }
         }
+        // The maps' fields are public, so their storage is checked too: the kernels read it
+        // unchecked.
+        for m in std::iter::once(input).chain(post_add) {
+            let expected = (m.h + 2) * (m.w + 2) * m.c;
+            if m.data.len() != expected {
+                return Err(ConvError::Parameters(format!(
+                    "a bordered map of {}x{}x{} holds {} values, not {expected}",
+                    m.h,
+                    m.w,
+                    m.c,
+                    m.data.len()
+                )));
+            }
+        }
         let mut out = BorderedMap::with_buffer(oh, ow, self.cout_storage, buf);
         self.forward_into(input, post_add, &mut out, tile_isa(), Algorithm::Fastest);
         Ok(out)
@@ -710,5 +724,10 @@ mod tests {
             Some(&BorderedMap::zeros(4, 5, 4)),
         );
         assert!(matches!(e, Err(ConvError::Residual { .. })));
+        // A map whose storage does not match its size is refused, not read past its end.
+        let mut short = BorderedMap::zeros(4, 4, 2);
+        short.data.truncate(10);
+        let e = c.forward(&short, None).unwrap_err().to_string();
+        assert!(e.contains("4x4x2 holds 10 values, not 72"), "{e}");
     }
 }
