@@ -450,11 +450,11 @@ pub fn localize_features_near(
         ));
     }
 
-    // The query's global descriptor (VLAD: each descriptor's nearest centre) is part of
-    // retrieval, with or without a prior.
+    // Retrieval's time: the query's global descriptor (VLAD: each descriptor's nearest
+    // centre), the keyframes near a prior, and the ranking of the submaps' keyframes.
     let t = Instant::now();
     let global = query_global(map, q, m)?;
-    let global_ms = ms_since(t);
+    let near_prior = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k));
     let mut search = Search {
         map,
         q,
@@ -466,10 +466,9 @@ pub fn localize_features_near(
         posed: Vec::new(),
         unposed: None,
         tried: Vec::new(),
-        stage_ms: BTreeMap::new(),
+        stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
     };
-    if let Some((submap, near)) = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k)) {
-        search.stage_ms.insert("retrieval".into(), ms_since(t));
+    if let Some((submap, near)) = near_prior {
         if search.attempt(submap, near)? >= cfg.submap_confident_inliers {
             return Ok(finish(search.answer(Some(PriorOutcome::Kept))?, start));
         }
@@ -477,8 +476,7 @@ pub fn localize_features_near(
     let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
     let t = Instant::now();
     let attempts = submap_attempts(map, &global, cfg);
-    let retrieval_ms = ms_since(t) + if prior.is_none() { global_ms } else { 0.0 };
-    *search.stage_ms.entry("retrieval".into()).or_default() += retrieval_ms;
+    *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
     let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
         let mut out = search.template;
         out.stage_ms = search.stage_ms;
