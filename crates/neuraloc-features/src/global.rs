@@ -289,8 +289,8 @@ fn check_descriptors(data: &[f32], dim: usize) -> Result<(), GlobalError> {
 
 /// The squared distance of two rows, in eight independent partial sums: a single running sum
 /// is a chain of dependent additions the compiler may not reorder, eight fill a vector
-/// register (VLAD's query encoding, 2,048 x 64 distances of 64-d rows, went from about 11 ms to
-/// well under one).
+/// register (VLAD's query encoding, 2,048 x 64 distances of 64-d rows, went from about 6 ms of
+/// a warm query to about 1 with the assignments in parallel).
 #[inline]
 fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];

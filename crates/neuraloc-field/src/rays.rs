@@ -20,10 +20,10 @@ pub trait ContextImage: Send + Sync {
 
 /// Where the rays of a set find their context targets.
 ///
-/// A context feature is 256 floats (1 KB) against a pixel ray's 14 bytes of geometry and colour, so
-/// a frame's context rays are best kept as pixels into the frame's coarse feature map (a
-/// DeepLab map at stride 16 is a few hundred cells) and read when a batch is drawn: that keeps
-/// the training state of a frame near its geometry's size, and mapping's memory with it.
+/// A context feature is 256 floats (1 KB) against a pixel ray's 14 bytes of geometry and
+/// colour, so a frame's context rays are best kept as pixels into the frame's coarse feature
+/// map (a DeepLab map at stride 16 is a few hundred cells) and read when a batch is drawn: that
+/// keeps the training state of a frame near its geometry's size, and mapping's memory with it.
 #[derive(Clone, Default)]
 pub enum ContextTargets {
     /// The rays carry no context.
@@ -334,21 +334,18 @@ impl RaySet {
     /// Checks lengths and values; the error says what is wrong.
     pub(crate) fn validate(&self, desc_dim: usize, ctx_dim: usize) -> Result<(), String> {
         let n = self.len();
-        let bad = |m: String| Err(m);
         if self.depths.len() != n {
-            return bad(format!("{n} directions, {} depths", self.depths.len()));
+            return Err(format!("{n} directions, {} depths", self.depths.len()));
         }
         if self.origin.iter().any(|v| !v.is_finite()) {
-            return bad(format!("non-finite origin {:?}", self.origin));
+            return Err(format!("non-finite origin {:?}", self.origin));
         }
         if !self.colours.is_empty() && self.colours.len() != n {
-            return bad(format!("{} colours for {n} rays", self.colours.len()));
+            return Err(format!("{} colours for {n} rays", self.colours.len()));
         }
-        if let Err(m) = self.contexts.validate(n, ctx_dim) {
-            return bad(m);
-        }
+        self.contexts.validate(n, ctx_dim)?;
         if !self.descriptors.is_empty() && self.descriptors.len() != n * desc_dim {
-            return bad(format!(
+            return Err(format!(
                 "{} descriptor values for {n} rays x {desc_dim}",
                 self.descriptors.len()
             ));
@@ -356,21 +353,21 @@ impl RaySet {
         for i in 0..n {
             let d = self.direction(i);
             if d.iter().any(|v| !v.is_finite()) {
-                return bad(format!("ray {i} has a non-finite direction"));
+                return Err(format!("ray {i} has a non-finite direction"));
             }
             let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             if (norm - 1.0).abs() > 1e-3 {
-                return bad(format!("ray {i} direction has norm {norm}, expected 1"));
+                return Err(format!("ray {i} direction has norm {norm}, expected 1"));
             }
             if self.depths[i].is_nan() || self.depths[i] < 0.0 || self.depths[i].is_infinite() {
-                return bad(format!(
+                return Err(format!(
                     "ray {i} depth {} (0 marks no depth)",
                     self.depths[i]
                 ));
             }
         }
         if !self.descriptors.iter().all(|x| x.is_finite()) {
-            return bad("non-finite feature target".into());
+            return Err("non-finite feature target".into());
         }
         Ok(())
     }

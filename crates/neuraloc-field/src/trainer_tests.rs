@@ -509,13 +509,11 @@ fn through_camera(set: &RaySet) -> RaySet {
     let RayDirections::Stored(dirs) = &set.directions else {
         panic!("the test scene stores its directions");
     };
-    let mut out = RaySet::through_camera(set.origin, Arc::new(DirectionTable(dirs.clone())));
-    for (i, &depth) in set.depths.iter().enumerate() {
-        out.push_pixel(i as u32, depth);
-    }
     RaySet {
-        directions: out.directions,
-        depths: out.depths,
+        directions: RayDirections::Through {
+            camera: Arc::new(DirectionTable(dirs.clone())),
+            pixels: (0..dirs.len() as u32).collect(),
+        },
         ..set.clone()
     }
 }
@@ -543,9 +541,7 @@ fn directions_through_a_camera_train_exactly_like_stored_ones() {
     // A camera's rays are validated like stored ones: one that is not a unit vector is named.
     let mut bad = frames[0].clone();
     if let RayDirections::Through { camera, pixels } = &mut bad.pixels.directions {
-        let mut dirs: Vec<[f32; 3]> = (0..pixels.len())
-            .map(|i| camera.direction(pixels[i]))
-            .collect();
+        let mut dirs: Vec<[f32; 3]> = pixels.iter().map(|&p| camera.direction(p)).collect();
         dirs[9] = [0.0, 2.0, 0.0];
         *camera = Arc::new(DirectionTable(dirs));
     }

@@ -300,11 +300,11 @@ impl BorderedConv {
         algorithm: Algorithm,
     ) {
         let (oh, ow) = (out.h, out.w);
+        let (lo, hi) = match self.act {
+            BorderedActivation::Relu => (0.0, f32::INFINITY),
+            _ => (f32::NEG_INFINITY, f32::INFINITY),
+        };
         if let (Some(wg), Algorithm::Fastest) = (&self.winograd, algorithm) {
-            let clamp = match self.act {
-                BorderedActivation::Relu => (0.0, f32::INFINITY),
-                _ => (f32::NEG_INFINITY, f32::INFINITY),
-            };
             // SAFETY: the maps were checked by the caller: `input` is bordered `h x w x cin`,
             // `out` and `post_add` bordered `h x w x cout_storage` (stride 1, same size), the
             // bias has `cout_storage` values, and `isa` was detected.
@@ -314,7 +314,7 @@ impl BorderedConv {
                     &input.data,
                     (oh, ow),
                     &self.bias,
-                    clamp,
+                    (lo, hi),
                     post_add.map(|r| r.data.as_slice()),
                     &mut out.data,
                 )
@@ -330,10 +330,6 @@ impl BorderedConv {
         let taps: Vec<usize> = (0..self.k * self.k)
             .map(|t| ((base + t / self.k) * iw + base + t % self.k) * self.cin)
             .collect();
-        let (lo, hi) = match self.act {
-            BorderedActivation::Relu => (0.0, f32::INFINITY),
-            _ => (f32::NEG_INFINITY, f32::INFINITY),
-        };
         let rows = super::rows_per_task(oh, 1);
         let n_tasks = oh.div_ceil(rows);
         let dst = SendPtr(out.data.as_mut_ptr());
