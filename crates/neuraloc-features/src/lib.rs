@@ -14,6 +14,7 @@ pub mod image_input;
 pub mod keypoints;
 pub mod local;
 mod matmul;
+pub mod resample;
 pub mod retrieval;
 pub mod weights;
 pub mod xfeat;

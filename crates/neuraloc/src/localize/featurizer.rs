@@ -103,7 +103,7 @@ impl ModelFeaturizer {
         let input = if s < 1.0 {
             let w = ((image.width() as f32 * s).round() as u32).max(32);
             let h = ((image.height() as f32 * s).round() as u32).max(32);
-            small = image::imageops::resize(image, w, h, image::imageops::FilterType::Triangle);
+            small = neuraloc_features::resample::resize_triangle(image, w, h);
             &small
         } else {
             image

@@ -4,12 +4,12 @@
 //! assignment solver.
 //!
 //! This is a hot loop (thousands of keypoints against thousands of candidates per query).
-//! Descriptor cosines come from a matrix product per block of rows (the `gemm` crate,
-//! single-threaded inside, rayon over blocks, one scratch block per thread); each row keeps a
-//! shortlist of its best columns by descriptor (most of a row is skipped a chunk at a time);
-//! the 256-d context cosine is computed only on that shortlist, so the dense context product
-//! (4x the descriptor one) never happens. All inputs are L2-normalised row-major f32 slices,
-//! so dot products are cosines.
+//! Descriptor cosines come per block of rows from [`super::scores`] (the candidates packed once
+//! per graph, rayon over blocks, one scratch block per thread), with each row's maximum per
+//! panel of 16 candidates; each row keeps a shortlist of its best columns by descriptor (the
+//! panels whose maximum cannot reach it are skipped); the 256-d context cosine is computed
+//! only on that shortlist, so the dense context product (4x the descriptor one) never
+//! happens. All inputs are L2-normalised row-major f32 slices, so dot products are cosines.
 //!
 //! The shortlist is measured, not only cheaper: on the redkitchen quick split (50 queries, a
 //! 1,500-iteration VLAD map, 2026-12-14, under heavy machine load) the default 16 gave
@@ -20,22 +20,23 @@
 //! adds pairs that agree in region but not in point, and they compete in the assignment.
 
 use super::config::GraphConfig;
+pub(super) use super::scores::dot;
+use super::scores::{score_block, Panels, PANEL};
 use rayon::prelude::*;
 
-/// Rows of keypoints processed together, at most and at least. The matrix product packs the
-/// candidates anew for every block (a fifth of the stage's time at 64-row blocks, 2048 x 4500
-/// on 2 cores), so blocks are as large as keeping every thread busy allows: two blocks a
-/// thread, within these bounds (a 256-row block of 4,500 scores is 4.6 MB).
-const MIN_BLOCK_ROWS: usize = 64;
-const MAX_BLOCK_ROWS: usize = 256;
+/// Rows of keypoints scored and shortlisted together: two register tiles of
+/// [`super::scores`]. The block's scores (216 KB against 4,500 candidates) are still in L2 when
+/// its shortlists read them; a block of 256 rows (4.6 MB of scores) was read back from memory,
+/// and 48 rows already time slower than 6 to 24, which time alike (`neuraloc bench graph`).
+const BLOCK_ROWS: usize = 12;
 
 thread_local! {
-    /// A worker thread's block of scores, kept from query to query: allocated anew, a block
-    /// of a few MB was mapped, faulted in and zeroed per block and query (the localizing
-    /// commands give such blocks back to the system at once, see
-    /// `neuraloc_util::process::return_large_frees_promptly`), which cost the stage more
-    /// than the larger blocks saved.
-    static SCORES: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    /// A worker thread's block of scores and panel maxima, kept from query to query:
+    /// allocated anew, a block of a few MB was mapped, faulted in and zeroed per block and
+    /// query (the localizing commands give such blocks back to the system at once, see
+    /// `neuraloc_util::process::return_large_frees_promptly`).
+    static SCORES: std::cell::Cell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::Cell::new((Vec::new(), Vec::new())) };
 }
 
 /// Why a graph could not be built.
@@ -83,7 +84,7 @@ impl Side<'_> {
                 dim: self.ctx_dim,
             });
         }
-        if self.desc.iter().chain(self.ctx).any(|v| !v.is_finite()) {
+        if !all_finite(self.desc) || !all_finite(self.ctx) {
             return Err(GraphError::NonFinite { what });
         }
         Ok(rows)
@@ -159,36 +160,34 @@ pub fn build_graph(
     let shortlist = cfg.shortlist.max(cfg.edges_per_keypoint).min(n);
     let keep = cfg.edges_per_keypoint.min(shortlist);
     let d = query.desc_dim;
-    let block_rows = m
-        .div_ceil(2 * rayon::current_num_threads())
-        .clamp(MIN_BLOCK_ROWS, MAX_BLOCK_ROWS);
+    let panels = Panels::pack(map.desc, n, d);
+    let (np, stride) = (panels.panels(), panels.row_stride());
 
     // Each block returns its rows' edges, `keep` slots per row (unused slots have col u32::MAX),
     // so blocks can be stitched without knowing their counts in advance.
     let blocks: Vec<(Vec<u32>, Vec<f32>)> = query
         .desc
-        .par_chunks(block_rows * d)
+        .par_chunks(BLOCK_ROWS * d)
         .enumerate()
         .map_init(
-            || {
-                (
-                    Vec::with_capacity(shortlist + 1),
-                    ShortlistScratch::default(),
-                )
-            },
-            |(top, short), (b, qblk)| {
+            || (Vec::with_capacity(shortlist + 1), Vec::new()),
+            |(top, selected), (b, qblk)| {
                 let rows = qblk.len() / d;
-                let mut block = SCORES.take();
-                if block.len() < rows * n {
-                    block.resize(rows * n, 0.0);
+                let (mut sims, mut maxima) = SCORES.take();
+                if sims.len() < rows * stride {
+                    sims.resize(rows * stride, 0.0);
                 }
-                let sims = &mut block[..rows * n];
-                dot_block(qblk, map.desc, rows, n, d, sims);
+                if maxima.len() < rows * np {
+                    maxima.resize(rows * np, 0.0);
+                }
+                score_block(qblk, rows, &panels, &mut sims, &mut maxima);
                 let mut cols = vec![u32::MAX; rows * keep];
                 let mut scores = vec![f32::NEG_INFINITY; rows * keep];
                 for r in 0..rows {
-                    let i = b * block_rows + r;
-                    shortlist_row(&sims[r * n..(r + 1) * n], shortlist, top, short);
+                    let i = b * BLOCK_ROWS + r;
+                    let row = &sims[r * stride..r * stride + n];
+                    let row_maxima = &maxima[r * np..(r + 1) * np];
+                    shortlist_row(row, row_maxima, shortlist, top, selected);
                     // Re-score the shortlist with the context, filter, keep the best `keep`.
                     let mut k = 0;
                     let (rc, rs) = (&mut cols[r * keep..], &mut scores[r * keep..]);
@@ -212,7 +211,7 @@ pub fn build_graph(
                         }
                     }
                 }
-                SCORES.set(block);
+                SCORES.set((sims, maxima));
                 (cols, scores)
             },
         )
@@ -232,135 +231,60 @@ pub fn build_graph(
     Ok(g)
 }
 
-/// sims[r, j] = <q_r, c_j> for a block of query rows against all candidates.
-fn dot_block(q: &[f32], c: &[f32], rows: usize, n: usize, d: usize, out: &mut [f32]) {
-    debug_assert!(q.len() == rows * d && c.len() == n * d && out.len() == rows * n);
-    // SAFETY: the pointers and strides describe the three buffers checked above: q is
-    // [rows, d] row-major (column stride 1, row stride d), c read as its transpose [d, n]
-    // (column stride d, row stride 1), out [rows, n] row-major; `read_dst` false so out's
-    // previous contents are ignored.
-    unsafe {
-        gemm::gemm(
-            rows,
-            n,
-            d,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            q.as_ptr(),
-            1,
-            d as isize,
-            c.as_ptr(),
-            d as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
+/// Whether every value is finite, in one vectorised pass: `x * 0` is zero for a finite value
+/// and NaN otherwise, and a NaN survives the sum.
+fn all_finite(v: &[f32]) -> bool {
+    v.chunks(256)
+        .all(|c| c.iter().map(|&x| x * 0.0).sum::<f32>() == 0.0)
 }
 
-/// The dot product of two rows (a cosine when both are normalised).
-#[inline]
-pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight independent accumulators let the compiler keep a full vector register of partial
-    // sums per lane instead of one serial chain.
-    let mut acc = [0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let mut s: f32 = acc.iter().sum();
-    for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
-    }
-    s
-}
-
-/// Buffers [`shortlist_row`] reuses from row to row.
-#[derive(Default)]
-struct ShortlistScratch {
-    /// The maximum of each chunk of the row.
-    maxima: Vec<f32>,
-    /// The same, reordered to find their k-th largest.
-    selected: Vec<f32>,
-}
-
-/// The `k` largest values of a row with their columns, sorted descending, into `top`.
+/// The `k` largest values of a row with their columns, sorted descending (ties by column),
+/// into `top`; `maxima[c]` is the largest value of the row's `c`-th panel of [`PANEL`] columns
+/// and `selected` a scratch buffer.
 ///
-/// Scanning a row of thousands of scores value by value against the running k-th best costs
-/// as much as the matrix product that made it (random-looking scores enter the list about
-/// k ln(n / k) times, spread over the row). Instead the row's chunk maxima are taken first (a
-/// vectorised pass), and their k-th largest, T, bounds the answer from below: k chunks reach
-/// T, so k values do. A chunk whose maximum is below T holds none of the k best and is
-/// skipped; the at most k chunks left (plus ties) are read value by value, in column order.
-fn shortlist_row(row: &[f32], k: usize, top: &mut Vec<(f32, u32)>, scratch: &mut ShortlistScratch) {
-    const CHUNK: usize = 32;
+/// Reading a row of thousands of scores value by value would cost as much as the matrix
+/// product that made it. Instead the k-th largest panel maximum, T, bounds the answer from
+/// below: k panels reach T, so k values do, and every one of the k largest is at least T. Only
+/// the panels whose maximum reaches T (about k of them) are read, their values of at least T
+/// collected and the few collected sorted.
+fn shortlist_row(
+    row: &[f32],
+    maxima: &[f32],
+    k: usize,
+    top: &mut Vec<(f32, u32)>,
+    selected: &mut Vec<f32>,
+) {
+    debug_assert_eq!(maxima.len(), row.len().div_ceil(PANEL));
     top.clear();
     let k = k.min(row.len());
     if k == 0 {
         return;
     }
-    let ShortlistScratch { maxima, selected } = scratch;
-    maxima.clear();
-    maxima.extend(row.chunks(CHUNK).map(chunk_max));
     let bound = if maxima.len() > k {
-        selected.clone_from(maxima);
+        selected.clear();
+        selected.extend_from_slice(maxima);
         let (_, kth, _) = selected.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
         *kth
     } else {
         f32::NEG_INFINITY
     };
-    let mut floor = f32::NEG_INFINITY;
-    for (c, chunk) in row.chunks(CHUNK).enumerate() {
+    for (c, chunk) in row.chunks(PANEL).enumerate() {
         if maxima[c] < bound {
             continue;
         }
         for (o, &s) in chunk.iter().enumerate() {
-            let j = (c * CHUNK + o) as u32;
-            if top.len() < k {
-                top.push((s, j));
-                if top.len() == k {
-                    top.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
-                    floor = top[k - 1].0;
-                }
-            } else if s > floor {
-                // Insert into the sorted list, dropping the smallest.
-                let pos = top.partition_point(|e| e.0 >= s);
-                top.insert(pos, (s, j));
-                top.pop();
-                floor = top[k - 1].0;
+            if s >= bound {
+                top.push((s, (c * PANEL + o) as u32));
             }
         }
     }
-    // At least k values were read (k chunks, or the whole row when it has no more), so the
-    // list filled and was sorted in the loop.
-    debug_assert_eq!(top.len(), k);
-}
-
-/// The largest value of a short slice (finite values), in eight lanes the compiler keeps in
-/// one vector register.
-#[inline]
-fn chunk_max(v: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; 8];
-    let mut chunks = v.chunks_exact(8);
-    for c in &mut chunks {
-        for l in 0..8 {
-            lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
-        }
+    debug_assert!(top.len() >= k);
+    let by_score = |a: &(f32, u32), b: &(f32, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+    if top.len() > k {
+        top.select_nth_unstable_by(k - 1, by_score);
+        top.truncate(k);
     }
-    let mut m = f32::NEG_INFINITY;
-    for &x in lanes.iter().chain(chunks.remainder()) {
-        m = if x > m { x } else { m };
-    }
-    m
+    top.sort_unstable_by(by_score);
 }
 
 /// Inserts (j, s) into the descending lists of capacity `cols.len()` holding `*k` entries.
@@ -387,6 +311,12 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    fn panel_maxima(row: &[f32]) -> Vec<f32> {
+        row.chunks(PANEL)
+            .map(|c| c.iter().copied().fold(f32::NEG_INFINITY, f32::max))
+            .collect()
+    }
 
     fn random_unit(rng: &mut ChaCha8Rng, rows: usize, d: usize) -> Vec<f32> {
         let mut v: Vec<f32> = (0..rows * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
@@ -549,6 +479,14 @@ mod tests {
             Err(GraphError::NonFinite { .. })
         ));
         assert!(matches!(
+            build_graph(
+                s(&[1.0, 0.0], 2),
+                s(&[0.0, 1.0, f32::NEG_INFINITY, 0.0], 2),
+                &cfg
+            ),
+            Err(GraphError::NonFinite { .. })
+        ));
+        assert!(matches!(
             build_graph(s(&[1.0, 0.0, 0.0], 3), cs, &cfg),
             Err(GraphError::DescriptorDim { .. })
         ));
@@ -567,14 +505,15 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let row: Vec<f32> = (0..1000).map(|_| rng.gen()).collect();
         let mut top = Vec::new();
-        shortlist_row(&row, 10, &mut top, &mut ShortlistScratch::default());
+        shortlist_row(&row, &panel_maxima(&row), 10, &mut top, &mut Vec::new());
         let mut sorted = row.clone();
         sorted.sort_by(|a, b| b.total_cmp(a));
         assert_eq!(
             top.iter().map(|t| t.0).collect::<Vec<_>>(),
             sorted[..10].to_vec()
         );
-        shortlist_row(&row[..3], 10, &mut top, &mut ShortlistScratch::default());
+        let short = &row[..3];
+        shortlist_row(short, &panel_maxima(short), 10, &mut top, &mut Vec::new());
         assert_eq!(top.len(), 3);
         assert!(top[0].0 >= top[1].0 && top[1].0 >= top[2].0);
     }
@@ -593,16 +532,24 @@ mod tests {
                 .collect();
             want.sort_by(|a, b| b.0.total_cmp(&a.0));
             want.truncate(k);
-            shortlist_row(&row, k, &mut top, &mut ShortlistScratch::default());
+            shortlist_row(&row, &panel_maxima(&row), k, &mut top, &mut Vec::new());
             assert_eq!(top, want, "n {n}, k {k}");
             // Coarse values with many ties: the same values, whichever tied column is kept.
             let coarse: Vec<f32> = row.iter().map(|v| (v * 4.0).round() / 4.0).collect();
             let mut want: Vec<f32> = coarse.clone();
             want.sort_by(|a, b| b.total_cmp(a));
             want.truncate(k);
-            shortlist_row(&coarse, k, &mut top, &mut ShortlistScratch::default());
+            shortlist_row(
+                &coarse,
+                &panel_maxima(&coarse),
+                k,
+                &mut top,
+                &mut Vec::new(),
+            );
             assert_eq!(top.iter().map(|e| e.0).collect::<Vec<_>>(), want);
             assert!(top.iter().all(|&(s, j)| coarse[j as usize] == s));
+            // Ties are kept by column: the lowest columns of the k-th value.
+            assert!(top.windows(2).all(|w| w[0].0 > w[1].0 || w[0].1 < w[1].1));
         }
     }
 }

@@ -12,6 +12,7 @@ pub mod lru;
 pub mod maps;
 pub mod open;
 pub mod pipeline;
+pub mod scores;
 #[cfg(test)]
 mod tests;
 pub mod verify;
