@@ -37,9 +37,11 @@ impl BufferPool {
     /// buffer grow to the largest size asked for.)
     pub fn take(&self, n: usize) -> Vec<f32> {
         let mut kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
+        // Among those, one that already holds `n` values first: a kernel that writes every
+        // value then needs to clear none (`conv::Hwc::sized_in`).
         let fit = (0..kept.len())
             .filter(|&i| kept[i].capacity() >= n)
-            .min_by_key(|&i| kept[i].capacity());
+            .min_by_key(|&i| (kept[i].len() < n, kept[i].capacity()));
         fit.map(|i| kept.swap_remove(i)).unwrap_or_default()
     }
 

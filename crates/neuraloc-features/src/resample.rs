@@ -65,29 +65,26 @@ pub fn resize_triangle(image: &RgbImage, width: u32, height: u32) -> RgbImage {
     }
     let src = image.as_raw();
     let row_len = sw as usize * 3;
-
-    // Vertical: rows of `sw` pixels, `height` of them, in f32.
-    let mut tall = vec![0f32; height as usize * row_len];
-    for (out, taps) in tall.chunks_exact_mut(row_len).zip(axis_taps(sh, height)) {
+    let across = axis_taps(sw, width);
+    let mut out = vec![0u8; height as usize * width as usize * 3];
+    // One output row at a time: its vertical pass into one f32 row (in cache, not a
+    // megabyte-sized intermediate image), then the horizontal pass rounded to bytes.
+    let mut tall = vec![0f32; row_len];
+    for (orow, taps) in out
+        .chunks_exact_mut(width as usize * 3)
+        .zip(axis_taps(sh, height))
+    {
+        tall.fill(0.0);
         for (t, &w) in taps.weights.iter().enumerate() {
             let row = &src[(taps.first + t) * row_len..][..row_len];
-            for (acc, &p) in out.iter_mut().zip(row) {
+            for (acc, &p) in tall.iter_mut().zip(row) {
                 *acc += p as f32 * w;
             }
         }
-    }
-
-    // Horizontal, rounded to bytes.
-    let across = axis_taps(sw, width);
-    let mut out = vec![0u8; height as usize * width as usize * 3];
-    for (orow, trow) in out
-        .chunks_exact_mut(width as usize * 3)
-        .zip(tall.chunks_exact(row_len))
-    {
         for (px, taps) in orow.chunks_exact_mut(3).zip(&across) {
             let mut acc = [0f32; 3];
             for (t, &w) in taps.weights.iter().enumerate() {
-                let p = &trow[(taps.first + t) * 3..][..3];
+                let p = &tall[(taps.first + t) * 3..][..3];
                 for c in 0..3 {
                     acc[c] += p[c] * w;
                 }

@@ -97,12 +97,12 @@ impl DenseConv {
         self.forward_in(input, Vec::new())
     }
 
-    /// [`forward`](Self::forward) into `buf`'s storage (see [`Hwc::zeros_in`]).
+    /// [`forward`](Self::forward) into `buf`'s storage (see [`Hwc::sized_in`]).
     pub fn forward_in(&self, input: &Hwc, buf: Vec<f32>) -> Result<Hwc, ConvError> {
         check_input_channels(self.cin, input.channels)?;
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
-        let mut out = Hwc::zeros_in(oh, ow, self.cout, buf);
+        let mut out = Hwc::sized_in(oh, ow, self.cout, buf);
         let (lo, hi) = self.activation.bounds();
         let w = &self.window;
         if w.kh == 3

@@ -81,12 +81,12 @@ impl DepthwiseConv {
         self.forward_in(input, Vec::new())
     }
 
-    /// [`forward`](Self::forward) into `buf`'s storage (see [`Hwc::zeros_in`]).
+    /// [`forward`](Self::forward) into `buf`'s storage (see [`Hwc::sized_in`]).
     pub fn forward_in(&self, input: &Hwc, buf: Vec<f32>) -> Result<Hwc, ConvError> {
         check_input_channels(self.channels, input.channels)?;
         let geom = self.window.geometry(input.height, input.width)?;
         let (oh, ow) = (geom.y.output, geom.x.output);
-        let mut out = Hwc::zeros_in(oh, ow, self.channels, buf);
+        let mut out = Hwc::sized_in(oh, ow, self.channels, buf);
         let row_len = ow * self.channels;
         let rows = rows_per_task(oh, 1);
         let (lo, hi) = self.activation.bounds();

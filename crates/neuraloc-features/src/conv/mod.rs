@@ -125,6 +125,21 @@ impl Hwc {
         Self::zeros_in(height, width, channels, Vec::new())
     }
 
+    /// A map in `buf`'s storage for a kernel that writes every value: its values are
+    /// unspecified until then. Only the values `buf` does not already hold are zeroed, so a
+    /// pooled buffer of the right length is neither reallocated nor cleared (clearing
+    /// DeepLab's layer outputs was about 3 ms of CPU a query).
+    pub fn sized_in(height: usize, width: usize, channels: usize, mut buf: Vec<f32>) -> Self {
+        let n = height * width * channels;
+        buf.resize(n, 0.0);
+        Self {
+            height,
+            width,
+            channels,
+            data: buf,
+        }
+    }
+
     /// A zero-filled map in `buf`'s storage (its contents are overwritten; its capacity is
     /// reused, so a pooled buffer spares a fresh allocation).
     pub fn zeros_in(height: usize, width: usize, channels: usize, mut buf: Vec<f32>) -> Self {

@@ -83,7 +83,7 @@ impl PointwiseConv {
         self.forward_residual_in(input, residual, Vec::new())
     }
 
-    /// [`forward_residual`](Self::forward_residual) into `buf`'s storage (see [`Hwc::zeros_in`]).
+    /// [`forward_residual`](Self::forward_residual) into `buf`'s storage (see [`Hwc::sized_in`]).
     pub fn forward_residual_in(
         &self,
         input: &Hwc,
@@ -100,7 +100,7 @@ impl PointwiseConv {
                 });
             }
         }
-        let mut out = Hwc::zeros_in(h, w, self.cout, buf);
+        let mut out = Hwc::sized_in(h, w, self.cout, buf);
         // gemm packs the weights once per call: with large weights give each thread one
         // block (fewer repacks), with small ones several (better balance).
         let rows = if self.cin * self.cout >= 1 << 16 {

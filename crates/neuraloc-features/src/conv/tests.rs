@@ -277,3 +277,53 @@ fn a_map_in_reused_storage_holds_zeros_whatever_the_storage_held() {
     assert!(m.data.capacity() >= 64, "the storage was reused");
     assert_eq!(m, Hwc::zeros(2, 4, 4));
 }
+
+#[test]
+fn every_kernel_writes_every_output_value_of_reused_storage() {
+    // Storage full of NaN (and longer than needed) must give the same map as fresh storage:
+    // `Hwc::sized_in` leaves stale values in place for the kernels to overwrite.
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let poisoned = || vec![f32::NAN; 4096];
+    let x = random_map(&mut rng, 7, 9, 24);
+    for act in ACTS {
+        // Pointwise: tiled (whole vector blocks), direct (few inputs) and matrix-product paths.
+        for (cin, cout) in [(24, 32), (24, 13)] {
+            let xi = random_map(&mut rng, 7, 9, cin);
+            let l =
+                PointwiseConv::new(cin, cout, &random(&mut rng, cin * cout), None, act).unwrap();
+            let r = random_map(&mut rng, 7, 9, cout);
+            let fresh = l.forward_residual(&xi, Some(&r)).unwrap();
+            let reused = l.forward_residual_in(&xi, Some(&r), poisoned()).unwrap();
+            assert_eq!(fresh, reused, "pointwise {cin} -> {cout}");
+        }
+        let small = random_map(&mut rng, 7, 9, 3);
+        for (input, cout, k) in [(&x, 16, 3), (&small, 8, 3), (&x, 5, 5)] {
+            let cin = input.channels;
+            let w = random(&mut rng, cout * cin * k * k);
+            let l = DenseConv::new(
+                cin,
+                cout,
+                (k, k),
+                &w,
+                None,
+                (1, 1),
+                (1, 1),
+                Padding::Same,
+                act,
+            )
+            .unwrap();
+            assert_eq!(
+                l.forward(input).unwrap(),
+                l.forward_in(input, poisoned()).unwrap(),
+                "dense {cin} -> {cout}, {k}x{k}"
+            );
+        }
+        let w = random(&mut rng, 24 * 9);
+        let l =
+            DepthwiseConv::new(24, (3, 3), &w, None, (2, 2), (1, 1), Padding::Same, act).unwrap();
+        assert_eq!(
+            l.forward(&x).unwrap(),
+            l.forward_in(&x, poisoned()).unwrap()
+        );
+    }
+}
