@@ -4,10 +4,11 @@
 //! The values are exactly those of `image::imageops::resize(.., FilterType::Triangle)` (the
 //! tests compare every byte): the same taps and normalised weights, a vertical pass into f32
 //! and a horizontal one rounded to u8, each sum taken in the same order. Written here because
-//! that function reads every tap of every channel through the generic pixel interface and
-//! carries an alpha channel for RGB: about 5 ms to halve a 640 x 480 frame, a tenth of the
-//! context stage. Here the vertical pass runs along contiguous rows (vectorised) and only
-//! three channels are carried.
+//! that function reads every tap of every channel through the generic pixel interface,
+//! carries an alpha channel for RGB and holds the vertical pass as a whole f32 image: 4.8 % of
+//! a warm query's CPU under `perf` (about 6 ms), against 1.7 % here. Here the vertical pass of
+//! one output row runs along contiguous source rows (vectorised) into one f32 row, which the
+//! horizontal pass reads while it is in cache, and only three channels are carried.
 
 use image::RgbImage;
 
