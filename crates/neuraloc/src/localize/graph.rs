@@ -20,8 +20,7 @@
 //! adds pairs that agree in region but not in point, and they compete in the assignment.
 
 use super::config::GraphConfig;
-pub(super) use super::scores::dot;
-use super::scores::{score_block, Panels, PANEL};
+use super::scores::{dot, score_block, Panels, PANEL};
 use rayon::prelude::*;
 
 /// Rows of keypoints scored and shortlisted together: two register tiles of

@@ -17,7 +17,8 @@ use neuraloc_geometry::{Intrinsics, Pose};
 
 use super::candidates::Candidates;
 use super::config::GraphConfig;
-use super::graph::{dot, Side};
+use super::graph::Side;
+use super::scores::dot;
 
 /// Nearest depth (metres) at which a projected candidate counts: a point at or behind the
 /// camera centre has no image position.
