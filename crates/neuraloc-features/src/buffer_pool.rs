@@ -32,13 +32,13 @@ impl BufferPool {
         Self::new(0)
     }
 
-    /// A buffer with room for `n` values, contents unspecified: the smallest kept one that is
-    /// large enough, else a new empty one. (Growing a kept one instead would let every kept
-    /// buffer grow to the largest size asked for.)
+    /// A buffer with room for `n` values, contents unspecified: among the kept ones large
+    /// enough, the smallest that already holds `n` values (a kernel that writes every value
+    /// then clears none, see `conv::Hwc::sized_in`), else the smallest; else a new empty one.
+    /// (Growing a kept one instead would let every kept buffer grow to the largest size asked
+    /// for.)
     pub fn take(&self, n: usize) -> Vec<f32> {
         let mut kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
-        // Among those, one that already holds `n` values first: a kernel that writes every
-        // value then needs to clear none (`conv::Hwc::sized_in`).
         let fit = (0..kept.len())
             .filter(|&i| kept[i].capacity() >= n)
             .min_by_key(|&i| (kept[i].len() < n, kept[i].capacity()));

@@ -181,7 +181,9 @@ impl XFeatNet {
     ) -> BorderedMap {
         let layer = &self.layers[name];
         let (h, w) = layer.output_size(x.h, x.w);
-        let buf = self.pool.take((h + 2) * (w + 2) * layer.out_storage());
+        let buf = self
+            .pool
+            .take(BorderedMap::storage_len(h, w, layer.out_storage()));
         layer
             .forward_with_buffer(x, post_add, buf)
             .expect("XFeat's layers are chained with matching shapes")
@@ -227,9 +229,18 @@ impl XFeatNet {
             "XFeat input must be 1 x H x W with H, W multiples of 32"
         );
         let (h, w) = (grey.h, grey.w);
-        let x = ops::instance_norm(&grey.data, h, w, self.pool.take((h + 2) * (w + 2)));
-        let pooled = ops::avg_pool(&x, 4, self.pool.take((h / 4 + 2) * (w / 4 + 2)));
-        let buf = self.pool.take((h / 8 + 2) * (w / 8 + 2) * 64);
+        let x = ops::instance_norm(
+            &grey.data,
+            h,
+            w,
+            self.pool.take(BorderedMap::storage_len(h, w, 1)),
+        );
+        let pooled = ops::avg_pool(
+            &x,
+            4,
+            self.pool.take(BorderedMap::storage_len(h / 4, w / 4, 1)),
+        );
+        let buf = self.pool.take(BorderedMap::storage_len(h / 8, w / 8, 64));
         let unfolded = ops::pixel_unshuffle(&x, 8, buf);
         let skip = self.run("skip1.1", &pooled, None);
         let x1 = self.run_seq(&["block1.0", "block1.1", "block1.2"], &x);

@@ -36,13 +36,18 @@ pub struct BorderedMap {
 }
 
 impl BorderedMap {
+    /// Values in the storage of an `h x w x c` map: its interior and the one-pixel border.
+    pub fn storage_len(h: usize, w: usize, c: usize) -> usize {
+        (h + 2) * (w + 2) * c
+    }
+
     /// A zero map (border and interior).
     pub fn zeros(h: usize, w: usize, c: usize) -> Self {
         Self {
             h,
             w,
             c,
-            data: vec![0.0; (h + 2) * (w + 2) * c],
+            data: vec![0.0; Self::storage_len(h, w, c)],
         }
     }
 
@@ -50,7 +55,7 @@ impl BorderedMap {
     /// interior is left as it was, for a producer that overwrites every interior value.
     pub fn with_buffer(h: usize, w: usize, c: usize, mut buf: Vec<f32>) -> Self {
         let row = (w + 2) * c;
-        buf.resize((h + 2) * row, 0.0);
+        buf.resize(Self::storage_len(h, w, c), 0.0);
         buf[..row].fill(0.0);
         buf[(h + 1) * row..].fill(0.0);
         for y in 1..=h {
@@ -273,7 +278,7 @@ impl BorderedConv {
         // The maps' fields are public, so their storage is checked too: the kernels read it
         // unchecked.
         for m in std::iter::once(input).chain(post_add) {
-            let expected = (m.h + 2) * (m.w + 2) * m.c;
+            let expected = BorderedMap::storage_len(m.h, m.w, m.c);
             if m.data.len() != expected {
                 return Err(ConvError::Parameters(format!(
                     "a bordered map of {}x{}x{} holds {} values, not {expected}",
