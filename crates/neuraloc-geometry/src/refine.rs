@@ -2,6 +2,10 @@
 //! over SE(3) with a left perturbation (`p' = Exp(omega) p + v`, six parameters, see
 //! [`CamFromWorld::left_update`]). Written by hand because it is a 6x6 problem whose cost is
 //! the residual loop; a generic solver crate would add dependencies and allocation for nothing.
+//! That loop reads the correspondences gathered once into four-lane structure of arrays (AVX2
+//! where the CPU has it), and one pass gives a pose's cost and its normal equations: RANSAC's
+//! refinements took 4.7-5.2 ms of a redkitchen query's PnP before and 3.4-3.8 ms after
+//! (`neuraloc bench localize`, 2026-12-24), and each is a serial stage of the query.
 //!
 //! Residuals are in pixels: `(fx (x/z - u_n), fy (y/z - v_n))` with normalised observations, so
 //! that non-square pixels are weighted correctly and the loss scale is a pixel distance.
@@ -88,9 +92,10 @@ pub struct Refined {
 }
 
 /// Pixel residual of one point and its Jacobian with respect to (omega, v); `None` when the
-/// point is not in front of the camera.
-#[inline]
-pub(crate) fn residual_jacobian(
+/// point is not in front of the camera. The per-point reference that the tests check against
+/// finite differences and the lanes of [`Residuals::evaluate`] against.
+#[cfg(test)]
+fn residual_jacobian(
     pose: &CamFromWorld,
     x: &Vector3<f64>,
     obs: [f64; 2],
@@ -123,68 +128,203 @@ pub(crate) fn residual_jacobian(
     Some((r, [ju, jv]))
 }
 
-/// What a refinement fits: the correspondences in `subset` (normalised observations matched to
-/// world points), the focal lengths that turn normalised residuals into pixels, and the loss.
-struct Residuals<'a> {
-    normalised: &'a [[f64; 2]],
-    world: &'a [Vector3<f64>],
-    subset: &'a [usize],
+/// Correspondences per lane group of the refinement's loop: four f64 lanes, one AVX2 register.
+const LANES: usize = 4;
+
+/// What a refinement fits, gathered once from `subset` into contiguous lanes (world points and
+/// normalised observations, structure of arrays, padded to whole lane groups with lanes that
+/// count for nothing), with the focal lengths that turn normalised residuals into pixels and
+/// the loss. Gathering costs one pass; every iteration then reads the points in order.
+struct Residuals {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    u: Vec<f64>,
+    v: Vec<f64>,
+    /// 1 for a correspondence, 0 for padding.
+    real: Vec<f64>,
     fx: f64,
     fy: f64,
     loss: RobustLoss,
 }
 
-impl Residuals<'_> {
-    /// Robust cost of a pose (points behind the camera are skipped).
-    fn cost(&self, pose: &CamFromWorld) -> f64 {
-        let (fx, fy) = (self.fx, self.fy);
-        let mut cost = 0.0;
-        for &i in self.subset {
-            let p = pose.r * self.world[i] + pose.t;
-            if !(p.z > 1e-12) {
-                continue;
-            }
-            let du = fx * (p.x / p.z - self.normalised[i][0]);
-            let dv = fy * (p.y / p.z - self.normalised[i][1]);
-            cost += self.loss.rho(du * du + dv * dv);
-        }
-        cost
-    }
+/// The robust cost of a pose and, when asked for, its Gauss-Newton normal equations.
+#[derive(Clone, Copy)]
+struct Evaluation {
+    cost: f64,
+    /// Upper triangle of `J^T W J`, row by row.
+    h: [f64; 21],
+    /// `J^T W r`.
+    g: [f64; 6],
+}
 
-    /// Gauss-Newton normal equations `J^T W J` and `J^T W r` (IRLS weights from the loss),
-    /// accumulated as an upper triangle in plain arrays: this loop is the refinement's cost.
-    fn normal_equations(&self, pose: &CamFromWorld) -> (Matrix6<f64>, Vector6<f64>) {
-        let mut h = [0.0f64; 21];
-        let mut g = [0.0f64; 6];
-        for &i in self.subset {
-            let Some((r, j)) =
-                residual_jacobian(pose, &self.world[i], self.normalised[i], self.fx, self.fy)
-            else {
-                continue;
-            };
-            let w = self.loss.weight(r[0] * r[0] + r[1] * r[1]);
-            for (row, res) in j.iter().zip(r) {
-                let mut k = 0;
-                for a in 0..6 {
-                    let wa = w * row[a];
-                    g[a] += wa * res;
-                    for rb in &row[a..] {
-                        h[k] += wa * rb;
-                        k += 1;
-                    }
-                }
-            }
-        }
+impl Evaluation {
+    fn normal_equations(&self) -> (Matrix6<f64>, Vector6<f64>) {
         let mut hm = Matrix6::zeros();
         let mut k = 0;
         for a in 0..6 {
             for b in a..6 {
-                hm[(a, b)] = h[k];
-                hm[(b, a)] = h[k];
+                hm[(a, b)] = self.h[k];
+                hm[(b, a)] = self.h[k];
                 k += 1;
             }
         }
-        (hm, Vector6::from_column_slice(&g))
+        (hm, Vector6::from_column_slice(&self.g))
+    }
+}
+
+impl Residuals {
+    fn gather(
+        normalised: &[[f64; 2]],
+        world: &[Vector3<f64>],
+        subset: &[usize],
+        fx: f64,
+        fy: f64,
+        loss: RobustLoss,
+    ) -> Self {
+        let n = subset.len().div_ceil(LANES) * LANES;
+        let mut r = Self {
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+            u: Vec::with_capacity(n),
+            v: Vec::with_capacity(n),
+            real: Vec::with_capacity(n),
+            fx,
+            fy,
+            loss,
+        };
+        for &i in subset {
+            let (w, o) = (&world[i], normalised[i]);
+            r.x.push(w.x);
+            r.y.push(w.y);
+            r.z.push(w.z);
+            r.u.push(o[0]);
+            r.v.push(o[1]);
+            r.real.push(1.0);
+        }
+        for c in [
+            &mut r.x,
+            &mut r.y,
+            &mut r.z,
+            &mut r.u,
+            &mut r.v,
+            &mut r.real,
+        ] {
+            c.resize(n, 0.0);
+        }
+        r
+    }
+
+    /// Robust cost of `pose` (points behind the camera are skipped) and, with `normal`, the
+    /// normal equations there (IRLS weights from the loss): one pass over the points, which
+    /// is the refinement's cost. The accepted step's evaluation serves the next iteration, so
+    /// a point is projected once per iteration, not twice.
+    fn evaluate(&self, pose: &CamFromWorld, normal: bool) -> Evaluation {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has AVX2 and FMA.
+                return unsafe { self.evaluate_avx2(pose, normal) };
+            }
+        }
+        self.evaluate_lanes(pose, normal)
+    }
+
+    /// The same loop compiled for AVX2: four lanes in one register. No operation is fused
+    /// (Rust never contracts `a * b + c` into an FMA), so both paths give the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn evaluate_avx2(&self, pose: &CamFromWorld, normal: bool) -> Evaluation {
+        self.evaluate_lanes(pose, normal)
+    }
+
+    #[inline(always)]
+    fn evaluate_lanes(&self, pose: &CamFromWorld, normal: bool) -> Evaluation {
+        let (r, t) = (&pose.r, &pose.t);
+        let (fx, fy) = (self.fx, self.fy);
+        // Per-lane partial sums, added up in a fixed order at the end.
+        let mut cost = [0.0f64; LANES];
+        let mut h = [[0.0f64; LANES]; 21];
+        let mut g = [[0.0f64; LANES]; 6];
+        let groups = self.x.len() / LANES;
+        for c in 0..groups {
+            let at = |v: &[f64]| -> [f64; LANES] { v[c * LANES..][..LANES].try_into().unwrap() };
+            let (x, y, z) = (at(&self.x), at(&self.y), at(&self.z));
+            let (u, v, real) = (at(&self.u), at(&self.v), at(&self.real));
+            let mut s = [0.0; LANES];
+            let mut ru = [0.0; LANES];
+            let mut rv = [0.0; LANES];
+            let mut xp = [0.0; LANES];
+            let mut yp = [0.0; LANES];
+            let mut iz = [0.0; LANES];
+            let mut live = [false; LANES];
+            for l in 0..LANES {
+                let px = r[(0, 0)] * x[l] + r[(0, 1)] * y[l] + r[(0, 2)] * z[l] + t.x;
+                let py = r[(1, 0)] * x[l] + r[(1, 1)] * y[l] + r[(1, 2)] * z[l] + t.y;
+                let pz = r[(2, 0)] * x[l] + r[(2, 1)] * y[l] + r[(2, 2)] * z[l] + t.z;
+                // A lane behind the camera, or padding, adds exact zeros.
+                live[l] = pz > 1e-12 && real[l] > 0.0;
+                iz[l] = if live[l] { 1.0 / pz } else { 0.0 };
+                xp[l] = px * iz[l];
+                yp[l] = py * iz[l];
+                ru[l] = if live[l] { fx * (xp[l] - u[l]) } else { 0.0 };
+                rv[l] = if live[l] { fy * (yp[l] - v[l]) } else { 0.0 };
+                s[l] = ru[l] * ru[l] + rv[l] * rv[l];
+            }
+            for l in 0..LANES {
+                if live[l] {
+                    cost[l] += self.loss.rho(s[l]);
+                }
+            }
+            if !normal {
+                continue;
+            }
+            let mut w = [0.0; LANES];
+            for l in 0..LANES {
+                w[l] = if live[l] { self.loss.weight(s[l]) } else { 0.0 };
+            }
+            // The two Jacobian rows, entry by entry over the lanes (see `residual_jacobian`).
+            let mut ju = [[0.0; LANES]; 6];
+            let mut jv = [[0.0; LANES]; 6];
+            for l in 0..LANES {
+                let (a, b, i) = (xp[l], yp[l], iz[l]);
+                ju[0][l] = -fx * a * b;
+                ju[1][l] = fx * (1.0 + a * a);
+                ju[2][l] = -fx * b;
+                ju[3][l] = fx * i;
+                ju[4][l] = 0.0;
+                ju[5][l] = -fx * a * i;
+                jv[0][l] = -fy * (1.0 + b * b);
+                jv[1][l] = fy * a * b;
+                jv[2][l] = fy * a;
+                jv[3][l] = 0.0;
+                jv[4][l] = fy * i;
+                jv[5][l] = -fy * b * i;
+            }
+            let mut k = 0;
+            for a in 0..6 {
+                let mut wu = [0.0; LANES];
+                let mut wv = [0.0; LANES];
+                for l in 0..LANES {
+                    wu[l] = w[l] * ju[a][l];
+                    wv[l] = w[l] * jv[a][l];
+                    g[a][l] += wu[l] * ru[l] + wv[l] * rv[l];
+                }
+                for b in a..6 {
+                    for l in 0..LANES {
+                        h[k][l] += wu[l] * ju[b][l] + wv[l] * jv[b][l];
+                    }
+                    k += 1;
+                }
+            }
+        }
+        let sum = |p: &[f64; LANES]| (p[0] + p[1]) + (p[2] + p[3]);
+        Evaluation {
+            cost: sum(&cost),
+            h: std::array::from_fn(|k| sum(&h[k])),
+            g: std::array::from_fn(|a| sum(&g[a])),
+        }
     }
 }
 
@@ -198,21 +338,15 @@ pub fn refine_pose(
     fy: f64,
     config: &RefineConfig,
 ) -> Refined {
-    let residuals = Residuals {
-        normalised,
-        world,
-        subset,
-        fx,
-        fy,
-        loss: config.loss,
-    };
+    let residuals = Residuals::gather(normalised, world, subset, fx, fy, config.loss);
     let mut pose = *initial;
-    let mut cost = residuals.cost(&pose);
+    let mut at = residuals.evaluate(&pose, true);
+    let mut cost = at.cost;
     let mut lambda = 1e-4;
     let mut iterations = 0;
     while iterations < config.max_iterations {
         iterations += 1;
-        let (h, g) = residuals.normal_equations(&pose);
+        let (h, g) = at.normal_equations();
         if g.amax() < config.gradient_tolerance {
             break;
         }
@@ -231,20 +365,23 @@ pub fn refine_pose(
             let omega = Vector3::new(step[0], step[1], step[2]);
             let v = Vector3::new(step[3], step[4], step[5]);
             let candidate = pose.left_update(&omega, &v);
-            let new_cost = residuals.cost(&candidate);
-            if new_cost.is_finite() && new_cost <= cost {
-                accepted = Some((candidate, new_cost, step.amax()));
+            // The normal equations come with the cost: a step is accepted far more often
+            // than not, and the next iteration needs them at the accepted pose.
+            let e = residuals.evaluate(&candidate, iterations < config.max_iterations);
+            if e.cost.is_finite() && e.cost <= cost {
+                accepted = Some((candidate, e, step.amax()));
                 lambda = (lambda * 0.1).max(1e-12);
                 break;
             }
             lambda *= 10.0;
         }
-        let Some((candidate, new_cost, step_size)) = accepted else {
+        let Some((candidate, e, step_size)) = accepted else {
             break;
         };
-        let decrease = cost - new_cost;
+        let decrease = cost - e.cost;
         pose = candidate;
-        cost = new_cost;
+        cost = e.cost;
+        at = e;
         let scale = 1.0 + pose.t.amax();
         if step_size < config.step_tolerance * scale || decrease <= 1e-12 * cost {
             break;
@@ -316,6 +453,104 @@ mod tests {
                         "point {i} param {k} row {c}: fd {fd} analytic {an}"
                     );
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn one_pass_gives_the_per_point_cost_and_normal_equations() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // 23 points: whole lane groups and a partial one; two of them behind the camera.
+        let (truth, norm, mut world) = problem(&mut rng, 23, 0.01);
+        for i in [4, 17] {
+            world[i] = truth.r.transpose() * (Vector3::new(0.1, 0.2, -1.0) - truth.t);
+        }
+        let subset: Vec<usize> = (0..23).rev().collect();
+        let (fx, fy) = (520.0, 540.0);
+        for loss in [
+            RobustLoss::Trivial,
+            RobustLoss::Huber(1.0),
+            RobustLoss::Cauchy(2.0),
+        ] {
+            let r = Residuals::gather(&norm, &world, &subset, fx, fy, loss);
+            let e = r.evaluate(&truth, true);
+            let (mut cost, mut h, mut g) = (0.0, Matrix6::<f64>::zeros(), Vector6::<f64>::zeros());
+            let mut used = 0;
+            for &i in &subset {
+                let Some((res, jac)) = residual_jacobian(&truth, &world[i], norm[i], fx, fy) else {
+                    continue;
+                };
+                used += 1;
+                let s = res[0] * res[0] + res[1] * res[1];
+                cost += loss.rho(s);
+                let w = loss.weight(s);
+                for (row, rr) in jac.iter().zip(res) {
+                    let j = Vector6::from_column_slice(row);
+                    h += w * j * j.transpose();
+                    g += w * rr * j;
+                }
+            }
+            assert_eq!(used, 21);
+            let (eh, eg) = e.normal_equations();
+            // Sums in another order: equal to rounding, relative to the largest entry (an
+            // entry may be a sum of terms that cancel).
+            let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-12 * (1.0 + scale);
+            assert!(
+                close(e.cost, cost, cost),
+                "{loss:?}: cost {} against {cost}",
+                e.cost
+            );
+            for k in 0..36 {
+                let scale = h.amax();
+                assert!(
+                    close(eh[k], h[k], scale),
+                    "{loss:?}: H[{k}] {} against {}",
+                    eh[k],
+                    h[k]
+                );
+            }
+            for k in 0..6 {
+                let scale = g.amax();
+                assert!(
+                    close(eg[k], g[k], scale),
+                    "{loss:?}: g[{k}] {} against {}",
+                    eg[k],
+                    g[k]
+                );
+            }
+            assert_eq!(r.evaluate(&truth, false).cost, e.cost);
+            // The robust cost's gradient is 2 J^T W r with the IRLS weights, checked by central
+            // differences of the evaluated cost at a pose off the optimum.
+            let off = truth.left_update(
+                &Vector3::new(0.01, -0.02, 0.015),
+                &Vector3::new(0.02, 0.01, -0.03),
+            );
+            let e_off = r.evaluate(&off, true);
+            for k in 0..6 {
+                let step = 1e-6;
+                let mut d = [0.0; 6];
+                d[k] = step;
+                let moved = |sign: f64| {
+                    off.left_update(
+                        &Vector3::new(sign * d[0], sign * d[1], sign * d[2]),
+                        &Vector3::new(sign * d[3], sign * d[4], sign * d[5]),
+                    )
+                };
+                let fd = (r.evaluate(&moved(1.0), false).cost
+                    - r.evaluate(&moved(-1.0), false).cost)
+                    / (2.0 * step);
+                let an = 2.0 * e_off.g[k];
+                assert!(
+                    (fd - an).abs() < 1e-4 * (1.0 + an.abs()),
+                    "{loss:?}: gradient {k}: finite differences {fd}, analytic {an}"
+                );
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                let portable = r.evaluate_lanes(&truth, true);
+                assert_eq!(portable.cost.to_bits(), e.cost.to_bits());
+                assert_eq!(portable.h.map(f64::to_bits), e.h.map(f64::to_bits));
+                assert_eq!(portable.g.map(f64::to_bits), e.g.map(f64::to_bits));
             }
         }
     }
