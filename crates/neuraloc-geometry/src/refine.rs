@@ -3,9 +3,9 @@
 //! [`CamFromWorld::left_update`]). Written by hand because it is a 6x6 problem whose cost is
 //! the residual loop; a generic solver crate would add dependencies and allocation for nothing.
 //! That loop reads the correspondences gathered once into four-lane structure of arrays (AVX2
-//! where the CPU has it), and one pass gives a pose's cost and its normal equations: RANSAC's
-//! refinements took 4.7-5.2 ms of a redkitchen query's PnP before and 3.4-3.8 ms after
-//! (`neuraloc bench localize`, 2026-12-24), and each is a serial stage of the query.
+//! where the CPU has it), and one pass gives a pose's cost and its normal equations. With
+//! them, the PnP stage of a redkitchen query went from 4.7-5.2 to 3.4-3.8 ms (`neuraloc bench
+//! localize`, 2026-12-24): the refinements are most of RANSAC's time, on one core.
 //!
 //! Residuals are in pixels: `(fx (x/z - u_n), fy (y/z - v_n))` with normalised observations, so
 //! that non-square pixels are weighted correctly and the loss scale is a pixel distance.
