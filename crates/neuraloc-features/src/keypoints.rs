@@ -220,7 +220,7 @@ pub enum Interp {
 }
 
 /// A dense map stored pixel-major (H x W x C) so that sampling reads contiguous channels.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct DenseMap {
     pub c: usize,
     pub h: usize,

@@ -13,7 +13,7 @@ use crate::matmul::matmul_transposed;
 /// A dense, per-pixel L2-normalised descriptor map, pixel-major (h x w x dim). Map pixel
 /// `(i, j)` is centred on colour-image pixel `((j + 0.5) * stride_x - 0.5, (i + 0.5) *
 /// stride_y - 0.5)`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct DenseDescriptors {
     pub map: DenseMap,
     pub stride_x: f32,
@@ -99,6 +99,12 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn descriptor_dim(&self) -> usize;
     /// Features of `image` (whose size `RgbImage` has already checked).
     fn extract(&self, image: &RgbImage) -> LocalFeatures;
+    /// Takes back the dense descriptor map of an `extract` whose caller no longer needs it,
+    /// for an extractor that keeps its buffers from frame to frame (a megabyte at VGA,
+    /// otherwise mapped and faulted in anew for every query). The default drops it.
+    fn recycle(&self, dense: DenseDescriptors) {
+        drop(dense);
+    }
 }
 
 /// Mutual nearest neighbours between two descriptor sets (`n x dim`, unit rows) by cosine

@@ -288,8 +288,10 @@ impl XFeatNet {
 }
 
 /// The first `c` channels of a bordered map's interior as a pixel-major dense map.
-fn dense_from_bordered(m: &BorderedMap, c: usize) -> DenseMap {
-    let mut data = vec![0.0f32; m.h * m.w * c];
+fn dense_from_bordered(m: &BorderedMap, c: usize, mut data: Vec<f32>) -> DenseMap {
+    // Every value is written below: a kept buffer is only sized, not cleared.
+    data.resize(m.h * m.w * c, 0.0);
+    data.truncate(m.h * m.w * c);
     data.par_chunks_mut(m.w * c)
         .enumerate()
         .for_each(|(y, dst)| {
@@ -455,13 +457,18 @@ impl LocalFeatureExtractor for XFeat {
             |cx, cy| out.logits.offset(cx, cy),
             self.net.pool.take(hf * wf * 64),
         );
-        let reliability = dense_from_bordered(&out.heatmap, 1);
-        let dense = dense_from_bordered(&out.feats, 64);
+        let reliability = dense_from_bordered(&out.heatmap, 1, Vec::new());
+        let dense_len = out.feats.h * out.feats.w * 64;
+        let dense = dense_from_bordered(&out.feats, 64, self.net.pool.take(dense_len));
         self.net.recycle(out);
         let mut f = self.detect_maps(kp_prob, &reliability, dense, x.w, x.h, sx, sy);
         self.net.pool.give(x.data);
         f.image_width = image.width;
         f.image_height = image.height;
         f
+    }
+
+    fn recycle(&self, dense: DenseDescriptors) {
+        self.net.pool.give(dense.map.data);
     }
 }

@@ -52,12 +52,17 @@ fn extraction_is_the_same_frame_after_frame_with_kept_buffers() {
     let full = RgbImage::from_image(&full, "full").unwrap();
     let small = RgbImage::from_image(&small, "small").unwrap();
     // The first pass of each size runs on fresh buffers; the later ones on kept ones, of the
-    // other size in between.
+    // other size in between, and on the dense maps given back (unlike the intermediate maps,
+    // they leave with the features: a query gives them back through `recycle`).
     let first_full = xfeat.extract(&full);
     let first_small = xfeat.extract(&small);
     assert!(first_full.keypoints.len() > 1000);
     for _ in 0..2 {
-        assert_eq!(xfeat.extract(&full), first_full);
-        assert_eq!(xfeat.extract(&small), first_small);
+        let again = xfeat.extract(&full);
+        assert_eq!(again, first_full);
+        xfeat.recycle(again.dense);
+        let again = xfeat.extract(&small);
+        assert_eq!(again, first_small);
+        xfeat.recycle(again.dense);
     }
 }

@@ -141,8 +141,11 @@ impl QueryFeaturizer for ModelFeaturizer {
             },
             || run_context.then(|| self.context_map(image)),
         );
-        let (local, local_ms) = local?;
+        let (mut local, local_ms) = local?;
         stage_ms.insert("features.local".into(), local_ms);
+        // A query needs the keypoints' descriptors only: the dense map goes back to the
+        // extractor's buffers.
+        self.local.recycle(std::mem::take(&mut local.dense));
         let Some(context) = context else {
             return Ok(QueryFeatures {
                 keypoints: local.keypoints,
@@ -166,7 +169,10 @@ impl QueryFeaturizer for ModelFeaturizer {
         let dc = cmap.channels();
         let mut ctx = Vec::new();
         if need_context {
-            ctx = vec![0f32; local.len() * dc];
+            // Sampling writes every value; the buffer comes back through `recycle`.
+            ctx = self.context_buffers.take(local.len() * dc);
+            ctx.resize(local.len() * dc, 0.0);
+            ctx.truncate(local.len() * dc);
             for (kp, out) in local.keypoints.iter().zip(ctx.chunks_mut(dc)) {
                 // Pixel centres keep their meaning under the resize: u -> (u + 0.5) s - 0.5.
                 let u = (kp[0] as f64 + 0.5) * sx - 0.5;
@@ -189,5 +195,9 @@ impl QueryFeaturizer for ModelFeaturizer {
             global,
             stage_ms,
         })
+    }
+
+    fn recycle(&self, features: QueryFeatures) {
+        self.context_buffers.give(features.ctx);
     }
 }

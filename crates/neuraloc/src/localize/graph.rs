@@ -36,6 +36,8 @@ thread_local! {
     /// `neuraloc_util::process::return_large_frees_promptly`).
     static SCORES: std::cell::Cell<(Vec<f32>, Vec<f32>)> =
         const { std::cell::Cell::new((Vec::new(), Vec::new())) };
+    /// The packed candidates' storage of the graphs built on this thread, kept likewise.
+    static PANELS: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
 /// Why a graph could not be built.
@@ -159,7 +161,7 @@ pub fn build_graph(
     let shortlist = cfg.shortlist.max(cfg.edges_per_keypoint).min(n);
     let keep = cfg.edges_per_keypoint.min(shortlist);
     let d = query.desc_dim;
-    let panels = Panels::pack(map.desc, n, d);
+    let panels = Panels::pack_into(map.desc, n, d, PANELS.take());
     let (np, stride) = (panels.panels(), panels.row_stride());
 
     // Each block returns its rows' edges, `keep` slots per row (unused slots have col u32::MAX),
@@ -216,6 +218,7 @@ pub fn build_graph(
         )
         .collect();
 
+    PANELS.set(panels.into_storage());
     for (cols, scores) in blocks {
         for (row_c, row_s) in cols.chunks(keep).zip(scores.chunks(keep)) {
             for (&c, &s) in row_c.iter().zip(row_s) {

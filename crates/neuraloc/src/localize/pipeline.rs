@@ -204,6 +204,12 @@ pub trait QueryFeaturizer: Send + Sync {
         k: &Intrinsics,
         need_context: bool,
     ) -> Result<QueryFeatures, LocalizeError>;
+
+    /// Takes back the features of a query that is done with them, for a featurizer that
+    /// keeps its buffers from query to query. The default drops them.
+    fn recycle(&self, features: QueryFeatures) {
+        drop(features);
+    }
 }
 
 /// One 2D-3D match that PnP was given: what `evaluate --dump-matches` writes, to study where
@@ -338,6 +344,7 @@ pub fn localize_image_near(
     for (name, ms) in &q.stage_ms {
         out.stage_ms.insert(name.clone(), *ms);
     }
+    featurizer.recycle(q);
     out.total_ms = ms_since(start);
     Ok(out)
 }

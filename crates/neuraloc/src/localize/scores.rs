@@ -31,9 +31,19 @@ pub struct Panels {
 impl Panels {
     /// Packs `cols` row-major descriptors of dimension `dim`.
     pub fn pack(desc: &[f32], cols: usize, dim: usize) -> Self {
+        Self::pack_into(desc, cols, dim, Vec::new())
+    }
+
+    /// [`pack`](Self::pack) into the storage of `buf` (a megabyte for a query: kept from graph
+    /// to graph, it is not mapped and faulted in anew each time); see [`into_storage`].
+    ///
+    /// [`into_storage`]: Self::into_storage
+    pub fn pack_into(desc: &[f32], cols: usize, dim: usize, mut buf: Vec<f32>) -> Self {
         assert_eq!(desc.len(), cols * dim, "descriptors are not {cols} x {dim}");
         let panels = cols.div_ceil(PANEL);
-        let mut data = vec![0f32; panels * dim * PANEL];
+        buf.clear();
+        buf.resize(panels * dim * PANEL, 0.0);
+        let mut data = buf;
         for (p, panel) in data.chunks_exact_mut(dim * PANEL).enumerate() {
             for (c, row) in desc[p * PANEL * dim..].chunks(dim).take(PANEL).enumerate() {
                 for (k, &v) in row.iter().enumerate() {
@@ -42,6 +52,11 @@ impl Panels {
             }
         }
         Self { cols, dim, data }
+    }
+
+    /// The packed values' storage, for the next [`pack_into`](Self::pack_into).
+    pub fn into_storage(self) -> Vec<f32> {
+        self.data
     }
 
     /// The number of panels (the last may be partial).
