@@ -192,14 +192,20 @@ pub fn build_graph(
                     // Re-score the shortlist with the context, filter, keep the best `keep`.
                     let mut k = 0;
                     let (rc, rs) = (&mut cols[r * keep..], &mut scores[r * keep..]);
-                    for &(s_desc, j) in top.iter() {
+                    let dc = query.ctx_dim;
+                    let ctx_row = |j: u32| &map.ctx[j as usize * dc..(j as usize + 1) * dc];
+                    if needs_ctx {
+                        for &(_, j) in top.iter().take(CONTEXT_PREFETCH) {
+                            prefetch(ctx_row(j));
+                        }
+                    }
+                    for (t, &(s_desc, j)) in top.iter().enumerate() {
                         let mut s = s_desc;
                         if needs_ctx {
-                            let dc = query.ctx_dim;
-                            let c = dot(
-                                &query.ctx[i * dc..(i + 1) * dc],
-                                &map.ctx[j as usize * dc..(j as usize + 1) * dc],
-                            );
+                            if let Some(&(_, ahead)) = top.get(t + CONTEXT_PREFETCH) {
+                                prefetch(ctx_row(ahead));
+                            }
+                            let c = dot(&query.ctx[i * dc..(i + 1) * dc], ctx_row(j));
                             if cfg.context_filter && c < cfg.context_threshold {
                                 continue;
                             }
@@ -231,6 +237,26 @@ pub fn build_graph(
         }
     }
     Ok(g)
+}
+
+/// Shortlisted candidates whose context rows are requested ahead of their cosine. A row is a
+/// kilobyte at 256-d, read from wherever the shortlist points in megabytes of candidates: its
+/// first cache line would otherwise arrive only when the cosine asks for it.
+const CONTEXT_PREFETCH: usize = 4;
+
+/// Asks the CPU to bring `row` into the cache (a hint: no effect on the values, none off x86).
+#[inline(always)]
+fn prefetch(row: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        for line in row.chunks(16) {
+            // SAFETY: a prefetch never faults; the address is inside `row`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = row;
 }
 
 /// Whether every value is finite, in one vectorised pass: `x * 0` is zero for a finite value
