@@ -272,9 +272,23 @@ impl Residuals {
                 rv[l] = if live[l] { fy * (yp[l] - v[l]) } else { 0.0 };
                 s[l] = ru[l] * ru[l] + rv[l] * rv[l];
             }
-            for l in 0..LANES {
-                if live[l] {
-                    cost[l] += self.loss.rho(s[l]);
+            if let RobustLoss::Cauchy(c) = self.loss {
+                // c^2 log(1 + s/c^2) summed over the group as c^2 log of the product: one
+                // logarithm per four points instead of four, which were as costly as the rest
+                // of the pass. A point counts only when at least 1e-12 in front of the camera,
+                // which bounds its residual: four factors stay far below f64's range, so the
+                // product does not overflow. A dead lane's factor is 1.
+                let c2 = c * c;
+                let mut f = [1.0; LANES];
+                for l in 0..LANES {
+                    f[l] = if live[l] { 1.0 + s[l] / c2 } else { 1.0 };
+                }
+                cost[0] += c2 * ((f[0] * f[1]) * (f[2] * f[3])).ln();
+            } else {
+                for l in 0..LANES {
+                    if live[l] {
+                        cost[l] += self.loss.rho(s[l]);
+                    }
                 }
             }
             if !normal {
