@@ -510,11 +510,17 @@ pub fn localize_features_near(
 }
 
 /// A later submap's RANSAC looks for poses with at least this share of the best inlier ratio
-/// found so far, and only poses with this share of the most first-PnP inliers are verified
-/// against each other. On the 12-room building's near-duplicate rooms the right room's first
-/// PnP never had less than half the twin's (160-602 inliers against 192-397), so half keeps
-/// the right pose among those that verification judges.
+/// found so far: a rival worth comparing is about as well supported, and one that is not
+/// would otherwise spend the whole iteration budget.
 const RIVAL_INLIER_SHARE: f64 = 0.5;
+
+/// Only poses with at least this share of the most first-PnP inliers are verified against
+/// each other (see `Search::answer`). A look-alike room's pose has about as many as the right
+/// one, a submap that merely gave a pose about a tenth; the floor sits between the two, near
+/// their geometric mean. Half was too high: on the 12-room building the right room's first
+/// PnP had 123 inliers against its twin's 248 for one query (2026-12-24), and the twin won
+/// unverified.
+const VERIFIED_INLIER_SHARE: f64 = 0.3;
 
 /// The RANSAC iterations of a rival attempt once a pose explained the fraction `best_ratio` of
 /// its matches: enough to find, with the configured confidence, a pose that explains
@@ -627,13 +633,13 @@ impl Search<'_> {
     /// The answer: the one pose found, or among poses from several submaps the one whose
     /// submap best explains the query's keypoints (see `verify`), or the most first-PnP
     /// inliers when the map cannot render; with every attempt's times and the list of
-    /// attempts. Only rivals are verified: poses with at least `RIVAL_INLIER_SHARE` of the
+    /// attempts. Only rivals are verified: poses with at least `VERIFIED_INLIER_SHARE` of the
     /// most first-PnP inliers (a look-alike room has about as many; a submap that merely
     /// gave a pose has a tenth, and its rendering may still agree by chance: on the 12-room
     /// building one such pose out-agreed the right room's 33-inlier pose).
     fn answer(mut self, prior: Option<PriorOutcome>) -> Result<Localization, LocalizeError> {
         if let Some(best) = self.most_matched_inliers() {
-            let floor = best as f64 * RIVAL_INLIER_SHARE;
+            let floor = best as f64 * VERIFIED_INLIER_SHARE;
             self.posed
                 .retain(|(_, l)| l.matched_inliers as f64 >= floor);
         }
