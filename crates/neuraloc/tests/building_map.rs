@@ -5,6 +5,7 @@
 
 use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding};
 use neuraloc::data::Dataset;
+use neuraloc::localize::pipeline::VERIFIED_INLIER_SHARE;
 use neuraloc::localize::LocalizeConfig;
 use neuraloc::map::{NeuralMap, NeuralMapFile};
 use neuraloc::mapping::report::MappingReport;
@@ -90,7 +91,7 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
         );
         errors.push(e);
         // A pose's support is its first PnP's inliers: never more than its final inliers, and
-        // the answer is from a pose with at least half the best support.
+        // the answer is from a pose with at least the verified share of the best support.
         let answered = l.submap_attempts.iter().find(|a| a.submap == s).unwrap();
         let best = l.submap_attempts.iter().map(|a| a.matched_inliers).max();
         assert!(
@@ -99,7 +100,7 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
             l.submap_attempts
         );
         assert!(
-            2 * answered.matched_inliers >= best.unwrap(),
+            answered.matched_inliers as f64 >= VERIFIED_INLIER_SHARE * best.unwrap() as f64,
             "{:?}",
             l.submap_attempts
         );

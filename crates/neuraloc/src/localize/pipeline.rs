@@ -520,7 +520,7 @@ const RIVAL_INLIER_SHARE: f64 = 0.5;
 /// their geometric mean. Half was too high: on the 12-room building the right room's first
 /// PnP had 123 inliers against its twin's 248 for one query (2026-12-24), and the twin won
 /// unverified.
-const VERIFIED_INLIER_SHARE: f64 = 0.3;
+pub const VERIFIED_INLIER_SHARE: f64 = 0.3;
 
 /// The RANSAC iterations of a rival attempt once a pose explained the fraction `best_ratio` of
 /// its matches: enough to find, with the configured confidence, a pose that explains
