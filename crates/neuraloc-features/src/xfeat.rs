@@ -291,7 +291,6 @@ impl XFeatNet {
 fn dense_from_bordered(m: &BorderedMap, c: usize, mut data: Vec<f32>) -> DenseMap {
     // Every value is written below: a kept buffer is only sized, not cleared.
     data.resize(m.h * m.w * c, 0.0);
-    data.truncate(m.h * m.w * c);
     data.par_chunks_mut(m.w * c)
         .enumerate()
         .for_each(|(y, dst)| {

@@ -141,8 +141,8 @@ struct Residuals {
     z: Vec<f64>,
     u: Vec<f64>,
     v: Vec<f64>,
-    /// 1 for a correspondence, 0 for padding.
-    real: Vec<f64>,
+    /// The correspondences; the lanes past them are padding.
+    len: usize,
     fx: f64,
     fy: f64,
     loss: RobustLoss,
@@ -189,7 +189,7 @@ impl Residuals {
             z: Vec::with_capacity(n),
             u: Vec::with_capacity(n),
             v: Vec::with_capacity(n),
-            real: Vec::with_capacity(n),
+            len: subset.len(),
             fx,
             fy,
             loss,
@@ -201,16 +201,8 @@ impl Residuals {
             r.z.push(w.z);
             r.u.push(o[0]);
             r.v.push(o[1]);
-            r.real.push(1.0);
         }
-        for c in [
-            &mut r.x,
-            &mut r.y,
-            &mut r.z,
-            &mut r.u,
-            &mut r.v,
-            &mut r.real,
-        ] {
+        for c in [&mut r.x, &mut r.y, &mut r.z, &mut r.u, &mut r.v] {
             c.resize(n, 0.0);
         }
         r
@@ -251,7 +243,7 @@ impl Residuals {
         for c in 0..groups {
             let at = |v: &[f64]| -> [f64; LANES] { v[c * LANES..][..LANES].try_into().unwrap() };
             let (x, y, z) = (at(&self.x), at(&self.y), at(&self.z));
-            let (u, v, real) = (at(&self.u), at(&self.v), at(&self.real));
+            let (u, v) = (at(&self.u), at(&self.v));
             let mut s = [0.0; LANES];
             let mut ru = [0.0; LANES];
             let mut rv = [0.0; LANES];
@@ -264,7 +256,7 @@ impl Residuals {
                 let py = r[(1, 0)] * x[l] + r[(1, 1)] * y[l] + r[(1, 2)] * z[l] + t.y;
                 let pz = r[(2, 0)] * x[l] + r[(2, 1)] * y[l] + r[(2, 2)] * z[l] + t.z;
                 // A lane behind the camera, or padding, adds exact zeros.
-                live[l] = pz > 1e-12 && real[l] > 0.0;
+                live[l] = pz > 1e-12 && c * LANES + l < self.len;
                 iz[l] = if live[l] { 1.0 / pz } else { 0.0 };
                 xp[l] = px * iz[l];
                 yp[l] = py * iz[l];
@@ -514,23 +506,17 @@ mod tests {
                 "{loss:?}: cost {} against {cost}",
                 e.cost
             );
-            for k in 0..36 {
-                let scale = h.amax();
-                assert!(
-                    close(eh[k], h[k], scale),
-                    "{loss:?}: H[{k}] {} against {}",
-                    eh[k],
-                    h[k]
-                );
-            }
-            for k in 0..6 {
-                let scale = g.amax();
-                assert!(
-                    close(eg[k], g[k], scale),
-                    "{loss:?}: g[{k}] {} against {}",
-                    eg[k],
-                    g[k]
-                );
+            for (what, got, want) in [
+                ("H", eh.as_slice(), h.as_slice()),
+                ("g", eg.as_slice(), g.as_slice()),
+            ] {
+                let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                for (k, (a, b)) in got.iter().zip(want).enumerate() {
+                    assert!(
+                        close(*a, *b, scale),
+                        "{loss:?}: {what}[{k}] {a} against {b}"
+                    );
+                }
             }
             assert_eq!(r.evaluate(&truth, false).cost, e.cost);
             // The robust cost's gradient is 2 J^T W r with the IRLS weights, checked by central

@@ -172,7 +172,6 @@ impl QueryFeaturizer for ModelFeaturizer {
             // Sampling writes every value; the buffer comes back through `recycle`.
             ctx = self.context_buffers.take(local.len() * dc);
             ctx.resize(local.len() * dc, 0.0);
-            ctx.truncate(local.len() * dc);
             for (kp, out) in local.keypoints.iter().zip(ctx.chunks_mut(dc)) {
                 // Pixel centres keep their meaning under the resize: u -> (u + 0.5) s - 0.5.
                 let u = (kp[0] as f64 + 0.5) * sx - 0.5;

@@ -38,12 +38,12 @@ impl Panels {
     /// to graph, it is not mapped and faulted in anew each time); see [`into_storage`].
     ///
     /// [`into_storage`]: Self::into_storage
-    pub fn pack_into(desc: &[f32], cols: usize, dim: usize, mut buf: Vec<f32>) -> Self {
+    pub fn pack_into(desc: &[f32], cols: usize, dim: usize, mut data: Vec<f32>) -> Self {
         assert_eq!(desc.len(), cols * dim, "descriptors are not {cols} x {dim}");
         let panels = cols.div_ceil(PANEL);
-        buf.clear();
-        buf.resize(panels * dim * PANEL, 0.0);
-        let mut data = buf;
+        // Cleared first: the padding columns of the last panel must be zero.
+        data.clear();
+        data.resize(panels * dim * PANEL, 0.0);
         for (p, panel) in data.chunks_exact_mut(dim * PANEL).enumerate() {
             for (c, row) in desc[p * PANEL * dim..].chunks(dim).take(PANEL).enumerate() {
                 for (k, &v) in row.iter().enumerate() {
