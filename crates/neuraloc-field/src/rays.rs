@@ -303,6 +303,47 @@ impl RaySet {
         );
     }
 
+    /// Keeps the rays `keep` says yes to (given the set and a ray's index), in order, with all
+    /// their targets.
+    pub fn retain(&mut self, mut keep: impl FnMut(&Self, usize) -> bool) {
+        let n = self.len();
+        let mask: Vec<bool> = (0..n).map(|i| keep(self, i)).collect();
+        // Nothing to drop (an empty set included: below, n > 0).
+        if mask.iter().all(|&k| k) {
+            return;
+        }
+        fn compact<T: Copy>(v: &mut Vec<T>, mask: &[bool], per_ray: usize) {
+            if v.is_empty() || per_ray == 0 {
+                return;
+            }
+            let mut w = 0;
+            for (i, &k) in mask.iter().enumerate() {
+                if k {
+                    v.copy_within(i * per_ray..(i + 1) * per_ray, w * per_ray);
+                    w += 1;
+                }
+            }
+            v.truncate(w * per_ray);
+        }
+        match &mut self.directions {
+            RayDirections::Stored(d) => compact(d, &mask, 1),
+            RayDirections::Through { pixels, .. } => compact(pixels, &mask, 1),
+        }
+        compact(&mut self.depths, &mask, 1);
+        compact(&mut self.colours, &mask, 1);
+        // Values per ray of the flattened targets.
+        let desc_dim = self.descriptors.len() / n;
+        compact(&mut self.descriptors, &mask, desc_dim);
+        match &mut self.contexts {
+            ContextTargets::None => {}
+            ContextTargets::Stored(v) => {
+                let dim = v.len() / n;
+                compact(v, &mask, dim);
+            }
+            ContextTargets::Sampled { pixels, .. } => compact(pixels, &mask, 1),
+        }
+    }
+
     /// Drops the spare capacity the pushes left (up to half of each buffer).
     pub fn shrink_to_fit(&mut self) {
         self.directions.shrink_to_fit();
@@ -380,4 +421,50 @@ impl RaySet {
 pub struct FrameRays {
     pub pixels: RaySet,
     pub keypoints: RaySet,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Ray `i` of a set of five: direction along x, depth `i`, colour, 2-d descriptor and 3-d
+    /// stored context all marked with `i`.
+    fn marked_set() -> RaySet {
+        let mut s = RaySet::from_origin([1.0, 2.0, 3.0]);
+        for i in 0..5 {
+            let v = i as f32;
+            s.push([1.0, 0.0, 0.0], v);
+            s.push_colour([v / 8.0; 3]);
+            s.push_descriptor(&[v, -v]);
+            s.contexts.extend_stored([v, 10.0 * v, 100.0 * v]);
+        }
+        s
+    }
+
+    #[test]
+    fn retain_keeps_the_chosen_rays_with_every_target_in_order() {
+        let original = marked_set();
+        let mut s = marked_set();
+        s.retain(|s, i| s.depths[i] != 1.0 && i != 4);
+        assert_eq!(s.len(), 3);
+        assert_eq!(s.depths, vec![0.0, 2.0, 3.0]);
+        let mut desc = Vec::new();
+        let mut ctx = Vec::new();
+        for (k, was) in [0, 2, 3].into_iter().enumerate() {
+            assert_eq!(s.colour(k), original.colour(was));
+            s.contexts.push_target(k, 3, &mut ctx);
+            s.descriptor_into(k, 2, &mut desc);
+        }
+        assert_eq!(desc, vec![0.0, -0.0, 2.0, -2.0, 3.0, -3.0]);
+        assert_eq!(ctx, vec![0.0, 0.0, 0.0, 2.0, 20.0, 200.0, 3.0, 30.0, 300.0]);
+        s.validate(2, 3).unwrap();
+
+        let mut all = marked_set();
+        all.retain(|_, _| true);
+        assert_eq!(all.depths, marked_set().depths);
+        let mut none = marked_set();
+        none.retain(|_, _| false);
+        assert!(none.is_empty() && none.colours.is_empty() && none.descriptors.is_empty());
+        none.validate(2, 3).unwrap();
+    }
 }

@@ -27,7 +27,11 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("building.nlmap");
     let mut job = MappingJob::new(models.clone(), dir.path().join("cache"));
-    job.mapping.iterations = neuraloc::config::Auto::Value(300);
+    // Enough training for centimetre poses in every submap: with neighbours training only on
+    // their views of a submap's own surfaces, 300 iterations left this small building's
+    // median at 13 cm (4 cm before); 600 give 4 cm (1 cm before), while the 12-room
+    // benchmark buildings gained from the change (README, Buildings).
+    job.mapping.iterations = neuraloc::config::Auto::Value(600);
     job.features.mapping_keypoints = 512;
     build_map(&building, "synthetic", "official", &job, &out, &mut |_| {}).unwrap();
     assert!(

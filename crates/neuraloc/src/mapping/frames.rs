@@ -5,9 +5,12 @@
 
 use nalgebra::Point3;
 use neuraloc_data::Dataset;
+use neuraloc_field::hash_grid::Aabb;
+use neuraloc_field::rays::FrameRays;
 use neuraloc_geometry::RadialDistortion;
 
 use super::features::{encode_frame, vlad_info, FeatureError, FeaturePipeline, RetrievalBuilder};
+use super::partition::ObservedRegion;
 use super::rays::{frame_rays, KeypointTargets};
 use super::registered::RegisteredDepth;
 use super::surface::{lift_keypoints, LiftedKeypoint};
@@ -54,6 +57,36 @@ pub(super) struct PassOutputs<'a> {
     /// A neural map's training rays and each frame's lifted keypoints (its surface points).
     pub rays: bool,
     pub retrieval: Retrieval<'a>,
+    /// Frames trained on for a submap they do not belong to (`true` per frame of the pass)
+    /// keep only their rays that end in the submap's observed region and field box.
+    pub neighbours: Option<NeighbourRays<'a>>,
+}
+
+/// Which of a pass's frames are a submap's neighbours, and where their rays may end.
+#[derive(Clone, Copy)]
+pub(super) struct NeighbourRays<'a> {
+    pub is_neighbour: &'a [bool],
+    pub region: &'a ObservedRegion,
+    pub field_box: Aabb,
+}
+
+impl NeighbourRays<'_> {
+    /// Keeps the rays with a depth whose end point is in the region and the box.
+    fn restrict(&self, rays: &mut FrameRays) {
+        for set in [&mut rays.pixels, &mut rays.keypoints] {
+            let o = set.origin;
+            let camera = o.map(f64::from);
+            set.retain(|s, i| {
+                let t = s.depths[i];
+                if t <= 0.0 {
+                    return false;
+                }
+                let d = s.direction(i);
+                let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
+                self.field_box.contains(p) && self.region.contains(p, camera)
+            });
+        }
+    }
 }
 
 /// How a feature pass gives its keyframes their global descriptors.
@@ -73,6 +106,7 @@ impl PassOutputs<'_> {
     pub const ALL: Self = Self {
         rays: true,
         retrieval: Retrieval::Learn,
+        neighbours: None,
     };
 }
 
@@ -181,13 +215,19 @@ pub(super) fn feature_pass(
                 descriptors: &f.local.descriptors,
                 depths: &depths,
             };
-            g.rays.extend(frame_rays(
+            let mut rays = frame_rays(
                 &frame,
                 &targets,
                 Some(std::sync::Arc::new(f.context)),
                 distortion,
                 &rays,
-            ));
+            );
+            if let Some(n) = outputs.neighbours.filter(|n| n.is_neighbour[fi]) {
+                for r in &mut rays {
+                    n.restrict(r);
+                }
+            }
+            g.rays.extend(rays);
         }
         let n_lifted = lifted.len();
         // An explicit map is never a surface pass: its frame's points wait for the refinement.

@@ -15,7 +15,8 @@
 //! - Clusters with too few frames to train a field join the cluster they share most with.
 //! - A submap trains on its own frames and on every other frame that sees mostly its bounds,
 //!   so its field covers its seams; its keyframes are those of its own frames only, so each
-//!   keyframe is in exactly one submap.
+//!   keyframe is in exactly one submap. Of such a neighbour it trains only on the rays that
+//!   end in what its own frames observe ([`ObservedRegion`]).
 //!
 //! Why not tiles: a regular grid cuts rooms through the middle and puts both sides of a wall
 //! in one tile; why not keyframe k-means on camera centres: cameras on either side of a wall
@@ -26,11 +27,11 @@
 //! far end of the depth range: one view down a corridor would let a submap span the building.
 //! Voxels are a 64th of it.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use neuraloc_data::frame::back_project_world;
 use neuraloc_data::stats::{dataset_stats, StatsOptions};
-use neuraloc_data::{DataError, Dataset};
+use neuraloc_data::{DataError, Dataset, FrameInfo};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -371,20 +372,67 @@ pub fn plan_with_extent(
     }
     let footprints = mapping
         .par_iter()
-        .map(|info| {
-            let depth = dataset.load_depth(info)?;
-            let pixels = (info.k_depth.width as f64) * (info.k_depth.height as f64);
-            let stride = (pixels / FOOTPRINT_POINTS).sqrt().floor().max(1.0) as u32;
-            let points = back_project_world(info, &depth, stride);
-            let c = info.pose_depth().translation.vector;
-            Ok(Footprint::of_points(
-                &points,
-                [c.x, c.y, c.z],
-                settings.voxel_m,
-            ))
-        })
+        .map(|info| frame_footprint(dataset, info, settings.voxel_m))
         .collect::<Result<Vec<_>, DataError>>()?;
     Ok(partition(&footprints, settings))
+}
+
+/// The footprint of one frame's depth, in voxels of `voxel_m`.
+fn frame_footprint(
+    dataset: &dyn Dataset,
+    info: &FrameInfo,
+    voxel_m: f64,
+) -> Result<Footprint, DataError> {
+    let depth = dataset.load_depth(info)?;
+    let pixels = (info.k_depth.width as f64) * (info.k_depth.height as f64);
+    let stride = (pixels / FOOTPRINT_POINTS).sqrt().floor().max(1.0) as u32;
+    let points = back_project_world(info, &depth, stride);
+    let c = info.pose_depth().translation.vector;
+    Ok(Footprint::of_points(&points, [c.x, c.y, c.z], voxel_m))
+}
+
+/// What a submap's own frames observe: the union of their footprints. A neighbour frame
+/// trains the submap only with the rays that end in it (other views of the submap's own
+/// surfaces, which is what its seams need); the rest of what the neighbour sees belongs to
+/// other submaps and would only spend the field's capacity.
+#[derive(Debug, Clone, Default)]
+pub struct ObservedRegion {
+    voxels: HashSet<u64>,
+    voxel_m: f64,
+}
+
+impl ObservedRegion {
+    /// The voxels of `frames`' footprints (indices into `dataset.mapping()`).
+    pub fn of_frames(
+        dataset: &dyn Dataset,
+        frames: &[usize],
+        voxel_m: f64,
+    ) -> Result<Self, DataError> {
+        let mapping = dataset.mapping();
+        let footprints = frames
+            .par_iter()
+            .map(|&i| frame_footprint(dataset, &mapping[i], voxel_m))
+            .collect::<Result<Vec<_>, DataError>>()?;
+        Ok(Self::of_footprints(&footprints, voxel_m))
+    }
+
+    fn of_footprints(footprints: &[Footprint], voxel_m: f64) -> Self {
+        Self {
+            voxels: footprints
+                .iter()
+                .flat_map(|f| f.voxels.iter().copied())
+                .collect(),
+            voxel_m,
+        }
+    }
+
+    /// Whether `point`, seen from `camera`, lies in an observed voxel on the observed side.
+    pub fn contains(&self, point: [f32; 3], camera: [f64; 3]) -> bool {
+        point.iter().all(|v| v.is_finite())
+            && self
+                .voxels
+                .contains(&(voxel_key(&point, self.voxel_m) | side_bits(&point, camera)))
+    }
 }
 
 /// Voxels shared by each pair of frames that share any, from an inverted index (voxel ->
@@ -480,6 +528,24 @@ mod tests {
         assert_eq!(p.submaps[0].frames, (0..10).collect::<Vec<_>>());
         assert_eq!(p.submaps[0].training_frames, p.submaps[0].frames);
         assert!(p.submaps[0].extent() <= s.max_extent_m);
+    }
+
+    #[test]
+    fn the_observed_region_holds_what_the_frames_saw_from_the_side_they_saw_it() {
+        let s = settings(2);
+        let fps: Vec<Footprint> = [1.0, -1.0]
+            .into_iter()
+            .map(|dir| footprint(view(0.0, 5.0, dir, 0.5), &s))
+            .collect();
+        let region = ObservedRegion::of_footprints(&fps, s.voxel_m);
+        let inside = [2.5, 2.0, 1.5];
+        // The far wall at x = 5, seen from the room and from the next room behind it.
+        assert!(region.contains([5.0, 2.0, 1.0], inside));
+        assert!(!region.contains([5.0, 2.0, 1.0], [7.5, 2.0, 1.5]));
+        // The floor under the room's centre, and a point of the next room's floor.
+        assert!(region.contains([3.0, 2.0, 0.0], inside));
+        assert!(!region.contains([7.5, 2.0, 0.0], [7.5, 1.0, 1.5]));
+        assert!(!region.contains([f32::NAN, 2.0, 0.0], inside));
     }
 
     #[test]
