@@ -8,7 +8,7 @@
 //! 2. **submap jobs**, one per submap, in any order or at once (`submap-<i>.nlmap`, a map of
 //!    one submap, and its report `submap-<i>.nlmap.json`): the features of its training frames
 //!    (from the feature cache; a neighbour's rays kept where they end in what the submap's own
-//!    frames observe), its field's box from their depth, its field trained (with a
+//!    frames observe), its field's box from its own frames' depth, its field trained (with a
 //!    checkpoint beside the part, from which a killed job resumes), its home keyframes' global
 //!    descriptors with the plan's codebook, their surface points inside the box and their
 //!    localization corrections, each keyframe localized in its own submap as a query that
@@ -271,9 +271,11 @@ pub fn build_submap(
         }
     }
     let view = MappingSubset::new(dataset, &sub.training_frames);
-    // The box spans all the training frames' depth (the own frames' alone cut off surfaces they
-    // see near its ends: 0.64 against 0.55 cm on the 12-room building), but the neighbours
-    // train only with their views of what the own frames observe (see `ObservedRegion`).
+    // The field is over what the submap's own frames see: its box is their depth's, and the
+    // neighbours train only with their views of what those frames observe (`ObservedRegion`).
+    // On the 12-room benchmark building a box over all the training frames' depth gave 0.61
+    // against 0.47 cm median, and the own frames' box with the neighbours' rays unrestricted
+    // 0.64 cm (their rays then end outside the box).
     let aabb = field_box(&MappingSubset::new(dataset, &sub.frames))?;
     let region = ObservedRegion::of_frames(dataset, &sub.frames, plan.partition.settings.voxel_m)?;
     let is_neighbour: Vec<bool> = sub
@@ -444,7 +446,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, MappingErro
     })
 }
 
-/// The box of a submap's field: the robust bounds of its training frames' depth.
+/// The box of a field: the robust bounds of `view`'s frames' depth.
 fn field_box(view: &dyn Dataset) -> Result<Aabb, MappingError> {
     let stats = dataset_stats(view, StatsOptions::default())?;
     Aabb::new(
