@@ -93,7 +93,7 @@ impl Footprint {
         let mut keys: Vec<u64> = points
             .iter()
             .filter(|p| p.iter().all(|v| v.is_finite()))
-            .map(|p| voxel_key(p, voxel_m) | side_bits(p, camera))
+            .map(|p| seen_voxel_key(p, camera, voxel_m))
             .collect();
         keys.sort_unstable();
         let mut voxels = Vec::new();
@@ -146,6 +146,11 @@ fn voxel_key(p: &[f32; 3], voxel_m: f64) -> u64 {
         key = (key << COORD_BITS) | i as u64;
     }
     key
+}
+
+/// The key of a footprint's voxel: the voxel of `p` and the side `camera` sees it from.
+fn seen_voxel_key(p: &[f32; 3], camera: [f64; 3], voxel_m: f64) -> u64 {
+    voxel_key(p, voxel_m) | side_bits(p, camera)
 }
 
 /// The side a point is seen from, in the key's side bits: the dominant axis of the direction
@@ -431,7 +436,7 @@ impl ObservedRegion {
         point.iter().all(|v| v.is_finite())
             && self
                 .voxels
-                .contains(&(voxel_key(&point, self.voxel_m) | side_bits(&point, camera)))
+                .contains(&seen_voxel_key(&point, camera, self.voxel_m))
     }
 }
 
