@@ -64,6 +64,10 @@ pub struct LocalizeBenchArgs {
     /// Add every query's name, submap, error and milliseconds to the JSON.
     #[arg(long)]
     pub per_query: bool,
+    /// Settings (TOML; its `[localize]` section is used, the flags above win over it), to time
+    /// and score other localization settings on the same map.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// The timed pass is repeated over the queries until at least this many localizations are
     /// timed: a small split's median would otherwise rest on a handful of samples.
     #[arg(long, default_value_t = 60, value_name = "N")]
@@ -115,7 +119,7 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
             _ => bail!("give both MAP and DIR, or neither (a synthetic map is built)"),
         };
 
-    let mut cfg = LocalizeConfig::default();
+    let mut cfg: LocalizeConfig = crate::config::load(args.config.as_deref())?.localize;
     for (flag, value, slot) in [
         (
             "--submap-cache-mib",

@@ -185,8 +185,14 @@ pub struct LocalizeConfig {
     pub submaps_tried: usize,
     /// Maps of several submaps: a pose whose first PnP (on the matcher's matches, before the
     /// pose-guided re-matching) has at least this many inliers ends the search across
-    /// submaps, unless the next submap retrieves within `submap_retrieval_margin`.
+    /// submaps, unless the next submap retrieves within `submap_retrieval_margin` (and
+    /// only if they are also `submap_confident_inlier_ratio` of its matches).
     pub submap_confident_inliers: usize,
+    /// Maps of several submaps: the share of the matcher's matches that a pose's first PnP
+    /// must explain, besides `submap_confident_inliers`, to end the search across submaps.
+    /// A look-alike room can give a pose that many of its points agree on, while the rest of
+    /// the query's matches disagree.
+    pub submap_confident_inlier_ratio: f64,
     /// Maps of several submaps: the next submap is also tried, whatever the pose, when its best
     /// keyframe's retrieval cosine is within this fraction of the best one's below it
     /// (near-duplicate places, which retrieval cannot tell apart).
@@ -252,6 +258,14 @@ impl Default for LocalizeConfig {
             submaps_tried: 3,
             // Four times the failure bound: a pose that many points agree on is not chance.
             submap_confident_inliers: 48,
+            // A look-alike room's pose can have many inliers and still explain few of the
+            // query's matches: on the 12-room synthetic building the twin room's pose of one
+            // query had 61 (above the 48) of 1,436 matches, 4 %, where right poses explained
+            // 6-47 %. With a tenth, the wrong submaps fell from 2 to 1 of 103 (seed 7) and from
+            // 6 to 5 (seed 8), 6 and 7 more queries trying a second submap; with a fifth, 4 of
+            // 103 on seed 8 but over half the queries try several submaps (median latency
+            // about 3x).
+            submap_confident_inlier_ratio: 0.1,
             // Look-alike rooms retrieve alike: on the 12-room synthetic building, the right
             // room's best keyframe scored at least 0.75 of the wrong twin's for every query
             // that went to the twin. A third of the queries try a second submap at this margin.
@@ -316,6 +330,11 @@ impl LocalizeConfig {
                 self.submaps_tried >= 1,
                 "submaps_tried",
                 "must be at least 1",
+            ),
+            (
+                (0.0..=1.0).contains(&self.submap_confident_inlier_ratio),
+                "submap_confident_inlier_ratio",
+                "must be a share of the matches, from 0 to 1",
             ),
             (
                 (0.0..=1.0).contains(&self.submap_retrieval_margin),

@@ -476,7 +476,8 @@ pub fn localize_features_near(
         stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
     };
     if let Some((submap, near)) = near_prior {
-        if search.attempt(submap, near)? >= cfg.submap_confident_inliers {
+        search.attempt(submap, near)?;
+        if search.confident() {
             return Ok(finish(search.answer(Some(PriorOutcome::Kept))?, start));
         }
     }
@@ -493,15 +494,13 @@ pub fn localize_features_near(
     let prior_attempt = !search.tried.is_empty();
     for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
         if n > 0 || !prior_attempt {
-            if let Some(inliers) = search.most_matched_inliers() {
-                // A confident pose ends the search unless this submap's keyframes retrieve
-                // about as well as the best ones (a near-duplicate place: the poses are then
-                // told apart by what each submap shows along the query's keypoints).
-                let close =
-                    retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
-                if inliers >= cfg.submap_confident_inliers && !close {
-                    break;
-                }
+            // A confident pose ends the search unless this submap's keyframes retrieve about
+            // as well as the best ones (a near-duplicate place: the poses are then told apart
+            // by what each submap shows along the query's keypoints).
+            let close =
+                retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
+            if search.confident() && !close {
+                break;
             }
         }
         search.attempt(submap, retrieved)?;
@@ -557,9 +556,9 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
-    /// Localizes in `submap` with its keyframes `retrieved` (best first); the inliers of its
-    /// first PnP (0 without a pose): the evidence that the query is in this submap. The
-    /// pose-guided re-matching after it is no such evidence: it matches each keypoint among
+    /// Localizes in `submap` with its keyframes `retrieved` (best first), recording the
+    /// inliers of its first PnP (0 without a pose): the evidence that the query is in this
+    /// submap. The pose-guided re-matching after it is no such evidence: it matches each keypoint among
     /// the points that pose projects near it, so any pose gathers hundreds of "inliers" (on
     /// the 12-room building, wrong rooms' poses had 12-36 first-PnP inliers and 200-900
     /// after re-matching; the right room's, 78-635 and 500-1200).
@@ -567,7 +566,7 @@ impl Search<'_> {
         &mut self,
         submap: usize,
         retrieved: Vec<(usize, f32)>,
-    ) -> Result<usize, LocalizeError> {
+    ) -> Result<(), LocalizeError> {
         let mut attempt = self.template.clone();
         attempt.retrieved = retrieved;
         attempt.submap = Some(submap);
@@ -612,7 +611,18 @@ impl Search<'_> {
         {
             self.unposed = Some(attempt);
         }
-        Ok(matched_inliers)
+        Ok(())
+    }
+
+    /// Whether a pose so far is confident: its first PnP has at least
+    /// `submap_confident_inliers` inliers and explains at least `submap_confident_inlier_ratio`
+    /// of its matches.
+    fn confident(&self) -> bool {
+        self.posed.iter().any(|(_, l)| {
+            l.matched_inliers >= self.cfg.submap_confident_inliers
+                && l.matched_inliers as f64
+                    >= self.cfg.submap_confident_inlier_ratio * l.matches as f64
+        })
     }
 
     /// The most first-PnP inliers of a pose so far (`None`: no pose yet).

@@ -1067,3 +1067,58 @@ fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
     assert_eq!(out.submap, Some(0));
     assert!(out.submap_attempts.iter().all(|a| a.agreement.is_none()));
 }
+
+#[test]
+fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
+    use super::maps::ResidentSubmap;
+    // Two submaps of the same room; the second one's keyframes retrieve as if turned by half
+    // the keyframes' spacing, so one submap retrieves better than the other, outside a zero
+    // margin, and only a weak first pose makes the query try the other.
+    let kfs = keyframes(8);
+    let (points, start) = points_per_keyframe(&kfs);
+    let submap = |first: usize| {
+        ResidentSubmap::new(
+            Box::new(Room::new(5)),
+            points.clone(),
+            start.clone(),
+            first..first + 8,
+            0,
+            0,
+        )
+        .unwrap()
+    };
+    let mut keyframes: Vec<Keyframe> = kfs.clone();
+    keyframes.extend(kfs.iter().cloned().map(|mut k| {
+        let turn = Rotation3::from_axis_angle(&Vector3::y_axis(), std::f64::consts::PI / 8.0);
+        k.global = global_of(&Pose::from_parts(
+            k.pose.translation,
+            UnitQuaternion::from_rotation_matrix(&turn) * k.pose.rotation,
+        ));
+        k
+    }));
+    let settings = CandidateSettings {
+        max_candidates: 2500,
+        ..Default::default()
+    };
+    let map = NeuralLocalizationMap::held(keyframes, vec![submap(0), submap(8)], settings).unwrap();
+    let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
+    let cfg = |ratio: f64| LocalizeConfig {
+        submap_retrieval_margin: 0.0,
+        submap_confident_inlier_ratio: ratio,
+        ..LocalizeConfig::default()
+    };
+    let out = localize_features(&map, &q, &intrinsics(), &cfg(0.0)).unwrap();
+    assert_eq!(out.submap_attempts.len(), 1, "{:?}", out.submap_attempts);
+    let first = out.submap_attempts[0];
+    assert!(first.matched_inliers >= LocalizeConfig::default().submap_confident_inliers);
+    let share = first.matched_inliers as f64 / out.matches as f64;
+    assert!(share > 0.1 && share < 0.9, "{share}");
+
+    // Just below the pose's share it is confident; just above, the next submap is tried.
+    let out = localize_features(&map, &q, &intrinsics(), &cfg(share - 0.01)).unwrap();
+    assert_eq!(out.submap_attempts.len(), 1);
+    let out = localize_features(&map, &q, &intrinsics(), &cfg(share + 0.01)).unwrap();
+    let tried: Vec<usize> = out.submap_attempts.iter().map(|a| a.submap).collect();
+    assert_eq!(tried, [first.submap, 1 - first.submap]);
+    assert!(out.pose.is_some());
+}
