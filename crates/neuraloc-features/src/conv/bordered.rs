@@ -6,8 +6,9 @@
 //! layers are small enough that `gemm`'s packing is a large share. Layers run on the
 //! register-tiled direct kernel of `tiles`, nothing unfolded; the zero border makes every tap
 //! of every output pixel a valid read, so the inner loop has no bounds test. Stride-1 3x3
-//! layers of 16 channels and more run as Winograd F(2x2, 3x3) (`winograd`: 2.25x fewer
-//! multiplications; XFeat at 640x480 on 2 cores, `neuraloc bench features`: 29 -> 20-22 ms).
+//! layers of 16 channels and more run as Winograd F(4x4, 3x3) (`winograd`: 4x fewer
+//! multiplications; the first Winograd kernel, F(2x2, 3x3), took XFeat at 640x480 on 2 cores
+//! from 29 to 20-22 ms in `neuraloc bench features`).
 //! Eval-mode batch norm is folded into the weights; bias, activation and an optional residual
 //! added after the activation (XFeat's skip connection) happen in the kernels' epilogues.
 //!
@@ -20,7 +21,7 @@ use super::tiles::{plan, run_row_dispatch, storage_channels, tile_isa, Row, Send
 use super::winograd::Winograd;
 
 /// Stride-1 3x3 layers with at least this many input and output channels run as Winograd
-/// F(2x2, 3x3) (`winograd`); thinner ones stay direct, where the transforms would cost more
+/// F(4x4, 3x3) (`winograd`); thinner ones stay direct, where the transforms would cost more
 /// than the products they save.
 const WINOGRAD_MIN_CHANNELS: usize = 16;
 use super::{check_channels, check_input_channels, check_length, ConvError};
@@ -153,7 +154,7 @@ pub struct BorderedConv {
     weight: Vec<f32>,
     bias: Vec<f32>,
     act: BorderedActivation,
-    /// The same weights transformed, for the layers that run as Winograd F(2x2, 3x3).
+    /// The same weights transformed, for the layers that run as Winograd F(4x4, 3x3).
     winograd: Option<Winograd>,
 }
 
@@ -639,6 +640,14 @@ mod tests {
                         conv.forward_into(&input, post, &mut out, isa, algorithm);
                         out
                     };
+                    // The direct kernel rounds like the naive sum. Winograd F(4x4, 3x3)'s
+                    // transforms have coefficients up to 8, so it rounds at about 1e-5 of the
+                    // layer's largest output, not of each output: its bound is relative.
+                    let peak = expect.iter().fold(1.0f32, |m, e| m.max(e.abs()));
+                    let tolerance = match algorithm {
+                        Algorithm::Direct => 1e-4,
+                        Algorithm::Fastest => 1e-4 * peak,
+                    };
                     for post in [None, Some(&res)] {
                         let out = run(post);
                         let got = out.to_chw(cout);
@@ -648,7 +657,7 @@ mod tests {
                             err = err.max((g - e).abs());
                         }
                         assert!(
-                            err < 1e-4,
+                            err < tolerance,
                             "{isa:?} {algorithm:?} {cin}->{cout} k{k} s{s} {act:?}: max error {err}"
                         );
                         // The border stays zero, so the next layer reads zero padding.
@@ -671,7 +680,8 @@ mod tests {
                     .iter()
                     .zip(&expect)
                     .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-                assert!(err < 1e-4, "forward {cin}->{cout} k{k} s{s}: {err}");
+                let peak = expect.iter().fold(1.0f32, |m, e| m.max(e.abs()));
+                assert!(err < 1e-4 * peak, "forward {cin}->{cout} k{k} s{s}: {err}");
             }
         }
         assert!(

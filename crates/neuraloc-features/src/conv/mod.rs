@@ -14,7 +14,7 @@
 //!   `gemm`; used for DeepLab's first 3x3 layer.
 //! - [`BorderedConv`]: XFeat's 3x3 / 1x1 dense convolutions on maps with a one-pixel zero
 //!   border ([`BorderedMap`]), direct and register-blocked (`tiles`), no unfolding; its
-//!   stride-1 3x3 layers as Winograd F(2x2, 3x3) (`winograd`). `lanes` holds the SIMD vector
+//!   stride-1 3x3 layers as Winograd F(4x4, 3x3) (`winograd`). `lanes` holds the SIMD vector
 //!   types these kernels are written over.
 //!
 //! Padding is [`Padding::Same`] (TensorFlow: output = ceil(input / stride), the odd padding pixel

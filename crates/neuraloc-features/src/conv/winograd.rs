@@ -1,40 +1,55 @@
-//! Winograd F(2x2, 3x3) for the stride-1 3x3 layers of [`super::BorderedConv`] (Lavin & Gray,
+//! Winograd F(4x4, 3x3) for the stride-1 3x3 layers of [`super::BorderedConv`] (Lavin & Gray,
 //! "Fast Algorithms for Convolutional Neural Networks", 2016).
 //!
 //! Why: those layers are most of XFeat's time, and the direct kernel of `tiles` already runs
 //! them near the cores' FMA peak (about 80 % for the 64-channel layers at 1/8 resolution), so
-//! only fewer multiplications make them faster. A 2x2 block of outputs from a 4x4 block of
-//! inputs takes 16 products per input-output channel pair instead of 36 (2.25x fewer):
-//! - the input tile is transformed, `V = B^T d B` (additions only, per channel);
-//! - the 16 positions of the transformed tiles are 16 independent matrix products
+//! only fewer multiplications make them faster. A 4x4 block of outputs from a 6x6 block of
+//! inputs takes 36 products per input-output channel pair instead of 144 (4x fewer):
+//! - the input tile is transformed, `V = B^T d B` (a few multiply-adds per value, per
+//!   channel);
+//! - the 36 positions of the transformed tiles are 36 independent matrix products
 //!   `M[xi] = V[xi] x U[xi]` over the channels, `U = G g G^T` the weights transformed once
 //!   when the layer is built; they run on the register-tiled kernel of `tiles` (one tap);
-//! - the output tile is `Y = A^T M A` (additions only), then bias, activation and the residual,
-//!   as the direct kernel's epilogue does.
+//! - the output tile is `Y = A^T M A`, then bias, activation and the residual, as the direct
+//!   kernel's epilogue does.
 //!
-//! Tiles are processed in chunks of a few dozen, whose transformed inputs and products stay in
-//! the core's L2 cache, one chunk per rayon task, with each worker thread's scratch kept from
-//! call to call. The transforms work on 8 channels at a time, so layers qualify when their
-//! input and stored output channels are multiples of 8 (XFeat's 24-, 64- and 128-channel ones).
-//! The arithmetic differs from the direct sum only by rounding: F(2x2, 3x3)'s transforms have
-//! coefficients 0, +-1/2 and +-1, so the error stays at a few f32 ulps of the sum.
+//! F(4x4) rather than F(2x2, 3x3) (16 products for 4 outputs, 2.25x fewer than direct): 44 %
+//! fewer products again. Redkitchen dev map, `neuraloc bench localize`, two interleaved pairs
+//! on a loaded machine: XFeat 43-45 -> 36-38 ms inside a query, the query 73-77 -> 65-69 ms,
+//! the same poses (2026-12-24).
+//!
+//! Tiles are processed in chunks of a dozen to a few dozen, whose transformed inputs and
+//! products stay in the core's L2 cache, one chunk per rayon task, with each worker thread's
+//! scratch kept from call to call. The transforms work on 8 channels at a time, so layers
+//! qualify when their input and stored output channels are multiples of 8 (XFeat's 24-, 64-
+//! and 128-channel ones). The arithmetic differs from the direct sum only by rounding, but
+//! F(4x4, 3x3)'s transforms have coefficients up to 8 (and 1/24 in `G`), so the error is about
+//! 1e-5 of the layer's largest output instead of a few ulps of each sum (XFeat's keypoints
+//! and descriptors still match the reference fixtures).
 
 use rayon::prelude::*;
 
 use super::lanes::{self, Simd};
 use super::tiles::{plan, run_row_dispatch, Row, TileIsa};
 
-/// Positions of a transformed 4x4 tile.
-const XI: usize = 16;
+/// Outputs per side of a tile: 4x4 outputs from a 6x6 block of inputs.
+const OUT: usize = 4;
+/// Inputs per side of a tile.
+const IN: usize = OUT + 2;
+/// Positions of a transformed 6x6 tile.
+const XI: usize = IN * IN;
 
 /// Lanes of the transforms (channels handled together).
 const LANES: usize = 8;
 
-/// `G` of F(2x2, 3x3): the 3x3 kernel `g` becomes `G g G^T`, 4x4.
-const G: [[f64; 3]; 4] = [
-    [1.0, 0.0, 0.0],
-    [0.5, 0.5, 0.5],
-    [0.5, -0.5, 0.5],
+/// `G` of F(4x4, 3x3) (interpolation points 0, +-1, +-2 and infinity): the 3x3 kernel `g`
+/// becomes `G g G^T`, 6x6.
+const G: [[f64; 3]; IN] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
     [0.0, 0.0, 1.0],
 ];
 
@@ -72,17 +87,17 @@ impl Winograd {
         for ci in 0..cin {
             for co in 0..cs {
                 let g = |ky: usize, kx: usize| weight[((3 * ky + kx) * cin + ci) * cs + co] as f64;
-                // (G g): 4x3, then (G g) G^T: 4x4.
-                let mut gg = [[0f64; 3]; 4];
+                // (G g): 6x3, then (G g) G^T: 6x6.
+                let mut gg = [[0f64; 3]; IN];
                 for (r, row) in gg.iter_mut().enumerate() {
                     for (kx, v) in row.iter_mut().enumerate() {
                         *v = (0..3).map(|ky| G[r][ky] * g(ky, kx)).sum();
                     }
                 }
-                for r in 0..4 {
-                    for c in 0..4 {
-                        let v: f64 = (0..3).map(|l| gg[r][l] * G[c][l]).sum();
-                        u[((r * 4 + c) * cin + ci) * cs + co] = v as f32;
+                for (r, ggr) in gg.iter().enumerate() {
+                    for (c, gc) in G.iter().enumerate() {
+                        let v: f64 = (0..3).map(|l| ggr[l] * gc[l]).sum();
+                        u[((r * IN + c) * cin + ci) * cs + co] = v as f32;
                     }
                 }
             }
@@ -95,14 +110,14 @@ impl Winograd {
         }
     }
 
-    /// Tiles per chunk: a multiple of every tile width of the product kernel (4, 6 and 8
-    /// pixels), and small enough that a chunk's transformed inputs and products (16 x tiles x
-    /// channels, twice) stay within a core's L2.
+    /// Tiles per chunk: a multiple of the product kernel's tile widths of 4 and 6 pixels,
+    /// and small enough that a chunk's transformed inputs and products (36 x tiles x
+    /// channels) stay within a core's L2 (half a megabyte at most).
     fn chunk_tiles(&self) -> usize {
-        if self.cin + self.cs <= 128 {
-            48
-        } else {
-            24
+        match self.cin + self.cs {
+            0..=64 => 48,
+            65..=128 => 24,
+            _ => 12,
         }
     }
 
@@ -131,7 +146,7 @@ impl Winograd {
                 && residual.is_none_or(|r| r.len() == out.len())
                 && bias.len() == cs
         );
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let (th, tw) = (h.div_ceil(OUT), w.div_ceil(OUT));
         let tiles = th * tw;
         let chunk = self.chunk_tiles();
         let plan = plan(cs, isa);
@@ -278,36 +293,49 @@ unsafe fn run_transforms<S: Simd>(l: &Layer<'_>, c: &mut Chunk<'_>, stage: Stage
 unsafe fn input_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, v: *mut f32) {
     let cin = l.wg.cin;
     let row_len = (l.w + 2) * cin;
-    // The tile reads bordered rows and columns 2 t .. 2 t + 3; past the border (the last tile
-    // of an odd side) reads as zero.
-    let (rows, cols) = ((l.h + 2 - 2 * ty).min(4), (l.w + 2 - 2 * tx).min(4));
-    let base = l.input.add(2 * ty * row_len + 2 * tx * cin + c);
-    let mut d = [[S::zero(); 4]; 4];
+    // The tile reads bordered rows and columns 4 t .. 4 t + 5; past the border (the last tile
+    // of a side that is not a multiple of 4) reads as zero.
+    let (rows, cols) = ((l.h + 2 - OUT * ty).min(IN), (l.w + 2 - OUT * tx).min(IN));
+    let base = l.input.add(OUT * ty * row_len + OUT * tx * cin + c);
+    let mut d = [[S::zero(); IN]; IN];
     for (i, di) in d.iter_mut().enumerate().take(rows) {
         for (j, dij) in di.iter_mut().enumerate().take(cols) {
             *dij = S::load(base.add(i * row_len + j * cin));
         }
     }
-    // B^T d: rows d0 - d2, d1 + d2, d2 - d1, d1 - d3; then the same on the columns.
-    let mut t = [[S::zero(); 4]; 4];
-    for j in 0..4 {
-        t[0][j] = d[0][j].sub(d[2][j]);
-        t[1][j] = d[1][j].add(d[2][j]);
-        t[2][j] = d[2][j].sub(d[1][j]);
-        t[3][j] = d[1][j].sub(d[3][j]);
+    // B^T d over the rows, then the same over the columns.
+    let mut t = [[S::zero(); IN]; IN];
+    for j in 0..IN {
+        let col = b_transpose::<S>([d[0][j], d[1][j], d[2][j], d[3][j], d[4][j], d[5][j]]);
+        for (i, x) in col.into_iter().enumerate() {
+            t[i][j] = x;
+        }
     }
     let step = l.chunk * cin;
     for (i, ti) in t.iter().enumerate() {
-        let out = [
-            ti[0].sub(ti[2]),
-            ti[1].add(ti[2]),
-            ti[2].sub(ti[1]),
-            ti[1].sub(ti[3]),
-        ];
-        for (j, x) in out.iter().enumerate() {
-            x.store(v.add((i * 4 + j) * step));
+        for (j, x) in b_transpose::<S>(*ti).into_iter().enumerate() {
+            x.store(v.add((i * IN + j) * step));
         }
     }
+}
+
+/// `B^T d` of F(4x4, 3x3) for one line of six inputs:
+/// `4 d0 - 5 d2 + d4`, `-4 (d1 + d2) + d3 + d4`, `4 (d1 - d2) + d4 - d3`,
+/// `-2 (d1 - d3) + d4 - d2`, `2 (d1 - d3) + d4 - d2`, `4 d1 - 5 d3 + d5`.
+#[inline(always)]
+unsafe fn b_transpose<S: Simd>(d: [S; IN]) -> [S; IN] {
+    let (two, four) = (S::splat(2.0), S::splat(4.0));
+    let (minus_two, minus_four, minus_five) = (S::splat(-2.0), S::splat(-4.0), S::splat(-5.0));
+    let d4_d2 = d[4].sub(d[2]);
+    let d1_d3 = d[1].sub(d[3]);
+    [
+        S::fma(minus_five, d[2], S::fma(four, d[0], d[4])),
+        S::fma(minus_four, d[1].add(d[2]), d[3].add(d[4])),
+        S::fma(four, d[1].sub(d[2]), d[4].sub(d[3])),
+        S::fma(minus_two, d1_d3, d4_d2),
+        S::fma(two, d1_d3, d4_d2),
+        S::fma(minus_five, d[3], S::fma(four, d[1], d[5])),
+    ]
 }
 
 /// `Y = A^T M A` of tile (tx, ty), channels `c..c + 8`, from the products at `m` (position 0,
@@ -316,29 +344,30 @@ unsafe fn input_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, v: 
 unsafe fn output_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, m: *const f32) {
     let cs = l.wg.cs;
     let step = l.chunk * cs;
-    let mut p = [[S::zero(); 4]; 4];
+    let mut p = [[S::zero(); IN]; IN];
     for (i, pi) in p.iter_mut().enumerate() {
         for (j, pij) in pi.iter_mut().enumerate() {
-            *pij = S::load(m.add((i * 4 + j) * step));
+            *pij = S::load(m.add((i * IN + j) * step));
         }
     }
-    // A^T p: rows p0 + p1 + p2 and p1 - p2 - p3; then the same on the columns.
-    let mut s = [[S::zero(); 4]; 2];
-    for j in 0..4 {
-        s[0][j] = p[0][j].add(p[1][j]).add(p[2][j]);
-        s[1][j] = p[1][j].sub(p[2][j]).sub(p[3][j]);
+    // A^T p over the rows, then the same over the columns.
+    let mut s = [[S::zero(); IN]; OUT];
+    for j in 0..IN {
+        let col = a_transpose::<S>([p[0][j], p[1][j], p[2][j], p[3][j], p[4][j], p[5][j]]);
+        for (i, x) in col.into_iter().enumerate() {
+            s[i][j] = x;
+        }
     }
     let bias = S::load(l.bias.add(c));
     let (lo, hi) = (S::splat(l.lo), S::splat(l.hi));
     let row_len = (l.w + 2) * cs;
     for (i, si) in s.iter().enumerate() {
-        let oy = 2 * ty + i;
+        let oy = OUT * ty + i;
         if oy >= l.h {
             break;
         }
-        let y = [si[0].add(si[1]).add(si[2]), si[1].sub(si[2]).sub(si[3])];
-        for (j, &yj) in y.iter().enumerate() {
-            let ox = 2 * tx + j;
+        for (j, yj) in a_transpose::<S>(*si).into_iter().enumerate() {
+            let ox = OUT * tx + j;
             if ox >= l.w {
                 break;
             }
@@ -350,4 +379,18 @@ unsafe fn output_tile<S: Simd>(l: &Layer<'_>, ty: usize, tx: usize, c: usize, m:
             val.store(l.out.add(o));
         }
     }
+}
+
+/// `A^T m` of F(4x4, 3x3) for one line of six products: `m0 + (m1 + m2) + (m3 + m4)`,
+/// `(m1 - m2) + 2 (m3 - m4)`, `(m1 + m2) + 4 (m3 + m4)`, `(m1 - m2) + 8 (m3 - m4) + m5`.
+#[inline(always)]
+unsafe fn a_transpose<S: Simd>(m: [S; IN]) -> [S; OUT] {
+    let (sum12, dif12) = (m[1].add(m[2]), m[1].sub(m[2]));
+    let (sum34, dif34) = (m[3].add(m[4]), m[3].sub(m[4]));
+    [
+        m[0].add(sum12).add(sum34),
+        S::fma(S::splat(2.0), dif34, dif12),
+        S::fma(S::splat(4.0), sum34, sum12),
+        S::fma(S::splat(8.0), dif34, dif12).add(m[5]),
+    ]
 }
