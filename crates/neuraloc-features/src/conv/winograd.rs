@@ -14,9 +14,11 @@
 //!   kernel's epilogue does.
 //!
 //! F(4x4) rather than F(2x2, 3x3) (16 products for 4 outputs, 2.25x fewer than direct): 44 %
-//! fewer products again. Redkitchen dev map, `neuraloc bench localize`, two interleaved pairs
-//! on a loaded machine: XFeat 43-45 -> 36-38 ms inside a query, the query 73-77 -> 65-69 ms,
-//! the same poses (2026-12-24).
+//! fewer products again. Measured on a noisy 2-core machine (2026-12-24): XFeat alone, the
+//! least CPU of six interleaved `neuraloc bench features` runs, 39.3 -> 36.4 ms; inside a
+//! redkitchen query (`neuraloc bench localize`, seven interleaved pairs) XFeat was faster in
+//! six, its median over the pairs 41.7 -> 38.0 ms, the query's 70.7 -> 67.2 ms. The dev
+//! split's 500 poses keep their figures (14 moved, by 5 mm at most).
 //!
 //! Tiles are processed in chunks of a dozen to a few dozen, whose transformed inputs and
 //! products stay in the core's L2 cache, one chunk per rayon task, with each worker thread's
