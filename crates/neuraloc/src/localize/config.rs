@@ -185,8 +185,8 @@ pub struct LocalizeConfig {
     pub submaps_tried: usize,
     /// Maps of several submaps: a pose whose first PnP (on the matcher's matches, before the
     /// pose-guided re-matching) has at least this many inliers ends the search across
-    /// submaps, unless the next submap retrieves within `submap_retrieval_margin` (and
-    /// only if they are also `submap_confident_inlier_ratio` of its matches).
+    /// submaps (if they are also at least `submap_confident_inlier_ratio` of its matches),
+    /// unless the next submap retrieves within `submap_retrieval_margin`.
     pub submap_confident_inliers: usize,
     /// Maps of several submaps: the share of the matcher's matches that a pose's first PnP
     /// must explain, besides `submap_confident_inliers`, to end the search across submaps.

@@ -6,8 +6,9 @@
 //! A map of several submaps (a building) is searched submap by submap: retrieval ranks every
 //! keyframe, the submaps are ranked by their best keyframe, and the query is localized with the
 //! best submap's top-k keyframes; the next submap is tried while the pose is weak (its first
-//! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`) or
-//! while its keyframes retrieve about as well (within `submap_retrieval_margin` of the best: a
+//! PnP, before the pose-guided re-matching, has fewer than `submap_confident_inliers`, or
+//! explains less than `submap_confident_inlier_ratio` of its matches) or while its keyframes
+//! retrieve about as well (within `submap_retrieval_margin` of the best: a
 //! near-duplicate room). When several submaps give a pose, the one whose submap best explains
 //! the query's keypoints wins (`verify`) among those about as well supported; a map that
 //! cannot render keeps the pose with most first-PnP inliers.
@@ -406,7 +407,8 @@ pub fn localize_features(
 
 /// [`localize_features`] with an optional prior pose (camera-to-world). With a prior, the
 /// keyframes near it are tried first (see [`keyframes_near`]); a confident pose from them (at
-/// least `submap_confident_inliers` first-PnP inliers) is the answer and retrieval is skipped,
+/// least `submap_confident_inliers` first-PnP inliers, and `submap_confident_inlier_ratio` of
+/// its matches) is the answer and retrieval is skipped,
 /// otherwise the query goes through retrieval as without a prior and the better of both
 /// poses is returned. `Localization::prior` says which happened.
 pub fn localize_features_near(
@@ -558,10 +560,10 @@ struct Search<'a> {
 impl Search<'_> {
     /// Localizes in `submap` with its keyframes `retrieved` (best first), recording the
     /// inliers of its first PnP (0 without a pose): the evidence that the query is in this
-    /// submap. The pose-guided re-matching after it is no such evidence: it matches each keypoint among
-    /// the points that pose projects near it, so any pose gathers hundreds of "inliers" (on
-    /// the 12-room building, wrong rooms' poses had 12-36 first-PnP inliers and 200-900
-    /// after re-matching; the right room's, 78-635 and 500-1200).
+    /// submap. The pose-guided re-matching after it is no such evidence: it matches each
+    /// keypoint among the points that pose projects near it, so any pose gathers hundreds of
+    /// "inliers" (on the 12-room building, wrong rooms' poses had 12-36 first-PnP inliers and
+    /// 200-900 after re-matching; the right room's, 78-635 and 500-1200).
     fn attempt(
         &mut self,
         submap: usize,
