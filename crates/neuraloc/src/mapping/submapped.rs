@@ -278,11 +278,17 @@ pub fn build_submap(
     // 0.64 cm (their rays then end outside the box).
     let aabb = field_box(&MappingSubset::new(dataset, &sub.frames))?;
     let region = ObservedRegion::of_frames(dataset, &sub.frames, plan.partition.settings.voxel_m)?;
-    let is_neighbour: Vec<bool> = sub
-        .training_frames
+    // The home frames' places among the training frames (both lists are sorted); every other
+    // training frame is a neighbour.
+    let positions: Vec<usize> = sub
+        .frames
         .iter()
-        .map(|f| sub.frames.binary_search(f).is_err())
+        .filter_map(|f| sub.training_frames.binary_search(f).ok())
         .collect();
+    let mut is_neighbour = vec![true; sub.training_frames.len()];
+    for &p in &positions {
+        is_neighbour[p] = false;
+    }
     let vlad = plan.vlad()?;
     let with_rays = PassOutputs {
         rays: true,
@@ -301,12 +307,6 @@ pub fn build_submap(
         with_rays,
         on_event,
     )?;
-    // The home frames' places among the training frames (both lists are sorted).
-    let positions: Vec<usize> = sub
-        .frames
-        .iter()
-        .filter_map(|f| sub.training_frames.binary_search(f).ok())
-        .collect();
     let vlad_bytes = vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
     let ckpt = checkpoint_path(&part);
     let trained = train_submap(
