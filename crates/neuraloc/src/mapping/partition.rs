@@ -7,11 +7,21 @@
 //!   of its back-projected pixels), each keyed also by the side it is seen from (the dominant
 //!   axis of the direction to the camera): the two faces of a wall are thinner than a voxel,
 //!   and without the side, rooms on either side of it would look covisible.
-//! - Two frames are covisible by the share of the smaller footprint that they both observe.
-//! - Clusters grow by merging the most covisible pairs first (single linkage), as long as the
-//!   merged footprint's bounds stay within `max_extent_m` on every axis. Walls cut
-//!   covisibility, so rooms fall apart where they are separate spaces; the cap splits open
-//!   spaces (a hall, a corridor) into pieces a field can hold.
+//! - Two clusters (single frames at first) are covisible by the share of the smaller one's
+//!   observed voxels (the union of its frames' footprints) that the other observes too.
+//! - Clusters grow by merging the most covisible pair first, as long as the share is at
+//!   least `min_covisibility` and the robust bounds of what they observe together stay
+//!   within `max_extent_m` on every axis. Walls cut covisibility, so rooms fall apart where
+//!   they are separate spaces; the cap splits open spaces (a hall, a corridor) into pieces a
+//!   field can hold.
+//! - The share is the clusters' as they are, not their best pair of frames' (single linkage):
+//!   a room's frame that looks out of the door shares much of its view with the corridor, but
+//!   once it is part of its room, the room and the corridor share only the door's surroundings.
+//!   On eight seeded 12-room buildings single linkage put two rooms, or a room and the
+//!   corridor, into 2-5 submaps each; this rule into one submap on one building, none on the
+//!   others (`map --plan`, 2026-12-24).
+//! - Bounds are robust: the 5 % of a cluster's voxels at either end of an axis are left out, so
+//!   that what a few frames see through a door or down a corridor does not stretch them.
 //! - Clusters with too few frames to train a field join the cluster they share most with.
 //! - A submap trains on its own frames and on every other frame that sees mostly its bounds,
 //!   so its field covers its seams; its keyframes are those of its own frames only, so each
@@ -27,7 +37,7 @@
 //! far end of the depth range: one view down a corridor would let a submap span the building.
 //! Voxels are a 64th of it.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BinaryHeap, HashMap, HashSet};
 
 use neuraloc_data::frame::back_project_world;
 use neuraloc_data::stats::{dataset_stats, StatsOptions};
@@ -82,8 +92,6 @@ impl PartitionSettings {
 pub struct Footprint {
     /// Sorted voxel keys.
     voxels: Vec<u64>,
-    min: [f64; 3],
-    max: [f64; 3],
 }
 
 impl Footprint {
@@ -105,20 +113,7 @@ impl Footprint {
             }
             i += run;
         }
-        // Robust bounds: the few voxels a frame sees through a door or down a corridor must
-        // not stretch its cluster's extent.
-        let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        if !voxels.is_empty() {
-            let centres: Vec<[f64; 3]> = voxels.iter().map(|&k| voxel_centre(k, voxel_m)).collect();
-            for a in 0..3 {
-                let mut v: Vec<f64> = centres.iter().map(|c| c[a]).collect();
-                v.sort_by(f64::total_cmp);
-                let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-                min[a] = at(BOUNDS_QUANTILE) - 0.5 * voxel_m;
-                max[a] = at(1.0 - BOUNDS_QUANTILE) + 0.5 * voxel_m;
-            }
-        }
-        Self { voxels, min, max }
+        Self { voxels }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -164,10 +159,14 @@ fn side_bits(p: &[f32; 3], camera: [f64; 3]) -> u64 {
     side << SIDE_SHIFT
 }
 
+/// The integer coordinates of a key's voxel (its side bits ignored).
+fn voxel_index(key: u64) -> [i32; 3] {
+    [2, 1, 0].map(|k| (((key >> (k * COORD_BITS)) & COORD_MASK) as i64 - COORD_OFFSET) as i32)
+}
+
 /// The centre of a key's voxel (its side bits ignored).
 fn voxel_centre(key: u64, voxel_m: f64) -> [f64; 3] {
-    let idx = [2, 1, 0].map(|k| (key >> (k * COORD_BITS)) & COORD_MASK);
-    idx.map(|i| (i as i64 - COORD_OFFSET) as f64 * voxel_m + 0.5 * voxel_m)
+    voxel_index(key).map(|i| i as f64 * voxel_m + 0.5 * voxel_m)
 }
 
 /// One submap of a [`Partition`].
@@ -201,15 +200,71 @@ pub struct Partition {
     pub unplaced: Vec<usize>,
 }
 
-/// Clusters of frames under construction: union-find with each root's bounds and size.
+/// Clusters of frames under construction: union-find with each root's bounds, size and
+/// observed voxels (the union of its frames' footprints).
 struct Clusters {
     parent: Vec<usize>,
-    min: Vec<[f64; 3]>,
-    max: Vec<[f64; 3]>,
+    /// Each root's voxel coordinates along each axis, sorted (one entry per voxel key): its
+    /// robust bounds are quantiles of these.
+    coords: Vec<[Vec<i32>; 3]>,
+    voxel_m: f64,
     size: Vec<usize>,
+    /// Sorted voxel keys of each root; emptied when it stops being one.
+    voxels: Vec<Vec<u64>>,
+    /// Bumped at each merge into a root, so that queued scores of its old self are skipped.
+    version: Vec<u32>,
+}
+
+/// A queued merge: two roots at given versions and the share of the smaller one's voxels
+/// that the other observes too.
+#[derive(PartialEq)]
+struct Candidate {
+    score: f64,
+    a: usize,
+    b: usize,
+    versions: (u32, u32),
+}
+
+impl Eq for Candidate {}
+
+impl Ord for Candidate {
+    /// Strongest first; ties by the lower roots, so that the partition is deterministic.
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.score
+            .total_cmp(&other.score)
+            .then_with(|| (other.a, other.b).cmp(&(self.a, self.b)))
+    }
+}
+
+impl PartialOrd for Candidate {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
 }
 
 impl Clusters {
+    fn singletons(footprints: &[Footprint], voxel_m: f64) -> Self {
+        let n = footprints.len();
+        let coords = footprints
+            .iter()
+            .map(|f| {
+                [0, 1, 2].map(|a| {
+                    let mut v: Vec<i32> = f.voxels.iter().map(|&k| voxel_index(k)[a]).collect();
+                    v.sort_unstable();
+                    v
+                })
+            })
+            .collect();
+        Self {
+            parent: (0..n).collect(),
+            coords,
+            voxel_m,
+            size: vec![1; n],
+            voxels: footprints.iter().map(|f| f.voxels.clone()).collect(),
+            version: vec![0; n],
+        }
+    }
+
     fn root(&mut self, mut i: usize) -> usize {
         while self.parent[i] != i {
             self.parent[i] = self.parent[self.parent[i]];
@@ -218,14 +273,42 @@ impl Clusters {
         i
     }
 
-    /// The extent of the union of two roots' bounds.
+    /// The robust bounds (metres) of what roots `a` and `b` observe together (one root when
+    /// they are the same): per axis, the centres of the voxels at the [`BOUNDS_QUANTILE`] and
+    /// its complement, widened by half a voxel. A voxel both observe counts twice, which moves
+    /// a quantile by a little and saves building the union for every queued merge.
+    fn bounds(&self, a: usize, b: usize) -> ([f64; 3], [f64; 3]) {
+        let (mut min, mut max) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for k in 0..3 {
+            let (x, y) = (&self.coords[a][k], &self.coords[b][k]);
+            let y: &[i32] = if a == b { &[] } else { y };
+            let n = x.len() + y.len();
+            if n == 0 {
+                continue;
+            }
+            let at = |q: f64| kth_of_two(x, y, ((n - 1) as f64 * q).round() as usize);
+            min[k] = at(BOUNDS_QUANTILE) as f64 * self.voxel_m;
+            max[k] = (at(1.0 - BOUNDS_QUANTILE) + 1) as f64 * self.voxel_m;
+        }
+        (min, max)
+    }
+
+    /// The largest side of [`Clusters::bounds`] of two roots.
     fn merged_extent(&self, a: usize, b: usize) -> f64 {
+        let (min, max) = self.bounds(a, b);
+        (0..3).map(|k| max[k] - min[k]).fold(0.0, f64::max)
+    }
+
+    /// The largest side of the box around two roots' own bounds.
+    fn box_extent(&self, a: usize, b: usize) -> f64 {
+        let ((amin, amax), (bmin, bmax)) = (self.bounds(a, a), self.bounds(b, b));
         (0..3)
-            .map(|k| self.max[a][k].max(self.max[b][k]) - self.min[a][k].min(self.min[b][k]))
+            .map(|k| amax[k].max(bmax[k]) - amin[k].min(bmin[k]))
             .fold(0.0, f64::max)
     }
 
-    fn union(&mut self, a: usize, b: usize) {
+    /// Merges two roots; returns the one kept.
+    fn union(&mut self, a: usize, b: usize) -> usize {
         let (keep, gone) = if self.size[a] >= self.size[b] {
             (a, b)
         } else {
@@ -233,11 +316,154 @@ impl Clusters {
         };
         self.parent[gone] = keep;
         self.size[keep] += self.size[gone];
-        for k in 0..3 {
-            self.min[keep][k] = self.min[keep][k].min(self.min[gone][k]);
-            self.max[keep][k] = self.max[keep][k].max(self.max[gone][k]);
+        let gone_coords = std::mem::take(&mut self.coords[gone]);
+        for (k, gone_axis) in gone_coords.iter().enumerate() {
+            let kept = std::mem::take(&mut self.coords[keep][k]);
+            self.coords[keep][k] = merge_sorted_all(&kept, gone_axis);
+        }
+        let gone_voxels = std::mem::take(&mut self.voxels[gone]);
+        let kept = std::mem::take(&mut self.voxels[keep]);
+        self.voxels[keep] = merge_sorted(&kept, &gone_voxels);
+        self.version[keep] += 1;
+        keep
+    }
+
+    /// The queued merge of roots `a` and `b`, which share `shared` voxels, if it is strong
+    /// enough to be considered.
+    fn candidate(&self, a: usize, b: usize, shared: usize, min_share: f64) -> Option<Candidate> {
+        let smaller = self.voxels[a].len().min(self.voxels[b].len()).max(1);
+        let score = shared as f64 / smaller as f64;
+        let (a, b) = (a.min(b), a.max(b));
+        (score >= min_share).then(|| Candidate {
+            score,
+            a,
+            b,
+            versions: (self.version[a], self.version[b]),
+        })
+    }
+
+    /// The voxels root `k` shares with every other root that observes any of them.
+    fn shared_with(&mut self, k: usize, seen_by: &HashMap<u64, Vec<usize>>) -> Vec<(usize, usize)> {
+        let mut counts: HashMap<usize, usize> = HashMap::new();
+        let mut roots = Vec::new();
+        let voxels = std::mem::take(&mut self.voxels[k]);
+        for v in &voxels {
+            roots.clear();
+            for &f in &seen_by[v] {
+                let r = self.root(f);
+                if r != k {
+                    roots.push(r);
+                }
+            }
+            roots.sort_unstable();
+            roots.dedup();
+            for &r in &roots {
+                *counts.entry(r).or_default() += 1;
+            }
+        }
+        self.voxels[k] = voxels;
+        let mut out: Vec<(usize, usize)> = counts.into_iter().collect();
+        out.sort_unstable();
+        out
+    }
+
+    /// Agglomeration on what clusters observe (see the module doc): the pair
+    /// whose smaller member shares the largest part of its voxels with the other merges
+    /// first, as long as the share is at least `min_covisibility` and the union stays within
+    /// the extent cap. Scores are of the clusters as they are now, not of their best pair of
+    /// frames, so a room and the corridor a few of its frames look into stay apart.
+    fn agglomerate(
+        &mut self,
+        seen_by: &HashMap<u64, Vec<usize>>,
+        shared: &HashMap<(usize, usize), usize>,
+        settings: &PartitionSettings,
+    ) {
+        let mut queue: BinaryHeap<Candidate> = shared
+            .iter()
+            .filter_map(|(&(i, j), &s)| self.candidate(i, j, s, settings.min_covisibility))
+            .collect();
+        while let Some(m) = queue.pop() {
+            let current = self.parent[m.a] == m.a
+                && self.parent[m.b] == m.b
+                && m.versions == (self.version[m.a], self.version[m.b]);
+            if !current || self.merged_extent(m.a, m.b) > settings.max_extent_m {
+                continue;
+            }
+            let k = self.union(m.a, m.b);
+            for (r, s) in self.shared_with(k, seen_by) {
+                if let Some(c) = self.candidate(k, r, s, settings.min_covisibility) {
+                    queue.push(c);
+                }
+            }
         }
     }
+}
+
+/// The `k`-th smallest (from 0) of the elements of two sorted lists together, by bisection
+/// on how many come from `a`.
+fn kth_of_two(a: &[i32], b: &[i32], k: usize) -> i32 {
+    debug_assert!(k < a.len() + b.len());
+    let take = k + 1;
+    let (mut lo, mut hi) = (take.saturating_sub(b.len()), take.min(a.len()));
+    // The fewest taken from `a` such that the next of `a` is not below the last of `b`.
+    while lo < hi {
+        let i = (lo + hi) / 2;
+        if a[i] < b[take - i - 1] {
+            lo = i + 1;
+        } else {
+            hi = i;
+        }
+    }
+    let j = take - lo;
+    match (lo, j) {
+        (0, _) => b[j - 1],
+        (_, 0) => a[lo - 1],
+        _ => a[lo - 1].max(b[j - 1]),
+    }
+}
+
+/// The sorted merge of two sorted lists, duplicates kept.
+fn merge_sorted_all(a: &[i32], b: &[i32]) -> Vec<i32> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if a[i] <= b[j] {
+            out.push(a[i]);
+            i += 1;
+        } else {
+            out.push(b[j]);
+            j += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
+/// The sorted union of two sorted, duplicate-free lists.
+fn merge_sorted(a: &[u64], b: &[u64]) -> Vec<u64> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push(a[i]);
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
 }
 
 /// The partition of frames with these footprints (see the module doc).
@@ -245,31 +471,10 @@ pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Parti
     let n = footprints.len();
     let placed: Vec<usize> = (0..n).filter(|&i| !footprints[i].is_empty()).collect();
     let unplaced: Vec<usize> = (0..n).filter(|&i| footprints[i].is_empty()).collect();
-    let shared = shared_voxels(footprints);
-
-    let mut edges: Vec<(f64, usize, usize)> = shared
-        .iter()
-        .map(|(&(i, j), &s)| {
-            let smaller = footprints[i].len().min(footprints[j].len()).max(1);
-            (s as f64 / smaller as f64, i, j)
-        })
-        .filter(|e| e.0 >= settings.min_covisibility)
-        .collect();
-    // Strongest first; ties by index so that the partition is deterministic.
-    edges.sort_by(|a, b| b.0.total_cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
-
-    let mut c = Clusters {
-        parent: (0..n).collect(),
-        min: footprints.iter().map(|f| f.min).collect(),
-        max: footprints.iter().map(|f| f.max).collect(),
-        size: vec![1; n],
-    };
-    for &(_, i, j) in &edges {
-        let (a, b) = (c.root(i), c.root(j));
-        if a != b && c.merged_extent(a, b) <= settings.max_extent_m {
-            c.union(a, b);
-        }
-    }
+    let seen_by = seen_by(footprints);
+    let shared = shared_voxels(&seen_by);
+    let mut c = Clusters::singletons(footprints, settings.voxel_m);
+    c.agglomerate(&seen_by, &shared, &settings);
     // Clusters too small to train a field join their most covisible neighbour, smallest first,
     // until none is left (or only one cluster remains).
     loop {
@@ -304,14 +509,15 @@ pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Parti
         };
         let target = best(true, &c)
             .or_else(|| best(false, &c))
-            // Seeing nothing in common with anything: the nearest cluster by bounds.
+            // Seeing nothing in common with anything: the nearest cluster by bounds (the box
+            // around both clusters' bounds, which a few voxels of the small one do move).
             .unwrap_or_else(|| {
                 *roots
                     .iter()
                     .filter(|&&r| r != small)
                     .min_by(|&&a, &&b| {
-                        c.merged_extent(small, a)
-                            .total_cmp(&c.merged_extent(small, b))
+                        c.box_extent(small, a)
+                            .total_cmp(&c.box_extent(small, b))
                             .then(a.cmp(&b))
                     })
                     .expect("more than one cluster")
@@ -328,8 +534,8 @@ pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Parti
         .into_iter()
         .map(|(r, frames)| SubmapPlan {
             training_frames: Vec::new(),
-            min: c.min[r],
-            max: c.max[r],
+            min: c.bounds(r, r).0,
+            max: c.bounds(r, r).1,
             frames,
         })
         .collect();
@@ -440,15 +646,20 @@ impl ObservedRegion {
     }
 }
 
-/// Voxels shared by each pair of frames that share any, from an inverted index (voxel ->
-/// frames): the cost grows with how many frames see each voxel, not with all pairs.
-fn shared_voxels(footprints: &[Footprint]) -> HashMap<(usize, usize), usize> {
+/// The frames observing each voxel, in increasing order.
+fn seen_by(footprints: &[Footprint]) -> HashMap<u64, Vec<usize>> {
     let mut seen_by: HashMap<u64, Vec<usize>> = HashMap::new();
     for (i, f) in footprints.iter().enumerate() {
         for &v in &f.voxels {
             seen_by.entry(v).or_default().push(i);
         }
     }
+    seen_by
+}
+
+/// Voxels shared by each pair of frames that share any, from the inverted index (voxel ->
+/// frames): the cost grows with how many frames see each voxel, not with all pairs.
+fn shared_voxels(seen_by: &HashMap<u64, Vec<usize>>) -> HashMap<(usize, usize), usize> {
     let mut shared: HashMap<(usize, usize), usize> = HashMap::new();
     for frames in seen_by.values() {
         for (a, &i) in frames.iter().enumerate() {
@@ -608,6 +819,96 @@ mod tests {
                 .any(|m| m.training_frames.len() > m.frames.len()),
             "no submap trains on a neighbour's frames: {p:?}"
         );
+    }
+
+    /// Points on the plane `y = y_wall`, `x` in `[x0, x1]`, `z` in `[0, z1]`, every 0.1 m.
+    fn wall_y(y_wall: f64, x0: f64, x1: f64, z1: f64) -> Vec<[f32; 3]> {
+        let (nx, nz) = (
+            ((x1 - x0) / 0.1).round() as usize,
+            (z1 / 0.1).round() as usize,
+        );
+        (0..=nx)
+            .flat_map(|ix| {
+                (0..=nz).map(move |iz| {
+                    [
+                        (x0 + ix as f64 * 0.1) as f32,
+                        y_wall as f32,
+                        iz as f32 * 0.1,
+                    ]
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_frame_looking_out_of_the_door_does_not_join_its_room_to_the_corridor() {
+        let s = settings(13);
+        // The room [0, 5] x [0, 4] (frames 0-5), the corridor's wall at y = -2 seen by six
+        // frames walking along it (6-11), and a frame in the room looking through its door at
+        // the corridor's wall, seeing some of the room's floor on the way (12). Single linkage
+        // would chain the room to the corridor through frame 12: it shares a fifth of its view
+        // with the room and half with the corridor, and the whole fits within the cap.
+        let mut fps: Vec<Footprint> = (0..6)
+            .map(|i| {
+                let dir = if i % 2 == 0 { 1.0 } else { -1.0 };
+                footprint(view(0.0, 5.0, dir, 0.2 * i as f64), &s)
+            })
+            .collect();
+        for i in 0..6 {
+            let x = 0.5 + 0.8 * i as f64;
+            fps.push(Footprint::of_points(
+                &wall_y(-2.0, x - 1.3, x + 1.3, 3.0),
+                [x, -0.5, 1.5],
+                s.voxel_m,
+            ));
+        }
+        let mut door = wall_y(-2.0, 1.5, 3.5, 2.0);
+        for ix in 0..=20 {
+            for iy in 0..=15 {
+                door.push([1.5 + ix as f32 * 0.1, 1.0 + iy as f32 * 0.1, 0.0]);
+            }
+        }
+        fps.push(Footprint::of_points(&door, [2.5, 3.0, 1.5], s.voxel_m));
+        let door_fp = &fps[12];
+        let shares = |with: std::ops::Range<usize>| {
+            let mut seen: Vec<u64> = with.flat_map(|i| fps[i].voxels.clone()).collect();
+            seen.sort_unstable();
+            let n = door_fp
+                .voxels
+                .iter()
+                .filter(|v| seen.binary_search(v).is_ok())
+                .count();
+            n as f64 / door_fp.len() as f64
+        };
+        assert!(shares(0..6) >= s.min_covisibility, "{}", shares(0..6));
+        assert!(shares(6..12) > shares(0..6));
+
+        let p = partition(&fps, s);
+        assert_eq!(p.submaps.len(), 2, "{p:?}");
+        assert_eq!(p.submaps[0].frames, (0..6).collect::<Vec<_>>(), "{p:?}");
+        assert_eq!(p.submaps[1].frames, (6..13).collect::<Vec<_>>(), "{p:?}");
+    }
+
+    #[test]
+    fn the_kth_of_two_sorted_lists_is_the_kth_of_their_merge() {
+        let lists: [&[i32]; 5] = [
+            &[],
+            &[3],
+            &[1, 1, 4, 9],
+            &[-2, 0, 0, 5, 7, 7, 12],
+            &[4, 4, 4],
+        ];
+        for a in lists {
+            for b in lists {
+                let merged = merge_sorted_all(a, b);
+                let mut expected = [a, b].concat();
+                expected.sort_unstable();
+                assert_eq!(merged, expected);
+                for (k, &e) in expected.iter().enumerate() {
+                    assert_eq!(kth_of_two(a, b, k), e, "{a:?} {b:?} k {k}");
+                }
+            }
+        }
     }
 
     #[test]
