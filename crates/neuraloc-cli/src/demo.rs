@@ -136,6 +136,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         plan: false,
         submap: None,
         merge: false,
+        look_alikes: false,
     })?;
 
     let report = args.out.join("report");

@@ -23,6 +23,7 @@ use neuraloc::config::{map_config_path, Auto};
 use neuraloc::features::extractor::LocalModel;
 use neuraloc::mapping::checkpoint_fingerprint::fingerprint_path;
 use neuraloc::mapping::lens::LensSource;
+use neuraloc::mapping::look_alikes::mark_look_alikes;
 use neuraloc::mapping::submapped::{parts_dir, plan_path};
 use neuraloc::mapping::{
     build_map, checkpoint_path, map_submap, merge_map, plan_map, sidecar_path, MappingError,
@@ -93,6 +94,11 @@ pub struct MapArgs {
     /// Step 3: merge the plan's submap parts into the map.
     #[arg(long, conflicts_with = "explicit")]
     pub merge: bool,
+    /// Find the look-alike submaps of the existing map `--out` (a map built before mapping
+    /// found them, or for other `[localize]` settings) with the dataset's mapping frames, and
+    /// record them in the map, then stop. Mapping a building does this itself.
+    #[arg(long, conflicts_with_all = ["plan", "submap", "merge", "explicit"])]
+    pub look_alikes: bool,
 }
 
 /// Removes the temporary files that a killed run left beside `out` (`.<name>.<pid>.partial`,
@@ -231,6 +237,25 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
         ),
     };
     let label = args.dir.display().to_string();
+    if args.look_alikes {
+        let (bytes, found) = mark_look_alikes(&dataset, &job, &args.out, &mut on_event)
+            .with_context(|| format!("finding the look-alikes of {}", args.out.display()))?;
+        if let Some(b) = bar.take() {
+            b.finish();
+        }
+        println!(
+            "{}: {} look-alike pair(s) of submaps {:?} ({} of {} keyframe views fooled), {:.2} MB, \
+             {:.1} s",
+            args.out.display(),
+            found.pairs.len(),
+            found.pairs,
+            found.fooled,
+            found.tested,
+            bytes as f64 / 1e6,
+            found.seconds
+        );
+        return Ok(());
+    }
     if args.plan {
         let plan = plan_map(&dataset, &job, &args.out, &mut on_event)
             .with_context(|| format!("planning {} failed", args.dir.display()))?;
@@ -265,7 +290,14 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let result = if args.merge {
-        merge_map(&label, &args.split, &job, &args.out)
+        merge_map(
+            &dataset,
+            &label,
+            &args.split,
+            &job,
+            &args.out,
+            &mut on_event,
+        )
     } else {
         build_map(
             &dataset,

@@ -59,6 +59,13 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
     assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
     let file = NeuralMapFile::open(&out).unwrap();
     assert_eq!(file.submaps().len(), plan.submaps.len());
+    // Mapping looked for look-alike submaps: every keyframe was tried in the other submaps
+    // its view retrieves, and none of these three rooms passes for another (neighbours that
+    // see the same place across a seam give poses near the keyframe's own).
+    let look = side.look_alikes.as_ref().expect("the look-alike pass ran");
+    assert!(look.tested > 0, "{look:?}");
+    assert!(look.pairs.is_empty(), "{look:?}");
+    assert!(file.submaps().iter().all(|s| s.look_alikes.is_empty()));
 
     // A budget below one submap: the localizer holds only the submap in use.
     let cfg = LocalizeConfig {

@@ -167,6 +167,9 @@ pub struct NeuralLocalizationMap {
     pub vlad: Option<Vlad>,
     /// The mapping frames' colour distortion.
     pub colour_distortion: RadialDistortion,
+    /// Each submap's look-alikes ([`SubmapInfo::look_alikes`](crate::map::SubmapInfo)); empty
+    /// when none are known.
+    look_alikes: Vec<Vec<usize>>,
     cache: CandidateCache,
 }
 
@@ -240,6 +243,7 @@ impl NeuralLocalizationMap {
             settings,
             vlad: None,
             colour_distortion: RadialDistortion::NONE,
+            look_alikes: Vec::new(),
             cache: CandidateCache::with_budget(settings.cache_bytes),
         }
     }
@@ -253,6 +257,11 @@ impl NeuralLocalizationMap {
     ) -> Result<Self, MapFileError> {
         settings.field_depth &= !map.header.points_placed;
         let mut submaps = Vec::with_capacity(map.submaps.len());
+        let look_alikes = map
+            .submaps
+            .iter()
+            .map(|s| s.info.look_alikes.clone())
+            .collect();
         let mut first_point = 0u32;
         for sub in map.submaps {
             let field = sub.field(path)?;
@@ -281,7 +290,8 @@ impl NeuralLocalizationMap {
         })?;
         Ok(loc
             .with_vlad(map.header.vlad)
-            .with_colour_distortion(map.header.colour_distortion))
+            .with_colour_distortion(map.header.colour_distortion)
+            .with_look_alikes(look_alikes))
     }
 
     /// A map read from its file one submap at a time, holding at most `submap_budget_bytes`
@@ -314,6 +324,7 @@ impl NeuralLocalizationMap {
                 detail: "more surface points than point ids".into(),
             });
         }
+        let look_alikes = infos.iter().map(|s| s.look_alikes.clone()).collect();
         let store = SubmapStore::File {
             file: Box::new(file),
             cache: LruCache::with_budget(submap_budget_bytes),
@@ -325,7 +336,14 @@ impl NeuralLocalizationMap {
             store,
             (descriptor_dim, context_dim),
             settings,
-        ))
+        )
+        .with_look_alikes(look_alikes))
+    }
+
+    /// The same map with each submap's look-alikes (`look_alikes[i]` for submap `i`).
+    pub fn with_look_alikes(mut self, look_alikes: Vec<Vec<usize>>) -> Self {
+        self.look_alikes = look_alikes;
+        self
     }
 
     /// The same map with its mapping camera's distortion.
@@ -404,6 +422,9 @@ impl LocalizationMap for NeuralLocalizationMap {
     }
     fn submap_of(&self, keyframe: usize) -> usize {
         self.keyframe_submap.get(keyframe).copied().unwrap_or(0) as usize
+    }
+    fn look_alikes(&self, submap: usize) -> &[usize] {
+        self.look_alikes.get(submap).map_or(&[], Vec::as_slice)
     }
     fn residency(&self) -> Option<Residency> {
         Some(NeuralLocalizationMap::residency(self))

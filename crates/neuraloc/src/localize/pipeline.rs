@@ -120,6 +120,11 @@ pub trait LocalizationMap: Send + Sync {
     fn submap_of(&self, _keyframe: usize) -> usize {
         0
     }
+    /// The submaps that can pass for `submap` (see `mapping::look_alikes`): a confident pose
+    /// there does not end the search before they are tried.
+    fn look_alikes(&self, _submap: usize) -> &[usize] {
+        &[]
+    }
     /// What is held of the submaps (`None`: a map without submaps, the explicit baseline).
     fn residency(&self) -> Option<Residency> {
         None
@@ -419,6 +424,90 @@ pub fn localize_features_near(
     prior: Option<&Pose>,
 ) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
+    let (gcfg, m, out) = checked_query(map, q, k, cfg)?;
+    if m < 4 {
+        return Ok(finish(out.fail(too_few_keypoints(m)), start));
+    }
+
+    // Retrieval's time: the query's global descriptor (VLAD: each descriptor's nearest
+    // centre), the keyframes near a prior, and the ranking of the submaps' keyframes.
+    let t = Instant::now();
+    let global = query_global(map, q, m)?;
+    let near_prior = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k));
+    let mut search = Search {
+        map,
+        q,
+        k,
+        cfg,
+        gcfg: &gcfg,
+        m,
+        template: out,
+        posed: Vec::new(),
+        unposed: None,
+        tried: Vec::new(),
+        stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
+    };
+    if let Some((submap, near)) = near_prior {
+        search.attempt(submap, near)?;
+        if search.confident() {
+            return Ok(finish(search.answer(Some(PriorOutcome::Kept))?, start));
+        }
+    }
+    let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
+    let t = Instant::now();
+    let (attempts, ranked) = submap_attempts(map, &global, cfg);
+    *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
+    let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
+        let mut out = search.template;
+        out.stage_ms = search.stage_ms;
+        return Ok(finish(out.fail("no keyframe to retrieve"), start));
+    };
+    // The prior's attempt competes with the retrieved ones, but does not end their search.
+    let prior_attempt = !search.tried.is_empty();
+    for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
+        if n > 0 || !prior_attempt {
+            // A confident pose ends the search unless this submap's keyframes retrieve about
+            // as well as the best ones (a near-duplicate place: the poses are then told apart
+            // by what each submap shows along the query's keypoints).
+            let close =
+                retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
+            if search.confident() && !close {
+                break;
+            }
+        }
+        search.attempt(submap, retrieved)?;
+    }
+    // A confident pose in a submap that has look-alikes is compared with theirs: a
+    // near-duplicate room gives as confident a pose, and need not retrieve as well.
+    let mut next = 0;
+    while let Some(submap) = search.confident_submaps().into_iter().nth(next) {
+        next += 1;
+        for &other in map.look_alikes(submap) {
+            if search.tried.iter().any(|t| t.submap == other) {
+                continue;
+            }
+            let retrieved: Vec<(usize, f32)> = ranked
+                .iter()
+                .filter(|(i, _)| map.submap_of(*i) == other)
+                .take(cfg.top_k)
+                .copied()
+                .collect();
+            if !retrieved.is_empty() {
+                search.attempt(other, retrieved)?;
+            }
+        }
+    }
+    Ok(finish(search.answer(prior_outcome)?, start))
+}
+
+/// Checks a query's features and the settings against the map; the graph settings the map
+/// allows, how many keypoints are used, and the localization every attempt starts from.
+fn checked_query(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+) -> Result<(super::config::GraphConfig, usize, Localization), LocalizeError> {
     cfg.validate()
         .map_err(|e| LocalizeError::Config(e.in_section("localize").to_string()))?;
     k.validate()
@@ -452,18 +541,35 @@ pub fn localize_features_near(
     }
     let m = q.keypoints.len().min(cfg.max_keypoints);
     out.keypoints = m;
-    if m < 4 {
-        return Ok(finish(
-            out.fail(format!("{m} keypoints (no texture?)")),
-            start,
-        ));
-    }
+    Ok((gcfg, m, out))
+}
 
-    // Retrieval's time: the query's global descriptor (VLAD: each descriptor's nearest
-    // centre), the keyframes near a prior, and the ranking of the submaps' keyframes.
+fn too_few_keypoints(m: usize) -> String {
+    format!("{m} keypoints (no texture?)")
+}
+
+/// Localizes a query in `submap` alone, with that submap's best-retrieved keyframes, as the
+/// search would if retrieval ranked it first: how well the submap can explain the view (the
+/// look-alike test of mapping, `mapping::look_alikes`).
+pub fn localize_features_in_submap(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    submap: usize,
+) -> Result<Localization, LocalizeError> {
+    let start = Instant::now();
+    let (gcfg, m, out) = checked_query(map, q, k, cfg)?;
+    if m < 4 {
+        return Ok(finish(out.fail(too_few_keypoints(m)), start));
+    }
     let t = Instant::now();
     let global = query_global(map, q, m)?;
-    let near_prior = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k));
+    let retrieved: Vec<(usize, f32)> = retrieve(map, &global, map.num_keyframes())
+        .into_iter()
+        .filter(|(i, _)| map.submap_of(*i) == submap)
+        .take(cfg.top_k)
+        .collect();
     let mut search = Search {
         map,
         q,
@@ -477,37 +583,24 @@ pub fn localize_features_near(
         tried: Vec::new(),
         stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
     };
-    if let Some((submap, near)) = near_prior {
-        search.attempt(submap, near)?;
-        if search.confident() {
-            return Ok(finish(search.answer(Some(PriorOutcome::Kept))?, start));
-        }
+    if retrieved.is_empty() {
+        let out = search.template;
+        return Ok(finish(
+            out.fail(format!("submap {submap} has no keyframe")),
+            start,
+        ));
     }
-    let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
-    let t = Instant::now();
-    let attempts = submap_attempts(map, &global, cfg);
-    *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
-    let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
-        let mut out = search.template;
-        out.stage_ms = search.stage_ms;
-        return Ok(finish(out.fail("no keyframe to retrieve"), start));
-    };
-    // The prior's attempt competes with the retrieved ones, but does not end their search.
-    let prior_attempt = !search.tried.is_empty();
-    for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
-        if n > 0 || !prior_attempt {
-            // A confident pose ends the search unless this submap's keyframes retrieve about
-            // as well as the best ones (a near-duplicate place: the poses are then told apart
-            // by what each submap shows along the query's keypoints).
-            let close =
-                retrieved[0].1 >= best_score - cfg.submap_retrieval_margin * best_score.abs();
-            if search.confident() && !close {
-                break;
-            }
-        }
-        search.attempt(submap, retrieved)?;
-    }
-    Ok(finish(search.answer(prior_outcome)?, start))
+    search.attempt(submap, retrieved)?;
+    Ok(finish(search.answer(None)?, start))
+}
+
+/// Whether a localization's pose is confident: its first PnP has at least
+/// `submap_confident_inliers` inliers and explains at least `submap_confident_inlier_ratio` of
+/// its matches (a confident pose ends the search across submaps).
+pub fn is_confident(l: &Localization, cfg: &LocalizeConfig) -> bool {
+    l.pose.is_some()
+        && l.matched_inliers >= cfg.submap_confident_inliers
+        && l.matched_inliers as f64 >= cfg.submap_confident_inlier_ratio * l.matches as f64
 }
 
 /// A later submap's RANSAC looks for poses with at least this share of the best inlier ratio
@@ -620,11 +713,20 @@ impl Search<'_> {
     /// `submap_confident_inliers` inliers and explains at least `submap_confident_inlier_ratio`
     /// of its matches.
     fn confident(&self) -> bool {
-        self.posed.iter().any(|(_, l)| {
-            l.matched_inliers >= self.cfg.submap_confident_inliers
-                && l.matched_inliers as f64
-                    >= self.cfg.submap_confident_inlier_ratio * l.matches as f64
-        })
+        self.posed.iter().any(|(_, l)| self.is_confident(l))
+    }
+
+    fn is_confident(&self, l: &Localization) -> bool {
+        is_confident(l, self.cfg)
+    }
+
+    /// The submaps of the confident poses so far, in the order they were tried.
+    fn confident_submaps(&self) -> Vec<usize> {
+        self.posed
+            .iter()
+            .filter(|(_, l)| self.is_confident(l))
+            .map(|(t, _)| self.tried[*t].submap)
+            .collect()
     }
 
     /// The most first-PnP inliers of a pose so far (`None`: no pose yet).
@@ -762,18 +864,20 @@ pub fn keyframes_near(
 /// The submaps to localize a query in, best first, each with its best-retrieved keyframes
 /// (at most `top_k`, best first): submaps ranked by their best keyframe's cosine, at most
 /// `submaps_tried` of them. A map of one submap gives one attempt with the top-k keyframes.
+/// Also the keyframes ranked (all of them when the map has several submaps).
+#[allow(clippy::type_complexity)]
 fn submap_attempts(
     map: &dyn LocalizationMap,
     global: &[f32],
     cfg: &LocalizeConfig,
-) -> Vec<(usize, Vec<(usize, f32)>)> {
+) -> (Vec<(usize, Vec<(usize, f32)>)>, Vec<(usize, f32)>) {
     let ranked = if map.num_submaps() <= 1 {
         retrieve(map, global, cfg.top_k)
     } else {
         retrieve(map, global, map.num_keyframes())
     };
     let mut attempts: Vec<(usize, Vec<(usize, f32)>)> = Vec::new();
-    for (i, score) in ranked {
+    for &(i, score) in &ranked {
         let s = map.submap_of(i);
         match attempts.iter().position(|a| a.0 == s) {
             Some(a) if attempts[a].1.len() < cfg.top_k => attempts[a].1.push((i, score)),
@@ -787,7 +891,7 @@ fn submap_attempts(
             break;
         }
     }
-    attempts
+    (attempts, ranked)
 }
 
 /// Localizes with the keyframes `out.retrieved` (all of one submap): candidates, graph,

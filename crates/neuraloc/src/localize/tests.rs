@@ -1122,3 +1122,81 @@ fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
     assert_eq!(tried, [first.submap, 1 - first.submap]);
     assert!(out.pose.is_some());
 }
+
+#[test]
+fn a_confident_pose_is_compared_with_its_submaps_look_alikes_and_one_submap_alone_can_be_asked() {
+    use super::maps::ResidentSubmap;
+    // Three submaps of the same room: the second and third retrieve worse than the first
+    // (turned keyframe descriptors), outside a zero margin, and only the third is a known
+    // look-alike of the first.
+    let kfs = keyframes(8);
+    let (points, start) = points_per_keyframe(&kfs);
+    let submap = |first: usize| {
+        ResidentSubmap::new(
+            Box::new(Room::new(5)),
+            points.clone(),
+            start.clone(),
+            first..first + 8,
+            0,
+            0,
+        )
+        .unwrap()
+    };
+    let mut keyframes: Vec<Keyframe> = kfs.clone();
+    for turn in [std::f64::consts::PI / 8.0, std::f64::consts::PI / 6.0] {
+        keyframes.extend(kfs.iter().cloned().map(|mut k| {
+            let turn = Rotation3::from_axis_angle(&Vector3::y_axis(), turn);
+            k.global = global_of(&Pose::from_parts(
+                k.pose.translation,
+                UnitQuaternion::from_rotation_matrix(&turn) * k.pose.rotation,
+            ));
+            k
+        }));
+    }
+    let settings = CandidateSettings {
+        max_candidates: 2500,
+        ..Default::default()
+    };
+    let held = || {
+        NeuralLocalizationMap::held(
+            keyframes.clone(),
+            vec![submap(0), submap(8), submap(16)],
+            settings,
+        )
+        .unwrap()
+    };
+    let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
+    let cfg = LocalizeConfig {
+        submap_retrieval_margin: 0.0,
+        submap_confident_inlier_ratio: 0.0,
+        ..LocalizeConfig::default()
+    };
+    let tried = |map: &NeuralLocalizationMap| -> Vec<usize> {
+        let out = localize_features(map, &q, &intrinsics(), &cfg).unwrap();
+        assert!(out.pose.is_some());
+        out.submap_attempts.iter().map(|a| a.submap).collect()
+    };
+    let alone = tried(&held());
+    assert_eq!(alone.len(), 1, "{alone:?}");
+    let first = alone[0];
+    let other = (0..3).find(|&s| s != first && s != 1).unwrap();
+    let mut look = vec![Vec::new(); 3];
+    look[first].push(other);
+    look[other].push(first);
+    assert_eq!(tried(&held().with_look_alikes(look)), [first, other]);
+
+    // Asked in one submap, the query is localized there with that submap's keyframes only.
+    let map = held();
+    for s in 0..3 {
+        let out =
+            super::pipeline::localize_features_in_submap(&map, &q, &intrinsics(), &cfg, s).unwrap();
+        assert_eq!(out.submap, Some(s));
+        assert!(out.retrieved.iter().all(|(k, _)| map.submap_of(*k) == s));
+        assert_eq!(out.retrieved.len(), cfg.top_k.min(8));
+        assert!(
+            super::pipeline::is_confident(&out, &cfg),
+            "{:?}",
+            out.submap_attempts
+        );
+    }
+}

@@ -222,6 +222,7 @@ fn v3_submap(c: &mut Container, keyframes: usize) -> Result<SubmapInfo, MapFileE
         bounds: c.header.bounds,
         keyframes: [0, keyframes],
         training_frames: keyframes,
+        look_alikes: Vec::new(),
     })
 }
 
@@ -329,6 +330,14 @@ impl NeuralMapWriter {
         Ok(keyframes)
     }
 
+    /// Records each submap's look-alikes (`look_alikes[i]` for submap `i`, as
+    /// [`SubmapInfo::look_alikes`]), replacing what the added submaps brought.
+    pub fn set_look_alikes(&mut self, look_alikes: &[Vec<usize>]) {
+        for (info, l) in self.submaps.iter_mut().zip(look_alikes) {
+            info.look_alikes = l.clone();
+        }
+    }
+
     /// Writes the index (header, keyframes, the submaps' records) and publishes the file;
     /// returns its size in bytes.
     pub fn finish(self, header: &MapHeader, keyframes: &[Keyframe]) -> Result<u64, MapFileError> {
@@ -354,5 +363,6 @@ pub fn submap_info(
         field_bounds,
         keyframes: [keyframes.start, keyframes.end],
         training_frames,
+        look_alikes: Vec::new(),
     })
 }

@@ -29,6 +29,12 @@ pub struct SubmapInfo {
     pub keyframes: [usize; 2],
     /// How many mapping frames its field was trained on (its own and its neighbours').
     pub training_frames: usize,
+    /// The other submaps that can pass for this one: a view taken in one of them localized
+    /// confidently in the other, far from where it was taken (a near-duplicate room; see
+    /// `mapping::look_alikes`). A query posed confidently here is tried there too. Absent in
+    /// maps built before it: none known.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub look_alikes: Vec<usize>,
 }
 
 impl SubmapInfo {
@@ -59,6 +65,16 @@ pub fn check_submaps_tile(submaps: &[SubmapInfo], keyframes: usize) -> Result<()
     let mut next = 0;
     for (i, s) in submaps.iter().enumerate() {
         s.validate(keyframes)?;
+        if let Some(&j) = s
+            .look_alikes
+            .iter()
+            .find(|&&j| j == i || j >= submaps.len())
+        {
+            return Err(format!(
+                "submap {i} names submap {j} as a look-alike, in a map of {} submaps",
+                submaps.len()
+            ));
+        }
         if s.keyframes[0] != next {
             return Err(format!(
                 "submap {i} starts at keyframe {}, expected {next}",

@@ -565,3 +565,29 @@ fn refuses_inconsistent_maps() {
     assert!(map.save(&path).is_err());
     assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
 }
+
+#[test]
+fn look_alike_submaps_are_kept_in_the_index_and_a_bad_one_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut map = sample_map();
+    map.submaps[0].info.look_alikes = vec![1];
+    map.submaps[1].info.look_alikes = vec![0];
+    let path = dir.path().join("look.nlmap");
+    map.save(&path).unwrap();
+    let file = NeuralMapFile::open(&path).unwrap();
+    assert_eq!(file.submaps()[0].look_alikes, [1]);
+    assert_eq!(file.submaps()[1].look_alikes, [0]);
+    assert_eq!(
+        NeuralMap::load(&path).unwrap().submaps[1].info.look_alikes,
+        [0]
+    );
+
+    // A submap naming itself, or one the map does not have, is refused by name.
+    for bad in [vec![0], vec![2]] {
+        let mut map = sample_map();
+        map.submaps[0].info.look_alikes = bad.clone();
+        let err = map.save(&dir.path().join("bad.nlmap")).unwrap_err();
+        assert!(err.to_string().contains("look-alike"), "{bad:?}: {err}");
+        assert!(!dir.path().join("bad.nlmap").exists());
+    }
+}

@@ -19,6 +19,7 @@ pub mod features;
 mod frames;
 pub mod keyframe_corrections;
 pub mod lens;
+pub mod look_alikes;
 mod neural;
 pub mod partition;
 pub mod rays;
@@ -153,7 +154,7 @@ pub fn build_map(
                 submapped::build_submap(dataset, &plan, i, job, &pipeline, out, on_event)?;
             }
             let (bounds_s, lens_s, partition_s) = (times.bounds_s, times.lens_s, times.partition_s);
-            submapped::merge(&plan, job, out, &mut report)?;
+            submapped::merge(dataset, &plan, job, out, &mut report, on_event)?;
             times = report.timings_s.clone();
             (times.bounds_s, times.lens_s, times.partition_s) = (bounds_s, lens_s, partition_s);
         }
@@ -251,15 +252,17 @@ pub fn map_submap(
 /// `neuraloc map --merge`: the map `out` (and `<out>.json`) from the plan and every submap's
 /// part; the parts are removed.
 pub fn merge_map(
+    dataset: &dyn Dataset,
     dataset_label: &str,
     split_label: &str,
     job: &MappingJob,
     out: &Path,
+    on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<MappingReport, MappingError> {
     let plan = submapped::MappingPlan::read(&submapped::plan_path(out))?;
     let mut report = MappingReport::new(dataset_label, split_label, out, job);
     report.mapping_frames = plan.mapping_frames;
-    submapped::merge(&plan, job, out, &mut report)?;
+    submapped::merge(dataset, &plan, job, out, &mut report, on_event)?;
     let t = &mut report.timings_s;
     t.total_s = t.features_s + t.training_s + t.write_s;
     report.write(&sidecar_path(out))?;

@@ -63,6 +63,9 @@ pub struct MappingReport {
     /// The multi-view depth refinement of the lifted keypoints (`mapping.triangulate_points`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub triangulation: Option<super::triangulate::TriangulationReport>,
+    /// The look-alike submaps found (maps of several submaps; see `mapping::look_alikes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub look_alikes: Option<super::look_alikes::LookAlikeReport>,
     /// The run's settings.
     pub options: MappingJob,
     /// The submaps, when the place was split into several (a building); empty for one.
@@ -119,6 +122,7 @@ impl MappingReport {
             lens: Default::default(),
             keyframe_corrections: None,
             triangulation: None,
+            look_alikes: None,
             options: job.clone(),
             submaps: Vec::new(),
         }

@@ -37,6 +37,7 @@ use super::features::FeaturePipeline;
 use super::frames::{feature_pass, NeighbourRays, PassOutputs, Retrieval};
 use super::keyframe_corrections::{correct_keyframes, CorrectionReport};
 use super::lens::LensReport;
+use super::look_alikes::mark_look_alikes;
 use super::neural::train_submap;
 use super::partition::{ObservedRegion, Partition};
 use super::report::{MappingReport, SubmapReport};
@@ -354,10 +355,12 @@ pub fn build_submap(
 /// Step 3: the parts of every submap merged into `out`, with the map's report; the parts are
 /// removed once the map is written.
 pub fn merge(
+    dataset: &dyn Dataset,
     plan: &MappingPlan,
     job: &MappingJob,
     out: &Path,
     report: &mut MappingReport,
+    on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<(), MappingError> {
     let t = Instant::now();
     let n = plan.partition.submaps.len();
@@ -389,6 +392,10 @@ pub fn merge(
         report.submaps.push(sub);
     }
     report.map_bytes = writer.finish(&header, &keyframes)?;
+    // The look-alikes need the whole map (and may write it again with them).
+    let (bytes, found) = mark_look_alikes(dataset, job, out, on_event)?;
+    report.map_bytes = bytes;
+    report.look_alikes = Some(found);
     report.timings_s.write_s = t.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(parts_dir(out));
 
