@@ -73,5 +73,13 @@ fn a_synthetic_building_splits_along_its_rooms() {
             "room {room} split over submaps: {per_submap:?}"
         );
     }
+    // And no submap holds two rooms: a frame looking out of a door does not tie its room to
+    // the corridor or to the room across it.
+    for (s, m) in plan.submaps.iter().enumerate() {
+        let mut held: Vec<usize> = rooms(&m.frames).into_iter().flatten().collect();
+        held.sort_unstable();
+        held.dedup();
+        assert!(held.len() <= 1, "submap {s} holds rooms {held:?}");
+    }
     assert!(plan.submaps.len() >= 2, "a 6-room building is one submap");
 }
