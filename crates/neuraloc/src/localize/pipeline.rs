@@ -424,9 +424,10 @@ pub fn localize_features_near(
     prior: Option<&Pose>,
 ) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
-    let (gcfg, m, out) = checked_query(map, q, k, cfg)?;
+    let checked = checked_query(map, q, k, cfg)?;
+    let m = checked.m;
     if m < 4 {
-        return Ok(finish(out.fail(too_few_keypoints(m)), start));
+        return Ok(finish(checked.template.fail(too_few_keypoints(m)), start));
     }
 
     // Retrieval's time: the query's global descriptor (VLAD: each descriptor's nearest
@@ -434,19 +435,7 @@ pub fn localize_features_near(
     let t = Instant::now();
     let global = query_global(map, q, m)?;
     let near_prior = prior.and_then(|p| keyframes_near(map, p, &global, cfg.top_k));
-    let mut search = Search {
-        map,
-        q,
-        k,
-        cfg,
-        gcfg: &gcfg,
-        m,
-        template: out,
-        posed: Vec::new(),
-        unposed: None,
-        tried: Vec::new(),
-        stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
-    };
+    let mut search = Search::new(map, q, k, cfg, checked, ms_since(t));
     if let Some((submap, near)) = near_prior {
         search.attempt(submap, near)?;
         if search.confident() {
@@ -500,14 +489,23 @@ pub fn localize_features_near(
     Ok(finish(search.answer(prior_outcome)?, start))
 }
 
-/// Checks a query's features and the settings against the map; the graph settings the map
-/// allows, how many keypoints are used, and the localization every attempt starts from.
+/// What a query's checks leave for its search.
+struct CheckedQuery {
+    /// The graph settings the map allows.
+    gcfg: super::config::GraphConfig,
+    /// How many keypoints are used.
+    m: usize,
+    /// What every attempt starts from.
+    template: Localization,
+}
+
+/// Checks a query's features and the settings against the map.
 fn checked_query(
     map: &dyn LocalizationMap,
     q: &QueryFeatures,
     k: &Intrinsics,
     cfg: &LocalizeConfig,
-) -> Result<(super::config::GraphConfig, usize, Localization), LocalizeError> {
+) -> Result<CheckedQuery, LocalizeError> {
     cfg.validate()
         .map_err(|e| LocalizeError::Config(e.in_section("localize").to_string()))?;
     k.validate()
@@ -541,7 +539,11 @@ fn checked_query(
     }
     let m = q.keypoints.len().min(cfg.max_keypoints);
     out.keypoints = m;
-    Ok((gcfg, m, out))
+    Ok(CheckedQuery {
+        gcfg,
+        m,
+        template: out,
+    })
 }
 
 fn too_few_keypoints(m: usize) -> String {
@@ -559,9 +561,10 @@ pub fn localize_features_in_submap(
     submap: usize,
 ) -> Result<Localization, LocalizeError> {
     let start = Instant::now();
-    let (gcfg, m, out) = checked_query(map, q, k, cfg)?;
+    let checked = checked_query(map, q, k, cfg)?;
+    let m = checked.m;
     if m < 4 {
-        return Ok(finish(out.fail(too_few_keypoints(m)), start));
+        return Ok(finish(checked.template.fail(too_few_keypoints(m)), start));
     }
     let t = Instant::now();
     let global = query_global(map, q, m)?;
@@ -570,19 +573,7 @@ pub fn localize_features_in_submap(
         .filter(|(i, _)| map.submap_of(*i) == submap)
         .take(cfg.top_k)
         .collect();
-    let mut search = Search {
-        map,
-        q,
-        k,
-        cfg,
-        gcfg: &gcfg,
-        m,
-        template: out,
-        posed: Vec::new(),
-        unposed: None,
-        tried: Vec::new(),
-        stage_ms: BTreeMap::from([("retrieval".to_string(), ms_since(t))]),
-    };
+    let mut search = Search::new(map, q, k, cfg, checked, ms_since(t));
     if retrieved.is_empty() {
         let out = search.template;
         return Ok(finish(
@@ -636,7 +627,7 @@ struct Search<'a> {
     q: &'a QueryFeatures,
     k: &'a Intrinsics,
     cfg: &'a LocalizeConfig,
-    gcfg: &'a super::config::GraphConfig,
+    gcfg: super::config::GraphConfig,
     m: usize,
     /// What every attempt starts from (keypoints, failures so far).
     template: Localization,
@@ -650,7 +641,31 @@ struct Search<'a> {
     stage_ms: BTreeMap<String, f64>,
 }
 
-impl Search<'_> {
+impl<'a> Search<'a> {
+    /// A search that has spent `retrieval_ms` on retrieval and tried nothing yet.
+    fn new(
+        map: &'a dyn LocalizationMap,
+        q: &'a QueryFeatures,
+        k: &'a Intrinsics,
+        cfg: &'a LocalizeConfig,
+        checked: CheckedQuery,
+        retrieval_ms: f64,
+    ) -> Self {
+        Self {
+            map,
+            q,
+            k,
+            cfg,
+            gcfg: checked.gcfg,
+            m: checked.m,
+            template: checked.template,
+            posed: Vec::new(),
+            unposed: None,
+            tried: Vec::new(),
+            stage_ms: BTreeMap::from([("retrieval".to_string(), retrieval_ms)]),
+        }
+    }
+
     /// Localizes in `submap` with its keyframes `retrieved` (best first), recording the
     /// inliers of its first PnP (0 without a pose): the evidence that the query is in this
     /// submap. The pose-guided re-matching after it is no such evidence: it matches each
@@ -682,7 +697,7 @@ impl Search<'_> {
             None => self.cfg,
         };
         let attempt =
-            localize_retrieved(self.map, self.q, self.k, cfg, self.gcfg, self.m, attempt)?;
+            localize_retrieved(self.map, self.q, self.k, cfg, &self.gcfg, self.m, attempt)?;
         for (stage, ms) in &attempt.stage_ms {
             *self.stage_ms.entry(stage.clone()).or_default() += ms;
         }

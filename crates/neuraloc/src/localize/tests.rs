@@ -1068,16 +1068,14 @@ fn poses_from_look_alike_submaps_are_told_apart_by_what_the_submap_shows() {
     assert!(out.submap_attempts.iter().all(|a| a.agreement.is_none()));
 }
 
-#[test]
-fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
-    use super::maps::ResidentSubmap;
-    // Two submaps of the same room; the second one's keyframes retrieve as if turned by half
-    // the keyframes' spacing, so one submap retrieves better than the other, outside a zero
-    // margin, and only a weak first pose makes the query try the other.
+/// A map of submaps of one room (8 keyframes each): the first as it is, each next one's
+/// keyframe descriptors as if the keyframes were turned by the next angle of `turns`
+/// (radians), so that they retrieve worse.
+fn turned_submaps(turns: &[f64]) -> NeuralLocalizationMap {
     let kfs = keyframes(8);
     let (points, start) = points_per_keyframe(&kfs);
     let submap = |first: usize| {
-        ResidentSubmap::new(
+        super::maps::ResidentSubmap::new(
             Box::new(Room::new(5)),
             points.clone(),
             start.clone(),
@@ -1088,19 +1086,30 @@ fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
         .unwrap()
     };
     let mut keyframes: Vec<Keyframe> = kfs.clone();
-    keyframes.extend(kfs.iter().cloned().map(|mut k| {
-        let turn = Rotation3::from_axis_angle(&Vector3::y_axis(), std::f64::consts::PI / 8.0);
-        k.global = global_of(&Pose::from_parts(
-            k.pose.translation,
-            UnitQuaternion::from_rotation_matrix(&turn) * k.pose.rotation,
-        ));
-        k
-    }));
+    for &turn in turns {
+        keyframes.extend(kfs.iter().cloned().map(|mut k| {
+            let turn = Rotation3::from_axis_angle(&Vector3::y_axis(), turn);
+            k.global = global_of(&Pose::from_parts(
+                k.pose.translation,
+                UnitQuaternion::from_rotation_matrix(&turn) * k.pose.rotation,
+            ));
+            k
+        }));
+    }
+    let submaps = (0..=turns.len()).map(|i| submap(8 * i)).collect();
     let settings = CandidateSettings {
         max_candidates: 2500,
         ..Default::default()
     };
-    let map = NeuralLocalizationMap::held(keyframes, vec![submap(0), submap(8)], settings).unwrap();
+    NeuralLocalizationMap::held(keyframes, submaps, settings).unwrap()
+}
+
+#[test]
+fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
+    // Two submaps of the same room; the second one's keyframes retrieve as if turned by half
+    // the keyframes' spacing, so one submap retrieves better than the other, outside a zero
+    // margin, and only a weak first pose makes the query try the other.
+    let map = turned_submaps(&[std::f64::consts::PI / 8.0]);
     let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
     let cfg = |ratio: f64| LocalizeConfig {
         submap_retrieval_margin: 0.0,
@@ -1125,46 +1134,10 @@ fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
 
 #[test]
 fn a_confident_pose_is_compared_with_its_submaps_look_alikes_and_one_submap_alone_can_be_asked() {
-    use super::maps::ResidentSubmap;
     // Three submaps of the same room: the second and third retrieve worse than the first
     // (turned keyframe descriptors), outside a zero margin, and only the third is a known
     // look-alike of the first.
-    let kfs = keyframes(8);
-    let (points, start) = points_per_keyframe(&kfs);
-    let submap = |first: usize| {
-        ResidentSubmap::new(
-            Box::new(Room::new(5)),
-            points.clone(),
-            start.clone(),
-            first..first + 8,
-            0,
-            0,
-        )
-        .unwrap()
-    };
-    let mut keyframes: Vec<Keyframe> = kfs.clone();
-    for turn in [std::f64::consts::PI / 8.0, std::f64::consts::PI / 6.0] {
-        keyframes.extend(kfs.iter().cloned().map(|mut k| {
-            let turn = Rotation3::from_axis_angle(&Vector3::y_axis(), turn);
-            k.global = global_of(&Pose::from_parts(
-                k.pose.translation,
-                UnitQuaternion::from_rotation_matrix(&turn) * k.pose.rotation,
-            ));
-            k
-        }));
-    }
-    let settings = CandidateSettings {
-        max_candidates: 2500,
-        ..Default::default()
-    };
-    let held = || {
-        NeuralLocalizationMap::held(
-            keyframes.clone(),
-            vec![submap(0), submap(8), submap(16)],
-            settings,
-        )
-        .unwrap()
-    };
+    let held = || turned_submaps(&[std::f64::consts::PI / 8.0, std::f64::consts::PI / 6.0]);
     let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
     let cfg = LocalizeConfig {
         submap_retrieval_margin: 0.0,
