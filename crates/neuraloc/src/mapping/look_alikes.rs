@@ -15,8 +15,9 @@
 //! Only queries whose first submap has look-alikes pay for the second attempt.
 //!
 //! The pairs to test are listed first, from each keyframe's retrieval alone, and localized
-//! grouped by the submap they test, so that the localizer holds one submap at a time within
-//! the configured budget.
+//! grouped by the submap they test, so that the localizer holds one submap at a time (the
+//! features are extracted again for each pair rather than kept: a keyframe's are about
+//! 0.6 MB, and a building has thousands).
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -64,6 +65,9 @@ pub fn find_look_alikes(
         .map_err(|e| MappingError::Plan(e.in_section("localize").to_string()))?;
     let mut settings = cfg.candidate_settings();
     settings.cache_bytes = settings.cache_bytes.min(CANDIDATE_CACHE_BYTES);
+    // The pairs are localized grouped by submap: holding the one in use is enough, and
+    // mapping's peak memory stays that of one submap.
+    settings.submap_cache_bytes = 0;
     let opened = open_map(map_path, settings)?;
     let (map, features) = (opened.map.as_ref(), &opened.header.features);
     let n = map.num_submaps();
