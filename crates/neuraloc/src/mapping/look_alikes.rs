@@ -37,7 +37,7 @@ pub const MIN_OFFSET_M: f64 = 0.5;
 /// Or turned at least this much from it (degrees).
 pub const MIN_ROTATION_DEG: f64 = 15.0;
 /// The candidate points the pass keeps rendered: a few submaps' keyframes at a time.
-const CANDIDATE_CACHE_BYTES: usize = 64 << 20;
+const CANDIDATE_CACHE_BYTES: usize = 16 << 20;
 
 /// What the look-alike pass found, for the mapping report.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
