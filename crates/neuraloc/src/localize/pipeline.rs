@@ -475,12 +475,7 @@ pub fn localize_features_near(
             if search.tried.iter().any(|t| t.submap == other) {
                 continue;
             }
-            let retrieved: Vec<(usize, f32)> = ranked
-                .iter()
-                .filter(|(i, _)| map.submap_of(*i) == other)
-                .take(cfg.top_k)
-                .copied()
-                .collect();
+            let retrieved = best_of_submap(map, &ranked, other, cfg.top_k);
             if !retrieved.is_empty() {
                 search.attempt(other, retrieved)?;
             }
@@ -568,11 +563,8 @@ pub fn localize_features_in_submap(
     }
     let t = Instant::now();
     let global = query_global(map, q, m)?;
-    let retrieved: Vec<(usize, f32)> = retrieve(map, &global, map.num_keyframes())
-        .into_iter()
-        .filter(|(i, _)| map.submap_of(*i) == submap)
-        .take(cfg.top_k)
-        .collect();
+    let ranked = retrieve(map, &global, map.num_keyframes());
+    let retrieved = best_of_submap(map, &ranked, submap, cfg.top_k);
     let mut search = Search::new(map, q, k, cfg, checked, ms_since(t));
     if retrieved.is_empty() {
         let out = search.template;
@@ -583,6 +575,21 @@ pub fn localize_features_in_submap(
     }
     search.attempt(submap, retrieved)?;
     Ok(finish(search.answer(None)?, start))
+}
+
+/// The first `k` keyframes of `submap` in a retrieval ranking (best first).
+fn best_of_submap(
+    map: &dyn LocalizationMap,
+    ranked: &[(usize, f32)],
+    submap: usize,
+    k: usize,
+) -> Vec<(usize, f32)> {
+    ranked
+        .iter()
+        .filter(|(i, _)| map.submap_of(*i) == submap)
+        .take(k)
+        .copied()
+        .collect()
 }
 
 /// Whether a localization's pose is confident: its first PnP has at least
@@ -881,7 +888,7 @@ pub fn keyframes_near(
 /// `submaps_tried` of them. A map of one submap gives one attempt with the top-k keyframes.
 /// Also the keyframes ranked (all of them when the map has several submaps).
 #[allow(clippy::type_complexity)]
-fn submap_attempts(
+pub(crate) fn submap_attempts(
     map: &dyn LocalizationMap,
     global: &[f32],
     cfg: &LocalizeConfig,

@@ -28,8 +28,8 @@ use neuraloc_data::Dataset;
 
 use super::keyframe_corrections::keyframe_image;
 use super::{MappingError, MappingEvent, MappingJob};
-use crate::localize::pipeline::{is_confident, localize_features_in_submap};
-use crate::localize::{open_map, query_global, retrieve, ModelFeaturizer, QueryFeaturizer};
+use crate::localize::pipeline::{is_confident, localize_features_in_submap, submap_attempts};
+use crate::localize::{open_map, query_global, ModelFeaturizer, QueryFeaturizer};
 use crate::map::{NeuralMapFile, NeuralMapWriter};
 
 /// A confident pose at least this far from the keyframe's (metres) is in another place.
@@ -105,18 +105,16 @@ pub fn find_look_alikes(
         let m = q.keypoints.len().min(cfg.max_keypoints);
         if m >= 4 {
             let global = query_global(map, &q, m).map_err(|e| look_alike_error(&name, e))?;
-            let mut ranked: Vec<usize> = Vec::new();
-            for (j, _) in retrieve(map, &global, keyframes) {
-                let s = map.submap_of(j);
-                if !ranked.contains(&s) {
-                    ranked.push(s);
-                }
-                if ranked.len() == cfg.submaps_tried {
-                    break;
-                }
-            }
+            // The submaps the search would try, as it ranks them.
+            let (attempts, _) = submap_attempts(map, &global, cfg);
             let own = map.submap_of(i);
-            pairs.extend(ranked.into_iter().filter(|&s| s != own).map(|s| (s, i)));
+            pairs.extend(
+                attempts
+                    .into_iter()
+                    .map(|a| a.0)
+                    .filter(|&s| s != own)
+                    .map(|s| (s, i)),
+            );
         }
         featurizer.recycle(q);
         on_event(MappingEvent::Progress {
