@@ -202,6 +202,9 @@ fn submaps_are_read_one_at_a_time_and_each_is_verified_on_its_own() {
     assert_eq!(file.num_surface_points(1), 30);
     let second = file.load_submap(1).unwrap();
     assert_eq!(second.keyframe_points(0).len(), 30);
+    // Read again after its pages were handed back: the same points, and the checksums pass.
+    let again = file.load_submap(1).unwrap();
+    assert_eq!(again.keyframe_points(0), second.keyframe_points(0));
     assert!(file.load_submap(2).is_err());
     drop(file);
     // Damage the first submap's points: the index still opens, the second submap still reads,

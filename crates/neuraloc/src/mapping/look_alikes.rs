@@ -14,9 +14,9 @@
 //! (`localize::pipeline`), and verification keeps the one whose submap best explains the query.
 //! Only queries whose first submap has look-alikes pay for the second attempt.
 //!
-//! The pairs to test are listed first, from each keyframe's retrieval alone, and localized
-//! grouped by the submap they test, so that the localizer holds one submap at a time (the
-//! features are extracted again for each pair rather than kept: a keyframe's are about
+//! The pairs to test are listed first, from each keyframe's stored global descriptor alone, and
+//! localized grouped by the submap they test, so that the localizer holds one submap at a time
+//! (the features are extracted again for each pair rather than kept: a keyframe's are about
 //! 0.6 MB, and a building has thousands).
 
 use std::collections::BTreeSet;
@@ -29,7 +29,7 @@ use neuraloc_data::Dataset;
 use super::keyframe_corrections::keyframe_image;
 use super::{MappingError, MappingEvent, MappingJob};
 use crate::localize::pipeline::{is_confident, localize_features_in_submap, submap_attempts};
-use crate::localize::{open_map, query_global, ModelFeaturizer, QueryFeaturizer};
+use crate::localize::{open_map, ModelFeaturizer, QueryFeaturizer};
 use crate::map::{NeuralMapFile, NeuralMapWriter};
 
 /// A confident pose at least this far from the keyframe's (metres) is in another place.
@@ -97,29 +97,21 @@ pub fn find_look_alikes(
     let mut pairs: Vec<(usize, usize)> = Vec::new();
     for i in 0..keyframes {
         let kf = map.keyframe(i);
-        let name = kf.name.to_string();
-        let image = keyframe_image(dataset, &name)?;
-        let q = featurizer
-            .featurize(&image, kf.intrinsics, need_context)
-            .map_err(|e| look_alike_error(&name, e))?;
-        let m = q.keypoints.len().min(cfg.max_keypoints);
-        if m >= 4 {
-            let global = query_global(map, &q, m).map_err(|e| look_alike_error(&name, e))?;
-            // The submaps the search would try, as it ranks them.
-            let (attempts, _) = submap_attempts(map, &global, cfg);
-            let own = map.submap_of(i);
-            pairs.extend(
-                attempts
-                    .into_iter()
-                    .map(|a| a.0)
-                    .filter(|&s| s != own)
-                    .map(|s| (s, i)),
-            );
-        }
-        featurizer.recycle(q);
+        // The keyframe's stored global descriptor is the one a query from its image computes
+        // (the same codebook over its best descriptors, as many as a query keeps by default;
+        // rounded to f16 when stored), so ranking needs no feature extraction.
+        let (attempts, _) = submap_attempts(map, kf.global, cfg);
+        let own = map.submap_of(i);
+        pairs.extend(
+            attempts
+                .into_iter()
+                .map(|a| a.0)
+                .filter(|&s| s != own)
+                .map(|s| (s, i)),
+        );
         on_event(MappingEvent::Progress {
             done: i as u64 + 1,
-            message: name,
+            message: kf.name.to_string(),
         });
     }
 
