@@ -466,6 +466,20 @@ pub fn localize_features_near(
         }
         search.attempt(submap, retrieved)?;
     }
+    // No submap among the best-retrieved explains the query: retrieval may rank its place
+    // lower (a view of a wall or a door looks like many), so the search goes on down the
+    // ranking while the poses stay weak.
+    if !search.confident() {
+        let cap = cfg.submaps_tried_when_weak.max(cfg.submaps_tried);
+        for (submap, retrieved) in ranked_submaps(map, &ranked, cfg.top_k, cap) {
+            if search.confident() {
+                break;
+            }
+            if !search.tried.iter().any(|t| t.submap == submap) {
+                search.attempt(submap, retrieved)?;
+            }
+        }
+    }
     // A confident pose in a submap that has look-alikes is compared with theirs: a
     // near-duplicate room gives as confident a pose, and need not retrieve as well.
     let mut next = 0;
@@ -898,22 +912,33 @@ pub(crate) fn submap_attempts(
     } else {
         retrieve(map, global, map.num_keyframes())
     };
+    let attempts = ranked_submaps(map, &ranked, cfg.top_k, cfg.submaps_tried);
+    (attempts, ranked)
+}
+
+/// The first `submaps` submaps of a keyframe ranking (best first), each with its first
+/// `top_k` keyframes in it (best first).
+fn ranked_submaps(
+    map: &dyn LocalizationMap,
+    ranked: &[(usize, f32)],
+    top_k: usize,
+    submaps: usize,
+) -> Vec<(usize, Vec<(usize, f32)>)> {
     let mut attempts: Vec<(usize, Vec<(usize, f32)>)> = Vec::new();
-    for &(i, score) in &ranked {
+    for &(i, score) in ranked {
         let s = map.submap_of(i);
         match attempts.iter().position(|a| a.0 == s) {
-            Some(a) if attempts[a].1.len() < cfg.top_k => attempts[a].1.push((i, score)),
+            Some(a) if attempts[a].1.len() < top_k => attempts[a].1.push((i, score)),
             Some(_) => {}
-            None if attempts.len() < cfg.submaps_tried => attempts.push((s, vec![(i, score)])),
+            None if attempts.len() < submaps => attempts.push((s, vec![(i, score)])),
             None => {}
         }
-        let full =
-            attempts.len() == cfg.submaps_tried && attempts.iter().all(|a| a.1.len() == cfg.top_k);
+        let full = attempts.len() == submaps && attempts.iter().all(|a| a.1.len() == top_k);
         if full {
             break;
         }
     }
-    (attempts, ranked)
+    attempts
 }
 
 /// Localizes with the keyframes `out.retrieved` (all of one submap): candidates, graph,

@@ -1173,3 +1173,42 @@ fn a_confident_pose_is_compared_with_its_submaps_look_alikes_and_one_submap_alon
         );
     }
 }
+
+#[test]
+fn while_every_pose_is_weak_the_search_goes_on_down_the_ranking() {
+    // Four submaps of the same room, retrieved ever worse (turned keyframe descriptors),
+    // outside a zero margin; one submap tried unless the poses are weak.
+    let map = turned_submaps(&[
+        std::f64::consts::PI / 8.0,
+        std::f64::consts::PI / 6.0,
+        std::f64::consts::PI / 4.0,
+    ]);
+    let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
+    let tried = |ratio: f64, when_weak: usize| -> Vec<usize> {
+        let cfg = LocalizeConfig {
+            submaps_tried: 1,
+            submaps_tried_when_weak: when_weak,
+            submap_retrieval_margin: 0.0,
+            submap_confident_inlier_ratio: ratio,
+            ..LocalizeConfig::default()
+        };
+        let out = localize_features(&map, &q, &intrinsics(), &cfg).unwrap();
+        assert!(out.pose.is_some());
+        out.submap_attempts.iter().map(|a| a.submap).collect()
+    };
+    // A confident first pose ends the search whatever the cap.
+    let first = tried(0.0, 4);
+    assert_eq!(first.len(), 1, "{first:?}");
+    // No pose can explain all its matches: every pose is weak, and the search tries as many
+    // submaps as the cap allows (a cap below `submaps_tried` adds none), each once, in the
+    // ranking's order.
+    assert_eq!(tried(1.0, 0), first);
+    let weak = tried(1.0, 3);
+    assert_eq!(weak.len(), 3, "{weak:?}");
+    assert_eq!(weak[0], first[0]);
+    let mut distinct = weak.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    assert_eq!(distinct.len(), 3, "{weak:?}");
+    assert_eq!(tried(1.0, 10).len(), 4);
+}
