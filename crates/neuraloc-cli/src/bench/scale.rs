@@ -9,7 +9,8 @@
 //! answer's submap holds no keyframe of the query's room (the corridor counts as a room);
 //! accuracy also for the rooms' queries and the corridor's apart. Then the ratios the scaling
 //! targets are about, largest size against smallest: per-room mapping time and map bytes, peak
-//! mapping memory, warm latency, median error.
+//! mapping memory, warm latency, median error. A small building gets more query views per room
+//! (`--min-queries` in all), so that the smallest building's median is not left to a handful.
 //!
 //! Every size maps with its own empty feature cache, so mapping time includes the features.
 //! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier
@@ -23,7 +24,7 @@ use std::process::{Command, Stdio};
 
 use anyhow::{bail, Context};
 use clap::Args;
-use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding};
+use neuraloc::data::synth::{BuildingConfig, SyntheticBuilding, METADATA_FILE};
 use neuraloc::data::Dataset;
 use neuraloc::geometry::metrics::{summarize, PoseErrorMetric};
 use neuraloc::map::NeuralMapFile;
@@ -43,6 +44,11 @@ pub struct ScaleBenchArgs {
     /// Query views per room.
     #[arg(long, default_value_t = 8)]
     pub queries_per_room: usize,
+    /// Query views of a building at least (more per room in small buildings): the ratios
+    /// divide by the smallest building's median error, which a handful of queries leave to
+    /// chance (a one-room building's median was 0.32 cm over 9 queries, 0.52 cm over 41).
+    #[arg(long, default_value_t = 40)]
+    pub min_queries: usize,
     /// Image width and height.
     #[arg(long, default_value_t = 320)]
     pub width: u32,
@@ -121,6 +127,12 @@ fn run_child(args: &[&std::ffi::OsStr], stdout: &Path, log: &Path) -> anyhow::Re
     Ok(usage)
 }
 
+/// The query views per room of a building of `rooms` rooms: `asked`, or more to reach
+/// `min_queries` in all.
+fn queries_per_room(asked: usize, min_queries: usize, rooms: usize) -> usize {
+    asked.max(min_queries.div_ceil(rooms.max(1)))
+}
+
 /// One building size, end to end.
 fn measure(
     args: &ScaleBenchArgs,
@@ -131,8 +143,10 @@ fn measure(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let t = std::time::Instant::now();
     let building = SyntheticBuilding::new(
-        BuildingConfig::new(args.seed, rooms, args.width, args.height)
-            .with_frames_per_room(args.frames_per_room, args.queries_per_room),
+        BuildingConfig::new(args.seed, rooms, args.width, args.height).with_frames_per_room(
+            args.frames_per_room,
+            queries_per_room(args.queries_per_room, args.min_queries, rooms),
+        ),
     )?;
     let data = dir.join("building");
     let map = dir.join("building.nlmap");
@@ -143,6 +157,21 @@ fn measure(
         .flatten()
         .and_then(|b| serde_json::from_slice(&b).ok())
         .filter(|_| map.exists() && data.exists());
+    if reused.is_some() {
+        // The room of each query comes from the building these settings give: a kept one
+        // from other settings (seed, rooms, views per room) would be judged against the
+        // wrong rooms.
+        let kept = data.join(METADATA_FILE);
+        let text = std::fs::read_to_string(&kept)
+            .with_context(|| format!("reading {}", kept.display()))?;
+        if text != building.metadata().to_json() {
+            bail!(
+                "{} is another building than these settings give (seed, rooms, views per \
+                 room): run without --reuse to map this one",
+                kept.display()
+            );
+        }
+    }
     if reused.is_none() {
         // A fresh building and an empty feature cache: mapping time includes the features.
         for old in [&data, &dir.join("cache")] {
@@ -425,6 +454,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
         "threads": rayon::current_num_threads(),
         "frames_per_room": args.frames_per_room,
         "queries_per_room": args.queries_per_room,
+        "min_queries": args.min_queries,
         "image": [args.width, args.height],
         "seed": args.seed,
         "iterations": args.iterations,
@@ -438,7 +468,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{ratio, space_accuracy};
+    use super::{queries_per_room, ratio, space_accuracy};
     use serde_json::json;
 
     #[test]
@@ -455,6 +485,15 @@ mod tests {
         let within = a["recall_5cm_5deg"].as_f64().unwrap();
         assert!((within - 1.0 / 3.0).abs() < 1e-12, "{within}");
         assert_eq!(space_accuracy([].iter())["queries"], json!(0));
+    }
+
+    #[test]
+    fn small_buildings_get_more_queries_per_room_up_to_the_minimum() {
+        assert_eq!(queries_per_room(8, 40, 1), 40);
+        assert_eq!(queries_per_room(8, 40, 4), 10);
+        assert_eq!(queries_per_room(8, 40, 12), 8);
+        assert_eq!(queries_per_room(8, 40, 7), 8, "ceil(40 / 7) = 6 < 8");
+        assert_eq!(queries_per_room(8, 0, 1), 8);
     }
 
     #[test]
