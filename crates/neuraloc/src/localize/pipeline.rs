@@ -818,8 +818,10 @@ impl<'a> Search<'a> {
     }
 
     /// Scores every pose by how well its submap, seen from it, explains the query's strongest
-    /// keypoints (see `verify`); the index in `posed` of the best, `None` when there is nothing
-    /// to compare (a map that cannot render, or no keypoints).
+    /// keypoints (see `verify`): each pose's mean agreement is recorded, and the pose whose
+    /// rendering agrees decisively better on more keypoints than each rival's wins. The index
+    /// in `posed` of the winner, `None` when there is nothing to compare (a map that cannot
+    /// render, or no keypoints).
     fn verified(&mut self) -> Result<Option<usize>, LocalizeError> {
         let t = Instant::now();
         let n = self.m.min(verify::VERIFIED_KEYPOINTS);
@@ -827,7 +829,7 @@ impl<'a> Search<'a> {
         let pixels = pinhole_pixels(&lens, self.k, &self.q.keypoints[..n]);
         let dim = self.q.desc_dim;
         let query = &self.q.desc[..n * dim];
-        let mut best: Option<(usize, f32)> = None;
+        let mut scored: Vec<(usize, Vec<Option<f32>>, f32)> = Vec::new();
         for (i, (tried, l)) in self.posed.iter().enumerate() {
             let pose = l.pose.as_ref().expect("posed");
             let submap = self.tried[*tried].submap;
@@ -845,10 +847,28 @@ impl<'a> Search<'a> {
                     rendered.seen.len()
                 ))
             })?;
-            let agreement = verify::descriptor_agreement(query, &rows, dim);
+            let Some(cosines) = verify::keypoint_cosines(query, &rows, dim) else {
+                continue;
+            };
+            let agreement = verify::mean_agreement(&cosines);
             self.tried[*tried].agreement = agreement;
-            if let Some(a) = agreement.filter(|a| best.is_none_or(|b| *a > b.1)) {
-                best = Some((i, a));
+            if let Some(a) = agreement {
+                scored.push((i, cosines, a));
+            }
+        }
+        // The pose that wins the most pairwise comparisons of decisive keypoints; among
+        // equals, the one with the higher mean agreement.
+        let mut best: Option<(usize, usize, f32)> = None;
+        for (i, ci, ai) in &scored {
+            let wins = scored
+                .iter()
+                .filter(|(j, cj, _)| {
+                    let (this, that) = verify::decisive_keypoints(ci, cj, verify::DECISIVE_MARGIN);
+                    j != i && this > that
+                })
+                .count();
+            if best.is_none_or(|b| (wins, *ai) > (b.1, b.2)) {
+                best = Some((*i, wins, *ai));
             }
         }
         *self.stage_ms.entry("verification".into()).or_default() += ms_since(t);

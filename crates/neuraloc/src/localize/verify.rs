@@ -11,11 +11,20 @@
 //!
 //! The check here scores every one of the query's strongest keypoints, matched or not. Along
 //! each keypoint's ray from the pose, the field renders the descriptor at the surface the
-//! submap has there. The score is the mean cosine with the query's descriptor. A keypoint on
-//! furniture that looks different, or on a wall where the query sees a door, scores low. A
-//! keypoint whose ray meets no surface scores 0. This is the dense verification of InLoc
-//! (Taira et al., CVPR 2018), with the field as the renderer and descriptors in place of
-//! pixels.
+//! submap has there, and its cosine with the query's descriptor is the keypoint's score. A
+//! keypoint on furniture that looks different, or on a wall where the query sees a door,
+//! scores low. This is the dense verification of InLoc (Taira et al., CVPR 2018), with the
+//! field as the renderer and descriptors in place of pixels.
+//!
+//! Two poses are compared keypoint by keypoint, not by their mean scores: among the keypoints
+//! both renderings see, each pose counts those that agree with it better by more than
+//! `DECISIVE_MARGIN`, and the one with more wins. Twins share their walls, and most keypoints
+//! score alike in both; the few on what differs decide. A mean also counts a keypoint whose
+//! ray meets no surface as 0, which can favour the submap whose surface points cover more of
+//! the view, and lets many small differences outweigh a few clear ones: on the 12-room
+//! buildings the twin's mean was the higher for all three queries that went to the wrong twin
+//! (0.728 against 0.676, 0.723 against 0.658, 0.676 against 0.666), and the decisive keypoints
+//! put all three right. The mean is still reported (`SubmapAttempt::agreement`).
 //!
 //! The distance along each ray comes from the submap's surface points, not from a search. They
 //! are projected at the pose into a coarse grid of cells (nearest per cell, holes filled from a
@@ -28,6 +37,12 @@
 
 use crate::geometry::{Intrinsics, Pose};
 use nalgebra::{Point2, Point3};
+
+/// How much better (in cosine) a keypoint must agree with one pose's rendering than with
+/// another's to count for it (`decisive_keypoints`). On the 12-room buildings of seeds 7 and 8
+/// (206 queries, 3 of them in the wrong twin by the mean), 0.05 and 0.1 put all three right
+/// and left no other query outside (5 cm, 5 deg); 0.2 left one in the twin.
+pub const DECISIVE_MARGIN: f32 = 0.1;
 
 /// Query keypoints scored per pose: the strongest ones, which are also the ones matching
 /// relies on most. 512 rays keep a pose's check to a few milliseconds.
@@ -162,23 +177,54 @@ impl RenderedKeypoints {
     }
 }
 
-/// The mean cosine between the query's descriptors (`rows x dim`, L2-normalised) and those
-/// rendered along their rays (`None`: no surface, counted as 0). `None` for no rows.
-pub fn descriptor_agreement(query: &[f32], rendered: &[Option<&[f32]>], dim: usize) -> Option<f32> {
-    if rendered.is_empty() || dim == 0 || query.len() != rendered.len() * dim {
+/// Per keypoint, the cosine between the query's descriptor (`rows x dim`, L2-normalised) and
+/// the one rendered along its ray (`None`: no surface there). `None` for mismatched lengths.
+pub fn keypoint_cosines(
+    query: &[f32],
+    rendered: &[Option<&[f32]>],
+    dim: usize,
+) -> Option<Vec<Option<f32>>> {
+    if dim == 0 || query.len() != rendered.len() * dim {
         return None;
     }
-    let sum: f64 = query
-        .chunks_exact(dim)
-        .zip(rendered)
-        .filter_map(|(q, r)| {
-            let r = (*r)?;
-            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
-            (norm > 1e-12).then(|| q.iter().zip(r).map(|(a, b)| a * b).sum::<f32>() / norm)
-        })
-        .map(|c| c as f64)
-        .sum();
-    Some((sum / rendered.len() as f64) as f32)
+    Some(
+        query
+            .chunks_exact(dim)
+            .zip(rendered)
+            .map(|(q, r)| {
+                let r = (*r)?;
+                let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+                (norm > 1e-12).then(|| q.iter().zip(r).map(|(a, b)| a * b).sum::<f32>() / norm)
+            })
+            .collect(),
+    )
+}
+
+/// The mean of per-keypoint cosines (`keypoint_cosines`), an unseen keypoint counted as 0.
+/// `None` for no keypoints.
+pub fn mean_agreement(cosines: &[Option<f32>]) -> Option<f32> {
+    if cosines.is_empty() {
+        return None;
+    }
+    let sum: f64 = cosines.iter().flatten().map(|&c| c as f64).sum();
+    Some((sum / cosines.len() as f64) as f32)
+}
+
+/// Between two poses' per-keypoint cosines (the same keypoints): how many of the keypoints
+/// both see agree with the first better than with the second by more than `margin`, and how
+/// many the other way round.
+pub fn decisive_keypoints(a: &[Option<f32>], b: &[Option<f32>], margin: f32) -> (usize, usize) {
+    let (mut first, mut second) = (0, 0);
+    for (x, y) in a.iter().zip(b) {
+        if let (Some(x), Some(y)) = (x, y) {
+            if x - y > margin {
+                first += 1;
+            } else if y - x > margin {
+                second += 1;
+            }
+        }
+    }
+    (first, second)
 }
 
 #[cfg(test)]
@@ -263,6 +309,26 @@ mod tests {
             let back = k.project(&(pose.inverse() * Point3::from(hit))).unwrap();
             assert!((back - px).norm() < 1.0, "{back} {px}");
         }
+    }
+
+    #[test]
+    fn decisive_keypoints_count_clear_wins_among_the_keypoints_both_see() {
+        let a = [Some(0.9), Some(0.5), Some(0.8), None, Some(0.2)];
+        let b = [Some(0.5), Some(0.9), Some(0.75), Some(0.9), None];
+        // 0.9 vs 0.5 for a, 0.5 vs 0.9 for b, 0.8 vs 0.75 within the margin, the last two
+        // seen by one side only.
+        assert_eq!(decisive_keypoints(&a, &b, 0.1), (1, 1));
+        assert_eq!(decisive_keypoints(&a, &b, 0.01), (2, 1));
+        assert_eq!(decisive_keypoints(&b, &a, 0.01), (1, 2));
+        assert_eq!(decisive_keypoints(&a, &b, 0.5), (0, 0));
+        assert_eq!(decisive_keypoints(&[], &[], 0.1), (0, 0));
+        assert!((mean_agreement(&a).unwrap() - 2.4 / 5.0).abs() < 1e-6);
+        assert_eq!(mean_agreement(&[]), None);
+    }
+
+    /// The mean cosine between the query's descriptors and those rendered along their rays.
+    fn descriptor_agreement(query: &[f32], rendered: &[Option<&[f32]>], dim: usize) -> Option<f32> {
+        mean_agreement(&keypoint_cosines(query, rendered, dim)?)
     }
 
     #[test]
