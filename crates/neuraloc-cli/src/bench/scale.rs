@@ -171,8 +171,7 @@ fn measure(
                 kept.display()
             );
         }
-    }
-    if reused.is_none() {
+    } else {
         // A fresh building and an empty feature cache: mapping time includes the features.
         for old in [&data, &dir.join("cache")] {
             if old.exists() {

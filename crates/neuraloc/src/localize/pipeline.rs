@@ -444,7 +444,8 @@ pub fn localize_features_near(
     }
     let prior_outcome = prior.map(|_| PriorOutcome::FellBack);
     let t = Instant::now();
-    let (attempts, ranked) = submap_attempts(map, &global, cfg);
+    let submaps = cfg.submaps_tried_when_weak.max(cfg.submaps_tried);
+    let (attempts, ranked) = submap_attempts(map, &global, cfg.top_k, submaps);
     *search.stage_ms.entry("retrieval".into()).or_default() += ms_since(t);
     let Some(best_score) = attempts.first().map(|a| a.1[0].1) else {
         let mut out = search.template;
@@ -454,7 +455,17 @@ pub fn localize_features_near(
     // The prior's attempt competes with the retrieved ones, but does not end their search.
     let prior_attempt = !search.tried.is_empty();
     for (n, (submap, retrieved)) in attempts.into_iter().enumerate() {
-        if n > 0 || !prior_attempt {
+        if n >= cfg.submaps_tried {
+            // Past the best-retrieved submaps, the search goes on only while every pose is
+            // weak: retrieval may rank the query's place lower (a view of a wall or a door
+            // looks like many).
+            if search.confident() {
+                break;
+            }
+            if search.tried.iter().any(|t| t.submap == submap) {
+                continue;
+            }
+        } else if n > 0 || !prior_attempt {
             // A confident pose ends the search unless this submap's keyframes retrieve about
             // as well as the best ones (a near-duplicate place: the poses are then told apart
             // by what each submap shows along the query's keypoints).
@@ -465,20 +476,6 @@ pub fn localize_features_near(
             }
         }
         search.attempt(submap, retrieved)?;
-    }
-    // No submap among the best-retrieved explains the query: retrieval may rank its place
-    // lower (a view of a wall or a door looks like many), so the search goes on down the
-    // ranking while the poses stay weak.
-    if !search.confident() {
-        let cap = cfg.submaps_tried_when_weak.max(cfg.submaps_tried);
-        for (submap, retrieved) in ranked_submaps(map, &ranked, cfg.top_k, cap) {
-            if search.confident() {
-                break;
-            }
-            if !search.tried.iter().any(|t| t.submap == submap) {
-                search.attempt(submap, retrieved)?;
-            }
-        }
     }
     // A confident pose in a submap that has look-alikes is compared with theirs: a
     // near-duplicate room gives as confident a pose, and need not retrieve as well.
@@ -919,33 +916,22 @@ pub fn keyframes_near(
 
 /// The submaps to localize a query in, best first, each with its best-retrieved keyframes
 /// (at most `top_k`, best first): submaps ranked by their best keyframe's cosine, at most
-/// `submaps_tried` of them. A map of one submap gives one attempt with the top-k keyframes.
-/// Also the keyframes ranked (all of them when the map has several submaps).
+/// `submaps` of them. A map of one submap gives one attempt with the top-k keyframes. Also the
+/// keyframes ranked (all of them when the map has several submaps).
 #[allow(clippy::type_complexity)]
 pub(crate) fn submap_attempts(
     map: &dyn LocalizationMap,
     global: &[f32],
-    cfg: &LocalizeConfig,
+    top_k: usize,
+    submaps: usize,
 ) -> (Vec<(usize, Vec<(usize, f32)>)>, Vec<(usize, f32)>) {
     let ranked = if map.num_submaps() <= 1 {
-        retrieve(map, global, cfg.top_k)
+        retrieve(map, global, top_k)
     } else {
         retrieve(map, global, map.num_keyframes())
     };
-    let attempts = ranked_submaps(map, &ranked, cfg.top_k, cfg.submaps_tried);
-    (attempts, ranked)
-}
-
-/// The first `submaps` submaps of a keyframe ranking (best first), each with its first
-/// `top_k` keyframes in it (best first).
-fn ranked_submaps(
-    map: &dyn LocalizationMap,
-    ranked: &[(usize, f32)],
-    top_k: usize,
-    submaps: usize,
-) -> Vec<(usize, Vec<(usize, f32)>)> {
     let mut attempts: Vec<(usize, Vec<(usize, f32)>)> = Vec::new();
-    for &(i, score) in ranked {
+    for &(i, score) in &ranked {
         let s = map.submap_of(i);
         match attempts.iter().position(|a| a.0 == s) {
             Some(a) if attempts[a].1.len() < top_k => attempts[a].1.push((i, score)),
@@ -958,7 +944,7 @@ fn ranked_submaps(
             break;
         }
     }
-    attempts
+    (attempts, ranked)
 }
 
 /// Localizes with the keyframes `out.retrieved` (all of one submap): candidates, graph,

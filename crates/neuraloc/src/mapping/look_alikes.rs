@@ -100,7 +100,7 @@ pub fn find_look_alikes(
         // The keyframe's stored global descriptor is the one a query from its image computes
         // (the same codebook over its best descriptors, as many as a query keeps by default;
         // rounded to f16 when stored), so ranking needs no feature extraction.
-        let (attempts, _) = submap_attempts(map, kf.global, cfg);
+        let (attempts, _) = submap_attempts(map, kf.global, cfg.top_k, cfg.submaps_tried);
         let own = map.submap_of(i);
         pairs.extend(
             attempts
