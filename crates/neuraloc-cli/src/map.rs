@@ -244,13 +244,14 @@ pub fn run(args: MapArgs) -> anyhow::Result<()> {
             b.finish();
         }
         println!(
-            "{}: {} look-alike pair(s) of submaps {:?} ({} of {} keyframe views fooled), {:.2} MB, \
-             {:.1} s",
+            "{}: {} look-alike pair(s) of submaps {:?} ({} of {} keyframe views fooled; {} \
+             pair(s) repeat rigidly), {:.2} MB, {:.1} s",
             args.out.display(),
             found.pairs.len(),
             found.pairs,
             found.fooled,
             found.tested,
+            found.rigid_pairs.len(),
             bytes as f64 / 1e6,
             found.seconds
         );

@@ -82,7 +82,7 @@ impl RayRenderer for FieldRenderer {
                 &origins,
                 dirs,
                 distances,
-                opts.fine_samples,
+                super::verify::VERIFIED_BAND_SAMPLES,
                 opts.fine_half_width,
                 [true, false],
             )

@@ -13,7 +13,7 @@ use super::pipeline::{KeyframeView, LocalizationMap, Residency};
 use super::verify::{self, RenderedKeypoints};
 use crate::geometry::{Intrinsics, Pose, RadialDistortion};
 use crate::map::{check_keyframe_start, keyframe_slice, Keyframe};
-use crate::map::{ExplicitMap, MapFileError, NeuralMap, NeuralMapFile};
+use crate::map::{ExplicitMap, MapFileError, NeuralMap, NeuralMapFile, SubmapInfo};
 use nalgebra::{Point2, Point3};
 use neuraloc_features::global::Vlad;
 use std::sync::Arc;
@@ -170,6 +170,9 @@ pub struct NeuralLocalizationMap {
     /// Each submap's look-alikes ([`SubmapInfo::look_alikes`](crate::map::SubmapInfo)); empty
     /// when none are known.
     look_alikes: Vec<Vec<usize>>,
+    /// Each submap's motions to the look-alikes that repeat it rigidly
+    /// ([`SubmapInfo::look_alike_motions`](crate::map::SubmapInfo)).
+    look_alike_motions: Vec<Vec<(usize, Pose)>>,
     cache: CandidateCache,
 }
 
@@ -244,6 +247,7 @@ impl NeuralLocalizationMap {
             vlad: None,
             colour_distortion: RadialDistortion::NONE,
             look_alikes: Vec::new(),
+            look_alike_motions: Vec::new(),
             cache: CandidateCache::with_budget(settings.cache_bytes),
         }
     }
@@ -257,11 +261,8 @@ impl NeuralLocalizationMap {
     ) -> Result<Self, MapFileError> {
         settings.field_depth &= !map.header.points_placed;
         let mut submaps = Vec::with_capacity(map.submaps.len());
-        let look_alikes = map
-            .submaps
-            .iter()
-            .map(|s| s.info.look_alikes.clone())
-            .collect();
+        let infos: Vec<&SubmapInfo> = map.submaps.iter().map(|s| &s.info).collect();
+        let (look_alikes, motions) = look_alikes_of(infos, path)?;
         let mut first_point = 0u32;
         for sub in map.submaps {
             let field = sub.field(path)?;
@@ -291,7 +292,7 @@ impl NeuralLocalizationMap {
         Ok(loc
             .with_vlad(map.header.vlad)
             .with_colour_distortion(map.header.colour_distortion)
-            .with_look_alikes(look_alikes))
+            .with_look_alikes(look_alikes, motions))
     }
 
     /// A map read from its file one submap at a time, holding at most `submap_budget_bytes`
@@ -324,7 +325,7 @@ impl NeuralLocalizationMap {
                 detail: "more surface points than point ids".into(),
             });
         }
-        let look_alikes = infos.iter().map(|s| s.look_alikes.clone()).collect();
+        let (look_alikes, motions) = look_alikes_of(infos, file.path())?;
         let store = SubmapStore::File {
             file: Box::new(file),
             cache: LruCache::with_budget(submap_budget_bytes),
@@ -337,12 +338,18 @@ impl NeuralLocalizationMap {
             (descriptor_dim, context_dim),
             settings,
         )
-        .with_look_alikes(look_alikes))
+        .with_look_alikes(look_alikes, motions))
     }
 
-    /// The same map with each submap's look-alikes (`look_alikes[i]` for submap `i`).
-    pub fn with_look_alikes(mut self, look_alikes: Vec<Vec<usize>>) -> Self {
+    /// The same map with each submap's look-alikes (`look_alikes[i]` for submap `i`) and the
+    /// motions to those that repeat it rigidly (`motions[i]`: look-alike and motion).
+    pub fn with_look_alikes(
+        mut self,
+        look_alikes: Vec<Vec<usize>>,
+        motions: Vec<Vec<(usize, Pose)>>,
+    ) -> Self {
         self.look_alikes = look_alikes;
+        self.look_alike_motions = motions;
         self
     }
 
@@ -426,6 +433,10 @@ impl LocalizationMap for NeuralLocalizationMap {
     fn look_alikes(&self, submap: usize) -> &[usize] {
         self.look_alikes.get(submap).map_or(&[], Vec::as_slice)
     }
+    fn look_alike_motion(&self, submap: usize, other: usize) -> Option<Pose> {
+        let motions = self.look_alike_motions.get(submap)?;
+        motions.iter().find(|m| m.0 == other).map(|m| m.1)
+    }
     fn residency(&self) -> Option<Residency> {
         Some(NeuralLocalizationMap::residency(self))
     }
@@ -487,6 +498,31 @@ impl LocalizationMap for NeuralLocalizationMap {
     fn colour_distortion(&self) -> RadialDistortion {
         self.colour_distortion
     }
+}
+
+/// Each submap's look-alikes and its motions to them, from the map's index (`path` names it
+/// in errors).
+#[allow(clippy::type_complexity)]
+fn look_alikes_of<'a>(
+    infos: impl IntoIterator<Item = &'a SubmapInfo>,
+    path: &std::path::Path,
+) -> Result<(Vec<Vec<usize>>, Vec<Vec<(usize, Pose)>>), MapFileError> {
+    let mut look_alikes = Vec::new();
+    let mut motions = Vec::new();
+    for (i, info) in infos.into_iter().enumerate() {
+        look_alikes.push(info.look_alikes.clone());
+        let m = info
+            .look_alike_motions
+            .iter()
+            .map(|m| Ok((m.submap, m.motion()?)))
+            .collect::<Result<Vec<_>, String>>()
+            .map_err(|e| MapFileError::Corrupt {
+                path: path.to_path_buf(),
+                detail: format!("submap {i}: {e}"),
+            })?;
+        motions.push(m);
+    }
+    Ok((look_alikes, motions))
 }
 
 /// Renders the candidates of the map's keyframes in order until the cache budget is full (or

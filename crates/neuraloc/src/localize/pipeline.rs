@@ -34,6 +34,7 @@ use crate::geometry::{
 };
 use nalgebra::Point2;
 use neuraloc_features::global::Vlad;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
@@ -124,6 +125,11 @@ pub trait LocalizationMap: Send + Sync {
     /// there does not end the search before they are tried.
     fn look_alikes(&self, _submap: usize) -> &[usize] {
         &[]
+    }
+    /// The motion that takes a pose in `submap` to the pose in its look-alike `other` that
+    /// sees the same, when `other` repeats `submap` rigidly (see `mapping::look_alikes`).
+    fn look_alike_motion(&self, _submap: usize, _other: usize) -> Option<Pose> {
+        None
     }
     /// What is held of the submaps (`None`: a map without submaps, the explicit baseline).
     fn residency(&self) -> Option<Residency> {
@@ -241,12 +247,17 @@ pub struct SubmapAttempt {
     /// Inliers of its pose; 0 when it gave none.
     pub inliers: usize,
     /// Inliers of its first PnP, on the matcher's matches (before the pose-guided re-matching,
-    /// which finds matches near wherever that pose projects); 0 when it gave no pose.
+    /// which finds matches near wherever that pose projects); 0 when it gave no pose. For a
+    /// pose carried from a look-alike, that look-alike's.
     pub matched_inliers: usize,
     /// How well the submap seen from its pose explains the query's keypoints (mean cosine,
     /// -1..1), when poses from several submaps were compared (see `verify`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub agreement: Option<f32>,
+    /// The look-alike submap whose pose was carried here by the motion between them and
+    /// refined (see `mapping::look_alikes`), instead of a retrieval of its own.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub carried_from: Option<usize>,
 }
 
 /// What a prior pose did for a query (see [`localize_features_near`]).
@@ -487,9 +498,17 @@ pub fn localize_features_near(
                 continue;
             }
             let retrieved = best_of_submap(map, &ranked, other, cfg.top_k);
-            if !retrieved.is_empty() {
-                search.attempt(other, retrieved)?;
+            if retrieved.is_empty() {
+                continue;
             }
+            // A look-alike that repeats this submap rigidly is tried from the pose carried
+            // there; a whole attempt when that gives none.
+            if let Some(motion) = map.look_alike_motion(submap, other) {
+                if search.attempt_carried(submap, other, &motion, retrieved.clone())? {
+                    continue;
+                }
+            }
+            search.attempt(other, retrieved)?;
         }
     }
     Ok(finish(search.answer(prior_outcome)?, start))
@@ -698,24 +717,73 @@ impl<'a> Search<'a> {
         let mut attempt = self.template.clone();
         attempt.retrieved = retrieved;
         attempt.submap = Some(submap);
-        // Once a submap gave a pose, a rival only matters if it is about as well supported:
-        // RANSAC then looks for poses down to a share of the best inlier ratio so far, not for
-        // any pose at all. A submap that cannot explain the query otherwise spends the whole
-        // iteration budget (measured on the 12-room building: 115-170 ms of PnP for a query
-        // that tries three submaps, against 4 ms for one).
-        let capped;
-        let cfg = match self.best_inlier_ratio() {
-            Some(ratio) => {
-                capped = LocalizeConfig {
-                    ransac_max_iterations: rival_ransac_iterations(self.cfg, ratio),
-                    ..self.cfg.clone()
-                };
-                &capped
-            }
-            None => self.cfg,
-        };
+        let cfg = self.rival_cfg();
         let attempt =
-            localize_retrieved(self.map, self.q, self.k, cfg, &self.gcfg, self.m, attempt)?;
+            localize_retrieved(self.map, self.q, self.k, &cfg, &self.gcfg, self.m, attempt)?;
+        self.record(submap, attempt, None);
+        Ok(())
+    }
+
+    /// Localizes in `other` from the confident pose found in its look-alike `submap`, carried
+    /// there by `motion` (see [`localize_carried`]), with `other`'s keyframes `retrieved`.
+    /// The carried pose stands on the evidence of the one it came from: its first-PnP inliers
+    /// and matches are that pose's. Returns whether it gave a pose (and was recorded); a
+    /// carried attempt that gives none is dropped.
+    fn attempt_carried(
+        &mut self,
+        submap: usize,
+        other: usize,
+        motion: &Pose,
+        retrieved: Vec<(usize, f32)>,
+    ) -> Result<bool, LocalizeError> {
+        let Some(source) = self
+            .posed
+            .iter()
+            .map(|(_, l)| l)
+            .find(|l| l.submap == Some(submap) && self.is_confident(l))
+        else {
+            return Ok(false);
+        };
+        let seed = motion * source.pose.expect("posed");
+        let (matched_inliers, matches) = (source.matched_inliers, source.matches);
+        let mut attempt = self.template.clone();
+        attempt.retrieved = retrieved;
+        attempt.submap = Some(other);
+        let cfg = self.rival_cfg();
+        let mut attempt = localize_carried(
+            self.map, self.q, self.k, &cfg, &self.gcfg, self.m, &seed, attempt,
+        )?;
+        if attempt.pose.is_none() {
+            for (stage, ms) in &attempt.stage_ms {
+                *self.stage_ms.entry(stage.clone()).or_default() += ms;
+            }
+            return Ok(false);
+        }
+        attempt.matched_inliers = matched_inliers;
+        attempt.matches = matches;
+        self.record(other, attempt, Some(submap));
+        Ok(true)
+    }
+
+    /// The settings of the next attempt. Once a submap gave a pose, a rival only matters if
+    /// it is about as well supported: RANSAC then looks for poses down to a share of the best
+    /// inlier ratio so far, not for any pose at all. A submap that cannot explain the query
+    /// otherwise spends the whole iteration budget (measured on the 12-room building: 115-170
+    /// ms of PnP for a query that tries three submaps, against 4 ms for one).
+    fn rival_cfg(&self) -> std::borrow::Cow<'a, LocalizeConfig> {
+        match self.best_inlier_ratio() {
+            Some(ratio) => std::borrow::Cow::Owned(LocalizeConfig {
+                ransac_max_iterations: rival_ransac_iterations(self.cfg, ratio),
+                ..self.cfg.clone()
+            }),
+            None => std::borrow::Cow::Borrowed(self.cfg),
+        }
+    }
+
+    /// Adds an attempt in `submap` (carried from the look-alike `carried_from`, if so): its
+    /// stage times to the search's, and the attempt to those with a pose, or as the closest
+    /// without one.
+    fn record(&mut self, submap: usize, attempt: Localization, carried_from: Option<usize>) {
         for (stage, ms) in &attempt.stage_ms {
             *self.stage_ms.entry(stage.clone()).or_default() += ms;
         }
@@ -729,6 +797,7 @@ impl<'a> Search<'a> {
             inliers,
             matched_inliers,
             agreement: None,
+            carried_from,
         });
         if attempt.pose.is_some() {
             self.posed.push((self.tried.len() - 1, attempt));
@@ -739,7 +808,6 @@ impl<'a> Search<'a> {
         {
             self.unposed = Some(attempt);
         }
-        Ok(())
     }
 
     /// Whether a pose so far is confident: its first PnP has at least
@@ -826,15 +894,22 @@ impl<'a> Search<'a> {
         let pixels = pinhole_pixels(&lens, self.k, &self.q.keypoints[..n]);
         let dim = self.q.desc_dim;
         let query = &self.q.desc[..n * dim];
+        // Each pose's rendering is independent of the others': they are rendered side by side
+        // (the rendering of one pose's rays is mostly one thread's work).
+        let rendered: Vec<Option<RenderedKeypoints>> = self
+            .posed
+            .par_iter()
+            .map(|(tried, l)| {
+                let pose = l.pose.as_ref().expect("posed");
+                self.map
+                    .render_keypoints(self.tried[*tried].submap, pose, self.k, &pixels)
+                    .map_err(LocalizeError::Map)
+            })
+            .collect::<Result<_, _>>()?;
         let mut scored: Vec<(usize, Vec<Option<f32>>, f32)> = Vec::new();
-        for (i, (tried, l)) in self.posed.iter().enumerate() {
-            let pose = l.pose.as_ref().expect("posed");
+        for (i, ((tried, _), rendered)) in self.posed.iter().zip(rendered).enumerate() {
             let submap = self.tried[*tried].submap;
-            let Some(rendered) = self
-                .map
-                .render_keypoints(submap, pose, self.k, &pixels)
-                .map_err(LocalizeError::Map)?
-            else {
+            let Some(rendered) = rendered else {
                 return Ok(None);
             };
             let rows = rendered.rows(dim).ok_or_else(|| {
@@ -958,53 +1033,19 @@ fn localize_retrieved(
     m: usize,
     mut out: Localization,
 ) -> Result<Localization, LocalizeError> {
-    let t = Instant::now();
-    let sets = out
-        .retrieved
-        .iter()
-        .map(|&(i, _)| map.candidates(i))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(LocalizeError::Map)?;
-    let cand = AttemptCandidates::of(&sets);
-    out.candidates = cand.len();
-    out.stage_ms.insert("candidates".into(), ms_since(t));
-    if cand.len() < 4 {
-        return Ok(out.fail(format!(
-            "{} candidate points in the retrieved keyframes",
-            cand.len()
-        )));
-    }
+    let Some((sets, cand)) = retrieved_candidates(map, &mut out)? else {
+        return Ok(out);
+    };
 
     let t = Instant::now();
-    let needs_ctx = gcfg.use_context || gcfg.context_filter;
-    if needs_ctx && (q.ctx_dim != map.context_dim() || q.ctx.len() != q.keypoints.len() * q.ctx_dim)
-    {
-        return Err(LocalizeError::Features(format!(
-            "{} context values of dimension {} for {} keypoints; the map's context is {}-d",
-            q.ctx.len(),
-            q.ctx_dim,
-            q.keypoints.len(),
-            map.context_dim()
-        )));
-    }
-    let (qctx, qdc) = if needs_ctx {
-        (&q.ctx[..m * q.ctx_dim], q.ctx_dim)
-    } else {
-        (&[][..], 0)
-    };
-    let query = Side {
-        desc: &q.desc[..m * q.desc_dim],
-        desc_dim: q.desc_dim,
-        ctx: qctx,
-        ctx_dim: qdc,
-    };
+    let query = query_side(map, q, gcfg, m)?;
     let graph = build_graph(
         query,
         Side {
             desc: &cand.desc,
             desc_dim: cand.desc_dim,
-            ctx: if needs_ctx { &cand.ctx } else { &[] },
-            ctx_dim: if needs_ctx { cand.ctx_dim } else { 0 },
+            ctx: if query.ctx_dim > 0 { &cand.ctx } else { &[] },
+            ctx_dim: if query.ctx_dim > 0 { cand.ctx_dim } else { 0 },
         },
         gcfg,
     )?;
@@ -1032,23 +1073,7 @@ fn localize_retrieved(
     }
 
     let t = Instant::now();
-    // PnP works on pinhole pixels: the keypoints are undistorted first.
-    let lens = query_lens(map, cfg, k);
-    lens.validate(k)
-        .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
-    let pixels = pinhole_pixels(&lens, k, &q.keypoints[..m]);
-    let rcfg = RansacConfig {
-        threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
-        final_loss_px: Some(cfg.refine_loss_px),
-        confidence: cfg.ransac_confidence,
-        max_iterations: cfg.ransac_max_iterations,
-        min_iterations: RansacConfig::default()
-            .min_iterations
-            .min(cfg.ransac_max_iterations),
-        min_inliers: cfg.min_inliers,
-        seed: cfg.seed,
-        ..RansacConfig::default()
-    };
+    let (pixels, rcfg) = pnp_inputs(map, q, k, cfg, m)?;
     let (mut correspondences, mut outcome) = pnp(&pairs, &pixels, q, &cand, k, &rcfg)?;
     out.stage_ms.insert("pnp".into(), ms_since(t));
     out.ransac_iterations = outcome.iterations();
@@ -1075,6 +1100,160 @@ fn localize_retrieved(
         out.stage_ms.insert("guided".into(), ms_since(t));
     }
     out.correspondences = correspondences;
+    Ok(with_outcome(map, cfg, &sets, out, outcome))
+}
+
+/// Localizes from `seed`, a pose carried from a look-alike submap (see
+/// `mapping::look_alikes`), with the keyframes `out.retrieved` of this submap: the query's
+/// keypoints are matched among the candidates that the seed projects near them, as the
+/// pose-guided re-matching does, and PnP on those matches gives the pose. No graph, no
+/// first PnP: the seed stands for them.
+#[allow(clippy::too_many_arguments)]
+fn localize_carried(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    gcfg: &super::config::GraphConfig,
+    m: usize,
+    seed: &Pose,
+    mut out: Localization,
+) -> Result<Localization, LocalizeError> {
+    let Some((sets, cand)) = retrieved_candidates(map, &mut out)? else {
+        return Ok(out);
+    };
+    let t = Instant::now();
+    let query = query_side(map, q, gcfg, m)?;
+    let (pixels, rcfg) = pnp_inputs(map, q, k, cfg, m)?;
+    // The seed is off by the motion's error as well as the pose's: the matching is repeated
+    // from each refined pose while it explains more keypoints.
+    let mut best: Option<(Vec<Correspondence>, RansacOutcome)> = None;
+    let mut from = *seed;
+    for _ in 0..CARRIED_REFINEMENTS {
+        let guided = guided_pairs(&from, k, &pixels, query, &cand, gcfg, rcfg.threshold_px);
+        if guided.len() < cfg.min_inliers.max(4) {
+            break;
+        }
+        let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
+        out.ransac_iterations += o.iterations();
+        let Some(p) = o.pose() else { break };
+        let better = best
+            .as_ref()
+            .is_none_or(|(_, b)| Some(p.num_inliers) > b.pose().map(|b| b.num_inliers));
+        if !better {
+            break;
+        }
+        from = p.t_world_cam;
+        out.guided_matches = guided.len();
+        best = Some((c, o));
+    }
+    out.stage_ms.insert("guided".into(), ms_since(t));
+    let Some((correspondences, outcome)) = best else {
+        return Ok(out.fail("no pose from the matches near the carried pose"));
+    };
+    out.correspondences = correspondences;
+    Ok(with_outcome(map, cfg, &sets, out, outcome))
+}
+
+/// Rounds of pose-guided matching and PnP a carried pose gets at most.
+const CARRIED_REFINEMENTS: usize = 3;
+
+/// The retrieved keyframes' candidates, each keyframe's (best first), and all of them merged.
+type RetrievedCandidates = (Vec<Arc<Candidates>>, AttemptCandidates);
+
+/// The candidates of the keyframes `out.retrieved` (the "candidates" stage); `None`, with
+/// `out` failed, when they hold fewer than 4 points.
+fn retrieved_candidates(
+    map: &dyn LocalizationMap,
+    out: &mut Localization,
+) -> Result<Option<RetrievedCandidates>, LocalizeError> {
+    let t = Instant::now();
+    let sets = out
+        .retrieved
+        .iter()
+        .map(|&(i, _)| map.candidates(i))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(LocalizeError::Map)?;
+    let cand = AttemptCandidates::of(&sets);
+    out.candidates = cand.len();
+    out.stage_ms.insert("candidates".into(), ms_since(t));
+    if cand.len() < 4 {
+        let why = format!("{} candidate points in the retrieved keyframes", cand.len());
+        *out = std::mem::take(out).fail(why);
+        return Ok(None);
+    }
+    Ok(Some((sets, cand)))
+}
+
+/// The query's side of matching: its first `m` descriptors, and its context when the graph
+/// uses it (checked against the map's).
+fn query_side<'q>(
+    map: &dyn LocalizationMap,
+    q: &'q QueryFeatures,
+    gcfg: &super::config::GraphConfig,
+    m: usize,
+) -> Result<Side<'q>, LocalizeError> {
+    let needs_ctx = gcfg.use_context || gcfg.context_filter;
+    if needs_ctx && (q.ctx_dim != map.context_dim() || q.ctx.len() != q.keypoints.len() * q.ctx_dim)
+    {
+        return Err(LocalizeError::Features(format!(
+            "{} context values of dimension {} for {} keypoints; the map's context is {}-d",
+            q.ctx.len(),
+            q.ctx_dim,
+            q.keypoints.len(),
+            map.context_dim()
+        )));
+    }
+    let (ctx, ctx_dim) = if needs_ctx {
+        (&q.ctx[..m * q.ctx_dim], q.ctx_dim)
+    } else {
+        (&[][..], 0)
+    };
+    Ok(Side {
+        desc: &q.desc[..m * q.desc_dim],
+        desc_dim: q.desc_dim,
+        ctx,
+        ctx_dim,
+    })
+}
+
+/// What PnP works on: the first `m` keypoints undistorted to pinhole pixels, and the RANSAC
+/// settings (the threshold scaled to the image).
+fn pnp_inputs(
+    map: &dyn LocalizationMap,
+    q: &QueryFeatures,
+    k: &Intrinsics,
+    cfg: &LocalizeConfig,
+    m: usize,
+) -> Result<(Vec<Point2<f64>>, RansacConfig), LocalizeError> {
+    let lens = query_lens(map, cfg, k);
+    lens.validate(k)
+        .map_err(|e| LocalizeError::Config(format!("query_distortion: {e}")))?;
+    let pixels = pinhole_pixels(&lens, k, &q.keypoints[..m]);
+    let rcfg = RansacConfig {
+        threshold_px: cfg.ransac_threshold_px * image_diagonal(k) / 800.0,
+        final_loss_px: Some(cfg.refine_loss_px),
+        confidence: cfg.ransac_confidence,
+        max_iterations: cfg.ransac_max_iterations,
+        min_iterations: RansacConfig::default()
+            .min_iterations
+            .min(cfg.ransac_max_iterations),
+        min_inliers: cfg.min_inliers,
+        seed: cfg.seed,
+        ..RansacConfig::default()
+    };
+    Ok((pixels, rcfg))
+}
+
+/// `out` with the pose of a RANSAC `outcome` (taken by the corrections of the keyframes whose
+/// points carry it, `sets` being the retrieved keyframes' candidates), or failed without one.
+fn with_outcome(
+    map: &dyn LocalizationMap,
+    cfg: &LocalizeConfig,
+    sets: &[Arc<Candidates>],
+    mut out: Localization,
+    outcome: RansacOutcome,
+) -> Localization {
     match outcome {
         RansacOutcome::Pose(p) => {
             out.inliers = p.num_inliers;
@@ -1083,7 +1262,7 @@ fn localize_retrieved(
             // keyframes whose points carry it take it to their recorded frame.
             if cfg.keyframe_correction {
                 let inliers = out.correspondences.iter().filter(|c| c.inlier);
-                let votes = inlier_votes(&sets, inliers.map(|c| c.point_id));
+                let votes = inlier_votes(sets, inliers.map(|c| c.point_id));
                 let parts: Vec<(Pose, f64)> = votes
                     .iter()
                     .enumerate()
@@ -1098,16 +1277,16 @@ fn localize_retrieved(
                     out.correction = Some(c);
                 }
             }
+            out
         }
         RansacOutcome::NoPose { best_inliers, .. } => {
             out.inliers = best_inliers;
-            out = out.fail(format!(
+            out.fail(format!(
                 "RANSAC found {best_inliers} inliers (at least {} needed)",
                 cfg.min_inliers
-            ));
+            ))
         }
     }
-    Ok(out)
 }
 
 /// RANSAC PnP on `(keypoint, candidate, score)` pairs, with the correspondences it was given

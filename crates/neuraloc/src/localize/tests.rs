@@ -1105,6 +1105,56 @@ fn turned_submaps(turns: &[f64]) -> NeuralLocalizationMap {
 }
 
 #[test]
+fn a_look_alike_that_repeats_a_submap_rigidly_is_tried_from_the_carried_pose() {
+    // Two submaps of the same room (the motion between them is the identity), the second a
+    // known look-alike of the first.
+    let held = || turned_submaps(&[std::f64::consts::PI / 8.0]);
+    let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
+    let cfg = LocalizeConfig {
+        submap_retrieval_margin: 0.0,
+        submap_confident_inlier_ratio: 0.0,
+        ..LocalizeConfig::default()
+    };
+    let first = localize_features(&held(), &q, &intrinsics(), &cfg)
+        .unwrap()
+        .submap_attempts[0];
+    let other = 1 - first.submap;
+    let with_motion = |motion: Pose| {
+        let mut look = vec![Vec::new(); 2];
+        look[first.submap].push(other);
+        look[other].push(first.submap);
+        let mut motions = vec![Vec::new(); 2];
+        motions[first.submap].push((other, motion));
+        motions[other].push((first.submap, motion.inverse()));
+        let map = held().with_look_alikes(look, motions);
+        localize_features(&map, &q, &intrinsics(), &cfg).unwrap()
+    };
+
+    // Carried by the right motion, the pose is refined in the look-alike without a retrieval
+    // of its own: it stands on the first pose's evidence, and both are about the truth.
+    let out = with_motion(Pose::identity());
+    let attempts = &out.submap_attempts;
+    assert_eq!(attempts.len(), 2, "{attempts:?}");
+    assert_eq!(attempts[0].carried_from, None);
+    assert_eq!(attempts[1].submap, other);
+    assert_eq!(attempts[1].carried_from, Some(first.submap));
+    assert_eq!(attempts[1].matched_inliers, attempts[0].matched_inliers);
+    assert!(attempts[1].inliers >= LocalizeConfig::default().min_inliers);
+    let e = pose_error(out.pose.as_ref().unwrap(), &query_poses()[0]);
+    assert!(e.trans_cm < 2.0 && e.rot_deg < 1.0, "{e:?}");
+
+    // Carried 100 m up, no candidate is in view: a whole attempt is made instead.
+    let away = Pose::from_parts(
+        Translation3::new(0.0, 100.0, 0.0),
+        UnitQuaternion::identity(),
+    );
+    let attempts = with_motion(away).submap_attempts;
+    assert_eq!(attempts.len(), 2, "{attempts:?}");
+    assert_eq!(attempts[1].submap, other);
+    assert_eq!(attempts[1].carried_from, None);
+}
+
+#[test]
 fn a_pose_that_explains_few_of_its_matches_does_not_end_the_search() {
     // Two submaps of the same room; the second one's keyframes retrieve as if turned by half
     // the keyframes' spacing, so one submap retrieves better than the other, outside a zero
@@ -1156,7 +1206,10 @@ fn a_confident_pose_is_compared_with_its_submaps_look_alikes_and_one_submap_alon
     let mut look = vec![Vec::new(); 3];
     look[first].push(other);
     look[other].push(first);
-    assert_eq!(tried(&held().with_look_alikes(look)), [first, other]);
+    assert_eq!(
+        tried(&held().with_look_alikes(look, vec![Vec::new(); 3])),
+        [first, other]
+    );
 
     // Asked in one submap, the query is localized there with that submap's keyframes only.
     let map = held();

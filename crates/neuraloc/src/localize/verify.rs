@@ -48,6 +48,13 @@ pub const DECISIVE_MARGIN: f32 = 0.1;
 /// relies on most. 512 rays keep a pose's check to a few milliseconds.
 pub const VERIFIED_KEYPOINTS: usize = 512;
 
+/// Samples per keypoint ray in the band around the expected surface when a pose is verified
+/// (matching renders its candidates with the field's 16). Four keep each pose's rendering to a
+/// quarter of the field's cost, and tell the twins apart as well: on the 12-room buildings of
+/// seeds 7, 8 and 9, 4 and 16 samples chose the same submap for every query (1 sample put one
+/// query of seed 9 in the wrong twin).
+pub const VERIFIED_BAND_SAMPLES: usize = 4;
+
 /// The longer side of the grid the surface points are projected into, in cells. A cell is
 /// then 7 px of a 320-pixel image and 13 px of a 640-pixel one. That is coarse enough that the
 /// points, a few pixels apart in their keyframes, leave few empty cells, and fine enough that

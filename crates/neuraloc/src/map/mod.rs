@@ -58,7 +58,8 @@ pub use header::{
 };
 pub use neural::{submap_info, NeuralMap, NeuralMapFile, NeuralMapWriter, KEYFRAME_START_SECTION};
 pub use submap::{
-    bounds_of, check_keyframe_start, check_submaps_tile, keyframe_slice, Submap, SubmapInfo, Tensor,
+    bounds_of, check_keyframe_start, check_submaps_tile, keyframe_slice, LookAlikeMotion, Submap,
+    SubmapInfo, Tensor,
 };
 
 pub(crate) use container::Container;

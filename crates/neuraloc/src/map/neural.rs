@@ -14,7 +14,8 @@ use super::container::{Container, ContainerWriter};
 use super::error::{corrupt, invalid, MapFileError};
 use super::header::{Keyframe, MapHeader, MapKind};
 use super::submap::{
-    bounds_of, check_keyframe_start, check_submaps_tile, Submap, SubmapInfo, Tensor,
+    bounds_of, check_keyframe_start, check_submaps_tile, LookAlikeMotion, Submap, SubmapInfo,
+    Tensor,
 };
 
 /// The section of a submap's keyframe point offsets (u32, one per home keyframe plus the end).
@@ -223,6 +224,7 @@ fn v3_submap(c: &mut Container, keyframes: usize) -> Result<SubmapInfo, MapFileE
         keyframes: [0, keyframes],
         training_frames: keyframes,
         look_alikes: Vec::new(),
+        look_alike_motions: Vec::new(),
     })
 }
 
@@ -335,6 +337,16 @@ impl NeuralMapWriter {
     pub fn set_look_alikes(&mut self, look_alikes: &[Vec<usize>]) {
         for (info, l) in self.submaps.iter_mut().zip(look_alikes) {
             info.look_alikes = l.clone();
+            info.look_alike_motions.retain(|m| l.contains(&m.submap));
+        }
+    }
+
+    /// Records the motions to each submap's look-alikes (`motions[i]` for submap `i`, as
+    /// [`SubmapInfo::look_alike_motions`]), replacing what the added submaps brought; call it
+    /// after [`Self::set_look_alikes`].
+    pub fn set_look_alike_motions(&mut self, motions: &[Vec<LookAlikeMotion>]) {
+        for (info, m) in self.submaps.iter_mut().zip(motions) {
+            info.look_alike_motions = m.clone();
         }
     }
 
@@ -364,5 +376,6 @@ pub fn submap_info(
         keyframes: [keyframes.start, keyframes.end],
         training_frames,
         look_alikes: Vec::new(),
+        look_alike_motions: Vec::new(),
     })
 }

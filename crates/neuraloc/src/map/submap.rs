@@ -11,6 +11,7 @@ use std::path::Path;
 use nalgebra::Point3;
 use neuraloc_field::field::{FieldConfig, NeuralField};
 use neuraloc_field::hash_grid::Aabb;
+use neuraloc_geometry::pose::{pose_from_quaternion, pose_to_wxyz_t, Pose};
 use serde::{Deserialize, Serialize};
 
 use super::error::{corrupt, MapFileError};
@@ -35,6 +36,37 @@ pub struct SubmapInfo {
     /// maps built before it: none known.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub look_alikes: Vec<usize>,
+    /// Where look-alikes repeat this submap, for those that repeat it rigidly (a copy of the
+    /// room moved and turned; see `mapping::look_alikes`): a pose here carried by the motion
+    /// is the pose there that sees the same. Absent in maps built before it, or for a
+    /// look-alike whose views did not agree on one motion.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub look_alike_motions: Vec<LookAlikeMotion>,
+}
+
+/// The rigid motion of the world that takes a camera in one submap to the place in its
+/// look-alike `submap` where it sees the same: `motion * pose` (poses camera-to-world).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LookAlikeMotion {
+    pub submap: usize,
+    /// The motion's rotation as a unit quaternion (w, x, y, z), then its translation.
+    pub motion_wxyz_t: [f64; 7],
+}
+
+impl LookAlikeMotion {
+    pub fn new(submap: usize, motion: &Pose) -> Self {
+        Self {
+            submap,
+            motion_wxyz_t: pose_to_wxyz_t(motion),
+        }
+    }
+
+    /// The motion as a pose; an error when it is not finite or its quaternion is zero.
+    pub fn motion(&self) -> Result<Pose, String> {
+        let m = self.motion_wxyz_t;
+        pose_from_quaternion([m[4], m[5], m[6]], [m[0], m[1], m[2], m[3]])
+            .map_err(|e| format!("the motion to look-alike submap {}: {e}", self.submap))
+    }
 }
 
 impl SubmapInfo {
@@ -74,6 +106,15 @@ pub fn check_submaps_tile(submaps: &[SubmapInfo], keyframes: usize) -> Result<()
                 "submap {i} names submap {j} as a look-alike, in a map of {} submaps",
                 submaps.len()
             ));
+        }
+        for m in &s.look_alike_motions {
+            if !s.look_alikes.contains(&m.submap) {
+                return Err(format!(
+                    "submap {i} has a motion to submap {}, which is not one of its look-alikes",
+                    m.submap
+                ));
+            }
+            m.motion().map_err(|e| format!("submap {i}: {e}"))?;
         }
         if s.keyframes[0] != next {
             return Err(format!(

@@ -594,3 +594,47 @@ fn look_alike_submaps_are_kept_in_the_index_and_a_bad_one_is_refused() {
         assert!(!dir.path().join("bad.nlmap").exists());
     }
 }
+
+#[test]
+fn motions_to_look_alikes_are_kept_in_the_index_and_a_bad_one_is_refused() {
+    use crate::map::LookAlikeMotion;
+    let dir = tempfile::tempdir().unwrap();
+    let motion = Pose::from_parts(
+        Translation3::new(6.0, 0.0, -0.5),
+        UnitQuaternion::from_euler_angles(0.0, 0.3, 0.0),
+    );
+    let with = |m0: Vec<LookAlikeMotion>| {
+        let mut map = sample_map();
+        map.submaps[0].info.look_alikes = vec![1];
+        map.submaps[1].info.look_alikes = vec![0];
+        map.submaps[0].info.look_alike_motions = m0;
+        map.submaps[1].info.look_alike_motions = vec![LookAlikeMotion::new(0, &motion.inverse())];
+        map
+    };
+    let path = dir.path().join("motion.nlmap");
+    with(vec![LookAlikeMotion::new(1, &motion)])
+        .save(&path)
+        .unwrap();
+    let file = NeuralMapFile::open(&path).unwrap();
+    let read = file.submaps()[0].look_alike_motions[0].motion().unwrap();
+    assert_eq!(file.submaps()[0].look_alike_motions[0].submap, 1);
+    assert!((read.translation.vector - motion.translation.vector).norm() < 1e-12);
+    assert!(read.rotation.angle_to(&motion.rotation) < 1e-9);
+
+    // A motion to a submap that is not a look-alike, or one that is not finite, is refused.
+    let mut nan = LookAlikeMotion::new(1, &motion);
+    nan.motion_wxyz_t[4] = f64::NAN;
+    for (bad, why) in [
+        (
+            LookAlikeMotion::new(0, &motion),
+            "not one of its look-alikes",
+        ),
+        (nan, "motion to look-alike submap 1"),
+    ] {
+        let err = with(vec![bad])
+            .save(&dir.path().join("bad.nlmap"))
+            .unwrap_err();
+        assert!(err.to_string().contains(why), "{err}");
+        assert!(!dir.path().join("bad.nlmap").exists());
+    }
+}

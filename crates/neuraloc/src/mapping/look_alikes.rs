@@ -14,13 +14,24 @@
 //! (`localize::pipeline`), and verification keeps the one whose submap best explains the query.
 //! Only queries whose first submap has look-alikes pay for the second attempt.
 //!
+//! Each fooled view also says where the look-alike repeats the submap: the motion of the world
+//! from the keyframe's pose to the pose it got in the other submap. A copy of a room moved and
+//! turned gives the same motion for every view; when most of a pair's views agree on one
+//! ([`agreed_motion`]), it is recorded, and a query's pose in one submap is carried to the
+//! other by it and refined there with pose-guided matching: the second attempt then needs no
+//! retrieval, graph or first PnP of its own. Look-alikes that are not rigid copies (a mirrored
+//! room, or two rooms that merely share a wallpaper) give scattered motions and none is
+//! recorded: their second attempt is a whole one.
+//!
 //! The pairs to test are listed first, from each keyframe's stored global descriptor alone, and
 //! localized grouped by the submap they test, so that the localizer holds one submap at a time
 //! (the features are extracted again for each pair rather than kept: a keyframe's are about
 //! 0.6 MB, and a building has thousands).
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
+
+use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 use serde::{Deserialize, Serialize};
 
@@ -28,14 +39,23 @@ use neuraloc_data::Dataset;
 
 use super::keyframe_corrections::keyframe_image;
 use super::{MappingError, MappingEvent, MappingJob};
+use crate::geometry::Pose;
 use crate::localize::pipeline::{is_confident, localize_features_in_submap, submap_attempts};
 use crate::localize::{open_map, ModelFeaturizer, QueryFeaturizer};
-use crate::map::{NeuralMapFile, NeuralMapWriter};
+use crate::map::{LookAlikeMotion, NeuralMapFile, NeuralMapWriter};
 
 /// A confident pose at least this far from the keyframe's (metres) is in another place.
 pub const MIN_OFFSET_M: f64 = 0.5;
 /// Or turned at least this much from it (degrees).
 pub const MIN_ROTATION_DEG: f64 = 15.0;
+/// Two motions agree when they put the submap's keyframe centre within this distance
+/// (metres) of each other...
+pub const MOTION_AGREEMENT_M: f64 = 0.1;
+/// ...and turn the world by rotations at most this far apart (degrees). A fooled view's pose
+/// is as accurate as a query's (a centimetre or two, a fraction of a degree): a tenth of a
+/// metre and two degrees tell one copy's motion from another's and leave room for that error.
+pub const MOTION_AGREEMENT_DEG: f64 = 2.0;
+
 /// The candidate points the pass keeps rendered: a few submaps' keyframes at a time.
 const CANDIDATE_CACHE_BYTES: usize = 16 << 20;
 
@@ -48,17 +68,79 @@ pub struct LookAlikeReport {
     pub fooled: usize,
     /// The look-alike pairs of submaps, lower index first.
     pub pairs: Vec<[usize; 2]>,
+    /// Of those, the pairs whose views agreed on one motion (recorded in the map).
+    #[serde(default)]
+    pub rigid_pairs: Vec<[usize; 2]>,
     pub seconds: f64,
 }
 
-/// The look-alikes of every submap of the map at `map_path` (`result[i]` for submap `i`,
-/// sorted), found with the mapping frames of `dataset` and the `[localize]` settings of `job`.
+/// The look-alikes of every submap (`look_alikes[i]` for submap `i`, sorted) and the motions
+/// to those that repeat it rigidly (`motions[i]`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LookAlikes {
+    pub look_alikes: Vec<Vec<usize>>,
+    pub motions: Vec<Vec<LookAlikeMotion>>,
+}
+
+/// The motion most of `estimates` agree on (each a motion of the world taking a camera in one
+/// submap to the same view in another), judged at `centre` (a point of the first submap): the
+/// mean of the estimates within [`MOTION_AGREEMENT_M`] and [`MOTION_AGREEMENT_DEG`] of the
+/// one with the most such neighbours, when those make more than half of them and are at least
+/// two. `None` otherwise: the views disagree on where the look-alike repeats the submap, or
+/// one view alone says it. The mean, because each view's pose has an error of its own, and a
+/// query's pose carried by the motion starts off by it.
+pub fn agreed_motion(estimates: &[Pose], centre: &Point3<f64>) -> Option<Pose> {
+    let agree = |a: &Pose, b: &Pose| {
+        (a * centre - b * centre).norm() <= MOTION_AGREEMENT_M
+            && a.rotation.angle_to(&b.rotation).to_degrees() <= MOTION_AGREEMENT_DEG
+    };
+    let (best, count) = estimates
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (i, estimates.iter().filter(|b| agree(a, b)).count()))
+        .fold(None::<(usize, usize)>, |best, (i, c)| match best {
+            Some((_, bc)) if bc >= c => best,
+            _ => Some((i, c)),
+        })?;
+    if count < 2 || 2 * count <= estimates.len() {
+        return None;
+    }
+    let agreeing: Vec<&Pose> = estimates
+        .iter()
+        .filter(|e| agree(&estimates[best], e))
+        .collect();
+    // Rotations a few degrees apart at most: the normalised mean of their quaternions (on
+    // one side of the sphere) is their mean rotation to well within that.
+    let first = agreeing[0].rotation.into_inner();
+    let q = agreeing
+        .iter()
+        .fold(Quaternion::identity() * 0.0, |sum, e| {
+            let q = e.rotation.into_inner();
+            if q.dot(&first) < 0.0 {
+                sum - q
+            } else {
+                sum + q
+            }
+        });
+    let t = agreeing
+        .iter()
+        .fold(Vector3::zeros(), |sum, e| sum + e.translation.vector)
+        / agreeing.len() as f64;
+    Some(Pose::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_quaternion(q),
+    ))
+}
+
+/// The look-alikes of every submap of the map at `map_path` and the motions to those that
+/// repeat it rigidly, found with the mapping frames of `dataset` and the `[localize]` settings
+/// of `job`.
 pub fn find_look_alikes(
     dataset: &dyn Dataset,
     job: &MappingJob,
     map_path: &Path,
     on_event: &mut dyn FnMut(MappingEvent),
-) -> Result<(Vec<Vec<usize>>, LookAlikeReport), MappingError> {
+) -> Result<(LookAlikes, LookAlikeReport), MappingError> {
     let t = std::time::Instant::now();
     let cfg = &job.localize;
     cfg.validate()
@@ -74,7 +156,7 @@ pub fn find_look_alikes(
     let mut look: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); n];
     let mut report = LookAlikeReport::default();
     if n <= 1 {
-        return Ok((Vec::new(), report));
+        return Ok((LookAlikes::default(), report));
     }
     let featurizer = ModelFeaturizer::for_map(
         features,
@@ -115,7 +197,9 @@ pub fn find_look_alikes(
         });
     }
 
-    // Each pair localized, grouped by the submap it tests.
+    // Each pair localized, grouped by the submap it tests. A fooled view's motion is kept
+    // per pair of submaps, lower index first, as the motion from the lower to the higher.
+    let mut motions: BTreeMap<(usize, usize), Vec<Pose>> = BTreeMap::new();
     pairs.sort_unstable();
     on_event(MappingEvent::Phase {
         name: "look-alikes: localization",
@@ -142,6 +226,15 @@ pub fn find_look_alikes(
                 let own = map.submap_of(i);
                 look[own].insert(other);
                 look[other].insert(own);
+                let motion = pose * recorded.inverse();
+                if own < other {
+                    motions.entry((own, other)).or_default().push(motion);
+                } else {
+                    motions
+                        .entry((other, own))
+                        .or_default()
+                        .push(motion.inverse());
+                }
             }
         }
         neuraloc_util::process::release_freed_memory();
@@ -158,9 +251,27 @@ pub fn find_look_alikes(
                 .map(move |&b| [a, b])
         })
         .collect();
+    let mut rigid: Vec<Vec<LookAlikeMotion>> = vec![Vec::new(); n];
+    for (&(a, b), estimates) in &motions {
+        // Judged where the first submap's keyframes are.
+        let centres: Vec<Point3<f64>> = (0..keyframes)
+            .filter(|&i| map.submap_of(i) == a)
+            .map(|i| Point3::from(map.keyframe(i).t_world_cam.translation.vector))
+            .collect();
+        let centre = centres.iter().fold(Point3::origin(), |c, p| c + p.coords)
+            / centres.len().max(1) as f64;
+        if let Some(m) = agreed_motion(estimates, &centre) {
+            rigid[a].push(LookAlikeMotion::new(b, &m));
+            rigid[b].push(LookAlikeMotion::new(a, &m.inverse()));
+            report.rigid_pairs.push([a, b]);
+        }
+    }
     report.seconds = t.elapsed().as_secs_f64();
     Ok((
-        look.into_iter().map(|s| s.into_iter().collect()).collect(),
+        LookAlikes {
+            look_alikes: look.into_iter().map(|s| s.into_iter().collect()).collect(),
+            motions: rigid,
+        },
         report,
     ))
 }
@@ -174,17 +285,24 @@ pub fn mark_look_alikes(
     map_path: &Path,
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<(u64, LookAlikeReport), MappingError> {
-    let (look_alikes, report) = find_look_alikes(dataset, job, map_path, on_event)?;
+    let (found, report) = find_look_alikes(dataset, job, map_path, on_event)?;
     let file = NeuralMapFile::open(map_path)?;
-    let known: Vec<Vec<usize>> = file
-        .submaps()
-        .iter()
-        .map(|s| s.look_alikes.clone())
-        .collect();
-    let found = if look_alikes.is_empty() {
-        vec![Vec::new(); known.len()]
-    } else {
-        look_alikes
+    let known = LookAlikes {
+        look_alikes: file
+            .submaps()
+            .iter()
+            .map(|s| s.look_alikes.clone())
+            .collect(),
+        motions: file
+            .submaps()
+            .iter()
+            .map(|s| s.look_alike_motions.clone())
+            .collect(),
+    };
+    let n = known.look_alikes.len();
+    let found = LookAlikes {
+        look_alikes: padded(found.look_alikes, n),
+        motions: padded(found.motions, n),
     };
     if found == known {
         let bytes = std::fs::metadata(map_path)
@@ -202,7 +320,67 @@ pub fn mark_look_alikes(
     for i in 0..file.submaps().len() {
         keyframes.extend(writer.add_from(&file, i)?);
     }
-    writer.set_look_alikes(&found);
+    writer.set_look_alikes(&found.look_alikes);
+    writer.set_look_alike_motions(&found.motions);
     let bytes = writer.finish(file.header(), &keyframes)?;
     Ok((bytes, report))
+}
+
+/// One (empty) list per submap when nothing was found for any.
+fn padded<T>(lists: Vec<Vec<T>>, submaps: usize) -> Vec<Vec<T>> {
+    if lists.is_empty() {
+        (0..submaps).map(|_| Vec::new()).collect()
+    } else {
+        lists
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn motion(x: f64, yaw_deg: f64) -> Pose {
+        Pose::from_parts(
+            Translation3::new(x, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, yaw_deg.to_radians(), 0.0),
+        )
+    }
+
+    #[test]
+    fn views_that_agree_give_their_mean_motion_and_scattered_ones_none() {
+        let centre = Point3::new(2.0, 1.0, 3.0);
+        // Three views of a copy 6 m along x, a centimetre or a tenth of a degree apart, and a
+        // stray one: the mean of the three.
+        let views = [
+            motion(6.0, 0.0),
+            motion(6.02, 0.1),
+            motion(5.99, -0.1),
+            motion(2.0, 40.0),
+        ];
+        let m = agreed_motion(&views, &centre).unwrap();
+        assert!((m.translation.vector.x - 6.0033).abs() < 1e-3, "{m:?}");
+        assert!(m.rotation.angle().to_degrees() < 0.05, "{m:?}");
+        // Reversed quaternions are the same rotations.
+        let flipped: Vec<Pose> = views[..3]
+            .iter()
+            .map(|v| {
+                let q = -v.rotation.into_inner();
+                Pose::from_parts(v.translation, UnitQuaternion::new_unchecked(q))
+            })
+            .collect();
+        let f = agreed_motion(&flipped, &centre).unwrap();
+        assert!(f.rotation.angle_to(&m.rotation) < 1e-9);
+
+        // One view alone, two that disagree, or agreeing views that are not the majority.
+        assert_eq!(agreed_motion(&views[..1], &centre), None);
+        assert_eq!(agreed_motion(&[views[0], views[3]], &centre), None);
+        let scattered = [views[0], views[1], motion(2.0, 40.0), motion(-3.0, 90.0)];
+        assert_eq!(agreed_motion(&scattered, &centre), None);
+        // Turned 3 degrees apart: not the same motion.
+        assert_eq!(
+            agreed_motion(&[motion(6.0, 0.0), motion(6.0, 3.0)], &centre),
+            None
+        );
+        assert_eq!(agreed_motion(&[], &centre), None);
+    }
 }
