@@ -14,7 +14,8 @@
 //! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the
 //! candidate cache and the submaps hold afterwards, the process's peak resident memory, how long
 //! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
-//! query's submap, error and times (what `bench scale` judges the submaps with). With fewer
+//! query's submap, error and times (what `bench scale` judges the submaps with) and every timed
+//! localization's total (`timed_ms`, which `bench scale` pools over rounds). With fewer
 //! queries than `--min-timed`, the timed pass is repeated (warm, the same queries) until that
 //! many localizations are timed; the accuracy and the per-query figures are the first timed
 //! pass's (a seeded localization gives the same pose every time).
@@ -75,7 +76,7 @@ pub struct LocalizeBenchArgs {
 }
 
 /// Median and 95th percentile (nearest rank) of a sample.
-fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
+pub(crate) fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
     let rank = |q| neuraloc::geometry::metrics::nearest_rank(&v, q);
     (rank(0.5), rank(0.95))
@@ -238,6 +239,9 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
         let key = name.replace('.', "_");
         out.insert(format!("{key}_ms_median"), json!(m));
         out.insert(format!("{key}_ms_p95"), json!(p));
+    }
+    if args.per_query {
+        out.insert("timed_ms".into(), json!(total));
     }
     let (m, p) = median_p95(total);
     out.insert("total_ms_median".into(), json!(m));

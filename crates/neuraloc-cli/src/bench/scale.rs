@@ -12,6 +12,12 @@
 //! mapping memory, warm latency, median error. A small building gets more query views per room
 //! (`--min-queries` in all), so that the smallest building's median is not left to a handful.
 //!
+//! Localization is measured in rounds (`--rounds`, 3) that alternate between the sizes once
+//! all are mapped, and a size's warm latency is the median and p95 over the timed
+//! localizations of all its rounds (each round's median is reported too): this machine's
+//! speed drifts by a fifth from one minute to the next, and a one-room and a 12-room run a
+//! few minutes apart gave warm ratios of 1.01 and 1.31 on the same maps and binary.
+//!
 //! Every size maps with its own empty feature cache, so mapping time includes the features.
 //! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier
 //! run in DIR (with its mapping figures).
@@ -31,6 +37,8 @@ use neuraloc::map::NeuralMapFile;
 use neuraloc::mapping::report::MappingReport;
 use neuraloc::mapping::sidecar_path;
 use neuraloc_util::process::{wait_measured, ChildUsage};
+
+use super::localize::median_p95;
 use serde_json::{json, Map, Value};
 
 #[derive(Args, Debug)]
@@ -77,6 +85,11 @@ pub struct ScaleBenchArgs {
     /// figures too), and measure localization again.
     #[arg(long, requires = "keep")]
     pub reuse: bool,
+    /// Localization rounds per size, alternating between the sizes (each a `bench localize`
+    /// of all the queries): the warm latency is over all of a size's rounds, so that the
+    /// machine's drift from minute to minute falls on every size alike.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    pub rounds: u64,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -133,13 +146,25 @@ fn queries_per_room(asked: usize, min_queries: usize, rooms: usize) -> usize {
     asked.max(min_queries.div_ceil(rooms.max(1)))
 }
 
-/// One building size, end to end.
-fn measure(
-    args: &ScaleBenchArgs,
-    models: &Path,
+/// One building size, written and mapped (or kept from an earlier run).
+struct Size {
     rooms: usize,
-    dir: &Path,
-) -> anyhow::Result<Value> {
+    dir: PathBuf,
+    building: SyntheticBuilding,
+    data: PathBuf,
+    map: PathBuf,
+    synth_s: f64,
+    mapping: MappingUsage,
+}
+
+/// One localization round of a size: the child's usage and its `bench localize` JSON.
+struct Round {
+    usage: ChildUsage,
+    loc: Value,
+}
+
+/// Writes and maps one building size (or reuses what `--reuse` finds).
+fn prepare(args: &ScaleBenchArgs, models: &Path, rooms: usize, dir: &Path) -> anyhow::Result<Size> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let t = std::time::Instant::now();
     let building = SyntheticBuilding::new(
@@ -220,12 +245,31 @@ fn measure(
             u
         }
     };
-    let map_bytes = std::fs::metadata(&map)
-        .with_context(|| format!("reading {}", map.display()))?
-        .len();
-    let report = MappingReport::read(&sidecar_path(&map))?;
+    Ok(Size {
+        rooms,
+        dir: dir.to_path_buf(),
+        building,
+        data,
+        map,
+        synth_s,
+        mapping,
+    })
+}
 
-    let loc_json = dir.join("localize.json");
+/// Localizes the queries of `size` once, in a child process (round `round`: its JSON is
+/// `localize.json` for the first, `localize-<round>.json` after).
+fn localize_round(
+    args: &ScaleBenchArgs,
+    models: &Path,
+    size: &Size,
+    round: usize,
+) -> anyhow::Result<Round> {
+    let (map, data, dir) = (&size.map, &size.data, &size.dir);
+    let name = match round {
+        0 => "localize".to_string(),
+        r => format!("localize-{r}"),
+    };
+    let loc_json = dir.join(format!("{name}.json"));
     let budget = args.submap_cache_mib.to_string();
     let mut child_args: Vec<std::ffi::OsString> = [
         "bench".as_ref(),
@@ -248,7 +292,7 @@ fn measure(
         child_args.extend(["--candidate-cache-mib".into(), mib.to_string().into()]);
     }
     let child_refs: Vec<&std::ffi::OsStr> = child_args.iter().map(|a| a.as_os_str()).collect();
-    let localization = run_child(&child_refs, &loc_json, &dir.join("localize.log"))?;
+    let usage = run_child(&child_refs, &loc_json, &dir.join(format!("{name}.log")))?;
     let loc: Value = serde_json::from_slice(
         &std::fs::read(&loc_json).with_context(|| format!("reading {}", loc_json.display()))?,
     )
@@ -258,6 +302,21 @@ fn measure(
             loc_json.display()
         )
     })?;
+    Ok(Round { usage, loc })
+}
+
+/// The figures of one size: mapping's, and localization's over its `rounds` (accuracy,
+/// submaps and memory from the first, which every round repeats: localization is seeded;
+/// the warm latency over the timed localizations of all rounds, the peak memory the largest).
+fn summarize_size(size: &Size, rounds: &[Round]) -> anyhow::Result<Value> {
+    let (building, map, rooms) = (&size.building, &size.map, size.rooms);
+    let (mapping, synth_s) = (&size.mapping, size.synth_s);
+    let map_bytes = std::fs::metadata(map)
+        .with_context(|| format!("reading {}", map.display()))?
+        .len();
+    let report = MappingReport::read(&sidecar_path(map))?;
+    let loc = &rounds.first().context("no localization round")?.loc;
+    let peak_rss_bytes = rounds.iter().map(|r| r.usage.peak_rss_bytes).max();
 
     // The wrong-submap rate: rooms of the answer's submap's keyframes against the query's.
     let room: HashMap<&str, Option<usize>> = building
@@ -266,7 +325,7 @@ fn measure(
         .chain(building.query())
         .map(|f| (f.name.as_str(), building.room_of(f)))
         .collect();
-    let file = NeuralMapFile::open(&map)?;
+    let file = NeuralMapFile::open(map)?;
     let keyframes = file.keyframes()?;
     let submap_rooms: Vec<Vec<Option<usize>>> = file
         .submaps()
@@ -331,13 +390,23 @@ fn measure(
     );
     out.insert(
         "localization_peak_rss_mib".into(),
-        json!(mib(localization.peak_rss_bytes)),
+        json!(peak_rss_bytes.map(mib)),
+    );
+    // The machine's speed drifts by a fifth within minutes: the rounds alternate between the
+    // sizes, and each size's warm latency is over all its rounds' timed localizations.
+    let locs: Vec<&Value> = rounds.iter().map(|r| &r.loc).collect();
+    let (median, p95, per_round) = pooled_latency(&locs)?;
+    out.insert("localize_rounds".into(), json!(rounds.len()));
+    out.insert("localize_total_ms_median".into(), json!(median));
+    out.insert("localize_total_ms_p95".into(), json!(p95));
+    out.insert(
+        "localize_total_ms_median_per_round".into(),
+        json!(per_round),
     );
     for key in [
         "queries",
         "failures",
-        "total_ms_median",
-        "total_ms_p95",
+        "timed_localizations",
         "cold_total_ms_median",
         "cold_submap_queries",
         "cold_submap_ms_median",
@@ -370,6 +439,25 @@ fn measure(
         json!((judged > 0).then(|| wrong as f64 / judged as f64)),
     );
     Ok(Value::Object(out))
+}
+
+/// The median and p95 of the timed localizations of all `rounds` (`bench localize` JSONs
+/// with `timed_ms`), and each round's median.
+fn pooled_latency(rounds: &[&Value]) -> anyhow::Result<(f64, f64, Vec<f64>)> {
+    let mut timed: Vec<f64> = Vec::new();
+    let mut per_round = Vec::new();
+    for r in rounds {
+        let ms: Vec<f64> = r["timed_ms"]
+            .as_array()
+            .context("the localize benchmark's JSON has no timed_ms")?
+            .iter()
+            .filter_map(Value::as_f64)
+            .collect();
+        per_round.push(median_p95(ms.clone()).0);
+        timed.extend(ms);
+    }
+    let (median, p95) = median_p95(timed);
+    Ok((median, p95, per_round))
 }
 
 /// The accuracy of some of the queries (the rooms' or the corridor's), as `bench localize`
@@ -410,17 +498,34 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
         Some(p) => super::ScratchDir::kept(p),
         None => super::ScratchDir::temporary("scale"),
     };
-    let mut sizes = Vec::new();
+    let mut prepared = Vec::new();
     for &rooms in &args.rooms {
-        eprintln!("bench scale: {rooms} room(s)");
-        let v = measure(
-            &args,
-            &models,
-            rooms,
-            &work.path.join(format!("rooms-{rooms}")),
-        )
-        .with_context(|| format!("the {rooms}-room building"))?;
-        eprintln!("bench scale: {rooms} room(s): {v}");
+        eprintln!("bench scale: {rooms} room(s): building and map");
+        let dir = work.path.join(format!("rooms-{rooms}"));
+        prepared.push(
+            prepare(&args, &models, rooms, &dir)
+                .with_context(|| format!("the {rooms}-room building"))?,
+        );
+    }
+    let mut rounds: Vec<Vec<Round>> = prepared.iter().map(|_| Vec::new()).collect();
+    for round in 0..args.rounds as usize {
+        for (size, done) in prepared.iter().zip(&mut rounds) {
+            let rooms = size.rooms;
+            eprintln!(
+                "bench scale: {rooms} room(s): localization round {}",
+                round + 1
+            );
+            done.push(
+                localize_round(&args, &models, size, round)
+                    .with_context(|| format!("the {rooms}-room building"))?,
+            );
+        }
+    }
+    let mut sizes = Vec::new();
+    for (size, done) in prepared.iter().zip(&rounds) {
+        let v = summarize_size(size, done)
+            .with_context(|| format!("the {}-room building", size.rooms))?;
+        eprintln!("bench scale: {} room(s): {v}", size.rooms);
         sizes.push(v);
     }
     let (first, last) = (&sizes[0], &sizes[sizes.len() - 1]);
@@ -459,6 +564,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
         "iterations": args.iterations,
         "submap_cache_mib": args.submap_cache_mib,
         "candidate_cache_mib": args.candidate_cache_mib,
+        "localize_rounds": args.rounds,
         "sizes": sizes,
         "largest_over_smallest": ratios,
     });
@@ -467,7 +573,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{queries_per_room, ratio, space_accuracy};
+    use super::{pooled_latency, queries_per_room, ratio, space_accuracy};
     use serde_json::json;
 
     #[test]
@@ -493,6 +599,18 @@ mod tests {
         assert_eq!(queries_per_room(8, 40, 12), 8);
         assert_eq!(queries_per_room(8, 40, 7), 8, "ceil(40 / 7) = 6 < 8");
         assert_eq!(queries_per_room(8, 0, 1), 8);
+    }
+
+    #[test]
+    fn latency_is_pooled_over_the_rounds() {
+        // A slow round and a fast one: the pooled median is between their medians.
+        let slow = json!({"timed_ms": [30.0, 31.0, 32.0, 90.0]});
+        let fast = json!({"timed_ms": [20.0, 21.0, 22.0]});
+        let (median, p95, per_round) = pooled_latency(&[&slow, &fast]).unwrap();
+        assert_eq!(per_round, [31.0, 21.0]);
+        assert_eq!(median, 30.0, "the 4th of 7");
+        assert_eq!(p95, 90.0);
+        assert!(pooled_latency(&[&json!({"total_ms_median": 3.0})]).is_err());
     }
 
     #[test]
