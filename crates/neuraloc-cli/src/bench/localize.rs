@@ -14,7 +14,7 @@
 //! starts. Also reported: the accuracy against the frames' poses (`--poses`), the memory the
 //! candidate cache and the submaps hold afterwards, the process's peak resident memory, how long
 //! `localize.preload_candidates` takes on a freshly opened map, and with `--per-query` each
-//! query's submap, error and times (what `bench scale` judges the submaps with) and every timed
+//! query's submap, error, total and stage times (what `bench scale` judges the submaps with) and every timed
 //! localization's total (`timed_ms`, which `bench scale` pools over rounds). With fewer
 //! queries than `--min-timed`, the timed pass is repeated (warm, the same queries) until that
 //! many localizations are timed; the accuracy and the per-query figures are the first timed
@@ -215,6 +215,7 @@ pub fn run(args: LocalizeBenchArgs) -> anyhow::Result<()> {
                 "first_pass_ms": cold[i],
                 "first_pass_cold_submap": was_cold[i],
                 "ms": l.total_ms,
+                "stage_ms": l.stage_ms,
             }));
         }
     }

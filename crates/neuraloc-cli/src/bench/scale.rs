@@ -18,7 +18,10 @@
 //! speed drifts by a fifth from one minute to the next, and a one-room and a 12-room run a
 //! few minutes apart gave warm ratios of 1.01 and 1.31 on the same maps and binary.
 //!
-//! Every size maps with its own empty feature cache, so mapping time includes the features.
+//! Every size maps with its own empty feature cache, so mapping time includes the features. A
+//! size whose mapping takes under two minutes is mapped three times, and its mapping times are
+//! the median run's (the peak memory the largest): a short run samples one minute of that
+//! drift.
 //! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier
 //! run in DIR (with its mapping figures).
 //! `--iterations` shortens training for a quick run (the ratios, not the accuracy, are then the
@@ -95,13 +98,25 @@ pub struct ScaleBenchArgs {
     pub json: bool,
 }
 
-/// What mapping one building cost, kept beside its map for `--reuse`.
+/// What mapping one building cost, kept beside its map for `--reuse`: the median of its
+/// runs' times, the largest peak.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct MappingUsage {
     wall_seconds: f64,
     cpu_seconds: f64,
     peak_rss_bytes: u64,
+    #[serde(default = "one_run")]
+    runs: usize,
 }
+
+fn one_run() -> usize {
+    1
+}
+
+/// A building whose mapping took less than this (wall seconds) is mapped again...
+const SHORT_MAPPING_S: f64 = 120.0;
+/// ...until it has been mapped this many times.
+const SHORT_MAPPING_RUNS: usize = 3;
 
 fn mib(bytes: u64) -> f64 {
     bytes as f64 / (1u64 << 20) as f64
@@ -222,23 +237,39 @@ fn prepare(args: &ScaleBenchArgs, models: &Path, rooms: usize, dir: &Path) -> an
     let mapping = match reused {
         Some(u) => u,
         None => {
-            let u = run_child(
-                &[
-                    "map".as_ref(),
-                    data.as_os_str(),
-                    "--out".as_ref(),
-                    map.as_os_str(),
-                    "--config".as_ref(),
-                    config.as_os_str(),
-                    "--restart".as_ref(),
-                ],
-                &dir.join("map.out"),
-                &dir.join("map.log"),
-            )?;
+            let cache = dir.join("cache");
+            let map_once = || -> anyhow::Result<ChildUsage> {
+                if cache.exists() {
+                    std::fs::remove_dir_all(&cache)
+                        .with_context(|| format!("removing {}", cache.display()))?;
+                }
+                run_child(
+                    &[
+                        "map".as_ref(),
+                        data.as_os_str(),
+                        "--out".as_ref(),
+                        map.as_os_str(),
+                        "--config".as_ref(),
+                        config.as_os_str(),
+                        "--restart".as_ref(),
+                    ],
+                    &dir.join("map.out"),
+                    &dir.join("map.log"),
+                )
+            };
+            let mut runs = vec![map_once()?];
+            // A short mapping samples a minute of a machine whose speed drifts by a fifth
+            // (one room: 50 to 67 s of CPU in four runs of the same binary): it is run
+            // again, and the median of the runs is its figure.
+            while runs.len() < SHORT_MAPPING_RUNS && runs[0].wall_seconds < SHORT_MAPPING_S {
+                runs.push(map_once()?);
+            }
+            let median = |f: fn(&ChildUsage) -> f64| median_p95(runs.iter().map(f).collect()).0;
             let u = MappingUsage {
-                wall_seconds: u.wall_seconds,
-                cpu_seconds: u.cpu_seconds,
-                peak_rss_bytes: u.peak_rss_bytes,
+                wall_seconds: median(|u| u.wall_seconds),
+                cpu_seconds: median(|u| u.cpu_seconds),
+                peak_rss_bytes: runs.iter().map(|u| u.peak_rss_bytes).max().unwrap_or(0),
+                runs: runs.len(),
             };
             std::fs::write(&usage_file, serde_json::to_vec(&u)?)
                 .with_context(|| format!("writing {}", usage_file.display()))?;
@@ -369,6 +400,7 @@ fn summarize_size(size: &Size, rounds: &[Round]) -> anyhow::Result<Value> {
     );
     out.insert("synth_s".into(), json!(synth_s));
     out.insert("submaps".into(), json!(report.submaps.len().max(1)));
+    out.insert("mapping_runs".into(), json!(mapping.runs));
     out.insert("mapping_s".into(), json!(mapping.wall_seconds));
     out.insert("mapping_cpu_s".into(), json!(mapping.cpu_seconds));
     out.insert(
