@@ -1216,7 +1216,29 @@ impl NeuralField {
         let n = origins.len();
         let wanted = [0, 1].map(|h| wanted[h] && self.heads[h].is_some());
         let mut outs = self.head_outputs(n, wanted);
-        let mut ws = FieldWorkspace::new();
+        with_spare_workspace(|ws| {
+            self.heads_at_into(
+                origins, directions, distances, samples, half_width, wanted, ws, &mut outs,
+            )
+        })?;
+        let [desc, ctx] = outs;
+        Ok((desc, ctx))
+    }
+
+    /// `render_heads_at`'s rendering into `outs` (zeroed, `rays x dim` per wanted head).
+    #[allow(clippy::too_many_arguments)]
+    fn heads_at_into(
+        &self,
+        origins: &[[f32; 3]],
+        directions: &[[f32; 3]],
+        distances: &[f32],
+        samples: usize,
+        half_width: f32,
+        wanted: [bool; 2],
+        ws: &mut FieldWorkspace,
+        outs: &mut [Vec<f32>; 2],
+    ) -> Result<(), FieldError> {
+        let n = origins.len();
         let (mut z, mut points) = (Vec::new(), Vec::new());
         for c0 in (0..n).step_by(RENDER_CHUNK) {
             let c1 = (c0 + RENDER_CHUNK).min(n);
@@ -1231,19 +1253,38 @@ impl NeuralField {
                 samples,
                 &mut points,
             );
-            self.band_weights(&points, &z, samples, &mut ws)?;
-            self.semantic_encode(&points, &mut ws)?;
+            self.band_weights(&points, &z, samples, ws)?;
+            self.semantic_encode(&points, ws)?;
             for (h, (head, dst)) in self.heads.iter().zip(outs.iter_mut()).enumerate() {
                 if let (true, Some(head)) = (wanted[h], head) {
                     let dim = self.config.head_dim(h);
-                    let out = Self::semantic_forward(head, h, samples, &mut ws)?;
+                    let out = Self::semantic_forward(head, h, samples, ws)?;
                     dst[c0 * dim..c1 * dim].copy_from_slice(out);
                 }
             }
         }
-        let [desc, ctx] = outs;
-        Ok((desc, ctx))
+        Ok(())
     }
+}
+
+thread_local! {
+    /// The working buffers of a band rendering at given distances (`render_heads_at`), kept on
+    /// its thread for the next: a fresh workspace faults its pages in on first use, and
+    /// verifying a pose (2,048 samples) took 2-2.5 times as long with one per call
+    /// (`bench localize --per-query`, the 12-room building of seed 8, interleaved runs:
+    /// verification 12.9 -> 5.8 and 6.9 -> 2.8 ms median). A few MB per thread; the surface
+    /// search, whose chunks hold 40 MB, keeps a workspace per call.
+    static SPARE_WORKSPACE: std::cell::RefCell<FieldWorkspace> =
+        std::cell::RefCell::new(FieldWorkspace::new());
+}
+
+/// Runs `f` with this thread's spare workspace, taken out for the call (a render that rayon
+/// starts on this thread inside `f` gets an empty one) and put back after it.
+fn with_spare_workspace<T>(f: impl FnOnce(&mut FieldWorkspace) -> T) -> T {
+    let mut ws = SPARE_WORKSPACE.with(std::cell::RefCell::take);
+    let out = f(&mut ws);
+    SPARE_WORKSPACE.with(|s| s.replace(ws));
+    out
 }
 
 /// Checks the rays of a band rendering: as many directions and distances as origins, all
