@@ -1216,29 +1216,10 @@ impl NeuralField {
         let n = origins.len();
         let wanted = [0, 1].map(|h| wanted[h] && self.heads[h].is_some());
         let mut outs = self.head_outputs(n, wanted);
-        with_spare_workspace(|ws| {
-            self.heads_at_into(
-                origins, directions, distances, samples, half_width, wanted, ws, &mut outs,
-            )
-        })?;
-        let [desc, ctx] = outs;
-        Ok((desc, ctx))
-    }
-
-    /// `render_heads_at`'s rendering into `outs` (zeroed, `rays x dim` per wanted head).
-    #[allow(clippy::too_many_arguments)]
-    fn heads_at_into(
-        &self,
-        origins: &[[f32; 3]],
-        directions: &[[f32; 3]],
-        distances: &[f32],
-        samples: usize,
-        half_width: f32,
-        wanted: [bool; 2],
-        ws: &mut FieldWorkspace,
-        outs: &mut [Vec<f32>; 2],
-    ) -> Result<(), FieldError> {
-        let n = origins.len();
+        // This thread's spare buffers, put back below (a render that rayon starts on this
+        // thread meanwhile gets an empty one; one that fails drops them).
+        let mut ws = SPARE_WORKSPACE.with(std::cell::RefCell::take);
+        let ws = &mut ws;
         let (mut z, mut points) = (Vec::new(), Vec::new());
         for c0 in (0..n).step_by(RENDER_CHUNK) {
             let c1 = (c0 + RENDER_CHUNK).min(n);
@@ -1263,7 +1244,9 @@ impl NeuralField {
                 }
             }
         }
-        Ok(())
+        SPARE_WORKSPACE.with(|s| s.replace(std::mem::take(ws)));
+        let [desc, ctx] = outs;
+        Ok((desc, ctx))
     }
 }
 
@@ -1272,19 +1255,12 @@ thread_local! {
     /// its thread for the next: a fresh workspace faults its pages in on first use, and
     /// verifying a pose (2,048 samples) took 2-2.5 times as long with one per call
     /// (`bench localize --per-query`, the 12-room building of seed 8, interleaved runs:
-    /// verification 12.9 -> 5.8 and 6.9 -> 2.8 ms median). A few MB per thread; the surface
-    /// search, whose chunks hold 40 MB, keeps a workspace per call.
+    /// verification 12.9 -> 5.8 and 6.9 -> 2.8 ms median). Candidate rendering comes here too,
+    /// so each thread keeps the buffers of a chunk of 1,024 rays of 16 samples (the
+    /// localization peak rose by 24-42 MiB); the surface search, whose chunks hold 40 MB,
+    /// keeps a workspace per call.
     static SPARE_WORKSPACE: std::cell::RefCell<FieldWorkspace> =
         std::cell::RefCell::new(FieldWorkspace::new());
-}
-
-/// Runs `f` with this thread's spare workspace, taken out for the call (a render that rayon
-/// starts on this thread inside `f` gets an empty one) and put back after it.
-fn with_spare_workspace<T>(f: impl FnOnce(&mut FieldWorkspace) -> T) -> T {
-    let mut ws = SPARE_WORKSPACE.with(std::cell::RefCell::take);
-    let out = f(&mut ws);
-    SPARE_WORKSPACE.with(|s| s.replace(ws));
-    out
 }
 
 /// Checks the rays of a band rendering: as many directions and distances as origins, all

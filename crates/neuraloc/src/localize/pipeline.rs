@@ -754,15 +754,20 @@ impl<'a> Search<'a> {
             self.map, self.q, self.k, &cfg, &self.gcfg, self.m, &seed, attempt,
         )?;
         if attempt.pose.is_none() {
-            for (stage, ms) in &attempt.stage_ms {
-                *self.stage_ms.entry(stage.clone()).or_default() += ms;
-            }
+            self.add_stage_ms(&attempt);
             return Ok(false);
         }
         attempt.matched_inliers = matched_inliers;
         attempt.matches = matches;
         self.record(other, attempt, Some(submap));
         Ok(true)
+    }
+
+    /// Adds an attempt's stage times to the search's.
+    fn add_stage_ms(&mut self, attempt: &Localization) {
+        for (stage, ms) in &attempt.stage_ms {
+            *self.stage_ms.entry(stage.clone()).or_default() += ms;
+        }
     }
 
     /// The settings of the next attempt. Once a submap gave a pose, a rival only matters if
@@ -784,9 +789,7 @@ impl<'a> Search<'a> {
     /// stage times to the search's, and the attempt to those with a pose, or as the closest
     /// without one.
     fn record(&mut self, submap: usize, attempt: Localization, carried_from: Option<usize>) {
-        for (stage, ms) in &attempt.stage_ms {
-            *self.stage_ms.entry(stage.clone()).or_default() += ms;
-        }
+        self.add_stage_ms(&attempt);
         let (inliers, matched_inliers) = if attempt.pose.is_some() {
             (attempt.inliers, attempt.matched_inliers)
         } else {
