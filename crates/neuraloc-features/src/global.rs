@@ -15,6 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::conv::Hwc;
+use crate::matmul::matmul_transposed;
 
 /// The GeM exponent of the keyframes' and the queries' global descriptors (see the module doc).
 pub const GEM_P: f32 = 3.0;
@@ -45,7 +46,7 @@ pub fn l2_normalise(v: &mut [f32]) {
 /// Dot product (the cosine of two normalised descriptors).
 #[inline]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    lane_sum(a, b, |x, y| x * y)
 }
 
 /// GeM pooling of a feature map over all cells (negative values are clamped to zero first).
@@ -169,10 +170,7 @@ impl Vlad {
         // Lloyd iterations; an emptied cluster takes the point farthest from its centre.
         let mut assign = vec![0usize; n];
         for _ in 0..opts.iterations {
-            let dists: Vec<(usize, f32)> = (0..n)
-                .into_par_iter()
-                .map(|i| nearest(&centres, k, dim, &data[i * dim..(i + 1) * dim]))
-                .collect();
+            let dists = nearest_centres(&centres, k, dim, &data);
             let mut changed = 0usize;
             for (a, &(c, _)) in assign.iter_mut().zip(&dists) {
                 changed += (*a != c) as usize;
@@ -248,15 +246,11 @@ impl Vlad {
         }
         check_descriptors(descriptors, self.dim)?;
         let (k, dim) = (self.k, self.dim);
-        // The nearest centre of every descriptor (n x k distances, nearly all the cost) in
-        // parallel; the residuals are then summed in the descriptors' order, as one thread would.
-        let assigned: Vec<usize> = descriptors
-            .par_chunks_exact(dim)
-            .with_min_len(64)
-            .map(|x| nearest(&self.centres, k, dim, x).0)
-            .collect();
+        // The nearest centre of every descriptor (n x k distances, nearly all the cost); the
+        // residuals are then summed in the descriptors' order.
+        let assigned = nearest_centres(&self.centres, k, dim, descriptors);
         let mut v = vec![0.0f32; k * dim];
-        for (x, &c) in descriptors.chunks_exact(dim).zip(&assigned) {
+        for (x, &(c, _)) in descriptors.chunks_exact(dim).zip(&assigned) {
             let centre = &self.centres[c * dim..(c + 1) * dim];
             for ((o, &xi), &ci) in v[c * dim..(c + 1) * dim].iter_mut().zip(x).zip(centre) {
                 *o += xi - ci;
@@ -287,39 +281,68 @@ fn check_descriptors(data: &[f32], dim: usize) -> Result<(), GlobalError> {
     Ok(())
 }
 
-/// The squared distance of two rows, in eight independent partial sums: a single running sum
-/// is a chain of dependent additions the compiler may not reorder, eight fill a vector
-/// register (VLAD's query encoding, 2,048 x 64 distances of 64-d rows, went from about 6 ms of
-/// a warm query to about 1 with the assignments in parallel).
+/// The squared distance of two rows.
 #[inline]
 fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    lane_sum(a, b, |x, y| (x - y) * (x - y))
+}
+
+/// The sum of `term` over two rows' pairs of values, in eight independent partial sums: a
+/// single running sum is a chain of dependent additions the compiler may not reorder, eight
+/// fill a vector register.
+#[inline(always)]
+fn lane_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32) -> f32 {
     let mut acc = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
         for l in 0..8 {
-            let d = x[l] - y[l];
-            acc[l] += d * d;
+            acc[l] += term(x[l], y[l]);
         }
     }
     let mut s: f32 = acc.iter().sum();
     for (x, y) in ra.iter().zip(rb) {
-        s += (x - y) * (x - y);
+        s += term(*x, *y);
     }
     s
 }
 
-/// Nearest centre and its squared distance.
-#[inline]
-fn nearest(centres: &[f32], k: usize, dim: usize, x: &[f32]) -> (usize, f32) {
-    let mut best = (0, f32::INFINITY);
-    for c in 0..k {
-        let d = sq_dist(x, &centres[c * dim..(c + 1) * dim]);
-        if d < best.1 {
-            best = (c, d);
-        }
+/// Rows of `data` whose distances to the centres one matrix product gives (a 1,024 x 64
+/// block of them is 256 KiB, within a core's L2).
+const NEAREST_BLOCK_ROWS: usize = 1024;
+
+/// The nearest of the `k` centres (`k x dim`, row-major) to each row of `data` (`n x dim`),
+/// with its squared distance. The distances are `|x|^2 + |c|^2 - 2 x.c`, the dot products of a
+/// block of rows with every centre from one matrix product (`matmul_transposed`, on the rayon
+/// threads): a query's VLAD (2,048 x 64 distances of 64-d rows) took about 1 ms on 2 cores as
+/// one distance at a time, each a sum over the row. A tie goes to the first centre.
+fn nearest_centres(centres: &[f32], k: usize, dim: usize, data: &[f32]) -> Vec<(usize, f32)> {
+    let centre_sq: Vec<f32> = centres.chunks_exact(dim).map(|c| dot(c, c)).collect();
+    let mut out = Vec::with_capacity(data.len() / dim.max(1));
+    let mut dots = Vec::new();
+    for block in data.chunks(NEAREST_BLOCK_ROWS * dim) {
+        let rows = block.len() / dim;
+        dots.clear();
+        dots.resize(rows * k, 0.0);
+        matmul_transposed(&mut dots, block, centres, rows, dim, k);
+        out.extend(
+            block
+                .chunks_exact(dim)
+                .zip(dots.chunks_exact(k))
+                .map(|(x, d)| {
+                    let x_sq = dot(x, x);
+                    let mut best = (0, f32::INFINITY);
+                    for (c, (&dot, &c_sq)) in d.iter().zip(&centre_sq).enumerate() {
+                        let dist = c_sq - 2.0 * dot;
+                        if dist < best.1 {
+                            best = (c, dist);
+                        }
+                    }
+                    (best.0, (best.1 + x_sq).max(0.0))
+                }),
+        );
     }
-    best
+    out
 }
 
 #[cfg(test)]
@@ -350,7 +373,7 @@ mod tests {
         };
         let v = Vlad::train(&data, 2, opts).unwrap();
         for t in &truth {
-            let (c, d) = nearest(v.centres(), 4, 2, t);
+            let (c, d) = nearest_centres(v.centres(), 4, 2, t)[0];
             assert!(d < 0.1, "centre {c} is {d} from {t:?}");
         }
         assert_eq!(v, Vlad::train(&data, 2, opts).unwrap());
@@ -359,6 +382,25 @@ mod tests {
             Err(GlobalError::TooFewDescriptors { n: 3, k: 4 })
         ));
         assert!(Vlad::train(&data[..7], 2, opts).is_err());
+    }
+
+    #[test]
+    fn nearest_centres_agree_with_the_distances_one_by_one() {
+        // More rows than a block, a dimension that is not a multiple of the lanes.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (k, dim, n) = (13, 19, NEAREST_BLOCK_ROWS * 2 + 37);
+        let centres: Vec<f32> = (0..k * dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let data: Vec<f32> = (0..n * dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let got = nearest_centres(&centres, k, dim, &data);
+        assert_eq!(got.len(), n);
+        for (x, &(c, d)) in data.chunks_exact(dim).zip(&got) {
+            let dists: Vec<f32> = centres.chunks_exact(dim).map(|m| sq_dist(x, m)).collect();
+            let best = dists.iter().copied().fold(f32::INFINITY, f32::min);
+            // The chosen centre is the nearest, up to the rounding of the two formulas.
+            assert!(dists[c] <= best + 1e-5, "{c}: {} against {best}", dists[c]);
+            assert!((d - dists[c]).abs() < 1e-4, "{d} against {}", dists[c]);
+        }
+        assert!(nearest_centres(&centres, k, dim, &[]).is_empty());
     }
 
     #[test]
