@@ -681,6 +681,21 @@ struct Search<'a> {
     tried: Vec<SubmapAttempt>,
     /// Every attempt's stage times, summed.
     stage_ms: BTreeMap<String, f64>,
+    /// The carried attempts with a pose, for the refinement rounds left to them.
+    carried: Vec<CarriedRounds>,
+}
+
+/// Where a carried attempt's refinement stopped: a carried pose gets its first round of
+/// pose-guided matching when it is tried, and the rest only if it wins (see
+/// `Search::answer`).
+struct CarriedRounds {
+    /// Its index in `Search::tried`.
+    tried: usize,
+    /// The PnP pose of its last round (before the keyframe corrections): where the next round
+    /// matches from.
+    from: Pose,
+    /// The RANSAC iterations its rounds were allowed (a rival's, see `Search::rival_cfg`).
+    ransac_max_iterations: usize,
 }
 
 impl<'a> Search<'a> {
@@ -705,6 +720,7 @@ impl<'a> Search<'a> {
             unposed: None,
             tried: Vec::new(),
             stage_ms: BTreeMap::from([("retrieval".to_string(), retrieval_ms)]),
+            carried: Vec::new(),
         }
     }
 
@@ -753,17 +769,69 @@ impl<'a> Search<'a> {
         attempt.retrieved = retrieved.to_vec();
         attempt.submap = Some(other);
         let cfg = self.rival_cfg();
-        let mut attempt = localize_carried(
-            self.map, self.q, self.k, &cfg, &self.gcfg, self.m, &seed, attempt,
+        let rounds = (FIRST_CARRIED_ROUNDS, 0);
+        let (mut attempt, from) = localize_carried(
+            self.map, self.q, self.k, &cfg, &self.gcfg, self.m, &seed, rounds, attempt,
         )?;
-        if attempt.pose.is_none() {
+        let Some(from) = from else {
             self.add_stage_ms(&attempt);
             return Ok(false);
-        }
+        };
         attempt.matched_inliers = matched_inliers;
         attempt.matches = matches;
         self.record(other, attempt, Some(submap));
+        self.carried.push(CarriedRounds {
+            tried: self.tried.len() - 1,
+            from,
+            ransac_max_iterations: cfg.ransac_max_iterations,
+        });
         Ok(true)
+    }
+
+    /// Gives the carried pose `posed[i]` the refinement rounds it has left (see
+    /// [`CARRIED_REFINEMENTS`]), keeping the refined pose when it explains more keypoints:
+    /// as if they had run when it was tried, which they do not need to, since the comparison
+    /// of the poses does not depend on them (on the 12-room buildings of seeds 7, 8 and 9,
+    /// one round chose the submap of every query as two did).
+    fn refine_carried(&mut self, i: usize) -> Result<(), LocalizeError> {
+        let tried = self.posed[i].0;
+        let Some(rounds) = self.carried.iter().position(|c| c.tried == tried) else {
+            return Ok(());
+        };
+        let rounds = self.carried.swap_remove(rounds);
+        let left = CARRIED_REFINEMENTS.saturating_sub(FIRST_CARRIED_ROUNDS);
+        if left == 0 {
+            return Ok(());
+        }
+        let current = &self.posed[i].1;
+        let mut attempt = self.template.clone();
+        attempt.retrieved = current.retrieved.clone();
+        attempt.submap = current.submap;
+        attempt.ransac_iterations = current.ransac_iterations;
+        let cfg = LocalizeConfig {
+            ransac_max_iterations: rounds.ransac_max_iterations,
+            ..self.cfg.clone()
+        };
+        let (mut refined, from) = localize_carried(
+            self.map,
+            self.q,
+            self.k,
+            &cfg,
+            &self.gcfg,
+            self.m,
+            &rounds.from,
+            (left, current.inliers),
+            attempt,
+        )?;
+        self.add_stage_ms(&refined);
+        if from.is_some() {
+            let current = &self.posed[i].1;
+            refined.matched_inliers = current.matched_inliers;
+            refined.matches = current.matches;
+            self.tried[tried].inliers = refined.inliers;
+            self.posed[i].1 = refined;
+        }
+        Ok(())
     }
 
     /// Adds an attempt's stage times to the search's.
@@ -879,7 +947,10 @@ impl<'a> Search<'a> {
                 .map(|(i, _)| i)
         };
         let mut out = match chosen.or_else(best_supported) {
-            Some(i) => self.posed.swap_remove(i).1,
+            Some(i) => {
+                self.refine_carried(i)?;
+                self.posed.swap_remove(i).1
+            }
             None => self.unposed.expect("one submap was tried"),
         };
         out.stage_ms = self.stage_ms;
@@ -1112,10 +1183,13 @@ fn localize_retrieved(
 /// Localizes from `seed`, a pose carried from a look-alike submap (see
 /// `mapping::look_alikes`), with the keyframes `out.retrieved` of this submap: the query's
 /// keypoints are matched among the candidates that the seed projects near them, as the
-/// pose-guided re-matching does, and PnP on those matches gives the pose. No graph, no
-/// first PnP: the seed stands for them.
+/// pose-guided re-matching does, and PnP on those matches gives the pose; at most `rounds`
+/// times, each from the pose before, while the pose explains more keypoints than the one
+/// before (the first, more than `beat`). No graph, no first PnP: the seed stands for them.
+/// Also returns the PnP pose of the last round kept (before the keyframe corrections; `None`
+/// when no round gave a pose).
 #[allow(clippy::too_many_arguments)]
-fn localize_carried(
+pub(super) fn localize_carried(
     map: &dyn LocalizationMap,
     q: &QueryFeatures,
     k: &Intrinsics,
@@ -1123,10 +1197,11 @@ fn localize_carried(
     gcfg: &super::config::GraphConfig,
     m: usize,
     seed: &Pose,
+    (rounds, beat): (usize, usize),
     mut out: Localization,
-) -> Result<Localization, LocalizeError> {
+) -> Result<(Localization, Option<Pose>), LocalizeError> {
     let Some((sets, cand)) = retrieved_candidates(map, &mut out)? else {
-        return Ok(out);
+        return Ok((out, None));
     };
     let t = Instant::now();
     let query = query_side(map, q, gcfg, m)?;
@@ -1134,8 +1209,9 @@ fn localize_carried(
     // The seed is off by the motion's error as well as the pose's: the matching is repeated
     // from each refined pose while it explains more keypoints.
     let mut best: Option<(Vec<Correspondence>, RansacOutcome)> = None;
+    let mut to_beat = beat;
     let mut from = *seed;
-    for _ in 0..CARRIED_REFINEMENTS {
+    for _ in 0..rounds {
         let guided = guided_pairs(&from, k, &pixels, query, &cand, gcfg, rcfg.threshold_px);
         if guided.len() < cfg.min_inliers.max(4) {
             break;
@@ -1143,29 +1219,34 @@ fn localize_carried(
         let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
         out.ransac_iterations += o.iterations();
         let Some(p) = o.pose() else { break };
-        let better = best
-            .as_ref()
-            .is_none_or(|(_, b)| Some(p.num_inliers) > b.pose().map(|b| b.num_inliers));
-        if !better {
+        if p.num_inliers <= to_beat {
             break;
         }
+        to_beat = p.num_inliers;
         from = p.t_world_cam;
         out.guided_matches = guided.len();
         best = Some((c, o));
     }
     out.stage_ms.insert("guided".into(), ms_since(t));
     let Some((correspondences, outcome)) = best else {
-        return Ok(out.fail("no pose from the matches near the carried pose"));
+        return Ok((
+            out.fail("no pose from the matches near the carried pose"),
+            None,
+        ));
     };
     out.correspondences = correspondences;
-    Ok(with_outcome(map, cfg, &sets, out, outcome))
+    Ok((with_outcome(map, cfg, &sets, out, outcome), Some(from)))
 }
 
 /// Rounds of pose-guided matching and PnP a carried pose gets at most. With the motion a mean
 /// of many views', the second round brings a carried pose to a whole attempt's inliers (on
 /// the 12-room buildings of seeds 7, 8 and 9, a third round changed no answer's submap and
-/// the median errors by 0.002 cm at most).
+/// the median errors by 0.002 cm at most; without it, a query of seed 8 left (5 cm, 5 deg)).
 const CARRIED_REFINEMENTS: usize = 2;
+
+/// Rounds a carried pose gets before the poses are compared (`Search::answer`); the rest only
+/// if it wins.
+const FIRST_CARRIED_ROUNDS: usize = 1;
 
 /// The retrieved keyframes' candidates, each keyframe's (best first), and all of them merged.
 type RetrievedCandidates = (Vec<Arc<Candidates>>, AttemptCandidates);

@@ -8,8 +8,8 @@ use super::candidates::{CandidateSettings, RayRenderer, RenderedRays};
 use super::config::{LocalizeConfig, Variant};
 use super::maps::{preload_candidates, ExplicitLocalizationMap, NeuralLocalizationMap};
 use super::pipeline::{
-    localize_features, localize_image, Localization, LocalizationMap, LocalizeError, QueryFeatures,
-    QueryFeaturizer,
+    localize_carried, localize_features, localize_image, retrieve, Localization, LocalizationMap,
+    LocalizeError, QueryFeatures, QueryFeaturizer,
 };
 use crate::geometry::metrics::pose_error;
 use crate::geometry::{Intrinsics, Pose, RadialDistortion};
@@ -1152,6 +1152,46 @@ fn a_look_alike_that_repeats_a_submap_rigidly_is_tried_from_the_carried_pose() {
     assert_eq!(attempts.len(), 2, "{attempts:?}");
     assert_eq!(attempts[1].submap, other);
     assert_eq!(attempts[1].carried_from, None);
+}
+
+#[test]
+fn a_carried_pose_refined_round_by_round_ends_where_the_rounds_at_once_end() {
+    // The search gives a carried pose one round before the poses are compared and the rest
+    // when it wins: that must be the pose the rounds give in one go.
+    let map = turned_submaps(&[std::f64::consts::PI / 8.0]);
+    let truth = query_poses()[0];
+    let q = query(&Room::new(5), &truth, 300, 150, 300);
+    let (k, cfg) = (intrinsics(), LocalizeConfig::default());
+    let m = q.keypoints.len().min(cfg.max_keypoints);
+    // Off by the motion's error, a few pixels in this small image.
+    let seed = Pose::from_parts(
+        Translation3::new(0.005, 0.0, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.2f64.to_radians()),
+    ) * truth;
+    // The second submap's best-retrieved keyframes.
+    let retrieved = retrieve(&map, &q.global, map.num_keyframes());
+    let template = Localization {
+        retrieved: retrieved.into_iter().filter(|r| r.0 >= 8).take(3).collect(),
+        submap: Some(1),
+        ..Default::default()
+    };
+    let carried = |from: &Pose, rounds: (usize, usize), out: Localization| {
+        localize_carried(&map, &q, &k, &cfg, &cfg.graph, m, from, rounds, out).unwrap()
+    };
+    let (whole, whole_from) = carried(&seed, (2, 0), template.clone());
+    let (first, from) = carried(&seed, (1, 0), template.clone());
+    let (rest, rest_from) = carried(&from.unwrap(), (1, first.inliers), template.clone());
+    // Here the second round explains more keypoints than the first (120 against 117).
+    let split_from = rest_from.expect("the second round is kept");
+    let split = rest;
+    assert_eq!(split.pose, whole.pose);
+    assert_eq!(split.inliers, whole.inliers);
+    assert_eq!(Some(split_from), whole_from);
+    let e = pose_error(whole.pose.as_ref().unwrap(), &truth);
+    assert!(e.trans_cm < 2.0 && e.rot_deg < 1.0, "{e:?}");
+    // A round that explains no more keypoints than `beat` is not kept.
+    let (none, none_from) = carried(&seed, (2, usize::MAX), template);
+    assert!(none.pose.is_none() && none_from.is_none(), "{none:?}");
 }
 
 #[test]
