@@ -468,8 +468,12 @@ const RENDER_CHUNK: usize = 1024;
 /// Surface-search samples per chunk: bounds the memory of the coarse search, whose samples per
 /// ray grow with the depth range over the truncation. Counted in samples, not rays, so that a
 /// deep scene (a submap of two rooms and a corridor, 11 m deep) does not need twice the working
-/// memory of a room: at about 600 bytes of activations a sample, 64 Ki samples are 40 MB.
-const SEARCH_CHUNK_SAMPLES: usize = 64 * 1024;
+/// memory of a room: at about 600 bytes of activations a sample, 16 Ki samples are 10 MB.
+/// 16 Ki rather than 64 Ki because the chunk's workspace is faulted in afresh for every search:
+/// on the 12-room building (`bench localize --submap-cache-mib 64 --per-query`, two pairs
+/// interleaved with 64 Ki) a cold submap's query fell from 198-206 to 131-165 ms median, with
+/// the same answers to the bit and the same peak memory.
+const SEARCH_CHUNK_SAMPLES: usize = 16 * 1024;
 
 impl NeuralField {
     /// A freshly initialised field over `bounds`, seeded.
