@@ -20,13 +20,16 @@ pub(crate) fn isa() -> Isa {
 }
 
 fn detect() -> Isa {
-    // NEURALOC_SIMD=baseline forces the portable path (to test it, or to compare speeds).
-    if std::env::var("NEURALOC_SIMD").is_ok_and(|v| v == "baseline") {
+    // NEURALOC_SIMD=baseline forces the portable path, and =avx2 stops at AVX2 + FMA (to test
+    // them, or to compare speeds).
+    let cap = std::env::var("NEURALOC_SIMD").unwrap_or_default();
+    if cap == "baseline" {
         return Isa::Baseline;
     }
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f")
+        if cap != "avx2"
+            && is_x86_feature_detected!("avx512f")
             && is_x86_feature_detected!("avx2")
             && is_x86_feature_detected!("fma")
         {

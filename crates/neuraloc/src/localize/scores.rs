@@ -8,7 +8,12 @@
 //! than the L2 cache. Here the candidates are packed once per graph into panels of 16 columns
 //! (`[panel][k][16]`, contiguous), a tile of 6 rows x 16 columns accumulates in 12 AVX2
 //! registers over the descriptor dimension, and each row's panel maximum is taken while the
-//! tile is still in registers. On other CPUs a portable loop computes the same values.
+//! tile is still in registers. With AVX-512 a tile is 12 rows x two panels (24 of the 32
+//! vector registers), each panel's 16 columns one register: per descriptor dimension it does
+//! 24 fused multiply-adds of 16 lanes for 12 broadcasts and 2 loads, where the AVX2 tile does
+//! 12 of 8 lanes for 6 and 2. Every lane sums the same products in the same order as the AVX2
+//! tile's, so both give the same scores to the bit (tested). On other CPUs a portable loop
+//! computes the same values.
 //!
 //! Scores are sums of products in descriptor order, with FMA on AVX2: they may differ from
 //! another summation in the last bits, never more (the tests compare with an f64 reference).
@@ -90,17 +95,49 @@ pub fn score_block(
     if rows == 0 || np == 0 {
         return;
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA; the buffer sizes were checked above.
-            unsafe { avx2::score_block(q, rows, panels, scores, maxima) };
-            fix_last_panel(rows, panels, scores, maxima);
-            return;
-        }
+    match kernel() {
+        // SAFETY: `kernel()` checked that the CPU has AVX-512F; the buffer sizes were checked
+        // above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { avx512::score_block(q, rows, panels, scores, maxima) },
+        // SAFETY: the CPU has AVX2 and FMA; the buffer sizes were checked above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => unsafe { avx2::score_block(q, rows, panels, scores, maxima) },
+        Kernel::Portable => portable_block(q, rows, panels, scores, maxima),
     }
-    portable_block(q, rows, panels, scores, maxima);
     fix_last_panel(rows, panels, scores, maxima);
+}
+
+/// The score kernels, best first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Portable,
+}
+
+/// The best kernel this CPU runs, detected once. `NEURALOC_SIMD=avx2` or `baseline` caps it,
+/// as it caps the convolutions' (to compare speeds, or to test the other paths).
+fn kernel() -> Kernel {
+    static KERNEL: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
+    *KERNEL.get_or_init(|| {
+        let cap = std::env::var("NEURALOC_SIMD").unwrap_or_default();
+        if cap == "baseline" {
+            return Kernel::Portable;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") && cap != "avx2" {
+                return Kernel::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    })
 }
 
 /// The dot product of two rows of equal length (a cosine when both are normalised), with
@@ -292,6 +329,100 @@ mod avx2 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Panels, PANEL};
+    use std::arch::x86_64::*;
+
+    /// Query rows per AVX-512 tile: two panels of 12 rows are 24 accumulators, which leaves
+    /// registers for the two panel rows and the broadcasts.
+    const ROWS: usize = 12;
+
+    /// # Safety
+    /// The CPU must have AVX-512F, and the buffers the sizes `super::score_block` checks.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn score_block(
+        q: &[f32],
+        rows: usize,
+        panels: &Panels,
+        scores: &mut [f32],
+        maxima: &mut [f32],
+    ) {
+        let (d, np) = (panels.dim, panels.panels());
+        let out = Out {
+            scores: scores.as_mut_ptr(),
+            maxima: maxima.as_mut_ptr(),
+            stride: panels.row_stride(),
+            np,
+        };
+        // Two panels outermost (8 KB at 64-d, in L1) while the block's rows pass over them.
+        let mut p = 0;
+        while p < np {
+            let pair = p + 1 < np;
+            let b = panels.data.as_ptr().add(p * d * PANEL);
+            let mut r = 0;
+            while r + ROWS <= rows {
+                if pair {
+                    tile::<ROWS, 2>(q.as_ptr().add(r * d), d, b, &out, r, p);
+                } else {
+                    tile::<ROWS, 1>(q.as_ptr().add(r * d), d, b, &out, r, p);
+                }
+                r += ROWS;
+            }
+            while r < rows {
+                if pair {
+                    tile::<1, 2>(q.as_ptr().add(r * d), d, b, &out, r, p);
+                } else {
+                    tile::<1, 1>(q.as_ptr().add(r * d), d, b, &out, r, p);
+                }
+                r += 1;
+            }
+            p += 2;
+        }
+    }
+
+    /// Where a tile writes: the score block and the panel maxima, with their row strides.
+    struct Out {
+        scores: *mut f32,
+        maxima: *mut f32,
+        stride: usize,
+        np: usize,
+    }
+
+    /// Rows `r0 .. r0 + R` against panels `p .. p + P` (consecutive in memory): `R x P` vectors
+    /// of 16 scores in registers, stored with each row's maximum per panel.
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const P: usize>(
+        q: *const f32,
+        d: usize,
+        b: *const f32,
+        out: &Out,
+        r0: usize,
+        p: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); P]; R];
+        for k in 0..d {
+            let mut col = [_mm512_setzero_ps(); P];
+            for (j, c) in col.iter_mut().enumerate() {
+                *c = _mm512_loadu_ps(b.add(j * d * PANEL + k * PANEL));
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(*q.add(r * d + k));
+                for (x, &c) in row.iter_mut().zip(&col) {
+                    *x = _mm512_fmadd_ps(a, c, *x);
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                let at = (r0 + r) * out.stride + (p + j) * PANEL;
+                _mm512_storeu_ps(out.scores.add(at), v);
+                *out.maxima.add((r0 + r) * out.np + p + j) = _mm512_reduce_max_ps(v);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -365,6 +496,35 @@ mod tests {
         let mut maxima = vec![0f32; 2];
         score_block(&q, 1, &panels, &mut scores, &mut maxima);
         assert_eq!(maxima, vec![-1.0, -17.0]);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_tiles_give_the_avx2_scores_to_the_bit() {
+        if !(std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma"))
+        {
+            eprintln!("skipped: this CPU lacks AVX-512F or AVX2 + FMA");
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // Whole and partial tiles of 12 rows, an odd and an even number of panels.
+        for (rows, cols, dim) in [(12, 64, 64), (29, 37, 64), (5, 16, 8), (13, 81, 128)] {
+            let q: Vec<f32> = (0..rows * dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let c: Vec<f32> = (0..cols * dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let panels = Panels::pack(&c, cols, dim);
+            let (np, stride) = (panels.panels(), panels.row_stride());
+            let (mut s1, mut m1) = (vec![0f32; rows * stride], vec![0f32; rows * np]);
+            let (mut s2, mut m2) = (s1.clone(), m1.clone());
+            // SAFETY: the features were checked above; the buffers have the checked sizes.
+            unsafe {
+                avx512::score_block(&q, rows, &panels, &mut s1, &mut m1);
+                avx2::score_block(&q, rows, &panels, &mut s2, &mut m2);
+            }
+            assert_eq!(s1, s2, "{rows} x {cols} x {dim}");
+            assert_eq!(m1, m2, "{rows} x {cols} x {dim}");
+        }
     }
 
     #[test]
