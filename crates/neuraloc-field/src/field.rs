@@ -1225,8 +1225,9 @@ impl NeuralField {
         let mut ws = SPARE_WORKSPACE.with(std::cell::RefCell::take);
         let ws = &mut ws;
         let (mut z, mut points) = (Vec::new(), Vec::new());
-        for c0 in (0..n).step_by(RENDER_CHUNK) {
-            let c1 = (c0 + RENDER_CHUNK).min(n);
+        let chunk = (BAND_CHUNK_SAMPLES / samples).clamp(1, RENDER_CHUNK);
+        for c0 in (0..n).step_by(chunk) {
+            let c1 = (c0 + chunk).min(n);
             resize(&mut z, (c1 - c0) * samples);
             z.par_chunks_mut(samples)
                 .zip(&distances[c0..c1])
@@ -1254,15 +1255,20 @@ impl NeuralField {
     }
 }
 
+/// Samples per chunk of a band rendering at given distances (`render_heads_at`): what its
+/// thread keeps buffers for (`SPARE_WORKSPACE`), about 2.5 MB. With chunks of 1,024 rays,
+/// candidate rendering's 16 samples a ray made each thread keep 16 Ki samples' activations:
+/// the localization peak rose by 24-42 MiB, and mapping's on the 12-room building (its
+/// look-alike pass renders candidates) from 171 to 207 MiB.
+const BAND_CHUNK_SAMPLES: usize = 4096;
+
 thread_local! {
     /// The working buffers of a band rendering at given distances (`render_heads_at`), kept on
     /// its thread for the next: a fresh workspace faults its pages in on first use, and
     /// verifying a pose (2,048 samples) took 2-2.5 times as long with one per call
     /// (`bench localize --per-query`, the 12-room building of seed 8, interleaved runs:
-    /// verification 12.9 -> 5.8 and 6.9 -> 2.8 ms median). Candidate rendering comes here too,
-    /// so each thread keeps the buffers of a chunk of 1,024 rays of 16 samples (the
-    /// localization peak rose by 24-42 MiB); the surface search, whose chunks hold 40 MB,
-    /// keeps a workspace per call.
+    /// verification 12.9 -> 5.8 and 6.9 -> 2.8 ms median). The surface search, whose chunks
+    /// hold 10 MB, keeps a workspace per call.
     static SPARE_WORKSPACE: std::cell::RefCell<FieldWorkspace> =
         std::cell::RefCell::new(FieldWorkspace::new());
 }
