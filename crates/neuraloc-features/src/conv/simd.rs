@@ -5,6 +5,8 @@
 
 use std::sync::OnceLock;
 
+use neuraloc_util::simd::{simd_cap, SimdCap};
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Isa {
     #[cfg(target_arch = "x86_64")]
@@ -20,15 +22,14 @@ pub(crate) fn isa() -> Isa {
 }
 
 fn detect() -> Isa {
-    // NEURALOC_SIMD=baseline forces the portable path, and =avx2 stops at AVX2 + FMA (to test
-    // them, or to compare speeds).
-    let cap = std::env::var("NEURALOC_SIMD").unwrap_or_default();
-    if cap == "baseline" {
+    // NEURALOC_SIMD caps the choice (see `neuraloc_util::simd`).
+    let cap = simd_cap();
+    if cap == SimdCap::Baseline {
         return Isa::Baseline;
     }
     #[cfg(target_arch = "x86_64")]
     {
-        if cap != "avx2"
+        if cap > SimdCap::Avx2
             && is_x86_feature_detected!("avx512f")
             && is_x86_feature_detected!("avx2")
             && is_x86_feature_detected!("fma")

@@ -122,7 +122,7 @@ pub(super) struct Row<'a> {
     pub(super) hi: f32,
 }
 
-/// The best tile ISA of this CPU (`NEURALOC_SIMD=baseline` forces the portable one).
+/// The best tile ISA of this CPU, under `NEURALOC_SIMD`'s cap (see `neuraloc_util::simd`).
 pub(super) fn tile_isa() -> TileIsa {
     static ISA: std::sync::OnceLock<TileIsa> = std::sync::OnceLock::new();
     *ISA.get_or_init(|| match isa() {

@@ -118,18 +118,19 @@ enum Kernel {
     Portable,
 }
 
-/// The best kernel this CPU runs, detected once. `NEURALOC_SIMD=avx2` or `baseline` caps it,
-/// as it caps the convolutions' (to compare speeds, or to test the other paths).
+/// The best kernel this CPU runs under `NEURALOC_SIMD`'s cap (see `neuraloc_util::simd`),
+/// detected once.
 fn kernel() -> Kernel {
+    use neuraloc_util::simd::{simd_cap, SimdCap};
     static KERNEL: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
     *KERNEL.get_or_init(|| {
-        let cap = std::env::var("NEURALOC_SIMD").unwrap_or_default();
-        if cap == "baseline" {
+        let cap = simd_cap();
+        if cap == SimdCap::Baseline {
             return Kernel::Portable;
         }
         #[cfg(target_arch = "x86_64")]
         {
-            if std::is_x86_feature_detected!("avx512f") && cap != "avx2" {
+            if cap > SimdCap::Avx2 && std::is_x86_feature_detected!("avx512f") {
                 return Kernel::Avx512;
             }
             if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
@@ -355,29 +356,37 @@ mod avx512 {
             stride: panels.row_stride(),
             np,
         };
-        // Two panels outermost (8 KB at 64-d, in L1) while the block's rows pass over them.
-        let mut p = 0;
-        while p < np {
-            let pair = p + 1 < np;
+        // Two panels outermost (8 KB at 64-d, in L1) while the block's rows pass over them;
+        // an odd last panel alone.
+        for p in (0..np).step_by(2) {
             let b = panels.data.as_ptr().add(p * d * PANEL);
-            let mut r = 0;
-            while r + ROWS <= rows {
-                if pair {
-                    tile::<ROWS, 2>(q.as_ptr().add(r * d), d, b, &out, r, p);
-                } else {
-                    tile::<ROWS, 1>(q.as_ptr().add(r * d), d, b, &out, r, p);
-                }
-                r += ROWS;
+            if p + 1 < np {
+                rows_against::<2>(q, rows, d, b, &out, p);
+            } else {
+                rows_against::<1>(q, rows, d, b, &out, p);
             }
-            while r < rows {
-                if pair {
-                    tile::<1, 2>(q.as_ptr().add(r * d), d, b, &out, r, p);
-                } else {
-                    tile::<1, 1>(q.as_ptr().add(r * d), d, b, &out, r, p);
-                }
-                r += 1;
-            }
-            p += 2;
+        }
+    }
+
+    /// Every row of the block against the `P` panels from panel `p` (at `b`): whole tiles of
+    /// [`ROWS`], then the rest a row at a time.
+    #[inline(always)]
+    unsafe fn rows_against<const P: usize>(
+        q: &[f32],
+        rows: usize,
+        d: usize,
+        b: *const f32,
+        out: &Out,
+        p: usize,
+    ) {
+        let mut r = 0;
+        while r + ROWS <= rows {
+            tile::<ROWS, P>(q.as_ptr().add(r * d), d, b, out, r, p);
+            r += ROWS;
+        }
+        while r < rows {
+            tile::<1, P>(q.as_ptr().add(r * d), d, b, out, r, p);
+            r += 1;
         }
     }
 
