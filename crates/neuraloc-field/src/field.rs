@@ -1273,6 +1273,13 @@ thread_local! {
         std::cell::RefCell::new(FieldWorkspace::new());
 }
 
+/// Drops the calling thread's spare band-rendering workspace (see `SPARE_WORKSPACE`), for a
+/// process that renders no more for a while: mapping, between a submap's keyframe
+/// corrections and the next submap's training, which would otherwise hold it meanwhile.
+pub fn release_spare_workspace() {
+    SPARE_WORKSPACE.with(std::cell::RefCell::take);
+}
+
 /// Checks the rays of a band rendering: as many directions and distances as origins, all
 /// finite, and a band of at least one sample and a positive width.
 fn check_band_rays(

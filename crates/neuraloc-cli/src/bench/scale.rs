@@ -21,7 +21,8 @@
 //! Every size maps with its own empty feature cache, so mapping time includes the features. A
 //! size whose mapping takes under two minutes is mapped three times, and its mapping times are
 //! the median run's (the peak memory the largest): a short run samples one minute of that
-//! drift.
+//! drift. Its second and third runs come after every size's first, so that they bracket the
+//! long mappings' minutes.
 //! `--keep DIR --reuse` measures localization again on the buildings and maps of an earlier
 //! run in DIR (with its mapping figures).
 //! `--iterations` shortens training for a quick run (the ratios, not the accuracy, are then the
@@ -100,7 +101,7 @@ pub struct ScaleBenchArgs {
 
 /// What mapping one building cost, kept beside its map for `--reuse`: the median of its
 /// runs' times, the largest peak.
-#[derive(serde::Serialize, serde::Deserialize)]
+#[derive(Default, serde::Serialize, serde::Deserialize)]
 struct MappingUsage {
     wall_seconds: f64,
     cpu_seconds: f64,
@@ -113,7 +114,8 @@ fn one_run() -> usize {
     1
 }
 
-/// A building whose mapping took less than this (wall seconds) is mapped again...
+/// A building whose mapping took less than this (wall seconds) is mapped again (after the
+/// others, see `finish_mapping`)...
 const SHORT_MAPPING_S: f64 = 120.0;
 /// ...until it has been mapped this many times.
 const SHORT_MAPPING_RUNS: usize = 3;
@@ -168,7 +170,11 @@ struct Size {
     building: SyntheticBuilding,
     data: PathBuf,
     map: PathBuf,
+    /// The settings file every child of this size runs with.
+    config: PathBuf,
     synth_s: f64,
+    /// This run's mappings of the building (none when `--reuse` kept an earlier run's).
+    runs: Vec<ChildUsage>,
     mapping: MappingUsage,
 }
 
@@ -178,7 +184,8 @@ struct Round {
     loc: Value,
 }
 
-/// Writes and maps one building size (or reuses what `--reuse` finds).
+/// Writes one building size and maps it once (or reuses what `--reuse` finds); the short
+/// sizes are mapped again by `finish_mapping`.
 fn prepare(args: &ScaleBenchArgs, models: &Path, rooms: usize, dir: &Path) -> anyhow::Result<Size> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let t = std::time::Instant::now();
@@ -234,57 +241,79 @@ fn prepare(args: &ScaleBenchArgs, models: &Path, rooms: usize, dir: &Path) -> an
     }
     std::fs::write(&config, toml).with_context(|| format!("writing {}", config.display()))?;
 
-    let mapping = match reused {
-        Some(u) => u,
-        None => {
-            let cache = dir.join("cache");
-            let map_once = || -> anyhow::Result<ChildUsage> {
-                if cache.exists() {
-                    std::fs::remove_dir_all(&cache)
-                        .with_context(|| format!("removing {}", cache.display()))?;
-                }
-                run_child(
-                    &[
-                        "map".as_ref(),
-                        data.as_os_str(),
-                        "--out".as_ref(),
-                        map.as_os_str(),
-                        "--config".as_ref(),
-                        config.as_os_str(),
-                        "--restart".as_ref(),
-                    ],
-                    &dir.join("map.out"),
-                    &dir.join("map.log"),
-                )
-            };
-            let mut runs = vec![map_once()?];
-            // A short mapping samples a minute of a machine whose speed drifts by a fifth
-            // (one room: 50 to 67 s of CPU in four runs of the same binary): it is run
-            // again, and the median of the runs is its figure.
-            while runs.len() < SHORT_MAPPING_RUNS && runs[0].wall_seconds < SHORT_MAPPING_S {
-                runs.push(map_once()?);
-            }
-            let median = |f: fn(&ChildUsage) -> f64| median_p95(runs.iter().map(f).collect()).0;
-            let u = MappingUsage {
-                wall_seconds: median(|u| u.wall_seconds),
-                cpu_seconds: median(|u| u.cpu_seconds),
-                peak_rss_bytes: runs.iter().map(|u| u.peak_rss_bytes).max().unwrap_or(0),
-                runs: runs.len(),
-            };
-            std::fs::write(&usage_file, serde_json::to_vec(&u)?)
-                .with_context(|| format!("writing {}", usage_file.display()))?;
-            u
-        }
-    };
-    Ok(Size {
+    let fresh = reused.is_none();
+    let mut size = Size {
         rooms,
         dir: dir.to_path_buf(),
         building,
         data,
         map,
+        config,
         synth_s,
-        mapping,
-    })
+        runs: Vec::new(),
+        mapping: reused.unwrap_or_default(),
+    };
+    if fresh {
+        let first = map_once(&size)?;
+        size.runs.push(first);
+    }
+    Ok(size)
+}
+
+/// Maps the building of `size` once more, from an empty feature cache.
+fn map_once(size: &Size) -> anyhow::Result<ChildUsage> {
+    let cache = size.dir.join("cache");
+    if cache.exists() {
+        std::fs::remove_dir_all(&cache).with_context(|| format!("removing {}", cache.display()))?;
+    }
+    run_child(
+        &[
+            "map".as_ref(),
+            size.data.as_os_str(),
+            "--out".as_ref(),
+            size.map.as_os_str(),
+            "--config".as_ref(),
+            size.config.as_os_str(),
+            "--restart".as_ref(),
+        ],
+        &size.dir.join("map.out"),
+        &size.dir.join("map.log"),
+    )
+}
+
+/// Whether `size` is to be mapped again: a short mapping samples a minute of a machine whose
+/// speed drifts by a fifth (one room: 50 to 67 s of CPU in four runs of the same binary), so
+/// it is run [`SHORT_MAPPING_RUNS`] times and the median run is its figure.
+fn wants_another_run(size: &Size) -> bool {
+    matches!(size.runs.first(), Some(first) if first.wall_seconds < SHORT_MAPPING_S)
+        && size.runs.len() < SHORT_MAPPING_RUNS
+}
+
+/// Maps the short sizes again after every size has been mapped once, and records each size's
+/// mapping figures (beside its map, for `--reuse`). The reruns come after the long mappings
+/// so that a short size's median spans the minutes the long ones were measured in: with its
+/// runs all before them, a slower quarter of an hour falls on the large building alone.
+fn finish_mapping(sizes: &mut [Size]) -> anyhow::Result<()> {
+    while sizes.iter().any(wants_another_run) {
+        for size in sizes.iter_mut().filter(|s| wants_another_run(s)) {
+            let run = map_once(size)?;
+            size.runs.push(run);
+        }
+    }
+    for size in sizes.iter_mut().filter(|s| !s.runs.is_empty()) {
+        let runs = &size.runs;
+        let median = |f: fn(&ChildUsage) -> f64| median_p95(runs.iter().map(f).collect()).0;
+        size.mapping = MappingUsage {
+            wall_seconds: median(|u| u.wall_seconds),
+            cpu_seconds: median(|u| u.cpu_seconds),
+            peak_rss_bytes: runs.iter().map(|u| u.peak_rss_bytes).max().unwrap_or(0),
+            runs: runs.len(),
+        };
+        let usage_file = size.dir.join("mapping_usage.json");
+        std::fs::write(&usage_file, serde_json::to_vec(&size.mapping)?)
+            .with_context(|| format!("writing {}", usage_file.display()))?;
+    }
+    Ok(())
 }
 
 /// Localizes the queries of `size` once, in a child process (round `round`: its JSON is
@@ -539,6 +568,7 @@ pub fn run(args: ScaleBenchArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("the {rooms}-room building"))?,
         );
     }
+    finish_mapping(&mut prepared).context("mapping the buildings again")?;
     let mut rounds: Vec<Vec<Round>> = prepared.iter().map(|_| Vec::new()).collect();
     for round in 0..args.rounds as usize {
         for (size, done) in prepared.iter().zip(&mut rounds) {

@@ -98,6 +98,22 @@ thread_local! {
         std::cell::RefCell::new(Candidates::default());
 }
 
+/// Drops the calling thread's kept merge storage (see `SPARE_MERGED`).
+pub(super) fn release_spare_merged() {
+    SPARE_MERGED.with(std::cell::RefCell::take);
+}
+
+/// Bytes the calling thread's kept merge storage holds.
+#[cfg(test)]
+pub(super) fn spare_merged_bytes() -> usize {
+    SPARE_MERGED.with(|s| {
+        let c = s.borrow();
+        c.ids.capacity() * size_of::<u32>()
+            + c.points.capacity() * size_of::<Point3<f64>>()
+            + (c.desc.capacity() + c.ctx.capacity()) * size_of::<f32>()
+    })
+}
+
 /// The candidates one localization attempt matches against: one keyframe's, shared with the
 /// cache, or several keyframes' merged into storage that goes back to the thread when the
 /// attempt is done.

@@ -40,6 +40,23 @@ thread_local! {
     static PANELS: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
+/// Drops the calling thread's kept score block and packed candidates (see `SCORES`).
+pub(super) fn release_spare_buffers() {
+    SCORES.take();
+    PANELS.take();
+}
+
+/// Bytes the calling thread's kept score block and packed candidates hold.
+#[cfg(test)]
+pub(super) fn spare_buffer_bytes() -> usize {
+    let (sims, maxima) = SCORES.take();
+    let panels = PANELS.take();
+    let bytes = (sims.capacity() + maxima.capacity() + panels.capacity()) * size_of::<f32>();
+    SCORES.set((sims, maxima));
+    PANELS.set(panels);
+    bytes
+}
+
 /// Why a graph could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GraphError {

@@ -13,6 +13,7 @@ pub mod maps;
 pub mod open;
 pub mod pipeline;
 pub mod scores;
+pub mod spares;
 #[cfg(test)]
 mod tests;
 pub mod verify;

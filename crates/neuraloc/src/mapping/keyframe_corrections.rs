@@ -229,6 +229,10 @@ pub(super) fn correct_keyframes(
     for (kf, c) in map.keyframes.iter_mut().zip(corrections) {
         kf.correction = c;
     }
+    // The next submap trains next: the buffers the localizations kept on their threads would
+    // be resident through its training.
+    drop((loc_map, featurizer));
+    crate::localize::spares::release_thread_spares();
     Ok(report)
 }
 

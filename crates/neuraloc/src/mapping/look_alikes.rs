@@ -267,6 +267,7 @@ pub fn find_look_alikes(
         }
     }
     report.seconds = t.elapsed().as_secs_f64();
+    crate::localize::spares::release_thread_spares();
     Ok((
         LookAlikes {
             look_alikes: look.into_iter().map(|s| s.into_iter().collect()).collect(),

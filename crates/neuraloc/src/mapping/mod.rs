@@ -154,6 +154,10 @@ pub fn build_map(
                 submapped::build_submap(dataset, &plan, i, job, &pipeline, out, on_event)?;
             }
             let (bounds_s, lens_s, partition_s) = (times.bounds_s, times.lens_s, times.partition_s);
+            // The merge's look-alike pass loads the query networks of its own: the mapping
+            // networks and their buffers would only raise its peak.
+            drop(pipeline);
+            neuraloc_util::process::release_freed_memory();
             submapped::merge(dataset, &plan, job, out, &mut report, on_event)?;
             times = report.timings_s.clone();
             (times.bounds_s, times.lens_s, times.partition_s) = (bounds_s, lens_s, partition_s);
