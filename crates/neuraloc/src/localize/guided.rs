@@ -9,6 +9,16 @@
 //! the right point, if the map has it, wins among a handful of neighbours. More correct
 //! matches, spread over the image, tighten the pose.
 //!
+//! A second, refining round starts from the pose the first one gave, within
+//! [`REFINING_RADIUS_SHARE`] of the radius. The first pose is off by a few pixels, so the first
+//! round's radius has to be the inlier radius, and within it a keypoint's point competes with
+//! its neighbours a centimetre or two away. A neural map renders nearly the same descriptor for
+//! points that close (the field is smooth at that scale), so among them the first round picks
+//! one almost at random: on the redkitchen dev split (SfM truth), 86 k of the 109 k pixels both
+//! maps match as inliers went to different points in the neural map and the explicit one, a
+//! median 1.8 cm apart. The re-matched pose is closer to the truth, and the smaller radius
+//! leaves most of those neighbours out.
+//!
 //! The candidates are bucketed by image cell (a counting sort into cells the size of the
 //! radius, no allocation per point), so each keypoint reads only the 3 x 3 cells around it.
 
@@ -19,6 +29,14 @@ use super::candidates::Candidates;
 use super::config::GraphConfig;
 use super::graph::Side;
 use super::scores::dot;
+
+/// The refining round's radius, as a share of the first round's (the inlier radius). Measured
+/// on the redkitchen dev split under the SfM truth (2026-12-25, one map of each kind; median
+/// translation neural / explicit, in cm): no refining round 0.467 / 0.407; a share of 1/3
+/// 0.437 / 0.411; 1/2 0.441 / 0.408; 2/3 0.445 / 0.407; 1 (a second round at the same
+/// radius) 0.457 / 0.414. On the 12-room synthetic building 1/2 took the median from 0.471 to
+/// 0.420 cm, and the share within (1 cm, 1 deg) from 82.5 to 87.4 %.
+pub const REFINING_RADIUS_SHARE: f64 = 0.5;
 
 /// Nearest depth (metres) at which a projected candidate counts: a point at or behind the
 /// camera centre has no image position.

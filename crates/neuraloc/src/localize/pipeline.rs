@@ -1155,23 +1155,35 @@ fn localize_retrieved(
     out.stage_ms.insert("pnp".into(), ms_since(t));
     out.ransac_iterations = outcome.iterations();
     out.matched_inliers = outcome.pose().map_or(0, |p| p.num_inliers);
-    if let (true, RansacOutcome::Pose(first)) = (cfg.guided_matching, &outcome) {
+    if let (true, Some(first)) = (cfg.guided_matching, outcome.pose()) {
         let t = Instant::now();
-        let guided = guided_pairs(
-            &first.t_world_cam,
-            k,
-            &pixels,
-            query,
-            &cand,
-            gcfg,
-            rcfg.threshold_px,
-        );
-        if guided.len() >= cfg.min_inliers.max(4) {
-            let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
-            if o.pose().map(|p| p.num_inliers) > Some(first.num_inliers) {
-                out.guided_matches = guided.len();
+        let round = |from: &Pose, radius_px: f64| {
+            let guided = guided_pairs(from, k, &pixels, query, &cand, gcfg, radius_px);
+            if guided.len() < cfg.min_inliers.max(4) {
+                return Ok(None);
+            }
+            pnp(&guided, &pixels, q, &cand, k, &rcfg).map(|(c, o)| Some((guided.len(), c, o)))
+        };
+        // The first round, within the inlier radius, is kept when its pose explains more
+        // keypoints than the first PnP's.
+        let first_inliers = first.num_inliers;
+        if let Some((n, c, o)) = round(&first.t_world_cam, rcfg.threshold_px)? {
+            if o.pose().map(|p| p.num_inliers) > Some(first_inliers) {
+                out.guided_matches = n;
                 out.ransac_iterations += o.iterations();
                 (correspondences, outcome) = (c, o);
+            }
+        }
+        // The refining round, from the pose so far within a smaller radius, is kept whenever it
+        // gives a pose: its matches are fewer by design, so their inlier count does not compare.
+        if let Some(from) = outcome.pose().map(|p| p.t_world_cam) {
+            let radius = rcfg.threshold_px * super::guided::REFINING_RADIUS_SHARE;
+            if let Some((n, c, o)) = round(&from, radius)? {
+                if o.pose().is_some() {
+                    out.guided_matches = n;
+                    out.ransac_iterations += o.iterations();
+                    (correspondences, outcome) = (c, o);
+                }
             }
         }
         out.stage_ms.insert("guided".into(), ms_since(t));

@@ -563,14 +563,14 @@ fn each_ablation_variant_switches_off_what_it_names() {
         total(Variant::NoKeyframeCorrection, matches),
         total(Variant::Full, matches)
     );
-    // No guided matching: the stage does not run; with it, never fewer inliers.
+    // No guided matching: the stage does not run; with it, no pose is lost.
     let guided = |v: Variant| of(v).iter().all(|l| l.stage_ms.contains_key("guided"));
     assert!(guided(Variant::Full));
     assert!(of(Variant::NoGuidedMatching)
         .iter()
         .all(|l| !l.stage_ms.contains_key("guided")));
-    let inliers = |l: &Localization| l.inliers;
-    assert!(total(Variant::Full, inliers) >= total(Variant::NoGuidedMatching, inliers));
+    let posed = |l: &Localization| usize::from(l.pose.is_some());
+    assert!(total(Variant::Full, posed) >= total(Variant::NoGuidedMatching, posed));
 }
 
 #[test]
@@ -911,20 +911,25 @@ fn keyframe_corrections_recover_an_offset_of_the_recorded_poses_and_refuse_wrong
 }
 
 #[test]
-fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
+fn guided_matching_keeps_every_pose_and_its_refining_round_matches_within_its_radius() {
     let map = neural_map(5);
     let room = Room::new(5);
     let guided = LocalizeConfig::default();
     assert!(guided.guided_matching, "on by default");
     let plain = guided.clone().with_variant(Variant::NoGuidedMatching);
-    let (mut more, mut errors) = (0, Vec::new());
+    let k = intrinsics();
+    let diagonal = ((k.width * k.width + k.height * k.height) as f64).sqrt();
+    let refining_radius =
+        guided.ransac_threshold_px * diagonal / 800.0 * super::guided::REFINING_RADIUS_SHARE;
+    let (mut refined, mut errors, mut plain_errors) = (0, Vec::new(), Vec::new());
     for (i, pose) in query_poses().iter().enumerate() {
         let q = query(&room, pose, 300, 150, 100 + i as u64);
-        let a = localize_features(&map, &q, &intrinsics(), &plain).unwrap();
-        let b = localize_features(&map, &q, &intrinsics(), &guided).unwrap();
+        let a = localize_features(&map, &q, &k, &plain).unwrap();
+        let b = localize_features(&map, &q, &k, &guided).unwrap();
         assert!(!a.stage_ms.contains_key("guided"));
         assert!(b.stage_ms.contains_key("guided"));
-        assert!(b.inliers >= a.inliers, "{} < {}", b.inliers, a.inliers);
+        assert_eq!(a.guided_matches, 0);
+        let found = b.pose.expect("guided matching keeps the pose");
         assert_eq!(
             b.correspondences.iter().filter(|c| c.inlier).count(),
             b.inliers
@@ -935,12 +940,36 @@ fn guided_matching_keeps_every_pose_and_only_adds_inliers() {
             b.matches
         };
         assert_eq!(b.correspondences.len(), used);
-        assert_eq!(a.guided_matches, 0);
-        more += usize::from(b.inliers > a.inliers);
-        errors.push(pose_error(&b.pose.unwrap(), pose).trans_cm);
+        if b.guided_matches > 0 {
+            // The refining round matched each keypoint among the points that the pose before
+            // it projected within its radius; the final pose is that pose refined.
+            refined += 1;
+            let cam_from_world = found.inverse();
+            let near = b
+                .correspondences
+                .iter()
+                .filter(|c| {
+                    let p = cam_from_world * Point3::from(c.point);
+                    let u = Point2::new(k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy);
+                    let px = Point2::new(c.pixel[0] as f64, c.pixel[1] as f64);
+                    (u - px).norm() <= refining_radius + 0.5
+                })
+                .count();
+            assert!(
+                near as f64 >= 0.95 * b.correspondences.len() as f64,
+                "{near} of {} within the refining radius",
+                b.correspondences.len()
+            );
+        }
+        errors.push(pose_error(&found, pose).trans_cm);
+        plain_errors.push(pose_error(&a.pose.unwrap(), pose).trans_cm);
     }
-    assert!(more > 0, "guided matching never added an inlier");
+    assert!(refined > 0, "the refining round never ran");
     assert!(median(errors.clone()) < 1.5, "{errors:?}");
+    assert!(
+        median(errors.clone()) <= median(plain_errors.clone()),
+        "{errors:?} against {plain_errors:?}"
+    );
 }
 
 #[test]
