@@ -1157,17 +1157,20 @@ fn localize_retrieved(
     out.matched_inliers = outcome.pose().map_or(0, |p| p.num_inliers);
     if let (true, Some(first)) = (cfg.guided_matching, outcome.pose()) {
         let t = Instant::now();
-        let round = |from: &Pose, radius_px: f64| {
-            let guided = guided_pairs(from, k, &pixels, query, &cand, gcfg, radius_px);
-            if guided.len() < cfg.min_inliers.max(4) {
-                return Ok(None);
-            }
-            pnp(&guided, &pixels, q, &cand, k, &rcfg).map(|(c, o)| Some((guided.len(), c, o)))
+        let rounds = GuidedRounds {
+            k,
+            pixels: &pixels,
+            query,
+            cand: &cand,
+            gcfg,
+            q,
+            rcfg: &rcfg,
+            min_matches: cfg.min_inliers.max(4),
         };
         // The first round, within the inlier radius, is kept when its pose explains more
         // keypoints than the first PnP's.
         let first_inliers = first.num_inliers;
-        if let Some((n, c, o)) = round(&first.t_world_cam, rcfg.threshold_px)? {
+        if let Some((n, c, o)) = rounds.round(&first.t_world_cam, rcfg.threshold_px)? {
             if o.pose().map(|p| p.num_inliers) > Some(first_inliers) {
                 out.guided_matches = n;
                 out.ransac_iterations += o.iterations();
@@ -1178,7 +1181,7 @@ fn localize_retrieved(
         // gives a pose: its matches are fewer by design, so their inlier count does not compare.
         if let Some(from) = outcome.pose().map(|p| p.t_world_cam) {
             let radius = rcfg.threshold_px * super::guided::REFINING_RADIUS_SHARE;
-            if let Some((n, c, o)) = round(&from, radius)? {
+            if let Some((n, c, o)) = rounds.round(&from, radius)? {
                 if o.pose().is_some() {
                     out.guided_matches = n;
                     out.ransac_iterations += o.iterations();
@@ -1190,6 +1193,39 @@ fn localize_retrieved(
     }
     out.correspondences = correspondences;
     Ok(with_outcome(map, cfg, &sets, out, outcome))
+}
+
+/// What rounds of pose-guided re-matching work on (`localize_retrieved`'s rounds after the first
+/// PnP, `localize_carried`'s from a carried pose).
+struct GuidedRounds<'a> {
+    k: &'a Intrinsics,
+    pixels: &'a [Point2<f64>],
+    query: Side<'a>,
+    cand: &'a Candidates,
+    gcfg: &'a super::config::GraphConfig,
+    q: &'a QueryFeatures,
+    rcfg: &'a RansacConfig,
+    /// Fewer matches than this give no PnP.
+    min_matches: usize,
+}
+
+impl GuidedRounds<'_> {
+    /// The keypoints matched among the candidates that `from` projects within `radius_px` of
+    /// them ([`guided_pairs`]), and PnP on those matches: the matches' count, the
+    /// correspondences and PnP's outcome; `None` with too few matches.
+    fn round(
+        &self,
+        from: &Pose,
+        radius_px: f64,
+    ) -> Result<Option<(usize, Vec<Correspondence>, RansacOutcome)>, LocalizeError> {
+        let (k, pixels, cand) = (self.k, self.pixels, self.cand);
+        let guided = guided_pairs(from, k, pixels, self.query, cand, self.gcfg, radius_px);
+        if guided.len() < self.min_matches {
+            return Ok(None);
+        }
+        let (c, o) = pnp(&guided, pixels, self.q, cand, k, self.rcfg)?;
+        Ok(Some((guided.len(), c, o)))
+    }
 }
 
 /// Localizes from `seed`, a pose carried from a look-alike submap (see
@@ -1223,12 +1259,20 @@ pub(super) fn localize_carried(
     let mut best: Option<(Vec<Correspondence>, RansacOutcome)> = None;
     let mut to_beat = beat;
     let mut from = *seed;
+    let guided = GuidedRounds {
+        k,
+        pixels: &pixels,
+        query,
+        cand: &cand,
+        gcfg,
+        q,
+        rcfg: &rcfg,
+        min_matches: cfg.min_inliers.max(4),
+    };
     for _ in 0..rounds {
-        let guided = guided_pairs(&from, k, &pixels, query, &cand, gcfg, rcfg.threshold_px);
-        if guided.len() < cfg.min_inliers.max(4) {
+        let Some((n, c, o)) = guided.round(&from, rcfg.threshold_px)? else {
             break;
-        }
-        let (c, o) = pnp(&guided, &pixels, q, &cand, k, &rcfg)?;
+        };
         out.ransac_iterations += o.iterations();
         let Some(p) = o.pose() else { break };
         if p.num_inliers <= to_beat {
@@ -1236,7 +1280,7 @@ pub(super) fn localize_carried(
         }
         to_beat = p.num_inliers;
         from = p.t_world_cam;
-        out.guided_matches = guided.len();
+        out.guided_matches = n;
         best = Some((c, o));
     }
     out.stage_ms.insert("guided".into(), ms_since(t));

@@ -267,7 +267,6 @@ pub fn find_look_alikes(
         }
     }
     report.seconds = t.elapsed().as_secs_f64();
-    crate::localize::spares::release_thread_spares();
     Ok((
         LookAlikes {
             look_alikes: look.into_iter().map(|s| s.into_iter().collect()).collect(),
@@ -287,6 +286,8 @@ pub fn mark_look_alikes(
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<(u64, LookAlikeReport), MappingError> {
     let (found, report) = find_look_alikes(dataset, job, map_path, on_event)?;
+    // Its map, networks and thread buffers are freed; what remains is written.
+    crate::localize::spares::release_thread_spares();
     let file = NeuralMapFile::open(map_path)?;
     let known = LookAlikes {
         look_alikes: file
