@@ -153,8 +153,10 @@ fn a_building_maps_as_plan_jobs_and_merge_and_a_killed_job_resumes() {
     let report = MappingReport::read(&sidecar_path(&out)).unwrap();
     assert_eq!(report.submaps.len(), n);
     assert_eq!(report.map_bytes, std::fs::metadata(&out).unwrap().len());
-    assert!(
-        report.submaps.iter().all(|s| s.iterations == 240),
-        "{report:?}"
-    );
+    // Each submap trained for its share of the 240 iterations (its own frames against the
+    // median submap's).
+    for (i, s) in report.submaps.iter().enumerate() {
+        let share = neuraloc::mapping::submapped::iteration_share(&plan.partition, i);
+        assert_eq!(s.iterations, (240.0 * share).round() as u64, "{report:?}");
+    }
 }

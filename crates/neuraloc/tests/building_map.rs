@@ -59,6 +59,9 @@ fn a_building_maps_as_submaps_and_localizes_across_them() {
     assert_eq!(side.map_bytes, std::fs::metadata(&out).unwrap().len());
     let file = NeuralMapFile::open(&out).unwrap();
     assert_eq!(file.submaps().len(), plan.submaps.len());
+    // The index keeps the partition's seams.
+    let seams: Vec<Vec<usize>> = file.submaps().iter().map(|s| s.seams.clone()).collect();
+    assert_eq!(seams, plan.seams);
     // Mapping looked for look-alike submaps: every keyframe was tried in the other submaps
     // its view retrieves, and none of these three rooms passes for another (neighbours that
     // see the same place across a seam give poses near the keyframe's own).

@@ -173,6 +173,9 @@ pub struct NeuralLocalizationMap {
     /// Each submap's motions to the look-alikes that repeat it rigidly
     /// ([`SubmapInfo::look_alike_motions`](crate::map::SubmapInfo)).
     look_alike_motions: Vec<Vec<(usize, Pose)>>,
+    /// Each submap's seams ([`SubmapInfo::seams`](crate::map::SubmapInfo)) less its
+    /// look-alikes; empty when none are known.
+    seams: Vec<Vec<usize>>,
     cache: CandidateCache,
 }
 
@@ -248,6 +251,7 @@ impl NeuralLocalizationMap {
             colour_distortion: RadialDistortion::NONE,
             look_alikes: Vec::new(),
             look_alike_motions: Vec::new(),
+            seams: Vec::new(),
             cache: CandidateCache::with_budget(settings.cache_bytes),
         }
     }
@@ -262,7 +266,8 @@ impl NeuralLocalizationMap {
         settings.field_depth &= !map.header.points_placed;
         let mut submaps = Vec::with_capacity(map.submaps.len());
         let infos: Vec<&SubmapInfo> = map.submaps.iter().map(|s| &s.info).collect();
-        let (look_alikes, motions) = look_alikes_of(infos, path)?;
+        let (look_alikes, motions) = look_alikes_of(infos.iter().copied(), path)?;
+        let seams = infos.iter().map(|s| s.seams.clone()).collect();
         let mut first_point = 0u32;
         for sub in map.submaps {
             let field = sub.field(path)?;
@@ -292,7 +297,8 @@ impl NeuralLocalizationMap {
         Ok(loc
             .with_vlad(map.header.vlad)
             .with_colour_distortion(map.header.colour_distortion)
-            .with_look_alikes(look_alikes, motions))
+            .with_look_alikes(look_alikes, motions)
+            .with_seams(seams))
     }
 
     /// A map read from its file one submap at a time, holding at most `submap_budget_bytes`
@@ -326,6 +332,7 @@ impl NeuralLocalizationMap {
             });
         }
         let (look_alikes, motions) = look_alikes_of(infos, file.path())?;
+        let seams = infos.iter().map(|s| s.seams.clone()).collect();
         let store = SubmapStore::File {
             file: Box::new(file),
             cache: LruCache::with_budget(submap_budget_bytes),
@@ -338,7 +345,8 @@ impl NeuralLocalizationMap {
             (descriptor_dim, context_dim),
             settings,
         )
-        .with_look_alikes(look_alikes, motions))
+        .with_look_alikes(look_alikes, motions)
+        .with_seams(seams))
     }
 
     /// The same map with each submap's look-alikes (`look_alikes[i]` for submap `i`) and the
@@ -350,6 +358,23 @@ impl NeuralLocalizationMap {
     ) -> Self {
         self.look_alikes = look_alikes;
         self.look_alike_motions = motions;
+        self
+    }
+
+    /// The same map with each submap's seams (`seams[i]` for submap `i`; see
+    /// [`SubmapInfo::seams`](crate::map::SubmapInfo)). A look-alike is never a seam: its
+    /// keyframes are another place's, whatever the partition said. Call it after
+    /// [`Self::with_look_alikes`].
+    pub fn with_seams(mut self, seams: Vec<Vec<usize>>) -> Self {
+        self.seams = seams
+            .into_iter()
+            .enumerate()
+            .map(|(i, mut s)| {
+                let look = self.look_alikes.get(i).map_or(&[][..], Vec::as_slice);
+                s.retain(|j| *j != i && !look.contains(j));
+                s
+            })
+            .collect();
         self
     }
 
@@ -436,6 +461,9 @@ impl LocalizationMap for NeuralLocalizationMap {
     fn look_alike_motion(&self, submap: usize, other: usize) -> Option<Pose> {
         let motions = self.look_alike_motions.get(submap)?;
         motions.iter().find(|m| m.0 == other).map(|m| m.1)
+    }
+    fn seams(&self, submap: usize) -> &[usize] {
+        self.seams.get(submap).map_or(&[], Vec::as_slice)
     }
     fn residency(&self) -> Option<Residency> {
         Some(NeuralLocalizationMap::residency(self))

@@ -127,6 +127,11 @@ pub trait LocalizationMap: Send + Sync {
     fn look_alikes(&self, _submap: usize) -> &[usize] {
         &[]
     }
+    /// The submaps that share a seam with `submap` (see `mapping::partition`): an attempt in
+    /// `submap` also matches against their best-retrieved keyframes.
+    fn seams(&self, _submap: usize) -> &[usize] {
+        &[]
+    }
     /// The motion that takes a pose in `submap` to the pose in its look-alike `other` that
     /// sees the same, when `other` repeats `submap` rigidly (see `mapping::look_alikes`).
     fn look_alike_motion(&self, _submap: usize, _other: usize) -> Option<Pose> {
@@ -1067,7 +1072,8 @@ pub fn keyframes_near(
 }
 
 /// The submaps to localize a query in, best first, each with its best-retrieved keyframes
-/// (at most `top_k`, best first): submaps ranked by their best keyframe's cosine, at most
+/// and those of the submaps it shares a seam with (at most `top_k`, best first; the first is
+/// always its own): submaps ranked by their best keyframe's cosine, at most
 /// `submaps` of them. A map of one submap gives one attempt with the top-k keyframes. Also the
 /// keyframes ranked (all of them when the map has several submaps).
 #[allow(clippy::type_complexity)]
@@ -1085,11 +1091,18 @@ pub(crate) fn submap_attempts(
     let mut attempts: Vec<(usize, Vec<(usize, f32)>)> = Vec::new();
     for &(i, score) in &ranked {
         let s = map.submap_of(i);
-        match attempts.iter().position(|a| a.0 == s) {
-            Some(a) if attempts[a].1.len() < top_k => attempts[a].1.push((i, score)),
-            Some(_) => {}
-            None if attempts.len() < submaps => attempts.push((s, vec![(i, score)])),
-            None => {}
+        // A keyframe joins the attempt of its submap and those of the submaps it shares a
+        // seam with: a view across a seam sees both sides, and each side's keyframes hold
+        // only their own points (on redkitchen cut into three submaps, the queries between
+        // the keyframes on either side of a seam were placed 1.2-1.5 cm off in either
+        // submap alone, 0.4-0.6 cm by the single map, whose retrieval took both sides).
+        for a in attempts.iter_mut() {
+            if a.1.len() < top_k && (a.0 == s || map.seams(a.0).contains(&s)) {
+                a.1.push((i, score));
+            }
+        }
+        if attempts.len() < submaps && !attempts.iter().any(|a| a.0 == s) {
+            attempts.push((s, vec![(i, score)]));
         }
         let full = attempts.len() == submaps && attempts.iter().all(|a| a.1.len() == top_k);
         if full {

@@ -1134,6 +1134,45 @@ fn turned_submaps(turns: &[f64]) -> NeuralLocalizationMap {
 }
 
 #[test]
+fn an_attempt_also_matches_the_best_keyframes_of_the_submaps_it_shares_a_seam_with() {
+    // Two submaps over the same room, their keyframes alike: retrieval ranks each keyframe of
+    // one beside its twin of the other.
+    let held = || turned_submaps(&[0.0]);
+    let q = query(&Room::new(5), &query_poses()[0], 300, 150, 300);
+    let cfg = LocalizeConfig::default();
+    let answer = |map: &NeuralLocalizationMap| {
+        let out = localize_features(map, &q, &intrinsics(), &cfg).unwrap();
+        let e = pose_error(out.pose.as_ref().expect("a pose"), &query_poses()[0]);
+        assert!(e.trans_cm < 5.0 && e.rot_deg < 2.0, "{e:?}");
+        assert_eq!(out.retrieved.len(), cfg.top_k);
+        let submap = out.submap.unwrap();
+        assert_eq!(
+            map.submap_of(out.retrieved[0].0),
+            submap,
+            "its own keyframe first"
+        );
+        let own = out
+            .retrieved
+            .iter()
+            .filter(|(k, _)| map.submap_of(*k) == submap)
+            .count();
+        (own, out.retrieved)
+    };
+    // Apart, an attempt holds its own submap's keyframes only.
+    assert_eq!(answer(&held()).0, cfg.top_k);
+    // Sharing a seam, it holds the ranking's first keyframes of both.
+    let seams = vec![vec![1], vec![0]];
+    let (own, retrieved) = answer(&held().with_seams(seams.clone()));
+    assert!(own < cfg.top_k, "{retrieved:?}");
+    // A look-alike is never a seam.
+    let look = vec![vec![1], vec![0]];
+    let map = held()
+        .with_look_alikes(look, vec![Vec::new(); 2])
+        .with_seams(seams);
+    assert_eq!(answer(&map).0, cfg.top_k);
+}
+
+#[test]
 fn a_look_alike_that_repeats_a_submap_rigidly_is_tried_from_the_carried_pose() {
     // Two submaps of the same room (the motion between them is the identity), the second a
     // known look-alike of the first.

@@ -225,6 +225,7 @@ fn v3_submap(c: &mut Container, keyframes: usize) -> Result<SubmapInfo, MapFileE
         training_frames: keyframes,
         look_alikes: Vec::new(),
         look_alike_motions: Vec::new(),
+        seams: Vec::new(),
     })
 }
 
@@ -350,6 +351,14 @@ impl NeuralMapWriter {
         }
     }
 
+    /// Records each submap's seams (`seams[i]` for submap `i`, as [`SubmapInfo::seams`]),
+    /// replacing what the added submaps brought.
+    pub fn set_seams(&mut self, seams: &[Vec<usize>]) {
+        for (info, s) in self.submaps.iter_mut().zip(seams) {
+            info.seams = s.clone();
+        }
+    }
+
     /// Writes the index (header, keyframes, the submaps' records) and publishes the file;
     /// returns its size in bytes.
     pub fn finish(self, header: &MapHeader, keyframes: &[Keyframe]) -> Result<u64, MapFileError> {
@@ -377,5 +386,6 @@ pub fn submap_info(
         training_frames,
         look_alikes: Vec::new(),
         look_alike_motions: Vec::new(),
+        seams: Vec::new(),
     })
 }

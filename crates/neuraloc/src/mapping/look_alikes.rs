@@ -39,7 +39,8 @@ use neuraloc_data::Dataset;
 
 use super::keyframe_corrections::keyframe_image;
 use super::{MappingError, MappingEvent, MappingJob};
-use crate::geometry::Pose;
+use crate::geometry::{Pose, RansacConfig};
+use crate::localize::config::LocalizeConfig;
 use crate::localize::pipeline::{is_confident, localize_features_in_submap, submap_attempts};
 use crate::localize::{open_map, ModelFeaturizer, QueryFeaturizer};
 use crate::map::{LookAlikeMotion, NeuralMapFile, NeuralMapWriter};
@@ -58,6 +59,30 @@ pub const MOTION_AGREEMENT_DEG: f64 = 2.0;
 
 /// The candidate points the pass keeps rendered: a few submaps' keyframes at a time.
 const CANDIDATE_CACHE_BYTES: usize = 16 << 20;
+
+/// A test's RANSAC runs the iterations that find, with this confidence, a pose explaining the
+/// share of the matches a confident pose needs (`submap_confident_inlier_ratio`): a pose that
+/// explains less cannot mark a pair, and most tests (a keyframe in an unrelated submap) find
+/// none and would run the whole configured budget. On the 12-room benchmark building, 327 of
+/// 360 tests ran 10,000 iterations, 29 of the pass's 51 seconds, while its fooled views
+/// explained 10-35 % of their matches. A pair is marked from many views (16 on each of that
+/// building's two pairs), so a view missed once in a hundred at the least share changes nothing.
+const TEST_RANSAC_CONFIDENCE: f64 = 0.99;
+
+/// The localization settings of the pass's tests: the job's, with the RANSAC iterations of
+/// [`TEST_RANSAC_CONFIDENCE`] at most.
+fn test_settings(cfg: &LocalizeConfig) -> LocalizeConfig {
+    let bound = RansacConfig {
+        confidence: TEST_RANSAC_CONFIDENCE,
+        max_iterations: cfg.ransac_max_iterations,
+        ..RansacConfig::default()
+    };
+    let mut test = cfg.clone();
+    test.ransac_max_iterations = bound
+        .iterations_for_inlier_ratio(cfg.submap_confident_inlier_ratio)
+        .max(1);
+    test
+}
 
 /// What the look-alike pass found, for the mapping report.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -142,9 +167,10 @@ pub fn find_look_alikes(
     on_event: &mut dyn FnMut(MappingEvent),
 ) -> Result<(LookAlikes, LookAlikeReport), MappingError> {
     let t = std::time::Instant::now();
-    let cfg = &job.localize;
-    cfg.validate()
+    job.localize
+        .validate()
         .map_err(|e| MappingError::Plan(e.in_section("localize").to_string()))?;
+    let cfg = &test_settings(&job.localize);
     let mut settings = cfg.candidate_settings();
     settings.cache_bytes = settings.cache_bytes.min(CANDIDATE_CACHE_BYTES);
     // The pairs are localized grouped by submap: holding the one in use is enough, and

@@ -45,6 +45,7 @@ pub(super) fn build(
         scene.aabb,
         &home,
         vlad_bytes,
+        1.0,
         job,
         &checkpoint_path(out),
         on_event,
@@ -112,14 +113,17 @@ impl TrainedSubmap {
 }
 
 /// Trains a field over `aabb` on the rays of `pass` (taken out of it; resuming from `ckpt` when the job says
-/// so) and chooses the surface points of the frames `home` (indices into
-/// `pass.frame_keypoints`) within the map budget; the submap owns `0..home.len()`. Points
-/// outside the field's box are left out: the field cannot render them.
+/// so) for `iteration_share` of the configured iterations, and chooses the surface points of
+/// the frames `home` (indices into `pass.frame_keypoints`) within the map budget; the submap
+/// owns `0..home.len()`. Points outside the field's box are left out: the field cannot
+/// render them.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn train_submap(
     pass: &mut FeaturePass,
     aabb: Aabb,
     home: &[usize],
     vlad_bytes: usize,
+    iteration_share: f64,
     job: &MappingJob,
     ckpt: &Path,
     on_event: &mut dyn FnMut(MappingEvent),
@@ -135,6 +139,10 @@ pub(super) fn train_submap(
         train = train.with_iterations(n);
     }
     job.train.apply(&mut train);
+    if iteration_share < 1.0 {
+        let n = (train.iterations as f64 * iteration_share).round().max(1.0) as u64;
+        train = train.with_iterations(n);
+    }
     train.seed = job.mapping.seed;
     if job.no_kl {
         train.loss.kl = 0.0;

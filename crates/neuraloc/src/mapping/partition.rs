@@ -27,6 +27,9 @@
 //!   so its field covers its seams; its keyframes are those of its own frames only, so each
 //!   keyframe is in exactly one submap. Of such a neighbour it trains only on the rays that
 //!   end in what its own frames observe ([`ObservedRegion`]).
+//! - Two submaps share a seam when a frame of one sees at least `min_covisibility` of its
+//!   voxels among those the other's frames observe: localization matches a query in one
+//!   against the best-retrieved keyframes of both.
 //!
 //! Why not tiles: a regular grid cuts rooms through the middle and puts both sides of a wall
 //! in one tile; why not keyframe k-means on camera centres: cameras on either side of a wall
@@ -198,6 +201,10 @@ pub struct Partition {
     pub submaps: Vec<SubmapPlan>,
     /// Frames without any observed voxel (no valid depth): owned and trained by none.
     pub unplaced: Vec<usize>,
+    /// Each submap's seams (sorted): the submaps that observe some of what it observes, by a
+    /// frame one of them owns ([`seams`]). Absent in plans made before it: none.
+    #[serde(default)]
+    pub seams: Vec<Vec<usize>>,
 }
 
 /// Clusters of frames under construction: union-find with each root's bounds, size and
@@ -552,11 +559,62 @@ pub fn partition(footprints: &[Footprint], settings: PartitionSettings) -> Parti
             })
             .collect();
     }
+    let seams = seams(footprints, &submaps, settings.min_covisibility);
     Partition {
         settings,
         submaps,
         unplaced,
+        seams,
     }
+}
+
+/// Each submap's seams: submaps `a` and `b` share one when a frame that one of them owns
+/// sees at least `min_share` of its voxels among those the other's own frames observe (the
+/// covisibility that links clusters). A view across their seam then needs the keyframes of
+/// both. Not the frames that train a submap: those are chosen by its bounds, which reach the
+/// far face of a wall, while voxels are keyed by the side they are seen from, so rooms on
+/// either side of a wall share none.
+fn seams(footprints: &[Footprint], submaps: &[SubmapPlan], min_share: f64) -> Vec<Vec<usize>> {
+    let n = submaps.len();
+    let mut owner = vec![usize::MAX; footprints.len()];
+    for (i, s) in submaps.iter().enumerate() {
+        for &f in &s.frames {
+            owner[f] = i;
+        }
+    }
+    // Which submaps' own frames observe each voxel.
+    let mut observed_by: HashMap<u64, Vec<usize>> = HashMap::new();
+    for (i, s) in submaps.iter().enumerate() {
+        for &f in &s.frames {
+            for &v in &footprints[f].voxels {
+                let by = observed_by.entry(v).or_default();
+                if by.last() != Some(&i) {
+                    by.push(i);
+                }
+            }
+        }
+    }
+    let mut seams = vec![std::collections::BTreeSet::new(); n];
+    let mut seen_in = vec![0usize; n];
+    for (f, fp) in footprints.iter().enumerate() {
+        let own = owner[f];
+        if own == usize::MAX || fp.voxels.is_empty() {
+            continue;
+        }
+        seen_in.fill(0);
+        for v in &fp.voxels {
+            for &s in observed_by.get(v).into_iter().flatten() {
+                seen_in[s] += 1;
+            }
+        }
+        for (s, &count) in seen_in.iter().enumerate() {
+            if s != own && count as f64 >= min_share * fp.voxels.len() as f64 {
+                seams[own].insert(s);
+                seams[s].insert(own);
+            }
+        }
+    }
+    seams.into_iter().map(|s| s.into_iter().collect()).collect()
 }
 
 /// About this many depth pixels of each frame make its footprint: a 64th of the extent cap
@@ -786,6 +844,8 @@ mod tests {
         }
         assert_eq!(owned(&p), (0..40).collect::<Vec<_>>());
         assert_eq!(partition(&fps, s), p, "deterministic");
+        // Walls are no seams: no room's frame sees into the next.
+        assert!(p.seams.iter().all(Vec::is_empty), "{:?}", p.seams);
     }
 
     #[test]
@@ -819,6 +879,16 @@ mod tests {
                 .any(|m| m.training_frames.len() > m.frames.len()),
             "no submap trains on a neighbour's frames: {p:?}"
         );
+        // Pieces of one hall share seams, both ways, each with a piece beside it only.
+        let seams = &p.seams;
+        for (i, beside) in seams.iter().enumerate() {
+            for &j in beside {
+                assert!(j != i && seams[j].contains(&i), "{seams:?}");
+                let apart = (p.submaps[i].min[0] - p.submaps[j].min[0]).abs();
+                assert!(apart <= 2.0 * s.max_extent_m, "{seams:?} {p:?}");
+            }
+        }
+        assert!(seams.iter().any(|beside| !beside.is_empty()), "{seams:?}");
     }
 
     /// Points on the plane `y = y_wall`, `x` in `[x0, x1]`, `z` in `[0, z1]`, every 0.1 m.

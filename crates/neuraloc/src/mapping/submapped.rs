@@ -237,6 +237,29 @@ pub(super) fn make_plan(
     Ok(plan)
 }
 
+/// The least share of the configured training iterations a submap gets.
+pub const MIN_ITERATION_SHARE: f64 = 0.5;
+
+/// The share of the configured training iterations that submap `i` of `partition` is trained
+/// for: its own frames over the median submap's, between [`MIN_ITERATION_SHARE`] and 1.
+///
+/// Why not the same iterations for every submap: an iteration is a batch of rays, so a submap
+/// with fewer frames would see each of its rays more often than a room does, and a building
+/// would cost more per room than a room alone. The extent cap cuts a corridor into pieces that
+/// own fewer frames than a room (8 against 12 on the 12-room benchmark building, two of its 14
+/// submaps): trained like rooms, they made the building's training 14/12 of twelve rooms'.
+/// Never more than the configured iterations, which are what a room (one submap, share 1)
+/// is trained for; at least half, so that a small piece still fits its seams.
+pub fn iteration_share(partition: &Partition, i: usize) -> f64 {
+    let mut own: Vec<usize> = partition.submaps.iter().map(|s| s.frames.len()).collect();
+    let Some(&mine) = own.get(i) else {
+        return 1.0;
+    };
+    own.sort_unstable();
+    let median = own[own.len() / 2].max(1);
+    (mine as f64 / median as f64).clamp(MIN_ITERATION_SHARE, 1.0)
+}
+
 /// Step 2: submap `i` of the plan, written as its part (and the part's report); a part of an
 /// earlier run that fits is kept (`job.resume`).
 pub fn build_submap(
@@ -310,8 +333,9 @@ pub fn build_submap(
     )?;
     let vlad_bytes = vlad.as_ref().map_or(0, |v| v.centres().len() * 4);
     let ckpt = checkpoint_path(&part);
+    let share = iteration_share(&plan.partition, i);
     let trained = train_submap(
-        &mut pass, aabb, &positions, vlad_bytes, job, &ckpt, on_event,
+        &mut pass, aabb, &positions, vlad_bytes, share, job, &ckpt, on_event,
     )?;
     let home = positions
         .iter()
@@ -391,6 +415,7 @@ pub fn merge(
             .unwrap_or_else(|_| reused_report(&file, &part, plan, i));
         report.submaps.push(sub);
     }
+    writer.set_seams(&plan.partition.seams);
     report.map_bytes = writer.finish(&header, &keyframes)?;
     // The look-alikes need the whole map (and may write it again with them).
     let (bytes, found) = mark_look_alikes(dataset, job, out, on_event)?;
@@ -504,5 +529,54 @@ fn reused_report(file: &NeuralMapFile, part: &Path, plan: &MappingPlan, i: usize
         seconds: 0.0,
         reused: true,
         keyframe_corrections: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::partition::{PartitionSettings, SubmapPlan};
+
+    fn partition_owning(frames: &[usize]) -> Partition {
+        let mut next = 0;
+        let submaps = frames
+            .iter()
+            .map(|&n| {
+                let own: Vec<usize> = (next..next + n).collect();
+                next += n;
+                SubmapPlan {
+                    training_frames: own.clone(),
+                    frames: own,
+                    min: [0.0; 3],
+                    max: [1.0; 3],
+                }
+            })
+            .collect();
+        Partition {
+            settings: PartitionSettings::derived(2.0, next),
+            submaps,
+            unplaced: Vec::new(),
+            seams: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn submaps_train_in_proportion_to_their_frames_within_half_and_all_the_iterations() {
+        // A room alone keeps every iteration.
+        assert_eq!(iteration_share(&partition_owning(&[16]), 0), 1.0);
+        // Rooms of 12 frames and two corridor pieces of 8: the pieces get two thirds, the
+        // rooms and the larger pieces all (never more).
+        let building = partition_owning(&[12, 8, 12, 21, 12, 8, 12, 17]);
+        let shares: Vec<f64> = (0..8).map(|i| iteration_share(&building, i)).collect();
+        assert_eq!(shares[0], 1.0);
+        assert!((shares[1] - 8.0 / 12.0).abs() < 1e-12, "{shares:?}");
+        assert_eq!(shares[3], 1.0);
+        assert_eq!(shares[5], shares[1]);
+        // A small piece beside larger ones gets half at least.
+        let cut = partition_owning(&[34, 54, 12]);
+        assert_eq!(iteration_share(&cut, 2), MIN_ITERATION_SHARE);
+        assert_eq!(iteration_share(&cut, 0), 1.0);
+        // A submap the partition does not have: the configured iterations.
+        assert_eq!(iteration_share(&cut, 7), 1.0);
     }
 }
