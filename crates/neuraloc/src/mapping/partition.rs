@@ -202,7 +202,8 @@ pub struct Partition {
     /// Frames without any observed voxel (no valid depth): owned and trained by none.
     pub unplaced: Vec<usize>,
     /// Each submap's seams (sorted): the submaps that observe some of what it observes, by a
-    /// frame one of them owns ([`seams`]). Absent in plans made before it: none.
+    /// frame one of them owns (at least `min_covisibility` of that frame's voxels; see the
+    /// module doc). Absent in plans made before it: none.
     #[serde(default)]
     pub seams: Vec<Vec<usize>>,
 }
