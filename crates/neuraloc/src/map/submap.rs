@@ -42,10 +42,10 @@ pub struct SubmapInfo {
     /// look-alike whose views did not agree on one motion.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub look_alike_motions: Vec<LookAlikeMotion>,
-    /// The submaps it shares a seam with: one of them trains on frames this one owns, or this
-    /// one on theirs (see `mapping::partition`). A query localized here also matches against
-    /// their keyframes that retrieval ranks among the first (a view across the seam sees
-    /// both). Absent in maps built before it: none.
+    /// The submaps it shares a seam with: a frame that one of the two owns sees some of what
+    /// the other's frames observe (see `mapping::partition`). A query localized here also
+    /// matches against their keyframes that retrieval ranks among the first (a view across
+    /// the seam sees both). Absent in maps built before it: none.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub seams: Vec<usize>,
 }
