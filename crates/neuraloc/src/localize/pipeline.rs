@@ -658,14 +658,22 @@ pub const VERIFIED_INLIER_SHARE: f64 = 0.3;
 /// its matches: enough to find, with the configured confidence, a pose that explains
 /// `RIVAL_INLIER_SHARE` of that fraction; at least 1, at most the configured iterations.
 fn rival_ransac_iterations(cfg: &LocalizeConfig, best_ratio: f64) -> usize {
+    ransac_iterations_for(cfg, cfg.ransac_confidence, best_ratio * RIVAL_INLIER_SHARE)
+}
+
+/// The RANSAC iterations that find, with `confidence`, a pose explaining the fraction
+/// `inlier_ratio` of the matches; at least 1, at most `cfg.ransac_max_iterations`.
+pub(crate) fn ransac_iterations_for(
+    cfg: &LocalizeConfig,
+    confidence: f64,
+    inlier_ratio: f64,
+) -> usize {
     let bound = RansacConfig {
-        confidence: cfg.ransac_confidence,
+        confidence,
         max_iterations: cfg.ransac_max_iterations,
         ..RansacConfig::default()
     };
-    bound
-        .iterations_for_inlier_ratio(best_ratio * RIVAL_INLIER_SHARE)
-        .max(1)
+    bound.iterations_for_inlier_ratio(inlier_ratio).max(1)
 }
 
 /// The localizations of one query in one submap after another.
@@ -1170,16 +1178,7 @@ fn localize_retrieved(
     out.matched_inliers = outcome.pose().map_or(0, |p| p.num_inliers);
     if let (true, Some(first)) = (cfg.guided_matching, outcome.pose()) {
         let t = Instant::now();
-        let rounds = GuidedRounds {
-            k,
-            pixels: &pixels,
-            query,
-            cand: &cand,
-            gcfg,
-            q,
-            rcfg: &rcfg,
-            min_matches: cfg.min_inliers.max(4),
-        };
+        let rounds = GuidedRounds::new(q, k, query, &cand, gcfg, (&pixels, &rcfg), cfg);
         // The first round, within the inlier radius, is kept when its pose explains more
         // keypoints than the first PnP's.
         let first_inliers = first.num_inliers;
@@ -1222,7 +1221,31 @@ struct GuidedRounds<'a> {
     min_matches: usize,
 }
 
-impl GuidedRounds<'_> {
+impl<'a> GuidedRounds<'a> {
+    /// The rounds of a query `q` (its matching side `query`) among `cand`, with PnP's
+    /// undistorted keypoints and settings (`pnp_inputs`); a round with fewer matches than
+    /// `cfg.min_inliers` (at least 4) gives no PnP.
+    fn new(
+        q: &'a QueryFeatures,
+        k: &'a Intrinsics,
+        query: Side<'a>,
+        cand: &'a Candidates,
+        gcfg: &'a super::config::GraphConfig,
+        (pixels, rcfg): (&'a [Point2<f64>], &'a RansacConfig),
+        cfg: &LocalizeConfig,
+    ) -> Self {
+        Self {
+            k,
+            pixels,
+            query,
+            cand,
+            gcfg,
+            q,
+            rcfg,
+            min_matches: cfg.min_inliers.max(4),
+        }
+    }
+
     /// The keypoints matched among the candidates that `from` projects within `radius_px` of
     /// them ([`guided_pairs`]), and PnP on those matches: the matches' count, the
     /// correspondences and PnP's outcome; `None` with too few matches.
@@ -1272,16 +1295,7 @@ pub(super) fn localize_carried(
     let mut best: Option<(Vec<Correspondence>, RansacOutcome)> = None;
     let mut to_beat = beat;
     let mut from = *seed;
-    let guided = GuidedRounds {
-        k,
-        pixels: &pixels,
-        query,
-        cand: &cand,
-        gcfg,
-        q,
-        rcfg: &rcfg,
-        min_matches: cfg.min_inliers.max(4),
-    };
+    let guided = GuidedRounds::new(q, k, query, &cand, gcfg, (&pixels, &rcfg), cfg);
     for _ in 0..rounds {
         let Some((n, c, o)) = guided.round(&from, rcfg.threshold_px)? else {
             break;

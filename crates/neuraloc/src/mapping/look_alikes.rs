@@ -39,9 +39,11 @@ use neuraloc_data::Dataset;
 
 use super::keyframe_corrections::keyframe_image;
 use super::{MappingError, MappingEvent, MappingJob};
-use crate::geometry::{Pose, RansacConfig};
+use crate::geometry::Pose;
 use crate::localize::config::LocalizeConfig;
-use crate::localize::pipeline::{is_confident, localize_features_in_submap, submap_attempts};
+use crate::localize::pipeline::{
+    is_confident, localize_features_in_submap, ransac_iterations_for, submap_attempts,
+};
 use crate::localize::{open_map, ModelFeaturizer, QueryFeaturizer};
 use crate::map::{LookAlikeMotion, NeuralMapFile, NeuralMapWriter};
 
@@ -72,15 +74,12 @@ const TEST_RANSAC_CONFIDENCE: f64 = 0.99;
 /// The localization settings of the pass's tests: the job's, with the RANSAC iterations of
 /// [`TEST_RANSAC_CONFIDENCE`] at most.
 fn test_settings(cfg: &LocalizeConfig) -> LocalizeConfig {
-    let bound = RansacConfig {
-        confidence: TEST_RANSAC_CONFIDENCE,
-        max_iterations: cfg.ransac_max_iterations,
-        ..RansacConfig::default()
-    };
     let mut test = cfg.clone();
-    test.ransac_max_iterations = bound
-        .iterations_for_inlier_ratio(cfg.submap_confident_inlier_ratio)
-        .max(1);
+    test.ransac_max_iterations = ransac_iterations_for(
+        cfg,
+        TEST_RANSAC_CONFIDENCE,
+        cfg.submap_confident_inlier_ratio,
+    );
     test
 }
 
